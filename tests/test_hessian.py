@@ -1,0 +1,135 @@
+"""Tests for torch_ifd.hessian: quadratics (closed form), skimage reference, signs, errors, autograd."""
+import math
+
+import numpy as np
+import pytest
+import torch
+from skimage.feature import hessian_matrix
+
+from torch_ifd.hessian import eigen2x2, gaussian_kernels1d, hessian, structure_tensor
+
+
+def _grid(H, W, dtype=torch.float64):
+    y, x = torch.meshgrid(torch.arange(H, dtype=dtype), torch.arange(W, dtype=dtype), indexing="ij")
+    return x, y
+
+
+def _smooth_random(H, W, seed=0):
+    rng = np.random.default_rng(seed)
+    from scipy.ndimage import gaussian_filter
+
+    return gaussian_filter(rng.standard_normal((H, W)), 1.0)
+
+
+def test_shape_dtype_device():
+    img = torch.rand(2, 3, 20, 24)
+    out = hessian(img, sigma=1.5)
+    assert out.shape == (2, 3, 3, 20, 24)
+    assert out.dtype == torch.float32
+    assert hessian(img.double(), 1.5).dtype == torch.float64
+
+
+def test_kernel_moments():
+    g0, g1, g2 = gaussian_kernels1d(1.3)
+    t = torch.arange(g0.numel(), dtype=torch.float64) - g0.numel() // 2
+    assert abs(float(g0.sum()) - 1) < 1e-14
+    assert abs(float((t * g1).sum()) - 1) < 1e-14 and abs(float(g1.sum())) < 1e-14
+    assert abs(float(g2.sum())) < 1e-14 and abs(float((t**2 * g2).sum()) - 2) < 1e-13
+    # the moment correction is tiny: the kernels are still the analytic Gaussian derivatives
+    s = 1.3
+    g2_exact = (t**2 / s**4 - 1 / s**2) * torch.exp(-0.5 * (t / s) ** 2) / (math.sqrt(2 * math.pi) * s)
+    assert float((g2 - g2_exact).abs().max()) < 1e-6
+
+
+@pytest.mark.parametrize("sigma", [0.8, 2.0, 3.5])
+def test_exact_on_quadratics(sigma):
+    H, W = 48, 56
+    x, y = _grid(H, W)
+    a, b, c, d, e = 0.3, -0.7, 1.1, 2.0, -3.0
+    f = a * x**2 + b * x * y + c * y**2 + d * x + e * y + 5.0
+    img = torch.stack([f, -2 * f])[None]  # (1, 2, H, W)
+    out = hessian(img, sigma=sigma)
+    r = int(math.ceil(6 * sigma))
+    inner = out[..., r:-r, r:-r]
+    expected = torch.tensor([2 * a, b, 2 * c], dtype=torch.float64)
+    assert torch.allclose(inner[0, 0], expected[:, None, None].expand_as(inner[0, 0]), atol=1e-9)
+    assert torch.allclose(inner[0, 1], -2 * expected[:, None, None].expand_as(inner[0, 1]), atol=1e-9)
+
+
+def test_signs_follow_conventions():
+    # f = x*y with y pointing down (row index) and x along columns: f_xy = +1.
+    x, y = _grid(40, 40)
+    out = hessian((x * y)[None, None], sigma=1.0)[0, 0, :, 20, 20]
+    assert torch.allclose(out, torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64), atol=1e-10)
+    # a bright horizontal ridge (constant along x) has a strongly negative yy and ~0 xx
+    ridge = torch.exp(-0.5 * ((y - 20) / 2) ** 2)
+    h = hessian(ridge[None, None], sigma=1.5)[0, 0, :, 20, 20]
+    assert h[2] < -0.05 and abs(float(h[0])) < 1e-10 and abs(float(h[1])) < 1e-10
+
+
+@pytest.mark.parametrize("sigma", [1.5, 2.5, 4.0])
+def test_matches_skimage(sigma):
+    img = _smooth_random(64, 72, seed=int(sigma * 10))
+    ref = np.stack(hessian_matrix(img, sigma=sigma, mode="mirror", order="xy", use_gaussian_derivatives=True))
+    ours = hessian(torch.from_numpy(img)[None, None], sigma=sigma)[0, 0].numpy()
+    r = int(math.ceil(6 * sigma))
+    inner = (slice(None), slice(r, -r), slice(r, -r))
+    rel_inner = np.abs(ours[inner] - ref[inner]).max() / np.abs(ref[inner]).max()
+    assert rel_inner <= 1e-4, rel_inner
+    # (near the border skimage's two successive first-derivative passes mirror the first derivative
+    # evenly, which is not the mirrored signal's derivative, so only interior pixels are compared)
+
+
+def test_border_types_run_and_agree_inside():
+    img = torch.rand(1, 1, 40, 40, dtype=torch.float64)
+    outs = [hessian(img, 1.5, border_type=b) for b in ("reflect", "replicate", "circular", "constant")]
+    for o in outs[1:]:
+        assert torch.allclose(o[..., 10:-10, 10:-10], outs[0][..., 10:-10, 10:-10], atol=1e-12)
+
+
+def test_structure_tensor_on_linear_ramp():
+    x, y = _grid(40, 44)
+    img = torch.stack([2 * x - y, x + 3 * y])[None]
+    J = structure_tensor(img, sigma=1.0, rho=1.5)
+    assert J.shape == (1, 1, 3, 40, 44)
+    # sum over channels of (fx^2, fx fy, fy^2) = (4+1, -2+3, 1+9)
+    expected = torch.tensor([5.0, 1.0, 10.0], dtype=torch.float64)
+    assert torch.allclose(J[0, 0, :, 12, 12], expected, atol=1e-9)
+    Jc = structure_tensor(img, sigma=1.0, rho=1.5, reduce_channels=False)
+    assert Jc.shape == (1, 2, 3, 40, 44)
+    assert torch.allclose(Jc[0, 1, :, 12, 12], torch.tensor([1.0, 3.0, 9.0], dtype=torch.float64), atol=1e-9)
+
+
+def test_eigen2x2_vs_eigh():
+    t = torch.randn(5, 3, 4, 6, dtype=torch.float64)
+    lam1, lam2, ang = eigen2x2(t)
+    M = torch.stack([torch.stack([t[:, 0], t[:, 1]], -1), torch.stack([t[:, 1], t[:, 2]], -1)], -2)
+    ev = torch.linalg.eigvalsh(M)  # ascending
+    assert torch.allclose(lam1, ev[..., 1], atol=1e-12) and torch.allclose(lam2, ev[..., 0], atol=1e-12)
+    v = torch.stack([torch.cos(ang), torch.sin(ang)], -1)
+    Mv = (M @ v[..., None])[..., 0]
+    assert torch.allclose(Mv, lam1[..., None] * v, atol=1e-10)
+
+
+def test_gradcheck():
+    img = torch.rand(1, 1, 9, 9, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: hessian(t, 0.7, truncate=3.0), (img,))
+
+
+def test_errors():
+    with pytest.raises(TypeError, match="image"):
+        hessian(np.zeros((1, 1, 8, 8)), 1.0)
+    with pytest.raises(TypeError, match="floating"):
+        hessian(torch.zeros(1, 1, 8, 8, dtype=torch.int64), 1.0)
+    with pytest.raises(ValueError, match=r"\(B, C, H, W\)"):
+        hessian(torch.zeros(8, 8), 1.0)
+    with pytest.raises(ValueError, match="sigma"):
+        hessian(torch.zeros(1, 1, 8, 8), 0.0)
+    with pytest.raises(TypeError, match="sigma"):
+        hessian(torch.zeros(1, 1, 8, 8), "1")
+    with pytest.raises(ValueError, match="border_type"):
+        hessian(torch.zeros(1, 1, 8, 8), 1.0, border_type="wrap")
+    with pytest.raises(ValueError, match="too large"):
+        hessian(torch.zeros(1, 1, 8, 8), 3.0)
+    with pytest.raises(ValueError, match="truncate"):
+        hessian(torch.zeros(1, 1, 8, 8), 1.0, truncate=-1)
