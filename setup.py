@@ -1,0 +1,41 @@
+"""Installable package for torch_ifd (Isotropic Filter Decomposition in PyTorch)."""
+from pathlib import Path
+
+from setuptools import find_packages, setup
+
+here = Path(__file__).parent
+version = {}
+exec((here / "torch_ifd" / "_version.py").read_text(), version)
+
+setup(
+    name="torch-ifd",
+    version=version["__version__"],
+    description="Fast spatially varying, anisotropic filtering by Isotropic Filter Decomposition",
+    long_description=(here / "README.md").read_text(),
+    long_description_content_type="text/markdown",
+    packages=find_packages(include=["torch_ifd", "torch_ifd.*"]),
+    package_data={"torch_ifd": ["data/*", "data/*/*"]},
+    python_requires=">=3.9",
+    # torch is deliberately unpinned beyond a floor: users elsewhere need other builds/versions.
+    install_requires=[
+        "torch>=2.1",
+        "kornia>=0.7",
+        "scikit-image>=0.21",
+        "numpy>=1.23",
+        "scipy>=1.10",
+        "numba>=0.59",
+        "OpenEXR>=3.2",
+        "imageio>=2.30",
+        "tqdm>=4.60",
+    ],
+    extras_require={
+        "dev": ["pytest>=7", "pytest-xdist>=3", "scikit-learn>=1.2", "matplotlib>=3.6"],
+        "docs": ["sphinx>=7", "numpydoc>=1.6", "matplotlib>=3.6"],
+    },
+    entry_points={"console_scripts": ["torch-ifd=torch_ifd.cli:main"]},
+    classifiers=[
+        "Programming Language :: Python :: 3",
+        "License :: OSI Approved :: MIT License",
+        "Topic :: Scientific/Engineering :: Image Processing",
+    ],
+)

@@ -1,0 +1,147 @@
+"""Input validation shared by every public entry point.
+
+Each helper raises ``TypeError`` (wrong kind of object or dtype) or ``ValueError`` (wrong shape,
+range or value) with a message that names the argument, what was expected and what was given.
+Bare ``assert`` is never used for user input: it disappears under ``python -O``.
+"""
+from __future__ import annotations
+
+import math
+from numbers import Real
+from typing import Optional, Sequence, Union
+
+import torch
+
+__all__ = [
+    "check_tensor",
+    "check_image",
+    "check_floating",
+    "check_finite",
+    "check_int",
+    "check_real",
+    "check_scalar_or_map",
+    "check_same_device",
+]
+
+
+def _describe(x: object) -> str:
+    if isinstance(x, torch.Tensor):
+        return f"tensor of shape {tuple(x.shape)}, dtype {x.dtype}, device {x.device}"
+    return f"{type(x).__name__} {x!r}" if not isinstance(x, (list, tuple)) else f"{type(x).__name__} of length {len(x)}"
+
+
+def check_tensor(x: object, name: str) -> torch.Tensor:
+    """Raise ``TypeError`` unless ``x`` is a ``torch.Tensor``."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {_describe(x)}")
+    return x
+
+
+def check_floating(x: torch.Tensor, name: str) -> torch.Tensor:
+    """Raise ``TypeError`` unless ``x`` has a floating dtype (float16/32/64, bfloat16)."""
+    check_tensor(x, name)
+    if not x.is_floating_point():
+        raise TypeError(
+            f"{name} must have a floating dtype (float32 or float64), got {x.dtype}; "
+            f"convert it first, e.g. {name}.float() / 255"
+        )
+    return x
+
+
+def check_finite(x: torch.Tensor, name: str) -> torch.Tensor:
+    """Raise ``ValueError`` if ``x`` holds NaN or infinite values."""
+    if not bool(torch.isfinite(x).all()):
+        bad = int((~torch.isfinite(x)).sum())
+        raise ValueError(f"{name} must be finite, but {bad} of its {x.numel()} values are NaN or Inf")
+    return x
+
+
+def check_image(x: object, name: str = "input", finite: bool = False) -> torch.Tensor:
+    """Validate a ``(B, C, H, W)`` floating image tensor."""
+    check_floating(check_tensor(x, name), name)
+    if x.dim() != 4:
+        raise ValueError(f"{name} must have shape (B, C, H, W), got shape {tuple(x.shape)}")
+    if min(x.shape) < 1:
+        raise ValueError(f"{name} must not be empty, got shape {tuple(x.shape)}")
+    if finite:
+        check_finite(x, name)
+    return x
+
+
+def check_int(x: object, name: str, minimum: Optional[int] = None, maximum: Optional[int] = None) -> int:
+    """Validate a Python integer (bools are rejected) within ``[minimum, maximum]``."""
+    if isinstance(x, bool) or not isinstance(x, int):
+        if isinstance(x, torch.Tensor) and x.numel() == 1 and not x.is_floating_point():
+            x = int(x)
+        else:
+            raise TypeError(f"{name} must be an int, got {_describe(x)}")
+    if minimum is not None and x < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {x}")
+    if maximum is not None and x > maximum:
+        raise ValueError(f"{name} must be <= {maximum}, got {x}")
+    return x
+
+
+def check_real(
+    x: object,
+    name: str,
+    minimum: Optional[float] = None,
+    maximum: Optional[float] = None,
+    strict_minimum: bool = False,
+) -> float:
+    """Validate a finite real number within a range (``strict_minimum`` makes the bound exclusive)."""
+    if isinstance(x, bool) or not isinstance(x, Real):
+        if isinstance(x, torch.Tensor) and x.numel() == 1:
+            x = float(x)
+        else:
+            raise TypeError(f"{name} must be a real number, got {_describe(x)}")
+    x = float(x)
+    if not math.isfinite(x):
+        raise ValueError(f"{name} must be finite, got {x}")
+    if minimum is not None:
+        if strict_minimum and x <= minimum:
+            raise ValueError(f"{name} must be > {minimum}, got {x}")
+        if not strict_minimum and x < minimum:
+            raise ValueError(f"{name} must be >= {minimum}, got {x}")
+    if maximum is not None and x > maximum:
+        raise ValueError(f"{name} must be <= {maximum}, got {x}")
+    return x
+
+
+def check_scalar_or_map(
+    value: object,
+    name: str,
+    image: torch.Tensor,
+    positive: bool = False,
+    spatial: Optional[Sequence[int]] = None,
+) -> Union[float, torch.Tensor]:
+    """Validate a per-pixel parameter given as a float or a ``(B, 1, H, W)`` map.
+
+    ``B`` may be 1 (broadcast over the batch). ``spatial`` overrides the expected ``(H, W)``
+    (the image's by default). Returns a Python float or a tensor on the image's device and dtype.
+    """
+    B = image.shape[0]
+    H, W = (image.shape[-2], image.shape[-1]) if spatial is None else tuple(spatial)
+    if isinstance(value, torch.Tensor) and value.dim() == 0:
+        value = float(value)
+    if isinstance(value, torch.Tensor):
+        check_floating(value, name)
+        if value.dim() != 4 or value.shape[1] != 1 or value.shape[0] not in (1, B) or tuple(value.shape[-2:]) != (H, W):
+            raise ValueError(
+                f"{name} must be a float or a map of shape ({B}, 1, {H}, {W}) (batch 1 broadcasts), "
+                f"got shape {tuple(value.shape)}"
+            )
+        if value.device != image.device:
+            raise ValueError(f"{name} is on device {value.device} but the input is on {image.device}")
+        check_finite(value, name)
+        if positive and bool((value <= 0).any()):
+            raise ValueError(f"{name} must be > 0 everywhere, got minimum {float(value.min()):g}")
+        return value.to(image.dtype)
+    v = check_real(value, name, minimum=0.0 if positive else None, strict_minimum=positive)
+    return v
+
+
+def check_same_device(a: torch.Tensor, name_a: str, b: torch.Tensor, name_b: str) -> None:
+    """Raise ``ValueError`` when two tensors live on different devices."""
+    if a.device != b.device:
+        raise ValueError(f"{name_a} is on device {a.device} but {name_b} is on device {b.device}; move them to one device")

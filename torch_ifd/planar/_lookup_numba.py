@@ -1,0 +1,190 @@
+"""Fused gather-and-accumulate kernels for the CPU (numba).
+
+Why hand-written: the IFD filtering equation is ``s`` trilinear lookups per output value. In eager
+PyTorch every lookup position is a separate tensor expression (the grid arithmetic dominates, about
+4x slower than a bare ``grid_sample``), and ``grid_sample`` itself re-reads the grid from memory.
+Here one pass per output value computes each position, reads the 8 neighbouring texels of the
+channels-last stack (all channels of a texel are contiguous) and accumulates, with nothing
+materialised in between. The kernels are forward-only; the autograd path is the pure-torch one in
+:mod:`torch_ifd.planar.filter`, and the two are tested to agree.
+
+Coordinate conventions are those of ``grid_sample(..., padding_mode="reflection",
+align_corners=True)``: positions are in pixels, reflected about the outermost pixel centres, and
+the slice (scale) coordinate is clamped to ``[0, J - 1]``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+try:  # numba is a core dependency, but keep the library importable without it
+    import numba
+    from numba import njit, prange
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - exercised only where numba is missing
+    HAVE_NUMBA = False
+
+__all__ = ["HAVE_NUMBA", "gather_points", "shift_accumulate"]
+
+if HAVE_NUMBA:
+
+    @njit(inline="always", fastmath=True)
+    def _reflect(p, n):
+        # reflect a continuous coordinate into [0, n - 1] (period 2 (n - 1))
+        if n == 1:
+            return 0.0
+        if p >= 0.0 and p <= n - 1:
+            return p
+        period = 2.0 * (n - 1)
+        p = abs(p) % period
+        if p > n - 1:
+            p = period - p
+        return p
+
+    @njit(parallel=True, fastmath=True, cache=True)
+    def _gather_kernel(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, weights, out):
+        # stack (B, J, H, W, C); cx, cy, ax, ay, zs, param (B, N); weights (P, S); out (B, N, C)
+        B, J, H, W, C = stack.shape
+        N = cx.shape[1]
+        S = term_ox.shape[0]
+        P = weights.shape[0]
+        for bn in prange(B * N):
+            b = bn // N
+            n = bn - b * N
+            x0c = cx[b, n]
+            y0c = cy[b, n]
+            a = ax[b, n]
+            s_ = ay[b, n]
+            zshift = zs[b, n]
+            pp = param[b, n]
+            p0 = int(math.floor(pp))
+            if p0 < 0:
+                p0 = 0
+            if p0 > P - 1:
+                p0 = P - 1
+            p1 = p0 + 1 if p0 + 1 < P else p0
+            tp = pp - p0
+            if tp < 0.0:
+                tp = 0.0
+            if tp > 1.0:
+                tp = 1.0
+            for c in range(C):
+                out[b, n, c] = 0.0
+            for i in range(S):
+                w = weights[p0, i] + tp * (weights[p1, i] - weights[p0, i])
+                dx = term_ox[i]
+                dy = term_oy[i]
+                px = _reflect(x0c + a * dx - s_ * dy, W)
+                py = _reflect(y0c + s_ * dx + a * dy, H)
+                z = term_z[i] + zshift
+                if z < 0.0:
+                    z = 0.0
+                if z > J - 1:
+                    z = J - 1.0
+                ix = int(px)
+                iy = int(py)
+                iz = int(z)
+                if ix > W - 2:
+                    ix = W - 2 if W > 1 else 0
+                if iy > H - 2:
+                    iy = H - 2 if H > 1 else 0
+                if iz > J - 2:
+                    iz = J - 2 if J > 1 else 0
+                fx = px - ix
+                fy = py - iy
+                fz = z - iz
+                ix1 = ix + 1 if W > 1 else ix
+                iy1 = iy + 1 if H > 1 else iy
+                iz1 = iz + 1 if J > 1 else iz
+                w00 = (1.0 - fy) * (1.0 - fx)
+                w01 = (1.0 - fy) * fx
+                w10 = fy * (1.0 - fx)
+                w11 = fy * fx
+                wz0 = w * (1.0 - fz)
+                wz1 = w * fz
+                for c in range(C):
+                    v0 = (
+                        w00 * stack[b, iz, iy, ix, c]
+                        + w01 * stack[b, iz, iy, ix1, c]
+                        + w10 * stack[b, iz, iy1, ix, c]
+                        + w11 * stack[b, iz, iy1, ix1, c]
+                    )
+                    v1 = (
+                        w00 * stack[b, iz1, iy, ix, c]
+                        + w01 * stack[b, iz1, iy, ix1, c]
+                        + w10 * stack[b, iz1, iy1, ix, c]
+                        + w11 * stack[b, iz1, iy1, ix1, c]
+                    )
+                    out[b, n, c] += wz0 * v0 + wz1 * v1
+
+
+    @njit(inline="always")
+    def _reflect_index(i, n):
+        # reflect an integer index into [0, n - 1] about the edge centres (period 2 (n - 1))
+        if n == 1:
+            return 0
+        if i >= 0 and i < n:
+            return i
+        period = 2 * (n - 1)
+        i = abs(i) % period
+        if i >= n:
+            i = period - i
+        return i
+
+    @njit(parallel=True, fastmath=True, cache=True)
+    def _shift_kernel(stack, term_j, term_dy, term_dx, term_w, out):
+        # stack (B, C, J, H, W); per term: bilinear whole-image shift of slice term_j by the
+        # integer part (dy, dx) plus one pixel, weights term_w[t] = (w00, w01, w10, w11):
+        # out[y, x] += w00 s[y+dy, x+dx] + w01 s[y+dy, x+dx+1] + w10 s[y+dy+1, x+dx] + w11 s[y+dy+1, x+dx+1]
+        # The four taps of a term are fused in one pass so the accumulator row is read and written
+        # once per term rather than once per tap.
+        B, C, J, H, W = stack.shape
+        T = term_j.shape[0]
+        for row in prange(B * C * H):
+            bc = row // H
+            y = row - bc * H
+            b = bc // C
+            c = bc - b * C
+            acc = np.zeros(W, dtype=out.dtype)  # one row, stays in L1
+            for t in range(T):
+                dx = term_dx[t]
+                w00 = term_w[t, 0]
+                w01 = term_w[t, 1]
+                w10 = term_w[t, 2]
+                w11 = term_w[t, 3]
+                s0 = stack[b, c, term_j[t], _reflect_index(y + term_dy[t], H)]
+                s1 = stack[b, c, term_j[t], _reflect_index(y + term_dy[t] + 1, H)]
+                lo = min(max(-dx, 0), W)
+                hi = max(min(W - dx - 1, W), lo)
+                for x in range(lo, hi):  # interior span: contiguous, vectorised
+                    acc[x] += w00 * s0[x + dx] + w01 * s0[x + dx + 1] + w10 * s1[x + dx] + w11 * s1[x + dx + 1]
+                for x in range(0, lo):
+                    i0 = _reflect_index(x + dx, W)
+                    i1 = _reflect_index(x + dx + 1, W)
+                    acc[x] += w00 * s0[i0] + w01 * s0[i1] + w10 * s1[i0] + w11 * s1[i1]
+                for x in range(hi, W):
+                    i0 = _reflect_index(x + dx, W)
+                    i1 = _reflect_index(x + dx + 1, W)
+                    acc[x] += w00 * s0[i0] + w01 * s0[i1] + w10 * s1[i0] + w11 * s1[i1]
+            out[b, c, y] = acc
+
+
+def shift_accumulate(stack, term_j, term_dy, term_dx, term_w):
+    """Sum of bilinear whole-image shifts of stack slices: ``(B, C, J, H, W) -> (B, C, H, W)``.
+
+    ``term_j, term_dy, term_dx``: (T,) int64; ``term_w``: (T, 4) bilinear weights (w00, w01, w10, w11).
+    """
+    B, C, J, H, W = stack.shape
+    out = np.empty((B, C, H, W), dtype=stack.dtype)
+    _shift_kernel(stack, term_j, term_dy, term_dx, term_w, out)
+    return out
+
+
+def gather_points(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, weights):
+    """Run the fused kernel on numpy arrays (see module docstring); returns ``(B, N, C)``."""
+    B, J, H, W, C = stack.shape
+    out = np.empty((B, cx.shape[1], C), dtype=stack.dtype)  # zeroed per point by the kernel
+    _gather_kernel(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, weights, out)
+    return out

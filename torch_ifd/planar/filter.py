@@ -1,0 +1,680 @@
+r"""Spatially varying filtering with an isotropic filter decomposition (paper Eq. 3).
+
+A decomposition writes a filter in its canonical frame as
+:math:`g(y) \approx \sum_i w_i\, G_{\sigma_{l_i}}(y - d_i)` with unit-integral Gaussians
+:math:`G_\sigma`. Rotating by :math:`R_\theta` and scaling by :math:`k` (keeping the integral,
+:math:`g_k(y) = g(y/k)/k^2`) only moves and widens the isotropic kernels, so the correlation of an
+image with the transformed filter at every pixel ``x`` is
+
+.. math::
+
+    F(x) = \sum_y f(y)\, g_{k(x)}\!\left(R_{\theta(x)}^{-1}(y - x)\right)
+         \approx \sum_i w_i(x)\; (f \circledast G_{k(x)\sigma_{l_i}})\big(x + k(x) R_{\theta(x)} d_i\big),
+
+``s`` lookups into a prefiltered stack, whatever the filter's size or shape. ``w_i(x)`` is the
+weight vector of a filter *family* interpolated at a per-pixel fractional index ``param(x)``.
+
+Three lookup paths compute the same sum:
+
+* **shift** (angle, scale and param all constant): every term is a whole-image bilinear shift of
+  one prefiltered slice, so the sum is a few strided axpys on slices, no gather at all;
+* **numba** (CPU, no autograd needed): a fused kernel that computes each lookup position,
+  reads 8 texels (bilinear in space, linear in log-scale) and accumulates, per output value;
+* **torch** (any device, differentiable w.r.t. the image, ``angle``, ``scale`` and the weights):
+  one 3D ``grid_sample`` per chunk of terms on the (slice, row, column) volume.
+
+Conventions: images ``(B, C, H, W)``; pixel centres at integer coordinates; ``x`` along ``W``,
+``y`` along ``H`` (down); ``angle`` rotates the filter's +x axis toward +y. Borders reflect about
+the outermost pixel centres, for any reach (images smaller than the filter work).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Dict, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+from torch import nn
+
+from .._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor
+from ._lookup_numba import HAVE_NUMBA, gather_points, shift_accumulate
+from .prefilter import gaussian_stack, scale_space_sigmas
+
+__all__ = [
+    "PrefilteredStack",
+    "prefilter_stack",
+    "filter_prefiltered",
+    "sample_prefiltered",
+    "ifd_filter2d",
+    "IFDFilter2d",
+]
+
+ScalarOrMap = Union[float, torch.Tensor]
+
+#: default bound on the temporary memory of one chunk of lookups (torch path), bytes
+DEFAULT_CHUNK_BYTES = 256 * 2**20
+#: default number of scale-space slices per octave of scale (see :mod:`.prefilter`)
+DEFAULT_PER_OCTAVE = 3
+_BACKENDS = ("auto", "torch", "numba")
+
+
+# --------------------------------------------------------------------------------------------
+# the decomposition's terms
+# --------------------------------------------------------------------------------------------
+def _terms(decomposition) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(weights (P, s), offsets (s, 2), levels (s,), level_sigmas (b,)) of a decomposition."""
+    for attr in ("weights", "offsets", "levels", "level_sigmas"):
+        if not hasattr(decomposition, attr):
+            raise TypeError(
+                f"decomposition must be a Decomposition2d (from decompose2d or decompose2d_family), "
+                f"got {type(decomposition).__name__} without .{attr}"
+            )
+    w = decomposition.weights
+    w = w.reshape(1, -1) if w.dim() == 1 else w
+    return w, decomposition.offsets, decomposition.levels.long(), decomposition.level_sigmas
+
+
+# --------------------------------------------------------------------------------------------
+# prefiltering
+# --------------------------------------------------------------------------------------------
+@dataclass
+class PrefilteredStack:
+    r"""Gaussian responses of an image, ready for IFD lookups.
+
+    The slice coordinate of level ``l`` at filter scale ``k`` is
+    :math:`z = \text{level\_offsets}[l] + Q \log_2(k / k_\text{ref})`; lookups interpolate
+    linearly between neighbouring slices.
+
+    Attributes
+    ----------
+    stack : Tensor, shape (B, C, J, H, W)
+    sigmas : list of float, the ``J`` Gaussian sigmas (pixels)
+    level_offsets : Tensor, shape (b,), float64
+    per_octave : float, ``Q``
+    scale_ref, scale_min, scale_max : float, the scales the stack serves
+    """
+
+    stack: torch.Tensor
+    sigmas: List[float]
+    level_offsets: torch.Tensor
+    per_octave: float
+    scale_ref: float
+    scale_min: float
+    scale_max: float
+    _channels_last: Optional[np.ndarray] = None
+
+    def channels_last_numpy(self) -> np.ndarray:
+        """The stack as a contiguous ``(B, J, H, W, C)`` numpy array (cached), for the numba path."""
+        if self._channels_last is None:
+            self._channels_last = self.stack.detach().permute(0, 2, 3, 4, 1).contiguous().cpu().numpy()
+        return self._channels_last
+
+    @property
+    def nbytes(self) -> int:
+        return self.stack.numel() * self.stack.element_size()
+
+
+def _scale_range(scale: ScalarOrMap) -> Tuple[float, float]:
+    if isinstance(scale, torch.Tensor):
+        return float(scale.min()), float(scale.max())
+    return float(scale), float(scale)
+
+
+def prefilter_stack(
+    image: torch.Tensor,
+    decomposition,
+    scale_range: Union[float, Tuple[float, float]] = 1.0,
+    per_octave: int = DEFAULT_PER_OCTAVE,
+) -> PrefilteredStack:
+    r"""Prefilter ``image`` for a decomposition and a range of filter scales.
+
+    A single scale ``k`` gives the ``b`` exact blurs :math:`f \circledast G_{k\sigma_l}`; a range
+    :math:`[k_{\min}, k_{\max}]` gives a scale space with ``per_octave`` slices per octave of
+    sigma, covering every level at every scale of the range.
+
+    Parameters
+    ----------
+    image : Tensor, shape (B, C, H, W), floating
+    decomposition : Decomposition2d
+    scale_range : float or (float, float), filter scales to serve (> 0)
+    per_octave : int >= 1, scale-space density ``Q``
+
+    Returns
+    -------
+    PrefilteredStack
+    """
+    check_image(image, "image")
+    _, _, _, level_sigmas = _terms(decomposition)
+    per_octave = check_int(per_octave, "per_octave", minimum=1)
+    if isinstance(scale_range, (tuple, list)):
+        if len(scale_range) != 2:
+            raise ValueError(f"scale_range must be a float or a (min, max) pair, got {scale_range!r}")
+        kmin = check_real(scale_range[0], "scale_range[0]", minimum=0.0, strict_minimum=True)
+        kmax = check_real(scale_range[1], "scale_range[1]", minimum=0.0, strict_minimum=True)
+        if kmax < kmin:
+            raise ValueError(f"scale_range must be (min, max) with min <= max, got {scale_range!r}")
+    else:
+        kmin = kmax = check_real(scale_range, "scale_range", minimum=0.0, strict_minimum=True)
+    ls = [float(s) for s in level_sigmas.detach().cpu()]
+    if kmax <= kmin * (1 + 1e-9):
+        sigmas = [s * kmin for s in ls]
+        offsets = torch.arange(len(ls), dtype=torch.float64)
+        return PrefilteredStack(gaussian_stack(image, sigmas), sigmas, offsets, float(per_octave), kmin, kmin, kmax)
+    sigmas, offs = scale_space_sigmas(ls, kmin, kmax, per_octave)
+    stack = gaussian_stack(image, sigmas)
+    return PrefilteredStack(stack, sigmas, torch.tensor(offs, dtype=torch.float64), float(per_octave), 1.0, kmin, kmax)
+
+
+# --------------------------------------------------------------------------------------------
+# argument handling
+# --------------------------------------------------------------------------------------------
+def _check_backend(backend: str) -> str:
+    if backend not in _BACKENDS:
+        raise ValueError(f"backend must be one of {_BACKENDS}, got {backend!r}")
+    return backend
+
+
+def _check_scale_in_range(scale: ScalarOrMap, pre: PrefilteredStack) -> None:
+    lo, hi = _scale_range(scale)
+    tol = 1e-6
+    if lo < pre.scale_min * (1 - tol) or hi > pre.scale_max * (1 + tol):
+        raise ValueError(
+            f"scale must lie in the range the image was prefiltered for, "
+            f"[{pre.scale_min:g}, {pre.scale_max:g}], got values in [{lo:g}, {hi:g}]; "
+            f"pass scale_range=({lo:g}, {hi:g}) (or wider) to prefilter"
+        )
+
+
+def _check_param(param, num_members: int, like: torch.Tensor, spatial=None) -> Optional[ScalarOrMap]:
+    if param is None:
+        return None
+    if num_members == 1:
+        raise ValueError(
+            "param selects a member of a filter family, but the decomposition holds a single filter; "
+            "build one with decompose2d_family([...]) or leave param=None"
+        )
+    p = check_scalar_or_map(param, "param", like, spatial=spatial)
+    lo, hi = _scale_range(p)
+    if lo < -1e-9 or hi > num_members - 1 + 1e-9:
+        raise ValueError(
+            f"param is a fractional index into the family's {num_members} members and must lie in "
+            f"[0, {num_members - 1}], got values in [{lo:g}, {hi:g}]"
+        )
+    return p
+
+
+def _member_weights(weights: torch.Tensor, p: float) -> torch.Tensor:
+    """Weights of a family (P, s) linearly interpolated at fractional index ``p``: (s,)."""
+    P = weights.shape[0]
+    p0 = min(max(int(math.floor(p)), 0), P - 1)
+    p1 = min(p0 + 1, P - 1)
+    t = min(max(p - p0, 0.0), 1.0)
+    return weights[p0] if t == 0.0 else torch.lerp(weights[p0], weights[p1], t)
+
+
+def _want_numba(backend: str, pre: PrefilteredStack, *tensors) -> bool:
+    if backend == "torch":
+        return False
+    needs_grad = torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad for t in tensors)
+    ok = HAVE_NUMBA and pre.stack.device.type == "cpu" and pre.stack.dtype in (torch.float32, torch.float64)
+    if backend == "numba":
+        if not HAVE_NUMBA:
+            raise ValueError("backend='numba' needs the numba package (pip install numba)")
+        if not ok:
+            raise ValueError(f"backend='numba' runs on CPU float32/float64 stacks, got {pre.stack.device} {pre.stack.dtype}")
+        if needs_grad:
+            raise ValueError("backend='numba' is forward-only; use backend='torch' (or 'auto') when gradients are needed")
+        return True
+    return ok and not needs_grad
+
+
+# --------------------------------------------------------------------------------------------
+# lookup paths
+# --------------------------------------------------------------------------------------------
+def _shift_filter(pre: PrefilteredStack, w: torch.Tensor, d: torch.Tensor, z: torch.Tensor, use_numba: bool) -> torch.Tensor:
+    """Spatially constant transform: a sum of bilinear whole-image shifts of stack slices.
+
+    ``w`` (s,) weights, ``d`` (s, 2) displaced offsets in pixels (x, y), ``z`` (s,) slice
+    coordinates (float64, CPU). A fractional ``z`` splits a term over two neighbouring slices.
+    """
+    stack = pre.stack
+    B, C, J, H, W = stack.shape
+    z = z.clamp(0, J - 1)
+    j0 = torch.floor(z).clamp(max=max(J - 2, 0))
+    fz = z - j0
+    x0, y0 = torch.floor(d[:, 0]), torch.floor(d[:, 1])
+    fx, fy = d[:, 0] - x0, d[:, 1] - y0
+    bil = torch.stack([(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx], 1)  # (s, 4)
+    # split each term over slices j0 and j0 + 1 (dropping empty halves)
+    j = torch.cat([j0, (j0 + 1).clamp(max=J - 1)]).long()
+    zw = torch.cat([1 - fz, fz])
+    keep = zw > 1e-12
+    idx = torch.arange(w.numel()).repeat(2)[keep]
+    j, zw = j[keep], zw[keep]
+    dy, dx = y0.long()[idx], x0.long()[idx]
+    tap = bil[idx] * zw[:, None]  # (T, 4) float64, without the term weight
+    if use_numba:
+        st = stack.detach().contiguous().numpy()
+        tw = (tap * w.detach().cpu().to(torch.float64)[idx][:, None]).numpy().astype(st.dtype)
+        out = shift_accumulate(st, j.numpy(), dy.numpy(), dx.numpy(), np.ascontiguousarray(tw))
+        return torch.from_numpy(out)
+    # torch path (any device, differentiable w.r.t. the image and the weights)
+    from .prefilter import reflect_pad
+
+    tw = tap.to(device=w.device, dtype=w.dtype) * w[idx.to(w.device)][:, None]
+    ry = int(max(dy.abs().max(), (dy + 1).abs().max())) if dy.numel() else 0
+    rx = int(max(dx.abs().max(), (dx + 1).abs().max())) if dx.numel() else 0
+    used = torch.unique(j).tolist()
+    slot = {jj: i for i, jj in enumerate(used)}
+    padded = reflect_pad(stack[:, :, used], ry, rx)  # (B, C, J', H + 2 ry, W + 2 rx)
+    out = torch.zeros(B, C, H, W, dtype=stack.dtype, device=stack.device)
+    for t, (jj, yy, xx) in enumerate(zip(j.tolist(), dy.tolist(), dx.tolist())):
+        sl = padded[:, :, slot[jj]]
+        for k, (oy, ox) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
+            view = sl[:, :, ry + yy + oy: ry + yy + oy + H, rx + xx + ox: rx + xx + ox + W]
+            out = out + tw[t, k].to(stack.dtype) * view
+    return out
+
+
+def _torch_gather(
+    pre: PrefilteredStack,
+    cx: torch.Tensor,
+    cy: torch.Tensor,
+    ax: torch.Tensor,
+    ay: torch.Tensor,
+    zs: torch.Tensor,
+    pmap: Optional[torch.Tensor],
+    weights: torch.Tensor,
+    offsets: torch.Tensor,
+    term_z: torch.Tensor,
+    max_chunk_bytes: int,
+) -> torch.Tensor:
+    """Differentiable lookups with one 3D ``grid_sample`` per chunk of terms -> (B, C, N).
+
+    ``cx, cy, ax, ay, zs, pmap``: (B, N) (``pmap`` None for a constant weight vector, in which
+    case ``weights`` is (s,)); otherwise ``weights`` is (P, s).
+    """
+    stack = pre.stack
+    B, C, J, H, W = stack.shape
+    N = cx.shape[1]
+    S = offsets.shape[0]
+    dt = stack.dtype
+    # normalised coordinates for align_corners=True; a size-1 axis maps everything to its one sample
+    nx = 2.0 / (W - 1) if W > 1 else 0.0
+    ny = 2.0 / (H - 1) if H > 1 else 0.0
+    nz = 2.0 / (J - 1) if J > 1 else 0.0
+    per_term = B * N * (C + 8) * stack.element_size()
+    chunk = max(1, min(S, int(max_chunk_bytes // max(per_term, 1))))
+    if pmap is not None:
+        P = weights.shape[0]
+        p0 = pmap.floor().clamp(0, P - 1)
+        tp = (pmap - p0).clamp(0, 1)
+        p0 = p0.long()
+        p1 = (p0 + 1).clamp(max=P - 1)
+    out = None
+    ox_all = offsets[:, 0].to(dt)
+    oy_all = offsets[:, 1].to(dt)
+    for start in range(0, S, chunk):
+        sl = slice(start, min(S, start + chunk))
+        ox = ox_all[sl].view(1, -1, 1)
+        oy = oy_all[sl].view(1, -1, 1)
+        gx = (cx[:, None] + ax[:, None] * ox - ay[:, None] * oy) * nx - (1.0 if W > 1 else 0.0)
+        gy = (cy[:, None] + ay[:, None] * ox + ax[:, None] * oy) * ny - (1.0 if H > 1 else 0.0)
+        gz = (term_z[sl].to(dt).view(1, -1, 1) + zs[:, None]).clamp(0, J - 1) * nz - (1.0 if J > 1 else 0.0)
+        grid = torch.stack([gx, gy, gz], -1).unsqueeze(3)  # (B, T, N, 1, 3)
+        vals = torch.nn.functional.grid_sample(
+            stack, grid, mode="bilinear", padding_mode="reflection", align_corners=True
+        )[..., 0]  # (B, C, T, N)
+        if pmap is None:
+            part = torch.einsum("bctn,t->bcn", vals, weights[sl].to(dt))
+        else:
+            wt = weights[:, sl].to(dt)  # (P, T)
+            w0 = wt[:, :].t()[:, p0]  # (T, B, N)
+            w1 = wt.t()[:, p1]
+            wpix = torch.lerp(w0, w1, tp.unsqueeze(0)).permute(1, 0, 2)  # (B, T, N)
+            part = (vals * wpix.unsqueeze(1)).sum(2)
+        out = part if out is None else out + part
+    return out
+
+
+def _numba_gather(pre, cx, cy, ax, ay, zs, pmap, weights, offsets, term_z) -> torch.Tensor:
+    stack_np = pre.channels_last_numpy()
+    npdt = stack_np.dtype
+    B = stack_np.shape[0]
+
+    def arr(t):
+        return np.ascontiguousarray(t.detach().to(torch.float64 if npdt == np.float64 else torch.float32).expand(B, -1).cpu().numpy())
+
+    if pmap is None:
+        wmat = weights.reshape(1, -1)
+        pm = torch.zeros_like(cx)
+    else:
+        wmat, pm = weights, pmap
+    out = gather_points(
+        stack_np,
+        arr(cx), arr(cy), arr(ax), arr(ay), arr(zs), arr(pm),
+        np.ascontiguousarray(offsets[:, 0].detach().cpu().numpy().astype(npdt)),
+        np.ascontiguousarray(offsets[:, 1].detach().cpu().numpy().astype(npdt)),
+        np.ascontiguousarray(term_z.detach().cpu().numpy().astype(npdt)),
+        np.ascontiguousarray(wmat.detach().cpu().numpy().astype(npdt)),
+    )
+    return torch.from_numpy(out).permute(0, 2, 1).to(pre.stack.device)  # (B, C, N)
+
+
+# --------------------------------------------------------------------------------------------
+# public functional API
+# --------------------------------------------------------------------------------------------
+def _flat_map(v: ScalarOrMap, B: int, like: torch.Tensor) -> torch.Tensor:
+    """A float or (B|1, 1, H, W) map as a (B|1, N) tensor."""
+    if isinstance(v, torch.Tensor):
+        return v.reshape(v.shape[0], -1)
+    return torch.full((1, 1), float(v), dtype=like.dtype, device=like.device)
+
+
+def filter_prefiltered(
+    pre: PrefilteredStack,
+    decomposition,
+    angle: ScalarOrMap = 0.0,
+    scale: ScalarOrMap = 1.0,
+    param: Optional[ScalarOrMap] = None,
+    *,
+    weights: Optional[torch.Tensor] = None,
+    backend: str = "auto",
+    max_chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+) -> torch.Tensor:
+    """Apply a decomposed filter to an already prefiltered image (see :func:`ifd_filter2d`).
+
+    ``weights`` overrides ``decomposition.weights`` (same shape), e.g. a learnable parameter.
+    """
+    backend = _check_backend(backend)
+    stack = pre.stack
+    B, C, J, H, W = stack.shape
+    like = stack[:, :1, 0]  # (B, 1, H, W) view for validation of the maps
+    w_all, offsets, levels, _ = _terms(decomposition)
+    if weights is not None:
+        w_all = weights.reshape(1, -1) if weights.dim() == 1 else weights
+    offsets = offsets.to(device=stack.device)
+    angle = check_scalar_or_map(angle, "angle", like)
+    scale = check_scalar_or_map(scale, "scale", like, positive=True)
+    param = _check_param(param, w_all.shape[0], like)
+    _check_scale_in_range(scale, pre)
+    term_z = pre.level_offsets.to(stack.device)[levels.to(stack.device)]
+    Q = pre.per_octave
+    w_all = w_all.to(stack.device)
+
+    if not any(isinstance(v, torch.Tensor) for v in (angle, scale, param)):
+        # spatially constant transform: whole-image shifts
+        p = 0.0 if param is None else float(param)
+        w = _member_weights(w_all, p)
+        c, s_ = math.cos(angle) * scale, math.sin(angle) * scale
+        off64 = offsets.to(torch.float64).cpu()
+        d = torch.stack([c * off64[:, 0] - s_ * off64[:, 1], s_ * off64[:, 0] + c * off64[:, 1]], 1)
+        z = term_z.to(torch.float64).cpu() + Q * math.log2(scale / pre.scale_ref)
+        return _shift_filter(pre, w, d, z, _want_numba(backend, pre, stack, w))
+
+    dt = stack.dtype
+    ang = _flat_map(angle, B, like)
+    sc = _flat_map(scale, B, like)
+    ax, ay = sc * torch.cos(ang), sc * torch.sin(ang)
+    zs = Q * torch.log2(sc / pre.scale_ref)
+    ax, ay, zs = torch.broadcast_tensors(ax, ay, zs)
+    N = H * W
+    cx = torch.arange(W, dtype=dt, device=stack.device).repeat(H).view(1, N)
+    cy = torch.arange(H, dtype=dt, device=stack.device).repeat_interleave(W).view(1, N)
+    ax, ay, zs = (t.expand(B, N) for t in (ax, ay, zs))
+    cx, cy = cx.expand(B, N), cy.expand(B, N)
+    if param is None or not isinstance(param, torch.Tensor):
+        pmap = None
+        wts = _member_weights(w_all, 0.0 if param is None else float(param))
+    else:
+        pmap = _flat_map(param, B, like).expand(B, N)
+        wts = w_all
+    if _want_numba(backend, pre, stack, angle, scale, param, wts):
+        out = _numba_gather(pre, cx, cy, ax, ay, zs, pmap, wts, offsets, term_z)
+    else:
+        out = _torch_gather(pre, cx, cy, ax, ay, zs, pmap, wts, offsets, term_z, max_chunk_bytes)
+    return out.reshape(B, C, H, W)
+
+
+def sample_prefiltered(
+    pre: PrefilteredStack,
+    decomposition,
+    points: torch.Tensor,
+    angle: Union[float, torch.Tensor] = 0.0,
+    scale: Union[float, torch.Tensor] = 1.0,
+    param: Optional[Union[float, torch.Tensor]] = None,
+    *,
+    weights: Optional[torch.Tensor] = None,
+    backend: str = "auto",
+    max_chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+) -> torch.Tensor:
+    """Filtered values at arbitrary points.
+
+    Parameters
+    ----------
+    pre : PrefilteredStack
+    decomposition : Decomposition2d
+    points : Tensor, shape (B, P, 2), ``(x, y)`` pixel coordinates (any real values)
+    angle, scale, param : float or Tensor of shape (B, P) (batch 1 broadcasts)
+
+    Returns
+    -------
+    Tensor, shape (B, C, P)
+    """
+    backend = _check_backend(backend)
+    stack = pre.stack
+    B, C, J, H, W = stack.shape
+    check_tensor(points, "points")
+    if not points.is_floating_point():
+        raise TypeError(f"points must have a floating dtype, got {points.dtype}")
+    if points.dim() != 3 or points.shape[-1] != 2 or points.shape[0] not in (1, B):
+        raise ValueError(f"points must have shape ({B}, P, 2) holding (x, y) pixels, got {tuple(points.shape)}")
+    if points.device != stack.device:
+        raise ValueError(f"points is on device {points.device} but the prefiltered image is on {stack.device}")
+    Np = points.shape[1]
+    Bo = B
+    # per-point values are validated as (B, 1, P, 1) maps, the layout check_scalar_or_map knows
+    like = points.new_empty(Bo, 1, Np, 1)
+
+    def as_map(v, name, positive=False):
+        if isinstance(v, torch.Tensor) and v.dim() == 2:
+            v = v.reshape(v.shape[0], 1, v.shape[1], 1)
+        elif isinstance(v, torch.Tensor) and v.dim() not in (0,):
+            raise ValueError(f"{name} must be a float or a tensor of shape ({Bo}, {Np}), got shape {tuple(v.shape)}")
+        return check_scalar_or_map(v, name, like, positive=positive)
+
+    angle = as_map(angle, "angle")
+    scale = as_map(scale, "scale", positive=True)
+    w_all, offsets, levels, _ = _terms(decomposition)
+    if weights is not None:
+        w_all = weights.reshape(1, -1) if weights.dim() == 1 else weights
+    w_all = w_all.to(stack.device)
+    if param is not None:
+        param = _check_param(as_map(param, "param"), w_all.shape[0], like)
+    _check_scale_in_range(scale, pre)
+    dt = stack.dtype
+    offsets = offsets.to(stack.device)
+    term_z = pre.level_offsets.to(stack.device)[levels.to(stack.device)]
+    ang, sc = _flat_map(angle, B, points), _flat_map(scale, B, points)
+    ax, ay = sc * torch.cos(ang), sc * torch.sin(ang)
+    zs = pre.per_octave * torch.log2(sc / pre.scale_ref)
+    ax, ay, zs = (t.to(dt).expand(Bo, Np) for t in (ax, ay, zs))
+    cx, cy = points[..., 0].to(dt).expand(Bo, Np), points[..., 1].to(dt).expand(Bo, Np)
+    if isinstance(param, torch.Tensor):
+        pmap, wts = _flat_map(param, B, points).to(dt).expand(Bo, Np), w_all
+    else:
+        pmap, wts = None, _member_weights(w_all, 0.0 if param is None else float(param))
+    if _want_numba(backend, pre, stack, points, angle, scale, param, wts):
+        return _numba_gather(pre, cx, cy, ax, ay, zs, pmap, wts, offsets, term_z)
+    return _torch_gather(pre, cx, cy, ax, ay, zs, pmap, wts, offsets, term_z, max_chunk_bytes)
+
+
+def ifd_filter2d(
+    image: torch.Tensor,
+    decomposition,
+    angle: ScalarOrMap = 0.0,
+    scale: ScalarOrMap = 1.0,
+    param: Optional[ScalarOrMap] = None,
+    *,
+    weights: Optional[torch.Tensor] = None,
+    per_octave: int = DEFAULT_PER_OCTAVE,
+    backend: str = "auto",
+    max_chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+) -> torch.Tensor:
+    r"""Filter an image with a decomposed filter, transformed differently at every pixel.
+
+    Computes :math:`F(x) = \sum_i w_i(x)\,(f \circledast G_{k(x)\sigma_{l_i}})(x + k(x) R_{\theta(x)} d_i)`
+    (paper Eq. 3): the correlation of ``image`` with the filter rotated by ``angle`` and scaled by
+    ``scale`` (integral preserved) at each pixel.
+
+    Parameters
+    ----------
+    image : Tensor, shape (B, C, H, W), float32 or float64
+    decomposition : Decomposition2d, from :func:`decompose2d` or :func:`decompose2d_family`
+    angle : float or Tensor of shape (B, 1, H, W), radians; rotates the filter's +x axis toward +y
+    scale : float or Tensor of shape (B, 1, H, W), > 0; multiplies all lengths of the filter
+    param : float or Tensor of shape (B, 1, H, W), optional; fractional index into a family's
+        members (weights interpolated linearly), in ``[0, P - 1]``
+    weights : Tensor, optional; replaces ``decomposition.weights`` (same shape), e.g. learnable
+    per_octave : int, scale-space slices per octave when ``scale`` is a map (default 3)
+    backend : {"auto", "torch", "numba"}; ``auto`` uses the fused numba kernel on the CPU when no
+        gradient is needed and the differentiable torch path otherwise
+    max_chunk_bytes : int, bound on the temporary memory of one chunk of lookups (torch path)
+
+    Returns
+    -------
+    Tensor, shape (B, C, H, W)
+
+    Notes
+    -----
+    Cost: prefiltering ``b`` FFT/separable blurs (a constant scale) or
+    ``Q (log2(sigma_max k_max / (sigma_min k_min))) + 1`` (a scale map), then ``s`` lookups per output
+    value of 4 texels (constant scale on a slice) or 8 texels. Peak memory: the stack,
+    ``B C J H W`` values, plus on the torch path at most ``max_chunk_bytes`` of temporaries
+    (chunks of terms), plus the output; the numba path needs no temporaries beyond ``(B, H W)``
+    coordinate maps and a channels-last copy of the stack.
+    """
+    check_image(image, "image")
+    like = image[:, :1]
+    scale_v = check_scalar_or_map(scale, "scale", like, positive=True)
+    check_scalar_or_map(angle, "angle", like)
+    pre = prefilter_stack(image, decomposition, _scale_range(scale_v), per_octave)
+    return filter_prefiltered(
+        pre, decomposition, angle, scale, param, weights=weights, backend=backend, max_chunk_bytes=max_chunk_bytes
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# module
+# --------------------------------------------------------------------------------------------
+class IFDFilter2d(nn.Module):
+    r"""A decomposed 2D filter applied with per-pixel angle, scale and (for families) profile.
+
+    Parameters
+    ----------
+    decomposition : Decomposition2d
+    learnable_weights : bool, default False; make the weights an ``nn.Parameter`` so the layer
+        can learn a large anisotropic kernel at O(s) cost per pixel
+    per_octave : int, scale-space slices per octave for per-pixel scale maps (default 3)
+    backend : {"auto", "torch", "numba"}
+    max_chunk_bytes : int, temporary-memory bound of the torch lookup path
+
+    Examples
+    --------
+    >>> import torch, torch_ifd as ifd
+    >>> dec = ifd.decompose2d(ifd.anisotropic_gaussian(8.0, 2.0), terms=32)
+    >>> layer = ifd.IFDFilter2d(dec)
+    >>> img = torch.rand(1, 3, 64, 64)
+    >>> layer(img, angle=0.5).shape
+    torch.Size([1, 3, 64, 64])
+    """
+
+    def __init__(
+        self,
+        decomposition,
+        learnable_weights: bool = False,
+        per_octave: int = DEFAULT_PER_OCTAVE,
+        backend: str = "auto",
+        max_chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+    ) -> None:
+        super().__init__()
+        w, offsets, levels, sigmas = _terms(decomposition)
+        self.decomposition = decomposition
+        self.per_octave = check_int(per_octave, "per_octave", minimum=1)
+        self.backend = _check_backend(backend)
+        self.max_chunk_bytes = check_int(max_chunk_bytes, "max_chunk_bytes", minimum=1)
+        self.is_family = w.shape[0] > 1
+        self.register_buffer("offsets", offsets.detach().clone().to(torch.float64), persistent=False)
+        self.register_buffer("levels", levels.detach().clone(), persistent=False)
+        self.register_buffer("level_sigmas", sigmas.detach().clone().to(torch.float64), persistent=False)
+        w = w.detach().clone()
+        if learnable_weights:
+            self.weights = nn.Parameter(w.to(torch.get_default_dtype()))
+        else:
+            self.register_buffer("weights", w.to(torch.float64))
+        self._pre: Optional[PrefilteredStack] = None
+
+    # the module's own view of the decomposition, so .to(device) moves everything
+    def _dec(self):
+        return _ModuleTerms(self.weights, self.offsets, self.levels, self.level_sigmas)
+
+    def forward(
+        self,
+        image: torch.Tensor,
+        angle: ScalarOrMap = 0.0,
+        scale: ScalarOrMap = 1.0,
+        param: Optional[ScalarOrMap] = None,
+    ) -> torch.Tensor:
+        """Prefilter ``image`` and filter it; see :func:`ifd_filter2d`. Returns (B, C, H, W)."""
+        check_image(image, "image")
+        if image.device != self.offsets.device:
+            raise ValueError(f"image is on device {image.device} but the layer is on {self.offsets.device}; call layer.to(device)")
+        return ifd_filter2d(
+            image, self._dec(), angle, scale, param, weights=self.weights,
+            per_octave=self.per_octave, backend=self.backend, max_chunk_bytes=self.max_chunk_bytes,
+        )
+
+    def prefilter(self, image: torch.Tensor, scale_range: Union[float, Tuple[float, float]] = 1.0) -> PrefilteredStack:
+        """Prefilter once for later :meth:`filter` / :meth:`sample` calls at scales in ``scale_range``."""
+        check_image(image, "image")
+        if image.device != self.offsets.device:
+            raise ValueError(f"image is on device {image.device} but the layer is on {self.offsets.device}; call layer.to(device)")
+        self._pre = prefilter_stack(image, self._dec(), scale_range, self.per_octave)
+        return self._pre
+
+    @property
+    def prefiltered(self) -> Optional[PrefilteredStack]:
+        """The stack stored by :meth:`prefilter` (None before)."""
+        return self._pre
+
+    def _need_pre(self) -> PrefilteredStack:
+        if self._pre is None:
+            raise RuntimeError("call layer.prefilter(image) before layer.filter(...) or layer.sample(...)")
+        return self._pre
+
+    def filter(self, angle: ScalarOrMap = 0.0, scale: ScalarOrMap = 1.0, param: Optional[ScalarOrMap] = None) -> torch.Tensor:
+        """Filter the prefiltered image, O(s) per pixel. Returns (B, C, H, W)."""
+        return filter_prefiltered(
+            self._need_pre(), self._dec(), angle, scale, param, weights=self.weights,
+            backend=self.backend, max_chunk_bytes=self.max_chunk_bytes,
+        )
+
+    def sample(self, points: torch.Tensor, angle=0.0, scale=1.0, param=None) -> torch.Tensor:
+        """Filtered values at ``points`` (B, P, 2) as (x, y) pixels; angle/scale/param floats or (B, P). Returns (B, C, P)."""
+        return sample_prefiltered(
+            self._need_pre(), self._dec(), points, angle, scale, param, weights=self.weights,
+            backend=self.backend, max_chunk_bytes=self.max_chunk_bytes,
+        )
+
+    def extra_repr(self) -> str:
+        P, s = self.weights.shape
+        return f"terms={s}, members={P}, levels={self.level_sigmas.numel()}, backend={self.backend!r}"
+
+
+@dataclass
+class _ModuleTerms:
+    weights: torch.Tensor
+    offsets: torch.Tensor
+    levels: torch.Tensor
+    level_sigmas: torch.Tensor

@@ -1,0 +1,195 @@
+r"""Gaussian prefiltering: the stack of isotropic-kernel responses that IFD looks up.
+
+For a decomposition with level sigmas :math:`\sigma_l` the filtering equation (paper Eq. 3) needs
+the prefiltered images :math:`f_l = f \circledast G_{k\sigma_l}` where :math:`k` is the filter's
+scale. For a spatially constant scale these are ``len(sigmas)`` blurs; for a per-pixel scale map
+they are sampled from a *Gaussian scale space*: blurs at :math:`\sigma_j = \sigma_0 2^{j/Q}`
+(``Q`` levels per octave) between which lookups interpolate linearly in :math:`\log\sigma`.
+
+Accuracy of that interpolation, measured on ``skimage.data.camera()`` (interior pixels, worst
+of fractions 1/4, 1/2, 3/4, PSNR against the exact blur, peak 1):
+
+====  ==========  ==========
+Q     sigma = 1    sigma = 4
+====  ==========  ==========
+2     63.5 dB     60.0 dB
+3     70.5 dB     67.0 dB
+4     75.5 dB     72.0 dB
+====  ==========  ==========
+
+so the default ``Q = 3`` adds an error ~15 dB below the fitting error of a 64-term
+decomposition. Interpolating in :math:`\sigma^2` instead is 3-4 dB worse.
+
+Borders are reflected about the outermost pixel centres (``numpy``'s ``'reflect'``, torch's
+``padding_mode='reflection'`` with ``align_corners=True``) for any pad width, including pads
+wider than the image, which ``torch.nn.functional.pad`` refuses.
+"""
+from __future__ import annotations
+
+import math
+from typing import List, Sequence, Tuple
+
+import torch
+
+from .._checks import check_image, check_real
+
+__all__ = [
+    "TRUNCATE",
+    "gaussian_kernel1d",
+    "reflect_indices",
+    "reflect_pad",
+    "gaussian_blur",
+    "gaussian_stack",
+    "scale_space_sigmas",
+]
+
+#: Gaussian kernels are truncated at ``TRUNCATE * sigma`` (tail mass per axis below 6e-7).
+TRUNCATE = 5.0
+#: Below this sigma (pixels) the separable spatial path is used, above it the FFT path.
+FFT_MIN_SIGMA = 3.0
+
+
+def gaussian_kernel1d(sigma: float, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
+    r"""Sampled, unit-sum 1D Gaussian of standard deviation ``sigma`` pixels.
+
+    Returns a tensor of length ``2 r + 1`` with ``r = ceil(TRUNCATE * sigma)``; ``sigma = 0``
+    gives the identity ``[1]``.
+    """
+    if sigma <= 0:
+        return torch.ones(1, dtype=dtype, device=device)
+    radius = max(1, int(math.ceil(TRUNCATE * sigma)))
+    x = torch.arange(-radius, radius + 1, dtype=torch.float64)
+    k = torch.exp(-0.5 * (x / sigma) ** 2)
+    return (k / k.sum()).to(dtype=dtype, device=device)
+
+
+def reflect_indices(n: int, pad: int, device=None) -> torch.Tensor:
+    """Indices ``0..n-1`` extended by ``pad`` on each side with reflection about the edge centres.
+
+    Works for any ``pad`` (period ``2 (n - 1)``); ``n = 1`` repeats the single sample.
+    """
+    idx = torch.arange(-pad, n + pad, device=device)
+    if n == 1:
+        return torch.zeros_like(idx)
+    period = 2 * (n - 1)
+    idx = torch.remainder(idx, period)
+    return torch.where(idx >= n, period - idx, idx)
+
+
+def reflect_pad(image: torch.Tensor, pad_h: int, pad_w: int) -> torch.Tensor:
+    """Reflect-pad the last two dimensions by ``pad_h`` rows and ``pad_w`` columns on each side."""
+    if pad_h:
+        image = image.index_select(-2, reflect_indices(image.shape[-2], pad_h, image.device))
+    if pad_w:
+        image = image.index_select(-1, reflect_indices(image.shape[-1], pad_w, image.device))
+    return image
+
+
+def _separable_blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Blur ``(N, H, W)`` by a sampled Gaussian with two 1D convolutions (reflect borders)."""
+    k = gaussian_kernel1d(sigma, image.dtype, image.device)
+    r = k.numel() // 2
+    N, H, W = image.shape
+    x = reflect_pad(image, r, r).unsqueeze(1)  # (N, 1, H+2r, W+2r)
+    x = torch.nn.functional.conv2d(x, k.view(1, 1, 1, -1))
+    x = torch.nn.functional.conv2d(x, k.view(1, 1, -1, 1))
+    return x[:, 0]
+
+
+def _fft_transfer(sigma: float, n: int, dtype, device) -> torch.Tensor:
+    """DFT (length ``n``) of the circularly embedded sampled Gaussian: the same operator as
+    :func:`_separable_blur` on a domain padded by at least the kernel radius."""
+    k = gaussian_kernel1d(sigma, torch.float64)
+    r = k.numel() // 2
+    emb = torch.zeros(n, dtype=torch.float64)
+    emb[: r + 1] = k[r:]
+    emb[n - r:] = k[:r]
+    return torch.fft.fft(emb).real.to(dtype=dtype, device=device)
+
+
+def _fft_blurs(image: torch.Tensor, sigmas: Sequence[float]) -> List[torch.Tensor]:
+    """Blur ``(N, H, W)`` by several wide Gaussians with one forward FFT of the padded image."""
+    N, H, W = image.shape
+    rmax = max(int(math.ceil(TRUNCATE * s)) for s in sigmas)
+    x = reflect_pad(image, rmax, rmax)
+    Hp, Wp = x.shape[-2:]
+    spec = torch.fft.rfft2(x)
+    real = image.dtype
+    outs = []
+    for s in sigmas:
+        ty = _fft_transfer(s, Hp, real, image.device)
+        tx = _fft_transfer(s, Wp, real, image.device)[: Wp // 2 + 1]
+        y = torch.fft.irfft2(spec * (ty[:, None] * tx[None, :]), s=(Hp, Wp))
+        outs.append(y[:, rmax:rmax + H, rmax:rmax + W])
+    return outs
+
+
+def gaussian_blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Blur a ``(B, C, H, W)`` image with a sampled unit-sum Gaussian, reflect borders.
+
+    Parameters
+    ----------
+    image : Tensor, shape (B, C, H, W), floating
+    sigma : float >= 0, pixels
+
+    Returns
+    -------
+    Tensor, shape (B, C, H, W)
+    """
+    return gaussian_stack(image, [sigma])[:, :, 0]
+
+
+def gaussian_stack(image: torch.Tensor, sigmas: Sequence[float]) -> torch.Tensor:
+    r"""Prefilter an image with several unit-sum Gaussians: :math:`f_j = f \circledast G_{\sigma_j}`.
+
+    Narrow Gaussians (``sigma < 3`` px) use separable convolution, wider ones share one forward
+    FFT of the reflect-padded image; both apply exactly the same sampled, truncated kernel.
+
+    Parameters
+    ----------
+    image : Tensor, shape (B, C, H, W), floating
+    sigmas : sequence of float >= 0, pixels (0 means no blur)
+
+    Returns
+    -------
+    Tensor, shape (B, C, J, H, W) with ``J = len(sigmas)``; differentiable w.r.t. ``image``.
+    """
+    check_image(image, "image")
+    sigmas = [check_real(s, "sigmas", minimum=0.0) for s in sigmas]
+    if not sigmas:
+        raise ValueError("sigmas must hold at least one value, got an empty sequence")
+    B, C, H, W = image.shape
+    flat = image.reshape(B * C, H, W)
+    out: List[torch.Tensor] = [None] * len(sigmas)  # type: ignore[list-item]
+    wide = [i for i, s in enumerate(sigmas) if s >= FFT_MIN_SIGMA]
+    for i, s in enumerate(sigmas):
+        if s < FFT_MIN_SIGMA:
+            out[i] = flat if s == 0 else _separable_blur(flat, s)
+    if wide:
+        for i, y in zip(wide, _fft_blurs(flat, [sigmas[i] for i in wide])):
+            out[i] = y
+    return torch.stack(out, dim=1).reshape(B, C, len(sigmas), H, W)
+
+
+def scale_space_sigmas(
+    level_sigmas: Sequence[float], scale_min: float, scale_max: float, per_octave: int
+) -> Tuple[List[float], List[float]]:
+    r"""Scale-space sigmas covering ``level_sigmas`` scaled by any ``k`` in ``[scale_min, scale_max]``.
+
+    The grid is :math:`\sigma_j = \sigma_{\min} k_{\min} 2^{j/Q}`; a lookup for level ``l`` at
+    scale ``k`` reads the fractional slice
+    :math:`j = Q \log_2(\sigma_l k / (\sigma_{\min} k_{\min}))`.
+
+    Returns
+    -------
+    sigmas : list of float, the scale-space sigmas (ascending)
+    level_offsets : list of float, ``Q log2(sigma_l / (sigma_min k_min))`` per level, so that the
+        slice index of level ``l`` at scale ``k`` is ``level_offsets[l] + Q log2(k)``.
+    """
+    smin = min(level_sigmas) * scale_min
+    Q = per_octave
+    top = Q * math.log2(max(level_sigmas) * scale_max / smin)
+    count = int(math.ceil(top - 1e-9)) + 1
+    sigmas = [smin * 2.0 ** (j / Q) for j in range(count)]
+    offsets = [Q * math.log2(s / smin) for s in level_sigmas]
+    return sigmas, offsets
