@@ -26,6 +26,8 @@ setup(
         "numba>=0.59",
         "OpenEXR>=3.2",
         "imageio>=2.30",
+        "pypng>=0.20220715",
+        "tifffile>=2023.1",
         "tqdm>=4.60",
     ],
     extras_require={
