@@ -1,0 +1,553 @@
+r"""Isotropic filter decomposition of 2D filters (paper §4.1): fit, store, rasterise.
+
+A filter ``g`` (canonical frame, pixel units) is approximated by ``s`` displaced unit-integral Gaussians
+
+.. math:: g(y) \approx \sum_{i=1}^{s} w_i \, G_{\sigma_{l_i}}(y - o_i),
+          \qquad G_\sigma(y) = \frac{e^{-|y|^2 / 2\sigma^2}}{2\pi\sigma^2},
+
+so that filtering with the filter moved by ``x``, rotated by ``angle`` and scaled by ``k`` is
+``F(x) = sum_i w_i (f * G_{k sigma_{l_i}})(x + k R(angle) o_i)`` (paper Eq. 3).
+
+Fitting (:func:`decompose2d`):
+
+1. **Dictionary** (:mod:`torch_ifd.planar.dictionary`): Gaussian levels halving in width, the finest
+   anchored at the filter's finest detail (at least ``min_sigma = 0.8`` px), centres on a grid of
+   spacing ``spacing * sigma_l`` over the filter's energy box, atoms far from its energy pruned.
+2. **Support** by the lasso (paper Eq. 4) on unit-norm atoms, solved with SpaRSA
+   (:func:`torch_ifd.sparse.sparsa`) along a warm-started decreasing path of ``lambda``, refined by
+   bisection until the support has at most ``terms`` atoms (or the debiased fit reaches ``tol``).
+3. **Debiasing**: least squares on the support, constrained so that the weighted atom sums equal the
+   filter's sum exactly (``preserve_sum``): a normalised blur keeps constant images constant, a
+   derivative filter sends them to zero.
+4. **Greedy completion**: while the support is smaller than ``terms`` (the lasso support jumps in
+   steps), add the atom most correlated with the residual and re-debias (orthogonal matching pursuit
+   steps), so the budget of terms is used.
+
+Families (:func:`decompose2d_family`) use the group lasso (L2,1 penalty: each atom's weights over all
+members form one group), so all members share **one** support and weights interpolate linearly.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import List, Optional, Sequence, Union
+
+import torch
+
+from .._checks import check_int, check_real
+from ..sparse import debias, operator_norm_squared, sparsa
+from .dictionary import GaussianDictionary, choose_level_sigmas, detail_scale, energy_extent, spatial_scale
+from .kernels import check_kernel
+
+__all__ = ["Decomposition2d", "decompose2d", "decompose2d_family"]
+
+_FOOTPRINT = 4.0  # a Gaussian atom is treated as reaching 4 sigma
+
+
+def _gauss_grid(size, offsets, sigmas, weights, angle: float, scale: float) -> torch.Tensor:
+    """Sample sum_i w_i G_{scale*sigma_i}(y - scale R o_i) on a (Hy, Hx) grid; weights (P, s)."""
+    Hy, Hx = size
+    y = torch.arange(Hy, dtype=torch.float64, device=weights.device) - Hy // 2
+    x = torch.arange(Hx, dtype=torch.float64, device=weights.device) - Hx // 2
+    c, s = math.cos(angle), math.sin(angle)
+    ox = scale * (c * offsets[:, 0] - s * offsets[:, 1])
+    oy = scale * (s * offsets[:, 0] + c * offsets[:, 1])
+    sig = scale * sigmas
+    gx = torch.exp(-0.5 * ((x[None, :] - ox[:, None]) / sig[:, None]) ** 2) / (math.sqrt(2 * math.pi) * sig[:, None])
+    gy = torch.exp(-0.5 * ((y[None, :] - oy[:, None]) / sig[:, None]) ** 2) / (math.sqrt(2 * math.pi) * sig[:, None])
+    # (P, s) x (s, Hy) x (s, Hx) -> (P, Hy, Hx)
+    return torch.einsum("ps,sy,sx->pyx", weights.to(torch.float64), gy, gx)
+
+
+class Decomposition2d:
+    """A fitted IFD of one 2D filter or of a family of filters sharing one support.
+
+    Attributes
+    ----------
+    weights : Tensor
+        ``(s,)`` for a single filter, ``(P, s)`` for a family of ``P`` members.
+    offsets : Tensor
+        ``(s, 2)`` atom centres ``(x, y)`` in pixels, canonical frame.
+    levels : Tensor
+        ``(s,)`` int64 index of each atom's level into ``level_sigmas``.
+    level_sigmas : Tensor
+        ``(b,)`` sigma (pixels) of each level's unit-integral Gaussian, coarse to fine; only levels
+        that some atom uses are kept.
+    kernel_error : float or Tensor
+        Relative L2 error ``||fit - g|| / ||g||`` on the fitting grid (``(P,)`` for families).
+    target : Tensor or None
+        The fitted kernel ``(K, K)`` or kernels ``(P, K, K)`` (zero padded to one size), float64.
+    """
+
+    def __init__(self, weights, offsets, levels, level_sigmas, kernel_error=None, target=None, is_family=None):
+        self.weights = torch.as_tensor(weights)
+        self.offsets = torch.as_tensor(offsets)
+        self.levels = torch.as_tensor(levels, dtype=torch.int64)
+        self.level_sigmas = torch.as_tensor(level_sigmas)
+        if is_family is None:
+            is_family = self.weights.dim() == 2
+        self.is_family = bool(is_family)
+        if self.is_family and self.weights.dim() != 2:
+            raise ValueError(f"weights of a family must be (P, s), got shape {tuple(self.weights.shape)}")
+        if not self.is_family and self.weights.dim() != 1:
+            raise ValueError(f"weights of a single filter must be (s,), got shape {tuple(self.weights.shape)}")
+        s = self.weights.shape[-1]
+        if self.offsets.shape != (s, 2) or self.levels.shape != (s,):
+            raise ValueError(
+                f"offsets must be ({s}, 2) and levels ({s},), got {tuple(self.offsets.shape)} and {tuple(self.levels.shape)}"
+            )
+        self.kernel_error = kernel_error
+        self.target = target
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def num_terms(self) -> int:
+        """Number of atoms ``s`` (lookups per filtered value)."""
+        return int(self.weights.shape[-1])
+
+    @property
+    def num_members(self) -> int:
+        """``P`` for a family, 1 for a single filter."""
+        return int(self.weights.shape[0]) if self.is_family else 1
+
+    @property
+    def term_sigmas(self) -> torch.Tensor:
+        """``(s,)`` sigma of each atom."""
+        return self.level_sigmas[self.levels]
+
+    @property
+    def reach(self) -> float:
+        """``max_i |o_i| + 4 sigma_i`` in pixels at scale 1: how far the lookups and atoms reach."""
+        if self.num_terms == 0:
+            return 0.0
+        return float((self.offsets.norm(dim=1) + _FOOTPRINT * self.term_sigmas).max())
+
+    def __repr__(self) -> str:
+        err = self.kernel_error
+        if isinstance(err, torch.Tensor):
+            err = f"max {float(err.max()):.3g}"
+        elif err is not None:
+            err = f"{err:.3g}"
+        fam = f", members={self.num_members}" if self.is_family else ""
+        sig = ", ".join(f"{float(s):.3g}" for s in self.level_sigmas)
+        return f"Decomposition2d(terms={self.num_terms}{fam}, level_sigmas=[{sig}], kernel_error={err})"
+
+    # ------------------------------------------------------------------ evaluation
+    def member_weights(self, member=None) -> torch.Tensor:
+        """Weights of one member: an int index, or a float ``p`` interpolating members ``floor(p)``, ``ceil(p)``."""
+        if not self.is_family:
+            if member not in (None, 0):
+                raise ValueError(f"member must be None or 0 for a single filter, got {member!r}")
+            return self.weights
+        if member is None:
+            raise ValueError("member must be given for a family")
+        p = check_real(member, "member", minimum=0.0, maximum=self.num_members - 1)
+        lo = min(int(math.floor(p)), self.num_members - 1)
+        hi = min(lo + 1, self.num_members - 1)
+        t = p - lo
+        return (1.0 - t) * self.weights[lo] + t * self.weights[hi]
+
+    def rasterize(self, size=None, angle: float = 0.0, scale: float = 1.0, member=None) -> torch.Tensor:
+        """Sample the fitted filter, rotated by ``angle`` and scaled by ``scale``, at pixel centres.
+
+        Returns ``sum_i w_i G_{k sigma_i}(y - k R(angle) o_i)`` (``k = scale``): the filter that IFD
+        applies for that transform (it keeps its integral under scaling).
+
+        Parameters
+        ----------
+        size : int or (int, int), optional
+            Odd output size; default ``2 * ceil(scale * reach) + 1``.
+        angle, scale : float
+            Transform of the filter (radians; > 0).
+        member : int or float, optional
+            For a family: member index, or a fractional index interpolating the weights. ``None``
+            rasterises every member, returning ``(P, K, K)``.
+
+        Returns
+        -------
+        Tensor
+            ``(K, K)`` float64 (``(P, K, K)`` for a whole family).
+        """
+        angle = check_real(angle, "angle")
+        scale = check_real(scale, "scale", minimum=0.0, strict_minimum=True)
+        if size is None:
+            k = 2 * int(math.ceil(scale * self.reach)) + 1
+            size = (k, k)
+        elif isinstance(size, int):
+            size = (check_int(size, "size", minimum=1),) * 2
+        else:
+            size = tuple(check_int(v, "size", minimum=1) for v in size)
+        if size[0] % 2 == 0 or size[1] % 2 == 0:
+            raise ValueError(f"size must be odd, got {size}")
+        if self.is_family and member is None:
+            w = self.weights
+        else:
+            w = self.member_weights(member)[None]
+        out = _gauss_grid(size, self.offsets.to(torch.float64), self.term_sigmas.to(torch.float64), w, angle, scale)
+        return out if (self.is_family and member is None) else out[0]
+
+    def member(self, p) -> "Decomposition2d":
+        """The single-filter decomposition of member ``p`` (int, or float to interpolate) of a family."""
+        if not self.is_family:
+            raise ValueError("member() needs a family decomposition (is_family=True)")
+        w = self.member_weights(p)
+        err = None
+        tgt = None
+        if isinstance(p, int) or float(p).is_integer():
+            i = int(p)
+            err = None if self.kernel_error is None else float(torch.as_tensor(self.kernel_error)[i])
+            tgt = None if self.target is None else self.target[i]
+        return Decomposition2d(w.clone(), self.offsets.clone(), self.levels.clone(), self.level_sigmas.clone(), err, tgt)
+
+    def to(self, dtype: Optional[torch.dtype] = None, device=None) -> "Decomposition2d":
+        """Copy with floating tensors cast to ``dtype`` and everything moved to ``device``."""
+        def cast(t):
+            if t is None or not isinstance(t, torch.Tensor):
+                return t
+            return t.to(device=device, dtype=dtype if (dtype is not None and t.is_floating_point()) else t.dtype)
+
+        return Decomposition2d(
+            cast(self.weights), cast(self.offsets), self.levels.to(device=device), cast(self.level_sigmas),
+            cast(self.kernel_error), cast(self.target), self.is_family,
+        )
+
+    # ------------------------------------------------------------------ persistence
+    def state_dict(self) -> dict:
+        err = self.kernel_error
+        return {
+            "format": "torch_ifd.Decomposition2d/1",
+            "weights": self.weights.cpu(),
+            "offsets": self.offsets.cpu(),
+            "levels": self.levels.cpu(),
+            "level_sigmas": self.level_sigmas.cpu(),
+            "kernel_error": err.cpu() if isinstance(err, torch.Tensor) else err,
+            "target": None if self.target is None else self.target.cpu(),
+            "is_family": self.is_family,
+        }
+
+    def save(self, path: Union[str, Path]) -> None:
+        """Write the decomposition with ``torch.save`` (plain tensors and numbers only)."""
+        torch.save(self.state_dict(), str(path))
+
+    @classmethod
+    def load(cls, path: Union[str, Path], map_location=None) -> "Decomposition2d":
+        """Read a decomposition written by :meth:`save` (``weights_only`` loading: no code runs)."""
+        state = torch.load(str(path), map_location=map_location, weights_only=True)
+        if not isinstance(state, dict) or state.get("format") != "torch_ifd.Decomposition2d/1":
+            raise ValueError(f"{path} does not hold a saved Decomposition2d")
+        return cls(state["weights"], state["offsets"], state["levels"], state["level_sigmas"],
+                   state["kernel_error"], state["target"], state["is_family"])
+
+
+# ====================================================================== fitting
+def _check_common(terms, tol, spacing, min_sigma, prune):
+    terms = check_int(terms, "terms", minimum=1)
+    if tol is not None:
+        tol = check_real(tol, "tol", minimum=0.0, strict_minimum=True)
+    spacing = check_real(spacing, "spacing", minimum=0.0, strict_minimum=True)
+    min_sigma = check_real(min_sigma, "min_sigma", minimum=0.0, strict_minimum=True)
+    prune = check_real(prune, "prune", minimum=0.0, maximum=1.0)
+    return terms, tol, spacing, min_sigma, prune
+
+
+def _check_levels(levels):
+    if levels is None:
+        return None
+    if isinstance(levels, int) and not isinstance(levels, bool):
+        return check_int(levels, "levels", minimum=1)
+    if isinstance(levels, (list, tuple)) or isinstance(levels, torch.Tensor):
+        vals = [check_real(v, "levels", minimum=0.0, strict_minimum=True) for v in list(levels)]
+        if not vals:
+            raise ValueError("levels must not be empty")
+        return vals
+    raise TypeError(f"levels must be None, an int (number of levels) or a sequence of sigmas, got {type(levels).__name__}")
+
+
+def _pad_to(k: torch.Tensor, shape) -> torch.Tensor:
+    """Zero-pad or crop (symmetrically about the centre) a (..., Ky, Kx) tensor to ``shape``."""
+    Ky, Kx = k.shape[-2:]
+    Hy, Hx = shape
+    out = torch.zeros(*k.shape[:-2], Hy, Hx, dtype=k.dtype, device=k.device)
+    cy, cx, ky, kx = Hy // 2, Hx // 2, Ky // 2, Kx // 2
+    ry, rx = min(cy, ky), min(cx, kx)
+    out[..., cy - ry:cy + ry + 1, cx - rx:cx + rx + 1] = k[..., ky - ry:ky + ry + 1, kx - rx:kx + rx + 1]
+    return out
+
+
+class _Fitter:
+    """Support search + debiasing for a stack of targets ``(P, Hy, Hx)`` on one dictionary."""
+
+    def __init__(self, dictionary: GaussianDictionary, targets: torch.Tensor, group: bool, preserve_sum: bool,
+                 ridge: float):
+        self.D = dictionary
+        self.Y = targets  # (P, Hy, Hx)
+        self.P = targets.shape[0]
+        self.group = group
+        self.norms = dictionary.column_norms()
+        self.sums = dictionary.column_sums()
+        self.y_norm = targets.flatten(1).norm(dim=1)  # (P,)
+        # solve the lasso on unit-norm atoms and unit-norm targets (members on an equal footing)
+        self.Yn = targets / self.y_norm[:, None, None]
+        self.preserve_sum = preserve_sum
+        self.target_sums = targets.flatten(1).sum(dim=1)
+        self.ridge = ridge
+        self.lipschitz = float(operator_norm_squared(self.A, self.AT, (self.P, self.D.num_atoms), torch.float64,
+                                                     targets.device))
+
+    def A(self, z):
+        return self.D.apply(z / self.norms)
+
+    def AT(self, r):
+        return self.D.adjoint(r) / self.norms
+
+    def lasso(self, lam, z0=None, tol=1e-4):
+        res = sparsa(self.A, self.AT, self.Yn, lam, x0=z0, group=self.group, tol=tol, max_iter=500,
+                     continuation=z0 is None, lipschitz=self.lipschitz)
+        return res.x
+
+    def support_of(self, z):
+        mag = z.abs().amax(dim=0)
+        return torch.nonzero(mag > 0, as_tuple=True)[0]
+
+    def debias(self, support, columns=None):
+        C = self.D.columns(support) if columns is None else columns
+        Y = self.Y.flatten(1)
+        if self.preserve_sum:
+            W = debias(C, Y, self.sums[support], self.target_sums, ridge=self.ridge)
+        else:
+            W = debias(C, Y, ridge=self.ridge)
+        fit = W @ C.T  # (P, m)
+        err = (fit - Y).norm(dim=1) / self.y_norm
+        return W, err, C
+
+    def score_new(self, W, C, support):
+        """Correlation of the (normalised) residual with every unit-norm atom, 0 on the support."""
+        R = (self.Y.flatten(1) - W @ C.T) / self.y_norm[:, None]
+        corr = self.AT(R.reshape(self.Y.shape))
+        score = (corr * corr).sum(dim=0)
+        score[support] = -1.0
+        return score
+
+
+def _fit(fitter: _Fitter, terms: int, tol: Optional[float], max_bisection: int = 8, refine: bool = True):
+    Yn = fitter.Yn
+    corr0 = fitter.AT(Yn)
+    lam_max = float(corr0.norm(dim=0).max() if fitter.group else corr0.abs().max())
+    ratio = 0.6
+    lam = lam_max * ratio
+    z = None
+    best = None  # (support, lam, z)
+    lam_hi, lam_lo = lam_max, None
+    z_hi = torch.zeros_like(corr0)
+    # walk down the lambda path until the support exceeds the budget (or the fit meets tol)
+    for _ in range(60):
+        z = fitter.lasso(lam, z_hi)
+        supp = fitter.support_of(z)
+        if len(supp) > terms:
+            lam_lo = lam
+            break
+        lam_hi, z_hi = lam, z
+        best = (supp, lam, z)
+        # the lasso fit itself is already (numerically) exact: smaller lambda cannot help
+        resid = (fitter.A(z) - Yn).flatten(1).norm(dim=1).max()
+        if float(resid) < 1e-6 or lam < 1e-9 * lam_max:
+            break
+        if tol is not None and len(supp) > 0:
+            _, err, _ = fitter.debias(supp)
+            if float(err.max()) <= tol:
+                break
+        lam *= ratio
+    # bisection on log(lambda) between a feasible and an infeasible value
+    if lam_lo is not None and (best is None or len(best[0]) < terms):
+        for _ in range(max_bisection):
+            mid = math.sqrt(lam_hi * lam_lo)
+            zm = fitter.lasso(mid, z_hi)
+            supp = fitter.support_of(zm)
+            if len(supp) > terms:
+                lam_lo = mid
+            else:
+                lam_hi, z_hi = mid, zm
+                if best is None or len(supp) >= len(best[0]):
+                    best = (supp, mid, zm)
+                if len(supp) == terms:
+                    break
+    support = best[0] if best is not None and len(best[0]) > 0 else torch.argmax(corr0.abs().amax(dim=0))[None]
+    W, err, C = fitter.debias(support)
+    # greedy completion up to the budget (or until tol is met)
+    while refine and len(support) < terms and (tol is None or float(err.max()) > tol):
+        score = fitter.score_new(W, C, support)
+        j = int(torch.argmax(score))
+        if score[j] <= 0:
+            break
+        support = torch.cat([support, torch.tensor([j], dtype=support.dtype, device=support.device)])
+        C = torch.cat([C, fitter.D.columns(support[-1:])], dim=1)
+        W, err, C = fitter.debias(support, C)
+    return support, W, err
+
+
+class _FewThreads:
+    """Run the fit single-threaded: its products are small matrices, where intra-op threading costs
+    more than it gains (and is ruinous on a loaded machine); the previous setting is restored."""
+
+    def __enter__(self):
+        self.saved = torch.get_num_threads()
+        torch.set_num_threads(1)
+
+    def __exit__(self, *exc):
+        torch.set_num_threads(self.saved)
+        return False
+
+
+def _build(*args, **kwargs):
+    with _FewThreads():
+        return _build_impl(*args, **kwargs)
+
+
+def _build_impl(targets: torch.Tensor, terms, tol, levels, spacing, min_sigma, prune, preserve_sum, group, ridge,
+                refine=True):
+    """Shared driver: targets (P, Ky, Kx) float64 -> (weights, offsets, levels, level sigmas, errors)."""
+    P, Ky, Kx = targets.shape
+    merged = targets.abs().amax(dim=0)
+    if isinstance(levels, list):
+        sigmas = sorted(levels, reverse=True)
+    else:
+        finest = min(max(min_sigma, detail_scale(t)) for t in targets)
+        cap = max(spatial_scale(t) for t in targets) * 0.5
+        sigmas = [finest]
+        if isinstance(levels, int):
+            while len(sigmas) < levels:
+                sigmas.append(sigmas[-1] * 2.0)
+        else:
+            while sigmas[-1] * 2.0 <= max(cap, finest) * 1.0001:
+                sigmas.append(sigmas[-1] * 2.0)
+        sigmas = sorted(sigmas, reverse=True)
+    ex, ey = energy_extent(merged, 1e-6)
+    margin = int(math.ceil(_FOOTPRINT * max(sigmas)))
+    hx, hy = int(ex) + margin, int(ey) + margin
+    grid = (2 * hy + 1, 2 * hx + 1)
+    Y = _pad_to(targets, grid)
+    D = GaussianDictionary(grid, sigmas, (ex, ey), spacing=spacing)
+    if prune > 0:
+        D.prune(Y.abs().amax(dim=0), prune)
+    fitter = _Fitter(D, Y, group=group, preserve_sum=preserve_sum, ridge=ridge)
+    support, W, err = _fit(fitter, terms, tol, refine=refine)
+    offsets = D.offsets[support]
+    lev = D.levels[support]
+    used = torch.unique(lev)
+    remap = torch.full((len(sigmas),), -1, dtype=torch.int64)
+    remap[used] = torch.arange(len(used))
+    level_sigmas = torch.tensor(sigmas, dtype=torch.float64)[used]
+    # order terms coarse to fine, then by position, for readable output
+    order = torch.argsort(remap[lev] * 1e8 + offsets[:, 1] * 1e4 + offsets[:, 0])
+    return W[:, order], offsets[order], remap[lev][order], level_sigmas, err
+
+
+def decompose2d(
+    kernel: torch.Tensor,
+    terms: int = 64,
+    tol: Optional[float] = None,
+    levels=None,
+    *,
+    spacing: float = 1.0,
+    min_sigma: float = 0.8,
+    prune: float = 1e-3,
+    preserve_sum: bool = True,
+    ridge: float = 1e-10,
+) -> Decomposition2d:
+    r"""Fit the isotropic filter decomposition of a 2D filter.
+
+    Parameters
+    ----------
+    kernel : Tensor
+        ``(K_y, K_x)`` filter, odd sizes, canonical frame, pixel units (any floating dtype; fitted in float64).
+    terms : int
+        Maximum number of atoms ``s`` (the lookups per output value). The lasso support is pushed to
+        the budget, then completed greedily, so the result has ``terms`` atoms unless ``tol`` is met earlier.
+    tol : float, optional
+        Stop as soon as the relative kernel error ``||fit - g|| / ||g||`` is ``<= tol`` (``terms`` stays a cap).
+    levels : int or sequence of float, optional
+        Number of levels (from the finest up, doubling) or the level sigmas themselves (pixels).
+        Default: finest = the filter's finest detail (>= ``min_sigma``), doubling up to half the
+        filter's largest spatial standard deviation.
+    spacing : float
+        Grid spacing of each level in units of its sigma (1 = the paper's Nyquist grid).
+    min_sigma : float
+        Smallest level sigma (pixels). 0.8 keeps point-sampled atoms within 4e-6 of the discrete
+        unit-sum Gaussians the prefilter uses; raise it if the lookups interpolate coarsely.
+    prune : float
+        Drop atoms whose (unit-norm) correlation with ``|g|`` is below ``prune`` times the maximum.
+    preserve_sum : bool
+        Constrain the debiased weights so the fit has exactly the filter's sum (``sum_i w_i c_i = sum g``,
+        ``c_i`` the atom sums on the grid, ~1): constant images stay constant.
+    ridge : float
+        Relative Tikhonov term in debiasing (conditioning of nearly collinear supports).
+
+    Returns
+    -------
+    Decomposition2d
+
+    Examples
+    --------
+    >>> from torch_ifd.planar.kernels import anisotropic_gaussian
+    >>> dec = decompose2d(anisotropic_gaussian(6.0, 2.0), terms=32)
+    >>> dec.num_terms, dec.offsets.shape
+    (32, torch.Size([32, 2]))
+    """
+    g = check_kernel(kernel, "kernel").cpu()
+    terms, tol, spacing, min_sigma, prune = _check_common(terms, tol, spacing, min_sigma, prune)
+    levels = _check_levels(levels)
+    W, offsets, lev, sig, err = _build(g[None], terms, tol, levels, spacing, min_sigma, prune, preserve_sum,
+                                       group=False, ridge=ridge)
+    return Decomposition2d(W[0], offsets, lev, sig, float(err[0]), g, is_family=False)
+
+
+def decompose2d_family(
+    kernels: Sequence[torch.Tensor],
+    terms: int = 64,
+    tol: Optional[float] = None,
+    levels=None,
+    *,
+    spacing: float = 1.0,
+    min_sigma: float = 0.8,
+    prune: float = 1e-3,
+    preserve_sum: bool = True,
+    ridge: float = 1e-10,
+) -> Decomposition2d:
+    r"""Fit a family of filters on ONE shared support (joint sparsity), weights ``(P, s)``.
+
+    The support is chosen by the group lasso ``min 1/2 sum_p ||A z_p - g_p/||g_p|| ||^2 + lam sum_j ||z_{:, j}||_2``
+    (each atom is used by all members or none), pushed to ``terms`` atoms and completed greedily by
+    the atom with the largest summed squared correlation with the members' residuals; then each member
+    is debiased on the shared support (with its own sum constraint). Because all members use the same
+    atoms, linearly interpolating the weights of neighbouring members gives the filter for an
+    intermediate parameter (e.g. a fractional aspect-ratio index).
+
+    Parameters
+    ----------
+    kernels : sequence of Tensor
+        ``P >= 1`` odd-sized 2D kernels (sizes may differ; they are zero padded about their centres).
+    terms, tol, levels, spacing, min_sigma, prune, preserve_sum, ridge
+        As in :func:`decompose2d`; ``tol`` applies to the worst member.
+
+    Returns
+    -------
+    Decomposition2d
+        ``is_family=True``, ``weights`` ``(P, s)``, ``kernel_error`` ``(P,)``.
+    """
+    if isinstance(kernels, torch.Tensor):
+        if kernels.dim() != 3:
+            raise ValueError(f"kernels given as a tensor must be (P, K, K), got shape {tuple(kernels.shape)}")
+        kernels = list(kernels)
+    if not isinstance(kernels, (list, tuple)):
+        raise TypeError(f"kernels must be a list of 2D tensors, got {type(kernels).__name__}")
+    if len(kernels) == 0:
+        raise ValueError("kernels must hold at least one kernel, got an empty list")
+    ks = [check_kernel(k, f"kernels[{i}]").cpu() for i, k in enumerate(kernels)]
+    Ky = max(k.shape[0] for k in ks)
+    Kx = max(k.shape[1] for k in ks)
+    targets = torch.stack([_pad_to(k, (Ky, Kx)) for k in ks])
+    terms, tol, spacing, min_sigma, prune = _check_common(terms, tol, spacing, min_sigma, prune)
+    levels = _check_levels(levels)
+    W, offsets, lev, sig, err = _build(targets, terms, tol, levels, spacing, min_sigma, prune, preserve_sum,
+                                       group=True, ridge=ridge)
+    return Decomposition2d(W, offsets, lev, sig, err, targets, is_family=True)
