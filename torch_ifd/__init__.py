@@ -13,4 +13,7 @@ from ._version import __version__
 from .planar import *  # noqa: F401,F403  (re-exported below through __all__)
 from .planar import __all__ as _planar_all
 
-__all__ = ["__version__", *_planar_all]
+from . import sphere
+from .sphere import SphericalIFD, read_envmap, spherical_ifd, write_envmap
+
+__all__ = ["__version__", *_planar_all, "sphere", "SphericalIFD", "spherical_ifd", "read_envmap", "write_envmap"]

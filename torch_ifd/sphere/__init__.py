@@ -1,0 +1,61 @@
+"""Spherical IFD: rotated zonal harmonics, environment maps, BRDFs and shading (paper §4.2, §5.2).
+
+Main entry points: :class:`SphericalIFD` (``nn.Module``) and :func:`spherical_ifd` (functional);
+BRDFs :class:`Lambert`, :class:`Phong`, :class:`GGX`, :class:`AnisotropicGGX`, :class:`MERL`;
+maps :func:`read_envmap`, :func:`write_envmap`, :func:`sh_project`; :func:`real_sh`.
+"""
+from .brdf import BRDF, GGX, AnisotropicGGX, Lambert, Phong, SumBRDF
+from .directions import condition_numbers, optimize_directions, sh_to_ifd_weights, zh_directions, zh_matrices
+from .envmap import (
+    bundled_envmap_names,
+    bundled_envmap_path,
+    check_envmap,
+    downsample_envmap,
+    envmap_directions,
+    envmap_solid_angles,
+    load_bundled_envmap,
+    read_envmap,
+    sh_project,
+    sh_synthesize,
+    write_envmap,
+)
+from .gbuffer import heightfield_gbuffer, sphere_gbuffer
+from .harmonics import real_sh
+from .lights import extract_lights
+from .merl import MERL, read_merl, write_merl
+from .shading import SphericalIFD, shade_reference, spherical_ifd
+
+__all__ = [
+    "real_sh",
+    "zh_directions",
+    "zh_matrices",
+    "condition_numbers",
+    "optimize_directions",
+    "sh_to_ifd_weights",
+    "read_envmap",
+    "write_envmap",
+    "check_envmap",
+    "sh_project",
+    "sh_synthesize",
+    "downsample_envmap",
+    "envmap_directions",
+    "envmap_solid_angles",
+    "bundled_envmap_names",
+    "bundled_envmap_path",
+    "load_bundled_envmap",
+    "BRDF",
+    "Lambert",
+    "Phong",
+    "GGX",
+    "AnisotropicGGX",
+    "SumBRDF",
+    "MERL",
+    "read_merl",
+    "write_merl",
+    "extract_lights",
+    "SphericalIFD",
+    "spherical_ifd",
+    "shade_reference",
+    "sphere_gbuffer",
+    "heightfield_gbuffer",
+]

@@ -1,0 +1,272 @@
+"""Equirectangular (lat-long) environment maps: I/O, geometry, exact SH projection, resampling.
+
+Convention (``DESIGN.md`` §3): a map is a ``(3, H, W)`` tensor with ``W = 2H``; pixel ``(i, j)`` is
+centred on polar angle :math:`\\theta = \\pi(i+\\tfrac12)/H` from +z and azimuth
+:math:`\\phi = 2\\pi(j+\\tfrac12)/W`, direction :math:`(\\sin\\theta\\cos\\phi, \\sin\\theta\\sin\\phi, \\cos\\theta)`;
+row 0 is the zenith. A map is treated as *piecewise constant* over its pixels: pixel ``(i, j)`` covers
+:math:`\\theta\\in[\\pi i/H, \\pi(i+1)/H]`, :math:`\\phi\\in[2\\pi j/W, 2\\pi(j+1)/W]`, with solid angle
+:math:`(\\cos\\theta_i^- - \\cos\\theta_i^+)\\,2\\pi/W`. :func:`sh_project` integrates the SH exactly over
+each pixel (closed form in longitude, Gauss–Legendre in :math:`\\cos\\theta`), so projecting a map is
+exact up to rounding, not a midpoint rule.
+
+Lossy EXR compression (DWAB) leaves tiny negative values (about -0.002 in the shipped maps); real
+maps also hold suns of ~35,000. :func:`check_envmap` rejects NaN/Inf and the wrong shape;
+:func:`clean_envmap` clamps negative values to 0 (the shader does this in ``prefilter``).
+"""
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import List, Optional, Tuple, Union
+
+import numpy as np
+import torch
+
+from .._checks import check_finite, check_floating, check_int, check_tensor
+from .harmonics import sh_latitude_basis, sh_longitude_basis, sh_longitude_integrals, sh_project_grid, sh_synthesize_grid
+
+__all__ = [
+    "read_envmap",
+    "write_envmap",
+    "check_envmap",
+    "clean_envmap",
+    "envmap_directions",
+    "envmap_solid_angles",
+    "sh_project",
+    "sh_synthesize",
+    "downsample_envmap",
+    "bundled_envmap_path",
+    "bundled_envmap_names",
+    "load_bundled_envmap",
+]
+
+PathLike = Union[str, os.PathLike]
+_DATA = Path(__file__).resolve().parent.parent / "data" / "envmaps"
+
+
+# ---------------------------------------------------------------------------------------------- checks
+def check_envmap(env: object, name: str = "env") -> torch.Tensor:
+    """Validate a ``(3, H, W)`` floating, finite lat-long map with ``W == 2H`` (``H >= 2``)."""
+    check_floating(check_tensor(env, name), name)
+    if env.dim() != 3 or env.shape[0] != 3:
+        raise ValueError(f"{name} must have shape (3, H, W) (RGB lat-long map), got shape {tuple(env.shape)}")
+    h, w = env.shape[1:]
+    if w != 2 * h or h < 2:
+        raise ValueError(f"{name} must be an equirectangular map with W == 2H and H >= 2, got H={h}, W={w}")
+    check_finite(env, name)
+    return env
+
+
+def clean_envmap(env: torch.Tensor) -> torch.Tensor:
+    """Clamp negative radiance (lossy-compression noise) to 0; radiance is non-negative."""
+    return env.clamp_min(0.0)
+
+
+# ---------------------------------------------------------------------------------------------- I/O
+def read_envmap(path: PathLike, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Read an HDR lat-long environment map (``.exr`` with OpenEXR, ``.hdr`` Radiance RGBE with imagecodecs).
+
+    Parameters
+    ----------
+    path : str or PathLike
+        File to read. The image must be ``W = 2H`` equirectangular, row 0 at the zenith.
+    dtype : torch.dtype
+        Floating dtype of the result.
+
+    Returns
+    -------
+    Tensor, shape (3, H, W)
+        Linear radiance, values as stored (tiny negatives kept; see :func:`clean_envmap`).
+
+    Raises
+    ------
+    FileNotFoundError, ValueError
+        Missing file, unknown extension, truncated or malformed file, wrong aspect ratio, NaN/Inf.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"path: no such environment map file: {str(p)!r}")
+    ext = p.suffix.lower()
+    if ext == ".exr":
+        arr = _read_exr(p)
+    elif ext == ".hdr":
+        arr = _read_hdr(p)
+    else:
+        raise ValueError(f"path must end in .exr or .hdr, got {p.suffix!r} ({str(p)!r})")
+    env = torch.from_numpy(np.ascontiguousarray(arr.transpose(2, 0, 1))).to(dtype)
+    return check_envmap(env, f"environment map read from {str(p)!r}")
+
+
+def _read_exr(p: Path) -> np.ndarray:
+    import OpenEXR
+
+    try:
+        with OpenEXR.File(str(p)) as f:
+            ch = f.channels()
+            if "RGB" in ch:
+                arr = np.asarray(ch["RGB"].pixels, dtype=np.float32)
+            elif all(c in ch for c in "RGB"):
+                arr = np.stack([np.asarray(ch[c].pixels, dtype=np.float32) for c in "RGB"], -1)
+            elif "Y" in ch:
+                y = np.asarray(ch["Y"].pixels, dtype=np.float32)
+                arr = np.stack([y, y, y], -1)
+            else:
+                raise ValueError(f"EXR file {str(p)!r} has no RGB or Y channels (found {sorted(ch)})")
+    except ValueError:
+        raise
+    except Exception as e:  # OpenEXR raises RuntimeError/IOError flavours on damaged files
+        raise ValueError(f"could not read EXR file {str(p)!r} (truncated or malformed?): {e}") from e
+    if arr.ndim != 3 or arr.shape[-1] < 3:
+        raise ValueError(f"EXR file {str(p)!r} does not hold an RGB image (pixel array shape {arr.shape})")
+    return arr[..., :3]
+
+
+def _read_hdr(p: Path) -> np.ndarray:
+    import imagecodecs
+
+    data = p.read_bytes()
+    if not data.startswith(b"#?"):
+        raise ValueError(f"{str(p)!r} is not a Radiance .hdr file (missing '#?' signature)")
+    try:
+        arr = imagecodecs.rgbe_decode(data)
+    except Exception as e:
+        raise ValueError(f"could not read Radiance HDR file {str(p)!r} (truncated or malformed?): {e}") from e
+    return np.asarray(arr, dtype=np.float32)
+
+
+def write_envmap(path: PathLike, env: torch.Tensor) -> None:
+    """Write a ``(3, H, W)`` map as ``.exr`` (float32 RGB, ZIP compression) or ``.hdr`` (RGBE, RLE).
+
+    Negative values are clamped to 0 for ``.hdr`` (RGBE cannot store them).
+    """
+    p = Path(path)
+    check_envmap(env)
+    arr = np.ascontiguousarray(env.detach().cpu().to(torch.float32).numpy().transpose(1, 2, 0))
+    ext = p.suffix.lower()
+    if ext == ".exr":
+        import OpenEXR
+
+        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+        with OpenEXR.File(header, {"RGB": arr}) as f:
+            f.write(str(p))
+    elif ext == ".hdr":
+        import imagecodecs
+
+        p.write_bytes(imagecodecs.rgbe_encode(np.maximum(arr, 0.0)))
+    else:
+        raise ValueError(f"path must end in .exr or .hdr, got {p.suffix!r} ({str(p)!r})")
+
+
+# ---------------------------------------------------------------------------------------------- bundled data
+def bundled_envmap_names() -> List[str]:
+    """Names of the CC0 maps shipped with the package (``city``, ``courtyard``, ...)."""
+    return sorted(q.stem for q in _DATA.glob("*.exr"))
+
+
+def bundled_envmap_path(name: str) -> Path:
+    """Path of a shipped map (1024x512 DWAB EXR, CC0 Poly Haven; see ``data/envmaps/LICENSE.txt``)."""
+    p = _DATA / f"{name}.exr"
+    if not p.is_file():
+        raise ValueError(f"name must be one of {bundled_envmap_names()}, got {name!r}")
+    return p
+
+
+def load_bundled_envmap(name: str, height: Optional[int] = None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Read a shipped map, optionally downsampled (solid-angle weighted) to ``height`` rows (512 / 2^k)."""
+    env = read_envmap(bundled_envmap_path(name), dtype=torch.float64)
+    if height is not None:
+        h = env.shape[1]
+        check_int(height, "height", minimum=1, maximum=h)
+        if h % height:
+            raise ValueError(f"height must divide {h}, got {height}")
+        env = downsample_envmap(env, h // height)
+    return env.to(dtype)
+
+
+# ---------------------------------------------------------------------------------------------- geometry
+def envmap_directions(height: int, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
+    """Unit directions of the pixel centres, shape ``(H, 2H, 3)``."""
+    h = check_int(height, "height", minimum=1)
+    w = 2 * h
+    theta = math.pi * (torch.arange(h, dtype=torch.float64) + 0.5) / h
+    phi = 2 * math.pi * (torch.arange(w, dtype=torch.float64) + 0.5) / w
+    st, ct = torch.sin(theta)[:, None], torch.cos(theta)[:, None]
+    d = torch.stack([st * torch.cos(phi)[None], st * torch.sin(phi)[None], ct.expand(h, w)], dim=-1)
+    return d.to(dtype=dtype, device=device)
+
+
+def envmap_solid_angles(height: int, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
+    """Exact solid angle of each pixel of a row, shape ``(H,)`` (all pixels of a row are equal); sums to 4π over the map."""
+    h = check_int(height, "height", minimum=1)
+    edges = torch.cos(math.pi * torch.arange(h + 1, dtype=torch.float64) / h)
+    return ((edges[:-1] - edges[1:]) * (2 * math.pi / (2 * h))).to(dtype=dtype, device=device)
+
+
+def _row_latitude_integrals(height: int, order: int, nodes: int = 6) -> torch.Tensor:
+    """∫ A_k(z) dz over each pixel row (Gauss–Legendre in z = cos θ), shape ``(H, order**2)``, float64."""
+    xg, wg = np.polynomial.legendre.leggauss(nodes)
+    edges = torch.cos(math.pi * torch.arange(height + 1, dtype=torch.float64) / height)
+    top, bot = edges[:-1], edges[1:]
+    half = (top - bot) / 2
+    mid = (top + bot) / 2
+    z = mid[:, None] + half[:, None] * torch.tensor(xg)[None]  # (H, nodes)
+    w = half[:, None] * torch.tensor(wg)[None]
+    s = torch.sqrt((1 - z * z).clamp_min(0))
+    a = sh_latitude_basis(z.reshape(-1), s.reshape(-1), order).reshape(height, nodes, -1)
+    return (a * w[..., None]).sum(1)
+
+
+def sh_project(env: torch.Tensor, order: int) -> torch.Tensor:
+    """SH coefficients of a piecewise-constant lat-long map, integrated exactly over each pixel.
+
+    .. math:: e_l^m = \\sum_{i,j} E_{ij} \\int_{\\text{pixel } ij} y_l^m(\\omega)\\,d\\omega
+
+    computed separably as a matrix product: closed-form longitude integrals of
+    :math:`\\cos m\\phi, \\sin m\\phi` and 6-point Gauss–Legendre latitude integrals per row.
+
+    Parameters
+    ----------
+    env : Tensor, shape (C, H, 2H) or (B, C, H, 2H)
+    order : int
+        Number of bands.
+
+    Returns
+    -------
+    Tensor, shape (C, order**2) or (B, C, order**2), dtype of ``env``; differentiable in ``env``.
+    """
+    check_floating(check_tensor(env, "env"), "env")
+    if env.dim() not in (3, 4) or env.shape[-1] != 2 * env.shape[-2]:
+        raise ValueError(f"env must have shape (C, H, 2H) or (B, C, H, 2H), got shape {tuple(env.shape)}")
+    order = check_int(order, "order", minimum=1)
+    h, w = env.shape[-2:]
+    lat = _row_latitude_integrals(h, order).to(env.device)
+    phi_edges = 2 * math.pi * torch.arange(w + 1, dtype=torch.float64) / w
+    lon = sh_longitude_integrals(phi_edges, order).to(env.device)
+    return sh_project_grid(env, lat, lon, order)
+
+
+def sh_synthesize(coeffs: torch.Tensor, height: int) -> torch.Tensor:
+    """Evaluate an SH expansion ``(..., order**2)`` at the pixel centres of an ``(H, 2H)`` map -> ``(..., H, 2H)``."""
+    order = int(round(math.sqrt(coeffs.shape[-1])))
+    if order * order != coeffs.shape[-1]:
+        raise ValueError(f"coeffs must have a square last dimension (order**2), got {coeffs.shape[-1]}")
+    h = check_int(height, "height", minimum=1)
+    theta = math.pi * (torch.arange(h, dtype=torch.float64) + 0.5) / h
+    phi = 2 * math.pi * (torch.arange(2 * h, dtype=torch.float64) + 0.5) / (2 * h)
+    lat = sh_latitude_basis(torch.cos(theta), torch.sin(theta), order).to(coeffs.device)
+    lon = sh_longitude_basis(phi, order).to(coeffs.device)
+    return sh_synthesize_grid(coeffs, lat, lon, order)
+
+
+def downsample_envmap(env: torch.Tensor, factor: int) -> torch.Tensor:
+    """Solid-angle-weighted box downsampling by an integer ``factor`` (preserves ∫E dω exactly)."""
+    check_envmap(env)
+    factor = check_int(factor, "factor", minimum=1)
+    c, h, w = env.shape
+    if h % factor:
+        raise ValueError(f"factor must divide the map height {h}, got {factor}")
+    sa = envmap_solid_angles(h, dtype=env.dtype, device=env.device)[:, None]
+    num = (env * sa).reshape(c, h // factor, factor, w // factor, factor).sum((2, 4))
+    den = sa.expand(h, w).reshape(h // factor, factor, w // factor, factor).sum((1, 3))
+    return num / den

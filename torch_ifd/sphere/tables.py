@@ -1,0 +1,171 @@
+"""IFD weight tables of BRDF view slices and prefiltered band tables of environment maps.
+
+*BRDF side* (paper Eq. 13): for each tabulated view direction ``wo`` (elevation, azimuth for
+anisotropic BRDFs) and material parameter, the cosine-weighted slice
+:math:`g(\\omega) = \\rho(\\omega, \\omega_o)\\max(\\omega_z, 0)` is projected on the real SH by
+Gauss–Legendre (in θ over the upper hemisphere, where ``g`` is smooth) × uniform (in φ, periodic)
+quadrature, and converted to IFD weights :math:`\\lambda_l = M_l^{-1} c_l`. All in float64.
+
+*Environment side* (paper Eq. 10–11): the map's SH coefficients :math:`e_l^m` give the prefiltered
+band functions :math:`f_l(\\omega) = \\sqrt{4\\pi/(2l+1)}\\sum_m e_l^m y_l^m(\\omega)`, which are
+tabulated on one lat-long grid per band with ``H_l = ceil(table_scale (l+1))`` rows (resolution
+matched to the band's frequency), one row past each pole and one column of circular longitude
+padding (evaluated from the expansion itself, so bilinear lookups are seamless), and packed
+vertically into a single atlas so that all lookups of a pixel chunk are one ``grid_sample`` call.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+
+from .brdf import BRDF
+from .directions import sh_to_ifd_weights
+from .harmonics import sh_latitude_basis, sh_longitude_basis, sh_project_grid, sh_synthesize_grid
+
+__all__ = ["brdf_sh_slices", "WeightTable", "build_weight_table", "BandAtlas", "build_band_atlas", "band_scale"]
+
+
+def band_scale(order: int, dtype=torch.float64, device=None) -> torch.Tensor:
+    """:math:`\\sqrt{4\\pi/(2l+1)}` for every flat index ``k = (l, m)``, shape ``(order**2,)``."""
+    s = [math.sqrt(4 * math.pi / (2 * l + 1)) for l in range(order) for _ in range(2 * l + 1)]
+    return torch.tensor(s, dtype=dtype, device=device)
+
+
+def _hemisphere_quadrature(n_theta: int, order: int) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Directions (nt, np, 3), latitude matrix (nt, N^2) with weights, longitude matrix (np, 2N-1) with weights."""
+    n_phi = 2 * n_theta
+    x, w = np.polynomial.legendre.leggauss(n_theta)
+    theta = torch.tensor((x + 1) * math.pi / 4)  # (0, pi/2)
+    wt = torch.tensor(w * math.pi / 4) * torch.sin(theta)
+    phi = 2 * math.pi * (torch.arange(n_phi, dtype=torch.float64) + 0.5) / n_phi
+    st, ct = torch.sin(theta), torch.cos(theta)
+    dirs = torch.stack(
+        [st[:, None] * torch.cos(phi)[None], st[:, None] * torch.sin(phi)[None], ct[:, None].expand(n_theta, n_phi)], -1
+    )
+    lat = sh_latitude_basis(ct, st, order) * wt[:, None]
+    lon = sh_longitude_basis(phi, order) * (2 * math.pi / n_phi)
+    return dirs, lat, lon
+
+
+def quadrature_size(brdf: BRDF, order: int, param: Optional[float] = None) -> int:
+    """Gauss–Legendre nodes in θ used for a slice: ~24 per lobe width, at least 2N+16 and 48, at most 640."""
+    width = max(float(brdf.lobe_width(param)), 1e-3)
+    return int(min(640, max(2 * order + 16, 48, math.ceil(24.0 / width))))
+
+
+def brdf_sh_slices(
+    brdf: BRDF, order: int, views: torch.Tensor, param: Optional[float] = None, n_theta: Optional[int] = None
+) -> torch.Tensor:
+    """SH coefficients of cosine-weighted BRDF slices ``ρ(·, wo) max(cos, 0)`` for views ``(S, 3)``.
+
+    Returns ``(S, channels, order**2)`` float64.
+    """
+    nt = quadrature_size(brdf, order, param) if n_theta is None else int(n_theta)
+    dirs, lat, lon = _hemisphere_quadrature(nt, order)
+    cos_i = dirs[..., 2]
+    out = []
+    per = max(1, int(2**22 // (dirs.shape[0] * dirs.shape[1] * brdf.channels)))
+    p = None if param is None else torch.tensor(float(param), dtype=torch.float64)
+    for s0 in range(0, views.shape[0], per):
+        wo = views[s0 : s0 + per].to(torch.float64)[:, None, None, :]
+        g = brdf.eval(dirs[None], wo, p) * cos_i[None, :, :, None]  # (S, nt, np, C)
+        out.append(sh_project_grid(g.permute(0, 3, 1, 2), lat, lon, order))
+    return torch.cat(out, 0)
+
+
+@dataclass
+class WeightTable:
+    """IFD weights tabulated over view elevation [, azimuth] [, parameter].
+
+    ``table`` has shape ``(C * order**2, P, A, V)`` (float64): C BRDF channels, ``P`` parameter
+    samples (1 if none), ``A`` view azimuths over ``[0, π/2]`` (1 if isotropic), ``V`` view elevations
+    over ``[0, theta_max]``; all nodes include their end points (``align_corners=True`` lookups).
+    """
+
+    table: torch.Tensor
+    channels: int
+    order: int
+    theta_max: float
+    param_values: Optional[torch.Tensor]
+    param_log: bool
+    seconds: float = 0.0
+
+
+def build_weight_table(
+    brdf: BRDF,
+    order: int,
+    view_samples: int = 48,
+    azimuth_samples: int = 16,
+    param_values: Optional[Sequence[float]] = None,
+    n_theta: Optional[int] = None,
+) -> WeightTable:
+    """Tabulate the IFD weights of a BRDF (float64). See :class:`WeightTable` for the layout."""
+    import time
+
+    t0 = time.perf_counter()
+    nv = int(view_samples)
+    theta_max = math.pi / 2 * (1 - 1 / (2 * nv))  # last node half a cell before grazing
+    th = torch.linspace(0, theta_max, nv, dtype=torch.float64)
+    na = 1 if brdf.isotropic else int(azimuth_samples)
+    ph = torch.zeros(1, dtype=torch.float64) if na == 1 else torch.linspace(0, math.pi / 2, na, dtype=torch.float64)
+    views = torch.stack(
+        [
+            torch.sin(th)[None] * torch.cos(ph)[:, None],
+            torch.sin(th)[None] * torch.sin(ph)[:, None],
+            torch.cos(th)[None].expand(na, nv),
+        ],
+        -1,
+    ).reshape(-1, 3)
+    params = [None] if param_values is None else [float(p) for p in param_values]
+    blocks = []
+    for p in params:
+        c = brdf_sh_slices(brdf, order, views, p, n_theta)  # (A*V, C, N^2)
+        lam = sh_to_ifd_weights(c, order)
+        blocks.append(lam.reshape(na, nv, brdf.channels, order * order))
+    tab = torch.stack(blocks, 0)  # (P, A, V, C, s)
+    tab = tab.permute(3, 4, 0, 1, 2).reshape(brdf.channels * order * order, len(params), na, nv).contiguous()
+    pv = None if param_values is None else torch.tensor(params, dtype=torch.float64)
+    return WeightTable(tab, brdf.channels, order, theta_max, pv, brdf.param_log, time.perf_counter() - t0)
+
+
+@dataclass
+class BandAtlas:
+    """Prefiltered band tables packed in one ``(3, Ha, Wa)`` image.
+
+    Band ``l`` occupies rows ``row0[l] .. row0[l] + H_l + 1`` and columns ``0 .. W_l + 1`` (``W_l = 2H_l``);
+    its texel ``(a, b)`` holds ``f_l`` at ``θ = π (a - 0.5)/H_l``, ``φ = 2π (b - 0.5)/W_l``.
+    """
+
+    atlas: torch.Tensor
+    heights: List[int]
+    row0: List[int]
+
+
+def band_heights(order: int, table_scale: float) -> List[int]:
+    return [max(4, int(math.ceil(table_scale * (l + 1)))) for l in range(order)]
+
+
+def build_band_atlas(env_sh: torch.Tensor, order: int, table_scale: float = 16.0) -> BandAtlas:
+    """Tabulate the prefiltered band functions ``f_l`` of SH coefficients ``(3, >= order**2)``."""
+    heights = band_heights(order, table_scale)
+    wa = 2 * max(heights) + 2
+    blocks, row0, r = [], [], 0
+    scale = band_scale(order, env_sh.dtype, env_sh.device)
+    for l, h in enumerate(heights):
+        w = 2 * h
+        theta = math.pi * (torch.arange(h + 2, dtype=torch.float64) - 0.5) / h
+        phi = 2 * math.pi * (torch.arange(w + 2, dtype=torch.float64) - 0.5) / w
+        lat = sh_latitude_basis(torch.cos(theta), torch.sin(theta), l + 1)
+        lon = sh_longitude_basis(phi, l + 1)
+        coeffs = torch.zeros(env_sh.shape[0], (l + 1) ** 2, dtype=env_sh.dtype, device=env_sh.device)
+        sl = slice(l * l, (l + 1) ** 2)
+        coeffs = torch.cat([coeffs[:, : l * l], env_sh[:, sl] * scale[sl]], 1)
+        block = sh_synthesize_grid(coeffs, lat.to(env_sh.device), lon.to(env_sh.device), l + 1)  # (3, h+2, w+2)
+        blocks.append(torch.nn.functional.pad(block, (0, wa - (w + 2))))
+        row0.append(r)
+        r += h + 2
+    return BandAtlas(torch.cat(blocks, 1), heights, row0)
