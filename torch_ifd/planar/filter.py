@@ -117,7 +117,7 @@ class PrefilteredStack:
 
 def _scale_range(scale: ScalarOrMap) -> Tuple[float, float]:
     if isinstance(scale, torch.Tensor):
-        return float(scale.min()), float(scale.max())
+        return float(scale.detach().min()), float(scale.detach().max())
     return float(scale), float(scale)
 
 

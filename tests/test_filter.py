@@ -1,0 +1,288 @@
+"""IFD filtering machinery (torch_ifd.planar.filter).
+
+The oracle here is independent of any fitting: a decomposition *is* a mixture of displaced
+Gaussians, so its exact transformed version is analytic, and the exact per-pixel correlation is
+computed by brute force in float64. End-to-end accuracy with fitted analytic filters is in
+tests/test_accuracy2d.py.
+"""
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import skimage.data
+import torch
+
+import torch_ifd as ifd
+from torch_ifd.planar.filter import filter_prefiltered, prefilter_stack
+
+
+@dataclass
+class Mixture:
+    """A hand-made decomposition: sum_i w_i G_{sigma[l_i]}(y - d_i)."""
+
+    weights: torch.Tensor
+    offsets: torch.Tensor
+    levels: torch.Tensor
+    level_sigmas: torch.Tensor
+
+
+def random_mixture(s=12, family=1, seed=0, spread=10.0, normalise=True):
+    g = torch.Generator().manual_seed(seed)
+    w = torch.rand(family, s, generator=g, dtype=torch.float64) + 0.2
+    if normalise:
+        w = w / w.sum(1, keepdim=True)
+    off = (torch.rand(s, 2, generator=g, dtype=torch.float64) - 0.5) * spread
+    lev = torch.randint(0, 3, (s,), generator=g)
+    return Mixture(w[0] if family == 1 else w, off, lev, torch.tensor([3.0, 1.8, 1.1], dtype=torch.float64))
+
+
+def camera_patch(h=36, w=40, y=220, x=180):
+    return torch.from_numpy(skimage.data.camera()[y:y + h, x:x + w].astype(np.float64) / 255)[None, None]
+
+
+def smooth_maps(h, w):
+    yy, xx = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    angle = (0.4 + 0.05 * xx - 0.03 * yy)[None, None]
+    scale = (1.0 + 0.25 * torch.sin(xx / 7.0) * torch.cos(yy / 9.0))[None, None]
+    param = (1.0 + 0.9 * torch.sin(xx / 5.0 + yy / 11.0))[None, None]
+    return angle, scale, param
+
+
+def exact_mixture_filter(img, mix, angle, scale, weights=None, R=22):
+    """Brute-force F(x) = sum_y f(y) g_{T_x}(y - x) with the analytic transformed mixture."""
+    B, C, H, W = img.shape
+    pad = torch.nn.functional.pad(img, (R, R, R, R), mode="reflect")
+    patches = torch.nn.functional.unfold(pad[:1, :1], 2 * R + 1)[0].t()  # (HW, K*K)
+    ry, rx = torch.meshgrid(torch.arange(-R, R + 1.0, dtype=torch.float64), torch.arange(-R, R + 1.0, dtype=torch.float64), indexing="ij")
+    rx, ry = rx.reshape(1, -1), ry.reshape(1, -1)
+    a, k = angle.reshape(-1, 1), scale.reshape(-1, 1)
+    c, s = torch.cos(a), torch.sin(a)
+    w = mix.weights if weights is None else weights  # (s,) or (HW, s)
+    g = torch.zeros_like(patches)
+    for i in range(mix.offsets.shape[0]):
+        o = mix.offsets[i]
+        sg = mix.level_sigmas[mix.levels[i]] * k
+        ox, oy = k * (c * o[0] - s * o[1]), k * (s * o[0] + c * o[1])
+        wi = w[i] if w.dim() == 1 else w[:, i:i + 1]
+        g = g + wi * torch.exp(-((rx - ox) ** 2 + (ry - oy) ** 2) / (2 * sg * sg)) / (2 * math.pi * sg * sg)
+    return (patches * g).sum(1).reshape(H, W)
+
+
+def psnr(a, b, crop=6, peak=1.0):
+    e = (a - b)[..., crop:-crop, crop:-crop]
+    return 20 * math.log10(peak / float(e.pow(2).mean().sqrt()))
+
+
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_per_pixel_angle_and_scale_match_brute_force(backend):
+    img = camera_patch()
+    mix = random_mixture()
+    angle, scale, _ = smooth_maps(*img.shape[-2:])
+    out = ifd.ifd_filter2d(img, mix, angle, scale, backend=backend)
+    ref = exact_mixture_filter(img, mix, angle, scale)
+    assert psnr(out[0, 0], ref) > 60.0
+
+
+def test_constant_transform_matches_brute_force():
+    img = camera_patch()
+    mix = random_mixture(seed=3)
+    H, W = img.shape[-2:]
+    out = ifd.ifd_filter2d(img, mix, angle=-1.1, scale=1.4)
+    ref = exact_mixture_filter(img, mix, torch.full((1, 1, H, W), -1.1, dtype=torch.float64), torch.full((1, 1, H, W), 1.4, dtype=torch.float64))
+    assert psnr(out[0, 0], ref) > 60.0
+
+
+def test_family_param_map_matches_brute_force():
+    img = camera_patch()
+    fam = random_mixture(family=3, seed=5)
+    angle, scale, param = smooth_maps(*img.shape[-2:])
+    out = ifd.ifd_filter2d(img, fam, angle, scale, param=param)
+    p = param.reshape(-1)
+    p0 = p.floor().clamp(0, 2).long()
+    p1 = (p0 + 1).clamp(max=2)
+    t = (p - p0).unsqueeze(1)
+    wpix = (1 - t) * fam.weights[p0] + t * fam.weights[p1]
+    ref = exact_mixture_filter(img, fam, angle, scale, weights=wpix)
+    assert psnr(out[0, 0], ref) > 60.0
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_numba_and_torch_paths_agree(dtype):
+    img = torch.rand(2, 3, 21, 26, dtype=dtype)
+    fam = random_mixture(family=2, seed=1, spread=30.0)
+    angle, scale, param = (m.to(dtype) for m in smooth_maps(21, 26))
+    param = param.clamp(0, 1)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    for kw in (dict(angle=angle, scale=scale, param=param), dict(angle=angle, scale=1.3, param=0.25), dict(angle=0.7, scale=0.8, param=0.6)):
+        a = ifd.ifd_filter2d(img, fam, backend="torch", **kw)
+        b = ifd.ifd_filter2d(img, fam, backend="numba", **kw)
+        assert (a - b).abs().max() < tol
+
+
+def test_constant_maps_equal_constant_floats():
+    """The whole-image shift path and the gather path compute the same sum."""
+    img = torch.rand(1, 2, 30, 27, dtype=torch.float64)
+    mix = random_mixture(seed=2, spread=20.0)
+    for backend in ("torch", "numba"):
+        a = ifd.ifd_filter2d(img, mix, angle=0.9, scale=1.2, backend=backend)
+        b = ifd.ifd_filter2d(img, mix, angle=torch.full((1, 1, 30, 27), 0.9, dtype=torch.float64),
+                             scale=torch.full((1, 1, 30, 27), 1.2, dtype=torch.float64), backend=backend)
+        assert (a - b).abs().max() < 1e-12
+    # constant scale off the scale-space grid (slices interpolated) through prefilter/filter
+    layer = ifd.IFDFilter2d(mix)
+    layer.prefilter(img, scale_range=(0.5, 2.0))
+    a = layer.filter(angle=0.3, scale=1.37)
+    b = layer.filter(angle=torch.full((1, 1, 30, 27), 0.3, dtype=torch.float64), scale=torch.full((1, 1, 30, 27), 1.37, dtype=torch.float64))
+    assert (a - b).abs().max() < 1e-12
+
+
+def test_rotation_sign_convention():
+    """One narrow atom at +3 px along the filter's x axis; angle = +90 deg turns +x toward +y (down),
+    so the output at x reads the image 3 px *below* x (correlation convention)."""
+    mix = Mixture(torch.ones(1, dtype=torch.float64), torch.tensor([[3.0, 0.0]], dtype=torch.float64),
+                  torch.zeros(1, dtype=torch.long), torch.tensor([1e-6], dtype=torch.float64))
+    img = torch.rand(1, 1, 16, 16, dtype=torch.float64)
+    out0 = ifd.ifd_filter2d(img, mix, angle=0.0)
+    out90 = ifd.ifd_filter2d(img, mix, angle=math.pi / 2)
+    out90_map = ifd.ifd_filter2d(img, mix, angle=torch.full((1, 1, 16, 16), math.pi / 2, dtype=torch.float64))
+    assert torch.allclose(out0[..., :, :-3], img[..., :, 3:], atol=1e-9)
+    assert torch.allclose(out90[..., :-3, :], img[..., 3:, :], atol=1e-9)
+    assert torch.allclose(out90_map[..., :-3, :], img[..., 3:, :], atol=1e-9)
+    # scale 2 doubles the displacement
+    out_s2 = ifd.ifd_filter2d(img, mix, angle=0.0, scale=2.0)
+    assert torch.allclose(out_s2[..., :, :-6], img[..., :, 6:], atol=1e-6)
+
+
+def test_constant_image_stays_constant_for_normalised_filters():
+    mix = random_mixture(seed=4, spread=40.0)
+    img = torch.full((1, 3, 25, 31), 0.42, dtype=torch.float64)
+    angle, scale, _ = smooth_maps(25, 31)
+    for out in (ifd.ifd_filter2d(img, mix, angle, scale), ifd.ifd_filter2d(img, mix, 0.3, 2.0)):
+        assert torch.allclose(out, torch.full_like(out, 0.42), atol=1e-12)
+
+
+def test_sample_equals_dense_filter_at_pixel_centres():
+    img = torch.rand(2, 3, 19, 23, dtype=torch.float64)
+    fam = random_mixture(family=2, seed=6)
+    layer = ifd.IFDFilter2d(fam)
+    layer.prefilter(img, scale_range=(0.8, 1.5))
+    angle, scale, param = smooth_maps(19, 23)
+    param = param.clamp(0, 1)
+    scale = scale.clamp(0.8, 1.5)
+    dense = layer.filter(angle=angle.expand(2, -1, -1, -1), scale=scale, param=param)
+    ys, xs = torch.tensor([0, 5, 18, 7]), torch.tensor([0, 9, 22, 13])
+    pts = torch.stack([xs, ys], -1).to(torch.float64).unsqueeze(0).expand(2, -1, -1)
+    a = angle[0, 0, ys, xs].expand(2, -1)
+    vals = layer.sample(pts, angle=a, scale=scale[0, 0, ys, xs].unsqueeze(0), param=param[0, 0, ys, xs].unsqueeze(0))
+    assert vals.shape == (2, 3, 4)
+    assert torch.allclose(vals, dense[:, :, ys, xs], atol=1e-12)
+    vals_t = ifd.sample_prefiltered(layer.prefiltered, fam, pts, a, 1.0, 0.5, backend="torch")
+    vals_n = ifd.sample_prefiltered(layer.prefiltered, fam, pts, a, 1.0, 0.5, backend="numba")
+    assert torch.allclose(vals_t, vals_n, atol=1e-12)
+
+
+def test_gradients_image_angle_scale_weights():
+    mix = random_mixture(s=4, seed=7, spread=6.0)
+    img = torch.rand(1, 1, 7, 8, dtype=torch.float64, requires_grad=True)
+    angle, scale, _ = smooth_maps(7, 8)
+    angle = angle.clone().requires_grad_(True)
+    scale = scale.clone().requires_grad_(True)
+    w = mix.weights.clone().requires_grad_(True)
+
+    def fn(x, a, s, ww):
+        # a fixed scale range: ifd_filter2d would place the scale-space grid at the map's own
+        # min/max, which finite differences of the extreme pixels move
+        return filter_prefiltered(prefilter_stack(x, mix, (0.6, 1.5)), mix, a, s, weights=ww)
+
+    assert torch.autograd.gradcheck(fn, (img, angle, scale, w), fast_mode=True)
+    # constant transform (shift path) is differentiable w.r.t. image and weights too
+    assert torch.autograd.gradcheck(lambda x, ww: ifd.ifd_filter2d(x, mix, 0.4, 1.1, weights=ww), (img, w), fast_mode=True)
+
+
+def test_learnable_weights_learn_a_filter():
+    mix = random_mixture(s=8, seed=8)
+    target = random_mixture(s=8, seed=8)
+    target.weights = torch.linspace(0.2, 1.8, 8, dtype=torch.float64) / 8
+    img = torch.rand(1, 1, 24, 24, dtype=torch.float64)
+    angle, _, _ = smooth_maps(24, 24)
+    want = ifd.ifd_filter2d(img, target, angle)
+    layer = ifd.IFDFilter2d(mix, learnable_weights=True).double()
+    assert isinstance(layer.weights, torch.nn.Parameter)
+    opt = torch.optim.Adam(layer.parameters(), lr=0.01)
+    first = None
+    for _ in range(100):
+        opt.zero_grad()
+        loss = (layer(img, angle=angle) - want).pow(2).mean()
+        loss.backward()
+        opt.step()
+        first = float(loss) if first is None else first
+    assert float(loss) < 0.1 * first
+
+
+def test_edge_cases_tiny_noncontiguous_batch():
+    mix = random_mixture(seed=9, spread=40.0)  # reach far beyond the image
+    tiny = torch.rand(1, 1, 3, 4, dtype=torch.float64)
+    for out in (ifd.ifd_filter2d(tiny, mix, 0.3), ifd.ifd_filter2d(tiny, mix, torch.zeros(1, 1, 3, 4, dtype=torch.float64))):
+        assert out.shape == tiny.shape and torch.isfinite(out).all()
+    one_px = torch.rand(1, 1, 1, 1, dtype=torch.float64)
+    assert torch.allclose(ifd.ifd_filter2d(one_px, mix, 0.2), one_px)
+    base = torch.rand(2, 3, 20, 18)
+    nc = base.transpose(2, 3)  # non-contiguous (2, 3, 18, 20)
+    assert not nc.is_contiguous()
+    assert torch.allclose(ifd.ifd_filter2d(nc, mix, 0.5), ifd.ifd_filter2d(nc.contiguous(), mix, 0.5))
+    # batch elements are filtered independently; a batch-1 map broadcasts
+    angle, scale, _ = (m.float() for m in smooth_maps(18, 20))
+    both = ifd.ifd_filter2d(nc, mix, angle, scale)
+    single = ifd.ifd_filter2d(nc[1:], mix, angle, scale)
+    assert torch.allclose(both[1:], single, atol=1e-6)
+
+
+def test_module_prefilter_then_filter_many_times():
+    mix = random_mixture(seed=10)
+    img = torch.rand(1, 3, 22, 22)
+    layer = ifd.IFDFilter2d(mix)
+    with pytest.raises(RuntimeError, match="prefilter"):
+        layer.filter(angle=0.1)
+    layer.prefilter(img)
+    for a in (0.0, 0.5, 2.0):
+        assert torch.allclose(layer.filter(angle=a), layer(img, angle=a), atol=1e-6)
+    assert "terms=12" in repr(layer)
+
+
+def test_bad_inputs_are_named():
+    mix = random_mixture()
+    fam = random_mixture(family=2)
+    img = torch.rand(1, 1, 10, 12)
+    with pytest.raises(ValueError, match="image"):
+        ifd.ifd_filter2d(torch.rand(10, 12), mix)
+    with pytest.raises(TypeError, match="image"):
+        ifd.ifd_filter2d(torch.ones(1, 1, 10, 12, dtype=torch.uint8), mix)
+    with pytest.raises(ValueError, match="angle"):
+        ifd.ifd_filter2d(img, mix, angle=torch.zeros(1, 1, 9, 12))
+    with pytest.raises(ValueError, match="scale"):
+        ifd.ifd_filter2d(img, mix, scale=torch.zeros(1, 1, 10, 12))
+    with pytest.raises(ValueError, match="scale"):
+        ifd.ifd_filter2d(img, mix, scale=-1.0)
+    with pytest.raises(ValueError, match="angle"):
+        ifd.ifd_filter2d(img, mix, angle=torch.full((1, 1, 10, 12), float("nan")))
+    with pytest.raises(ValueError, match="param"):
+        ifd.ifd_filter2d(img, mix, param=0.5)
+    with pytest.raises(ValueError, match="param"):
+        ifd.ifd_filter2d(img, fam, param=1.5)
+    with pytest.raises(ValueError, match="device"):
+        ifd.ifd_filter2d(img, mix, angle=torch.zeros(1, 1, 10, 12, device="meta"))
+    with pytest.raises(ValueError, match="backend"):
+        ifd.ifd_filter2d(img, mix, backend="cuda")
+    with pytest.raises(TypeError, match="decomposition"):
+        ifd.ifd_filter2d(img, torch.ones(3, 3))
+    layer = ifd.IFDFilter2d(mix)
+    layer.prefilter(img, scale_range=(1.0, 2.0))
+    with pytest.raises(ValueError, match=r"scale must lie in the range"):
+        layer.filter(scale=3.0)
+    with pytest.raises(ValueError, match="points"):
+        layer.sample(torch.zeros(1, 5, 3))
+    with pytest.raises(ValueError, match="scale_range"):
+        layer.prefilter(img, scale_range=(2.0, 1.0))
+    with pytest.raises(ValueError, match="numba"):
+        ifd.ifd_filter2d(img.requires_grad_(True), mix, backend="numba")
