@@ -39,6 +39,7 @@ __all__ = [
     "SparsaResult",
     "sparsa",
     "debias",
+    "debias_normal",
 ]
 
 Operator = Callable[[torch.Tensor], torch.Tensor]
@@ -268,21 +269,32 @@ def debias(
     """
     squeeze = y.dim() == 1
     Y = y[None] if squeeze else y
-    s = columns.shape[1]
-    gram = columns.T @ columns
+    w = debias_normal(columns.T @ columns, columns.T @ Y.T, sum_vector, sum_target, ridge)
+    return w[0] if squeeze else w
+
+
+def debias_normal(
+    gram: torch.Tensor,
+    rhs: torch.Tensor,
+    sum_vector: Optional[torch.Tensor] = None,
+    sum_target: Optional[torch.Tensor] = None,
+    ridge: float = 1e-10,
+) -> torch.Tensor:
+    """:func:`debias` from the normal equations: ``gram = C^T C`` ``(s, s)``, ``rhs = C^T Y^T`` ``(s, P)``.
+
+    Returns ``(P, s)`` weights. Lets callers that grow a support update ``gram`` incrementally.
+    """
+    s = gram.shape[0]
     gram = gram + ridge * (torch.diagonal(gram).mean() + torch.finfo(gram.dtype).tiny) * torch.eye(
         s, dtype=gram.dtype, device=gram.device
     )
-    rhs = columns.T @ Y.T  # (s, P)
     if sum_vector is None:
-        w = torch.linalg.solve(gram, rhs).T
-    else:
-        c = sum_vector.to(gram)
-        kkt = torch.zeros(s + 1, s + 1, dtype=gram.dtype, device=gram.device)
-        kkt[:s, :s] = gram
-        kkt[:s, s] = c
-        kkt[s, :s] = c
-        t = torch.as_tensor(sum_target, dtype=gram.dtype, device=gram.device).reshape(-1)
-        t = t.expand(Y.shape[0])
-        w = torch.linalg.solve(kkt, torch.cat([rhs, t[None, :]], dim=0))[:s].T
-    return w[0] if squeeze else w
+        return torch.linalg.solve(gram, rhs).T
+    c = sum_vector.to(gram)
+    kkt = torch.zeros(s + 1, s + 1, dtype=gram.dtype, device=gram.device)
+    kkt[:s, :s] = gram
+    kkt[:s, s] = c
+    kkt[s, :s] = c
+    t = torch.as_tensor(sum_target, dtype=gram.dtype, device=gram.device).reshape(-1)
+    t = t.expand(rhs.shape[1])
+    return torch.linalg.solve(kkt, torch.cat([rhs, t[None, :]], dim=0))[:s].T

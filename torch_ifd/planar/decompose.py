@@ -35,7 +35,7 @@ from typing import List, Optional, Sequence, Union
 import torch
 
 from .._checks import check_int, check_real
-from ..sparse import debias, operator_norm_squared, sparsa
+from ..sparse import debias_normal, operator_norm_squared, sparsa
 from .dictionary import GaussianDictionary, choose_level_sigmas, detail_scale, energy_extent, spatial_scale
 from .kernels import check_kernel
 
@@ -309,19 +309,35 @@ class _Fitter:
         mag = z.abs().amax(dim=0)
         return torch.nonzero(mag > 0, as_tuple=True)[0]
 
-    def debias(self, support, columns=None):
-        C = self.D.columns(support) if columns is None else columns
+    def debias(self, support, state=None):
+        """Debiased weights on ``support``; ``state`` = (support, C, gram, rhs) of a prefix of it
+        (columns added at the end) so growing a support costs O(m s) per new atom."""
         Y = self.Y.flatten(1)
-        if self.preserve_sum:
-            W = debias(C, Y, self.sums[support], self.target_sums, ridge=self.ridge)
+        if state is not None and len(state[0]) <= len(support):
+            n_old = len(state[0])
+            C_old, G_old, b_old = state[1], state[2], state[3]
+            new = support[n_old:]
+            C_new = self.D.columns(new)
+            cross = C_old.T @ C_new
+            G = torch.cat([torch.cat([G_old, cross], 1), torch.cat([cross.T, C_new.T @ C_new], 1)], 0)
+            b = torch.cat([b_old, C_new.T @ Y.T], 0)
+            C = torch.cat([C_old, C_new], 1)
         else:
-            W = debias(C, Y, ridge=self.ridge)
-        fit = W @ C.T  # (P, m)
-        err = (fit - Y).norm(dim=1) / self.y_norm
-        return W, err, C
+            C = self.D.columns(support)
+            G = C.T @ C
+            b = C.T @ Y.T
+        if self.preserve_sum:
+            W = debias_normal(G, b, self.sums[support], self.target_sums, ridge=self.ridge)
+        else:
+            W = debias_normal(G, b, ridge=self.ridge)
+        # ||C w - y||^2 = w^T G w - 2 w^T b + ||y||^2, without forming the fit
+        sq = torch.einsum("ps,st,pt->p", W, G, W) - 2.0 * torch.einsum("ps,sp->p", W, b) + self.y_norm**2
+        err = torch.sqrt(torch.clamp(sq, min=0.0)) / self.y_norm
+        return W, err, (support, C, G, b)
 
-    def score_new(self, W, C, support):
-        """Correlation of the (normalised) residual with every unit-norm atom, 0 on the support."""
+    def score_new(self, W, state):
+        """Correlation of the (normalised) residual with every unit-norm atom, -1 on the support."""
+        support, C = state[0], state[1]
         R = (self.Y.flatten(1) - W @ C.T) / self.y_norm[:, None]
         corr = self.AT(R.reshape(self.Y.shape))
         score = (corr * corr).sum(dim=0)
@@ -329,11 +345,16 @@ class _Fitter:
         return score
 
 
-def _fit(fitter: _Fitter, terms: int, tol: Optional[float], max_bisection: int = 8, refine: bool = True):
+_PATH = dict(ratio=0.5, stage_tol=1e-3, max_bisection=6, fraction=0.5)
+
+
+def _fit(fitter: _Fitter, terms: int, tol: Optional[float], refine: bool = True):
     Yn = fitter.Yn
     corr0 = fitter.AT(Yn)
     lam_max = float(corr0.norm(dim=0).max() if fitter.group else corr0.abs().max())
-    ratio = 0.6
+    ratio = _PATH["ratio"]
+    max_bisection = _PATH["max_bisection"]
+    budget = max(1, int(round(_PATH["fraction"] * terms)))
     lam = lam_max * ratio
     z = None
     best = None  # (support, lam, z)
@@ -341,48 +362,68 @@ def _fit(fitter: _Fitter, terms: int, tol: Optional[float], max_bisection: int =
     z_hi = torch.zeros_like(corr0)
     # walk down the lambda path until the support exceeds the budget (or the fit meets tol)
     for _ in range(60):
-        z = fitter.lasso(lam, z_hi)
+        z = fitter.lasso(lam, z_hi, tol=_PATH["stage_tol"])
         supp = fitter.support_of(z)
-        if len(supp) > terms:
+        if len(supp) > budget:
             lam_lo = lam
             break
         lam_hi, z_hi = lam, z
         best = (supp, lam, z)
-        # the lasso fit itself is already (numerically) exact: smaller lambda cannot help
-        resid = (fitter.A(z) - Yn).flatten(1).norm(dim=1).max()
-        if float(resid) < 1e-6 or lam < 1e-9 * lam_max:
-            break
-        if tol is not None and len(supp) > 0:
+        if len(supp) > 0:
             _, err, _ = fitter.debias(supp)
-            if float(err.max()) <= tol:
+            # already (numerically) exact on this support, or good enough: smaller lambda cannot help
+            if float(err.max()) <= (1e-7 if tol is None else tol):
                 break
+        if lam < 1e-9 * lam_max:
+            break
         lam *= ratio
     # bisection on log(lambda) between a feasible and an infeasible value
-    if lam_lo is not None and (best is None or len(best[0]) < terms):
+    if lam_lo is not None and (best is None or len(best[0]) < budget):
         for _ in range(max_bisection):
             mid = math.sqrt(lam_hi * lam_lo)
-            zm = fitter.lasso(mid, z_hi)
+            zm = fitter.lasso(mid, z_hi, tol=_PATH["stage_tol"])
             supp = fitter.support_of(zm)
-            if len(supp) > terms:
+            if len(supp) > budget:
                 lam_lo = mid
             else:
                 lam_hi, z_hi = mid, zm
                 if best is None or len(supp) >= len(best[0]):
                     best = (supp, mid, zm)
-                if len(supp) == terms:
+                if len(supp) == budget:
                     break
     support = best[0] if best is not None and len(best[0]) > 0 else torch.argmax(corr0.abs().amax(dim=0))[None]
-    W, err, C = fitter.debias(support)
+    W, err, state = fitter.debias(support)
     # greedy completion up to the budget (or until tol is met)
     while refine and len(support) < terms and (tol is None or float(err.max()) > tol):
-        score = fitter.score_new(W, C, support)
+        score = fitter.score_new(W, state)
         j = int(torch.argmax(score))
         if score[j] <= 0:
             break
         support = torch.cat([support, torch.tensor([j], dtype=support.dtype, device=support.device)])
-        C = torch.cat([C, fitter.D.columns(support[-1:])], dim=1)
-        W, err, C = fitter.debias(support, C)
+        W, err, state = fitter.debias(support, state)
     return support, W, err
+
+
+_COARSE_SIGMA = 1.0  # finest atom sigma (px) kept on a subsampled fitting grid
+
+
+def _subsample(k: torch.Tensor, q: int, shape) -> torch.Tensor:
+    """Every q-th pixel of (P, Ky, Kx) about the centre, zero padded/cropped to ``shape``."""
+    P, Ky, Kx = k.shape
+    cy, cx = Ky // 2, Kx // 2
+    sub = k[:, cy % q::q, cx % q::q]
+    return _pad_to(sub, shape)
+
+
+def _atom_columns(shape, offsets: torch.Tensor, sigmas: torch.Tensor) -> torch.Tensor:
+    """Dense ``(Hy * Hx, s)`` point-sampled unit-integral Gaussians centred at ``offsets`` (x, y)."""
+    Hy, Hx = shape
+    y = torch.arange(Hy, dtype=torch.float64) - Hy // 2
+    x = torch.arange(Hx, dtype=torch.float64) - Hx // 2
+    norm = math.sqrt(2 * math.pi) * sigmas
+    gx = torch.exp(-0.5 * ((x[:, None] - offsets[None, :, 0]) / sigmas) ** 2) / norm
+    gy = torch.exp(-0.5 * ((y[:, None] - offsets[None, :, 1]) / sigmas) ** 2) / norm
+    return (gy[:, None, :] * gx[None, :, :]).reshape(Hy * Hx, -1)
 
 
 class _FewThreads:
@@ -423,16 +464,29 @@ def _build_impl(targets: torch.Tensor, terms, tol, levels, spacing, min_sigma, p
         sigmas = sorted(sigmas, reverse=True)
     ex, ey = energy_extent(merged, 1e-6)
     margin = int(math.ceil(_FOOTPRINT * max(sigmas)))
-    hx, hy = int(ex) + margin, int(ey) + margin
+    # Scale invariance: a kernel whose finest detail and finest atoms are >= q px wide is fitted on
+    # the grid of every q-th pixel (sigmas, offsets and extents divided by q, values times q^2 so the
+    # integral is kept), which cuts the products by ~q^2. The final debias is done at full resolution.
+    detail = min(detail_scale(t) for t in targets)
+    q = max(1, int(math.floor(min(min(sigmas), detail) / _COARSE_SIGMA + 1e-9)))
+    hx, hy = (int(ex) + margin) // q, (int(ey) + margin) // q
     grid = (2 * hy + 1, 2 * hx + 1)
-    Y = _pad_to(targets, grid)
-    D = GaussianDictionary(grid, sigmas, (ex, ey), spacing=spacing)
+    Yq = _subsample(targets, q, grid) * (q * q)
+    D = GaussianDictionary(grid, [sg / q for sg in sigmas], (ex / q, ey / q), spacing=spacing)
     if prune > 0:
-        D.prune(Y.abs().amax(dim=0), prune)
-    fitter = _Fitter(D, Y, group=group, preserve_sum=preserve_sum, ridge=ridge)
+        D.prune(Yq.abs().amax(dim=0), prune)
+    fitter = _Fitter(D, Yq, group=group, preserve_sum=preserve_sum, ridge=ridge)
     support, W, err = _fit(fitter, terms, tol, refine=refine)
-    offsets = D.offsets[support]
+    offsets = D.offsets[support] * q
     lev = D.levels[support]
+    # final debias on the full-resolution grid (honest error, exact sum constraint)
+    full = (2 * (int(ey) + margin) + 1, 2 * (int(ex) + margin) + 1)
+    Y = _pad_to(targets, full).flatten(1)
+    C = _atom_columns(full, offsets, torch.tensor(sigmas, dtype=torch.float64)[lev])
+    G, b = C.T @ C, C.T @ Y.T
+    sums = C.sum(dim=0)
+    W = debias_normal(G, b, sums, Y.sum(dim=1), ridge=ridge) if preserve_sum else debias_normal(G, b, ridge=ridge)
+    err = (W @ C.T - Y).norm(dim=1) / Y.norm(dim=1)
     used = torch.unique(lev)
     remap = torch.full((len(sigmas),), -1, dtype=torch.int64)
     remap[used] = torch.arange(len(used))
