@@ -1,0 +1,464 @@
+r"""Structure-guided anisotropic smoothing by IFD (the paper's Section 5.1 application).
+
+At every pixel a local eigen-analysis — of the structure tensor (default) or of the Hessian, as in
+the paper — gives the orientation of the image structure and how strongly it is oriented. An
+anisotropic Gaussian, elongated *along* the structure and narrowed *across* it as the structure
+gets stronger, is then applied with IFD: the Gaussians of all eccentricities form one filter family
+decomposed on a shared support (:func:`torch_ifd.decompose2d_family`), so a pixel's filter is
+selected by three numbers, ``angle``, ``scale`` and the fractional member index ``param``, and costs
+``s`` lookups whatever its size and shape.
+
+The edge measure is normalised by the image's noise level (estimated with
+:func:`estimate_noise_sigma` unless given): in flat regions the filter is an isotropic Gaussian of
+width ``sigma_along``; at an edge whose contrast is ``E`` times the noise its across-edge width
+shrinks like ``sigma_along / sqrt(1 + strength * (E - 1))``.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+from functools import lru_cache
+from pathlib import Path
+from typing import Optional, Tuple, Union
+
+import torch
+from torch import nn
+
+from ._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor
+from .hessian import eigen2x2, gaussian_kernels1d, hessian, ifd_hessian, structure_tensor
+
+__all__ = [
+    "anisotropic_smooth",
+    "AnisotropicSmoothing",
+    "estimate_noise_sigma",
+    "smoothing_family",
+    "smoothing_guidance",
+]
+
+ScalarOrMap = Union[float, torch.Tensor]
+
+#: along-edge standard deviation (pixels) of the canonical family members (before ``scale``)
+FAMILY_SIGMA = 2.0
+#: the family's eccentricities: member ``p`` is a Gaussian with sigma_along / sigma_across = ASPECTS[p]
+#: (geometric from 1 to 6.67, i.e. down to 0.3 px across at scale 1: a tuned prototype lost 1 dB
+#: when the across-edge width could not go below 0.6 px)
+ASPECTS = tuple(float((FAMILY_SIGMA / 0.3) ** (p / 5)) for p in range(6))
+#: mother-Gaussian levels of the decomposition (pixels at scale 1); the finest resolves 0.3 px across
+FAMILY_LEVELS = (0.3, 0.6, 1.2)
+#: default along-edge sigma in pixels at noise sigma 0.05 (tuned, see benchmarks/bench_denoise.py)
+BASE_SIGMA = 2.0
+#: how the base sigma grows with the noise level: sigma_along = BASE_SIGMA * (noise / 0.05) ** NOISE_EXPONENT
+NOISE_EXPONENT = 0.25
+#: exponent of the texture weight (1 + g (E2 - 1)_+) ** -TEXTURE_EXPONENT blending back to the input
+TEXTURE_EXPONENT = 0.5
+_GUIDANCE = ("structure", "hessian")
+
+
+# ------------------------------------------------------------------------------------------------
+# noise level
+# ------------------------------------------------------------------------------------------------
+def estimate_noise_sigma(image: torch.Tensor) -> torch.Tensor:
+    r"""Robust estimate of the standard deviation of additive white Gaussian noise.
+
+    Donoho's median absolute deviation of the finest diagonal (HH) Haar wavelet coefficients,
+    :math:`\hat\sigma = \operatorname{median}|HH| / 0.6745`, per channel, averaged over channels.
+
+    Parameters
+    ----------
+    image : Tensor
+        ``(B, C, H, W)`` floating image with ``H, W >= 2``.
+
+    Returns
+    -------
+    Tensor
+        ``(B,)`` noise sigma in the image's units.
+
+    References
+    ----------
+    D. L. Donoho, I. M. Johnstone, "Ideal spatial adaptation by wavelet shrinkage", Biometrika 81(3), 1994.
+    """
+    check_image(image, "image")
+    H, W = image.shape[-2:]
+    if H < 2 or W < 2:
+        raise ValueError(f"image must be at least 2x2 to estimate its noise, got {H}x{W}")
+    x = image[..., : H // 2 * 2, : W // 2 * 2]
+    hh = 0.5 * (x[..., 0::2, 0::2] - x[..., 0::2, 1::2] - x[..., 1::2, 0::2] + x[..., 1::2, 1::2])
+    mad = hh.abs().flatten(2).median(dim=-1).values  # (B, C)
+    return (mad / 0.6745).mean(dim=1)
+
+
+# ------------------------------------------------------------------------------------------------
+# the filter family and its cached decomposition
+# ------------------------------------------------------------------------------------------------
+def _cache_dir() -> Path:
+    root = os.environ.get("TORCH_IFD_CACHE")
+    if root:
+        return Path(root)
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "torch_ifd"
+
+
+def _family_kernels():
+    from .planar import anisotropic_gaussian
+
+    size = 2 * math.ceil(4 * FAMILY_SIGMA) + 1  # 17 taps
+    return [anisotropic_gaussian(FAMILY_SIGMA, FAMILY_SIGMA / a, size=size) for a in ASPECTS]
+
+
+#: decompositions shipped with the package (built by ``python -m torch_ifd.smoothing``)
+_PACKAGED = Path(__file__).parent / "data" / "decompositions"
+
+
+def family_cache_name(terms: int) -> str:
+    """File name of the cached family decomposition for ``terms`` (a hash of its definition)."""
+    spec = repr((FAMILY_SIGMA, ASPECTS, FAMILY_LEVELS, int(terms), "decompose2d_family/1"))
+    return f"smoothing_family_{hashlib.sha1(spec.encode()).hexdigest()[:12]}.pt"
+
+
+@lru_cache(maxsize=4)
+def smoothing_family(terms: int = 24):
+    """The decomposed family of oriented Gaussians used by :func:`anisotropic_smooth`.
+
+    Member ``p`` is an anisotropic Gaussian with ``sigma_u = FAMILY_SIGMA`` along the filter's +x axis
+    and ``sigma_v = FAMILY_SIGMA / ASPECTS[p]`` across. Fitting costs seconds, so the result is
+    cached in memory and on disk (``$TORCH_IFD_CACHE`` or ``~/.cache/torch_ifd``).
+
+    Parameters
+    ----------
+    terms : int
+        Lookups per pixel ``s`` (shared support of all members).
+
+    Returns
+    -------
+    Decomposition2d
+        ``is_family=True`` with ``len(ASPECTS)`` members.
+    """
+    from .planar import Decomposition2d, decompose2d_family
+
+    terms = check_int(terms, "terms", minimum=1)
+    name = family_cache_name(terms)
+    for folder in (_PACKAGED, _cache_dir()):
+        path = folder / name
+        if path.is_file():
+            try:
+                return Decomposition2d.load(path)
+            except Exception:  # stale or corrupt cache entry: refit below
+                pass
+    path = _cache_dir() / name
+    dec = decompose2d_family(_family_kernels(), terms=terms, levels=list(FAMILY_LEVELS), min_sigma=min(FAMILY_LEVELS))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        dec.save(tmp)
+        os.replace(tmp, path)
+    except OSError:  # a read-only home is fine: the in-memory cache still works
+        pass
+    return dec
+
+
+def _unit_sum(dec):
+    """Scale each member's weights to sum to 1.
+
+    The prefilter's discrete Gaussians have unit sum, so a filter whose weights sum to 1 maps a
+    constant image to itself exactly. (The fit's own sum constraint uses the atoms' point-sampled
+    sums, which differ from 1 for the sub-pixel 0.3 px level.)
+    """
+    from .planar import Decomposition2d
+
+    w = dec.weights / dec.weights.sum(dim=-1, keepdim=True)
+    return Decomposition2d(w, dec.offsets, dec.levels, dec.level_sigmas, dec.kernel_error, dec.target, dec.is_family)
+
+
+@lru_cache(maxsize=8)
+def _family_module(terms: int, dtype: torch.dtype, device: str):
+    from .planar import IFDFilter2d
+
+    return IFDFilter2d(_unit_sum(smoothing_family(terms))).to(device=device, dtype=dtype)
+
+
+def _aspect_to_param(aspect: torch.Tensor) -> torch.Tensor:
+    """Fractional member index of an aspect ratio (members are geometric in aspect)."""
+    step = math.log(ASPECTS[1])
+    p = torch.log(aspect.clamp(1.0, ASPECTS[-1])) / step
+    return p.clamp(0.0, len(ASPECTS) - 1.0)
+
+
+# ------------------------------------------------------------------------------------------------
+# guidance
+# ------------------------------------------------------------------------------------------------
+def smoothing_guidance(
+    image: torch.Tensor,
+    noise_sigma: torch.Tensor,
+    strength: float = 1.0,
+    guidance: str = "structure",
+    derivative_sigma: float = 1.0,
+    integration_sigma: float = 1.5,
+) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    r"""Per-pixel filter orientation, aspect ratio and smoothing weight from local image structure.
+
+    Parameters
+    ----------
+    image : Tensor
+        ``(B, C, H, W)``; all channels share one guidance.
+    noise_sigma : Tensor
+        ``(B,)`` noise standard deviation (> 0).
+    strength : float
+        Gain ``g`` of the edge response (0: isotropic everywhere).
+    guidance : {'structure', 'hessian'}
+        Eigen-analysis of the structure tensor :math:`J_\rho` (edges) or of the Hessian (ridges and
+        edges, the paper's choice).
+    derivative_sigma, integration_sigma : float
+        Gaussian scales (pixels) of the derivatives and, for the structure tensor, of the averaging.
+
+    Returns
+    -------
+    angle : Tensor
+        ``(B, 1, H, W)``, radians, direction *along* the structure (the filter's long axis).
+    aspect : Tensor
+        ``(B, 1, H, W)``, :math:`\sqrt{1 + g\,(E_1 - 1)_+}` where :math:`E_1` is the eigenvalue gap
+        divided by its expectation for pure noise of level ``noise_sigma``.
+    weight : Tensor
+        ``(B, 1, H, W)`` in ``(0, 1]``, :math:`(1 + g\,(E_2 - 1)_+)^{-1/2}` with :math:`E_2` the smaller
+        eigenvalue over its noise expectation: corners and texture (structure in both directions)
+        are smoothed less, the output there is blended back toward the input.
+    """
+    C = image.shape[1]
+    var = noise_sigma.to(image.dtype).clamp_min(1e-8).view(-1, 1, 1) ** 2
+    g0, g1, g2 = gaussian_kernels1d(derivative_sigma)
+    if guidance == "structure":
+        J = structure_tensor(image, sigma=derivative_sigma, rho=integration_sigma)[:, 0]
+        lam1, lam2, theta = eigen2x2(J)
+        # E[fx^2] of white noise after the derivative filter, summed over channels
+        nu = float((g1**2).sum() * (g0**2).sum()) * C
+        energy = (lam1 - lam2).clamp_min(0) / (nu * var) + 1.0
+        texture = lam2.clamp_min(0) / (nu * var)
+        along = theta + math.pi / 2  # lam1's eigenvector is the gradient: smooth orthogonally to it
+    else:
+        Hs = hessian(image, sigma=derivative_sigma).sum(dim=1)  # shared over channels
+        lam1, lam2, theta = eigen2x2(Hs)
+        # the eigenvector of the eigenvalue of largest magnitude points across a ridge
+        big_is_lam1 = lam1.abs() >= lam2.abs()
+        across = torch.where(big_is_lam1, theta, theta + math.pi / 2)
+        nu = float((g2**2).sum() * (g0**2).sum()) * C
+        big = torch.maximum(lam1.abs(), lam2.abs())
+        small = torch.minimum(lam1.abs(), lam2.abs())
+        energy = (big - small) ** 2 / (nu * var) + 1.0
+        texture = small**2 / (nu * var)
+        along = across + math.pi / 2
+    aspect = torch.sqrt(1.0 + strength * (energy - 1.0).clamp_min(0))
+    weight = (1.0 + strength * (texture - 1.0).clamp_min(0)) ** (-TEXTURE_EXPONENT)
+    return along[:, None], aspect[:, None], weight[:, None]
+
+
+# ------------------------------------------------------------------------------------------------
+# the smoother
+# ------------------------------------------------------------------------------------------------
+def _check_guidance(guidance: str) -> str:
+    if guidance not in _GUIDANCE:
+        raise ValueError(f"guidance must be one of {_GUIDANCE}, got {guidance!r}")
+    return guidance
+
+
+def _base_sigma(noise: torch.Tensor) -> torch.Tensor:
+    return BASE_SIGMA * (noise.clamp_min(1e-4) / 0.05) ** NOISE_EXPONENT
+
+
+def _smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale):
+    angle, aspect, weight = smoothing_guidance(image, noise, strength, guidance)
+    param = _aspect_to_param(aspect)
+    layer = _family_module(terms, image.dtype, str(image.device))
+    k = (_base_sigma(noise) / FAMILY_SIGMA).to(image.dtype)  # (B,)
+    if image.shape[0] == 1 and not per_pixel_scale:
+        k_eff = float(k[0]) * float(scale)
+    else:
+        k_map = k.view(-1, 1, 1, 1) * (scale if isinstance(scale, torch.Tensor) else float(scale))
+        k_eff = k_map.expand(image.shape[0], 1, *image.shape[-2:]).contiguous()
+    smoothed = layer(image, angle=angle, scale=k_eff, param=param)
+    return image + weight * (smoothed - image)
+
+
+def _tiles(n: int, tile: int, halo: int):
+    """(start, stop) of the core of each tile and of its haloed read window along one axis."""
+    out = []
+    for a in range(0, n, tile):
+        b = min(a + tile, n)
+        out.append((a, b, max(0, a - halo), min(n, b + halo)))
+    return out
+
+
+def anisotropic_smooth(
+    image: torch.Tensor,
+    scale: ScalarOrMap = 1.0,
+    strength: float = 1.0,
+    passes: int = 1,
+    mask: Optional[torch.Tensor] = None,
+    noise_sigma: Optional[Union[float, torch.Tensor]] = None,
+    guidance: str = "structure",
+    terms: int = 24,
+    tile_size: Optional[int] = 1024,
+) -> torch.Tensor:
+    r"""Edge-preserving anisotropic smoothing of an image with a Gaussian family applied by IFD.
+
+    Parameters
+    ----------
+    image : Tensor
+        ``(B, C, H, W)`` floating image (values in any range; the noise level is in its units).
+        Colour channels share one guidance (orientation and eccentricity).
+    scale : float or Tensor
+        Multiplier of the filter size, a float or a ``(B, 1, H, W)`` map (``> 0``). The along-edge
+        standard deviation is ``scale * 2.0 * (noise_sigma / 0.05) ** 0.25`` pixels.
+    strength : float
+        How strongly the filter narrows across edges (``>= 0``; 0 is a plain isotropic Gaussian).
+    passes : int
+        Number of smoothing passes; each recomputes the guidance from the previous result.
+    mask : Tensor, optional
+        ``(B, 1, H, W)`` weights in ``[0, 1]`` (the paper's brush): the result is
+        ``image + mask * (smoothed - image)`` and the filter scale follows the mask,
+        ``scale * (0.25 + 0.75 * mask)``.
+    noise_sigma : float or Tensor, optional
+        Noise standard deviation (a float or a ``(B,)`` tensor); estimated with
+        :func:`estimate_noise_sigma` when omitted.
+    guidance : {'structure', 'hessian'}
+        Source of orientation and eccentricity, see :func:`smoothing_guidance`.
+    terms : int
+        IFD terms ``s`` of the filter family (lookups per pixel).
+    tile_size : int or None
+        Process images larger than this in overlapping tiles to bound memory (None: never).
+        Results do not depend on the tiling except through floating-point rounding.
+
+    Returns
+    -------
+    Tensor
+        ``(B, C, H, W)``, same dtype and device.
+
+    Notes
+    -----
+    Cost per pass: a structure tensor (separable Gaussian filters), one Gaussian stack of the image
+    (``b`` blurs for a constant scale, a scale space for a scale map), and ``terms`` bilinear
+    lookups per pixel and channel. Peak memory is bounded by the tile size: roughly
+    ``(J + 10) * C * tile_size**2`` values for a stack of ``J`` slices.
+
+    Examples
+    --------
+    >>> noisy = torch.rand(1, 3, 64, 64)
+    >>> anisotropic_smooth(noisy, noise_sigma=0.1).shape
+    torch.Size([1, 3, 64, 64])
+    """
+    check_image(image, "image", finite=True)
+    B, C, H, W = image.shape
+    scale = check_scalar_or_map(scale, "scale", image[:, :1], positive=True)
+    strength = check_real(strength, "strength", minimum=0.0)
+    passes = check_int(passes, "passes", minimum=1)
+    guidance = _check_guidance(guidance)
+    terms = check_int(terms, "terms", minimum=1)
+    if tile_size is not None:
+        tile_size = check_int(tile_size, "tile_size", minimum=32)
+    if mask is not None:
+        check_tensor(mask, "mask")
+        mask = check_scalar_or_map(mask, "mask", image[:, :1])
+        if not isinstance(mask, torch.Tensor):
+            raise ValueError("mask must be a (B, 1, H, W) tensor, got a number")
+        if bool((mask < 0).any()) or bool((mask > 1).any()):
+            raise ValueError(f"mask values must lie in [0, 1], got range [{float(mask.min()):g}, {float(mask.max()):g}]")
+        scale = scale * (0.25 + 0.75 * mask)
+    if noise_sigma is None:
+        noise = estimate_noise_sigma(image)
+    elif isinstance(noise_sigma, torch.Tensor) and noise_sigma.dim() > 0:
+        if noise_sigma.shape not in ((B,), (1,)):
+            raise ValueError(f"noise_sigma must be a float or a ({B},) tensor, got shape {tuple(noise_sigma.shape)}")
+        if bool((noise_sigma <= 0).any()):
+            raise ValueError("noise_sigma must be > 0")
+        noise = noise_sigma.to(image).expand(B)
+    else:
+        noise = torch.full((B,), check_real(noise_sigma, "noise_sigma", minimum=0.0, strict_minimum=True),
+                           dtype=image.dtype, device=image.device)
+    noise = noise.to(device=image.device, dtype=image.dtype).clamp_min(1e-4)
+    per_pixel_scale = isinstance(scale, torch.Tensor)
+
+    out = image
+    for _ in range(passes):
+        out = _smooth_tiled(out, noise, scale, strength, guidance, terms, per_pixel_scale, tile_size)
+        # later passes see less noise: re-estimate it so the edge measure stays calibrated
+        noise = torch.minimum(noise, estimate_noise_sigma(out).clamp_min(1e-4)) if passes > 1 else noise
+    if mask is not None:
+        out = image + mask * (out - image)
+    return out
+
+
+def _smooth_tiled(image, noise, scale, strength, guidance, terms, per_pixel_scale, tile_size):
+    B, C, H, W = image.shape
+    if tile_size is None or (H <= tile_size and W <= tile_size):
+        return _smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale)
+    kmax = float(_base_sigma(noise).max()) / FAMILY_SIGMA * (float(scale.max()) if per_pixel_scale else float(scale))
+    halo = int(math.ceil(smoothing_family(terms).reach * kmax + 6 * 1.5 + 6 * 1.0)) + 2
+    out = torch.empty_like(image)
+    for r0, r1, rr0, rr1 in _tiles(H, tile_size, halo):
+        for c0, c1, cc0, cc1 in _tiles(W, tile_size, halo):
+            tile = image[..., rr0:rr1, cc0:cc1]
+            sc = scale[..., rr0:rr1, cc0:cc1] if per_pixel_scale else scale
+            res = _smooth_once(tile, noise, sc, strength, guidance, terms, per_pixel_scale)
+            out[..., r0:r1, c0:c1] = res[..., r0 - rr0 : r1 - rr0, c0 - cc0 : c1 - cc0]
+    return out
+
+
+class AnisotropicSmoothing(nn.Module):
+    r"""Module form of :func:`anisotropic_smooth` (arguments stored, decomposition cached).
+
+    Parameters
+    ----------
+    scale, strength, passes, noise_sigma, guidance, terms, tile_size
+        As in :func:`anisotropic_smooth`.
+
+    Examples
+    --------
+    >>> smoother = AnisotropicSmoothing(strength=1.0)
+    >>> smoother(torch.rand(2, 1, 48, 48)).shape
+    torch.Size([2, 1, 48, 48])
+    """
+
+    def __init__(
+        self,
+        scale: ScalarOrMap = 1.0,
+        strength: float = 1.0,
+        passes: int = 1,
+        noise_sigma: Optional[float] = None,
+        guidance: str = "structure",
+        terms: int = 24,
+        tile_size: Optional[int] = 1024,
+    ) -> None:
+        super().__init__()
+        if not isinstance(scale, torch.Tensor):
+            check_real(scale, "scale", minimum=0.0, strict_minimum=True)
+        self.scale = scale
+        self.strength = check_real(strength, "strength", minimum=0.0)
+        self.passes = check_int(passes, "passes", minimum=1)
+        self.noise_sigma = noise_sigma
+        self.guidance = _check_guidance(guidance)
+        self.terms = check_int(terms, "terms", minimum=1)
+        self.tile_size = tile_size
+
+    def forward(self, image: torch.Tensor, mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Smooth ``image`` ``(B, C, H, W)``, optionally under ``mask`` ``(B, 1, H, W)``."""
+        return anisotropic_smooth(
+            image, scale=self.scale, strength=self.strength, passes=self.passes, mask=mask,
+            noise_sigma=self.noise_sigma, guidance=self.guidance, terms=self.terms, tile_size=self.tile_size,
+        )
+
+    def extra_repr(self) -> str:
+        return (f"strength={self.strength}, passes={self.passes}, guidance={self.guidance!r}, terms={self.terms}, "
+                f"noise_sigma={self.noise_sigma}")
+
+
+def build_packaged_family(terms: int = 24) -> Path:
+    """Fit the default family and store it with the package (run ``python -m torch_ifd.smoothing``)."""
+    from .planar import decompose2d_family
+
+    dec = decompose2d_family(_family_kernels(), terms=terms, levels=list(FAMILY_LEVELS), min_sigma=min(FAMILY_LEVELS))
+    _PACKAGED.mkdir(parents=True, exist_ok=True)
+    path = _PACKAGED / family_cache_name(terms)
+    dec.save(path)
+    return path
+
+
+if __name__ == "__main__":  # pragma: no cover - maintenance entry point
+    print(build_packaged_family())
