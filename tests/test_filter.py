@@ -216,8 +216,8 @@ def test_learnable_weights_learn_a_filter():
         loss = (layer(img, angle=angle) - want).pow(2).mean()
         loss.backward()
         opt.step()
-        first = float(loss) if first is None else first
-    assert float(loss) < 0.1 * first
+        first = float(loss.detach()) if first is None else first
+    assert float(loss.detach()) < 0.1 * first
 
 
 def test_edge_cases_tiny_noncontiguous_batch():
