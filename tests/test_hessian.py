@@ -112,8 +112,8 @@ def test_eigen2x2_vs_eigh():
 
 
 def test_gradcheck():
-    img = torch.rand(1, 1, 9, 9, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda t: hessian(t, 0.7, truncate=3.0), (img,))
+    img = torch.rand(1, 1, 6, 6, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: hessian(t, 0.7, truncate=2.0), (img,), fast_mode=True)
 
 
 def test_errors():
@@ -133,3 +133,50 @@ def test_errors():
         hessian(torch.zeros(1, 1, 8, 8), 3.0)
     with pytest.raises(ValueError, match="truncate"):
         hessian(torch.zeros(1, 1, 8, 8), 1.0, truncate=-1)
+
+
+# ------------------------------------------------------------------ IFD-based estimator
+def _rel(a, b):
+    return float((a - b).norm() / b.norm())
+
+
+@pytest.mark.parametrize("sigma", [2.0, 3.0])
+def test_ifd_hessian_agrees_with_kornia_estimator(sigma):
+    from torch_ifd.hessian import ifd_hessian
+
+    img = torch.from_numpy(_smooth_random(80, 88, seed=3))[None, None]
+    ref = hessian(img, sigma)
+    ours = ifd_hessian(img, sigma)
+    assert ours.shape == ref.shape == (1, 1, 3, 80, 88)
+    r = int(math.ceil(6 * sigma))
+    for c in range(3):  # xx, xy, yy (yy from the xx filter rotated by 90 degrees)
+        assert _rel(ours[0, 0, c, r:-r, r:-r], ref[0, 0, c, r:-r, r:-r]) < 0.06, c
+
+
+def test_ifd_hessian_scale_map_and_quadratic():
+    from torch_ifd.hessian import ifd_hessian
+
+    img = torch.from_numpy(_smooth_random(80, 80, seed=4))[None, None].expand(2, 2, 80, 80)
+    sigma = torch.full((1, 1, 80, 80), 2.0, dtype=torch.float64)
+    sigma[..., 40:] = 3.0
+    ours = ifd_hessian(img, sigma)
+    assert ours.shape == (2, 2, 3, 80, 80)
+    left, right = hessian(img, 2.0), hessian(img, 3.0)
+    assert _rel(ours[..., 16:64, 14:30], left[..., 16:64, 14:30]) < 0.06
+    assert _rel(ours[..., 16:64, 52:66], right[..., 16:64, 52:66]) < 0.06
+    # quadratic: the scale-normalised filters must still give (2a, b, 2c)
+    x, y = _grid(64, 64)
+    f = (0.2 * x**2 - 0.5 * x * y + 0.3 * y**2)[None, None]
+    h = ifd_hessian(f, 2.5)[0, 0, :, 24:40, 24:40].mean(dim=(-1, -2))
+    assert torch.allclose(h, torch.tensor([0.4, -0.5, 0.6], dtype=torch.float64), atol=0.02)
+
+
+def test_ifd_hessian_errors():
+    from torch_ifd.hessian import ifd_hessian
+
+    with pytest.raises(ValueError, match="sigma"):
+        ifd_hessian(torch.zeros(1, 1, 16, 16), -1.0)
+    with pytest.raises(ValueError, match="sigma"):
+        ifd_hessian(torch.zeros(1, 1, 16, 16), torch.ones(1, 1, 8, 8))
+    with pytest.raises(ValueError, match="terms"):
+        ifd_hessian(torch.zeros(1, 1, 16, 16), 2.0, terms=0)

@@ -23,9 +23,12 @@ derivatives have wrong signs and uneven scaling (kornia PR #4683, issue #4710).
 """
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 from functools import lru_cache
-from typing import Tuple, Union
+from pathlib import Path
+from typing import Callable, Tuple, Union
 
 import torch
 from kornia.filters import filter2d_separable
@@ -218,14 +221,57 @@ def eigen2x2(tensor: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Te
 _BASE_SIGMA = 2.0
 
 
-@lru_cache(maxsize=8)
-def _hessian_decompositions(terms: int):
-    """Decompose the xx and xy second-derivative filters once (cached: ~1 s each)."""
+#: decompositions shipped with the package (rebuilt with ``python -m torch_ifd.smoothing``)
+PACKAGED_DECOMPOSITIONS = Path(__file__).parent / "data" / "decompositions"
+
+
+def decomposition_cache_dir() -> Path:
+    """Where fitted decompositions are cached: ``$TORCH_IFD_CACHE`` or ``~/.cache/torch_ifd``."""
+    root = os.environ.get("TORCH_IFD_CACHE")
+    if root:
+        return Path(root)
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "torch_ifd"
+
+
+def cached_decomposition(spec: tuple, fit: Callable[[], object], prefix: str):
+    """Load a decomposition identified by ``spec`` (packaged, then user cache) or fit and cache it."""
+    from .planar import Decomposition2d
+
+    name = f"{prefix}_{hashlib.sha1(repr(spec).encode()).hexdigest()[:12]}.pt"
+    for folder in (PACKAGED_DECOMPOSITIONS, decomposition_cache_dir()):
+        path = folder / name
+        if path.is_file():
+            try:
+                return Decomposition2d.load(path)
+            except Exception:  # stale or corrupt entry: refit below
+                pass
+    dec = fit()
+    try:
+        path = decomposition_cache_dir() / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        dec.save(tmp)
+        os.replace(tmp, path)
+    except OSError:  # read-only home: the in-memory cache still works
+        pass
+    return dec
+
+
+def hessian_decomposition_specs(terms: int):
+    """The (spec, fit) pairs of the xx and xy filters used by :func:`ifd_hessian`."""
     from .planar import decompose2d, gaussian_derivative
 
-    dxx = decompose2d(gaussian_derivative(_BASE_SIGMA, order="xx"), terms=terms)
-    dxy = decompose2d(gaussian_derivative(_BASE_SIGMA, order="xy"), terms=terms)
-    return dxx, dxy
+    out = []
+    for order in ("xx", "xy"):
+        spec = ("gaussian_derivative", _BASE_SIGMA, order, int(terms), "decompose2d/1")
+        out.append((spec, (lambda o=order: decompose2d(gaussian_derivative(_BASE_SIGMA, order=o), terms=terms))))
+    return out
+
+
+@lru_cache(maxsize=8)
+def _hessian_decompositions(terms: int):
+    """The xx and xy second-derivative filters, decomposed once (packaged / cached on disk)."""
+    return tuple(cached_decomposition(spec, fit, "hessian") for spec, fit in hessian_decomposition_specs(terms))
 
 
 @lru_cache(maxsize=8)

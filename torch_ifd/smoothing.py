@@ -17,16 +17,14 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 from functools import lru_cache
-from pathlib import Path
 from typing import Optional, Tuple, Union
 
 import torch
 from torch import nn
 
 from ._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor
-from .hessian import eigen2x2, gaussian_kernels1d, hessian, ifd_hessian, structure_tensor
+from .hessian import cached_decomposition, eigen2x2, gaussian_kernels1d, hessian, structure_tensor
 
 __all__ = [
     "anisotropic_smooth",
@@ -91,13 +89,6 @@ def estimate_noise_sigma(image: torch.Tensor) -> torch.Tensor:
 # ------------------------------------------------------------------------------------------------
 # the filter family and its cached decomposition
 # ------------------------------------------------------------------------------------------------
-def _cache_dir() -> Path:
-    root = os.environ.get("TORCH_IFD_CACHE")
-    if root:
-        return Path(root)
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "torch_ifd"
-
-
 def _family_kernels():
     from .planar import anisotropic_gaussian
 
@@ -105,14 +96,14 @@ def _family_kernels():
     return [anisotropic_gaussian(FAMILY_SIGMA, FAMILY_SIGMA / a, size=size) for a in ASPECTS]
 
 
-#: decompositions shipped with the package (built by ``python -m torch_ifd.smoothing``)
-_PACKAGED = Path(__file__).parent / "data" / "decompositions"
+def _family_spec(terms: int) -> tuple:
+    return (FAMILY_SIGMA, ASPECTS, FAMILY_LEVELS, int(terms), "decompose2d_family/1")
 
 
-def family_cache_name(terms: int) -> str:
-    """File name of the cached family decomposition for ``terms`` (a hash of its definition)."""
-    spec = repr((FAMILY_SIGMA, ASPECTS, FAMILY_LEVELS, int(terms), "decompose2d_family/1"))
-    return f"smoothing_family_{hashlib.sha1(spec.encode()).hexdigest()[:12]}.pt"
+def _fit_family(terms: int):
+    from .planar import decompose2d_family
+
+    return decompose2d_family(_family_kernels(), terms=terms, levels=list(FAMILY_LEVELS), min_sigma=min(FAMILY_LEVELS))
 
 
 @lru_cache(maxsize=4)
@@ -133,27 +124,8 @@ def smoothing_family(terms: int = 24):
     Decomposition2d
         ``is_family=True`` with ``len(ASPECTS)`` members.
     """
-    from .planar import Decomposition2d, decompose2d_family
-
     terms = check_int(terms, "terms", minimum=1)
-    name = family_cache_name(terms)
-    for folder in (_PACKAGED, _cache_dir()):
-        path = folder / name
-        if path.is_file():
-            try:
-                return Decomposition2d.load(path)
-            except Exception:  # stale or corrupt cache entry: refit below
-                pass
-    path = _cache_dir() / name
-    dec = decompose2d_family(_family_kernels(), terms=terms, levels=list(FAMILY_LEVELS), min_sigma=min(FAMILY_LEVELS))
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".tmp{os.getpid()}")
-        dec.save(tmp)
-        os.replace(tmp, path)
-    except OSError:  # a read-only home is fine: the in-memory cache still works
-        pass
-    return dec
+    return cached_decomposition(_family_spec(terms), lambda: _fit_family(terms), "smoothing_family")
 
 
 def _unit_sum(dec):
@@ -449,16 +421,26 @@ class AnisotropicSmoothing(nn.Module):
                 f"noise_sigma={self.noise_sigma}")
 
 
-def build_packaged_family(terms: int = 24) -> Path:
-    """Fit the default family and store it with the package (run ``python -m torch_ifd.smoothing``)."""
-    from .planar import decompose2d_family
+def build_packaged_decompositions(terms: int = 24, hessian_terms: int = 64) -> list:
+    """Fit the default smoothing family and Hessian filters and store them with the package.
 
-    dec = decompose2d_family(_family_kernels(), terms=terms, levels=list(FAMILY_LEVELS), min_sigma=min(FAMILY_LEVELS))
-    _PACKAGED.mkdir(parents=True, exist_ok=True)
-    path = _PACKAGED / family_cache_name(terms)
-    dec.save(path)
-    return path
+    Run ``python -m torch_ifd.smoothing`` after changing their definitions (the file names hash
+    the definitions, so stale files are simply ignored).
+    """
+    from .hessian import PACKAGED_DECOMPOSITIONS, hessian_decomposition_specs
+
+    jobs = [(_family_spec(terms), lambda: _fit_family(terms), "smoothing_family")]
+    jobs += [(spec, fit, "hessian") for spec, fit in hessian_decomposition_specs(hessian_terms)]
+    PACKAGED_DECOMPOSITIONS.mkdir(parents=True, exist_ok=True)
+    written = []
+    for spec, fit, prefix in jobs:
+        path = PACKAGED_DECOMPOSITIONS / f"{prefix}_{hashlib.sha1(repr(spec).encode()).hexdigest()[:12]}.pt"
+        if not path.is_file():
+            fit().save(path)
+        written.append(path)
+    return written
 
 
 if __name__ == "__main__":  # pragma: no cover - maintenance entry point
-    print(build_packaged_family())
+    for p in build_packaged_decompositions():
+        print(p)
