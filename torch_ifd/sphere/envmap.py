@@ -113,9 +113,7 @@ def _read_exr(p: Path) -> np.ndarray:
                 arr = np.stack([y, y, y], -1)
             else:
                 raise ValueError(f"EXR file {str(p)!r} has no RGB or Y channels (found {sorted(ch)})")
-    except ValueError:
-        raise
-    except Exception as e:  # OpenEXR raises RuntimeError/IOError flavours on damaged files
+    except Exception as e:  # OpenEXR raises ValueError/RuntimeError/OSError flavours on damaged files
         raise ValueError(f"could not read EXR file {str(p)!r} (truncated or malformed?): {e}") from e
     if arr.ndim != 3 or arr.shape[-1] < 3:
         raise ValueError(f"EXR file {str(p)!r} does not hold an RGB image (pixel array shape {arr.shape})")

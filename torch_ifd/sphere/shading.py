@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from typing import Dict, Optional, Union
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -138,6 +139,9 @@ class SphericalIFD(torch.nn.Module):
         expansion of ``f_l`` at every lookup (paper Eq. 11, last line; exact, slow, for checks).
     chunk : int
         Pixels per chunk (bounds peak memory to about ``chunk * (N**2 + K) * 40`` bytes).
+    backend : {"auto", "torch", "numba"}
+        ``"torch"``: differentiable ``grid_sample`` path (any device). ``"numba"``: fused CPU kernel
+        (no autograd; table lookups only). ``"auto"`` takes the kernel on CPU when no gradient is needed.
 
     Examples
     --------
@@ -171,6 +175,7 @@ class SphericalIFD(torch.nn.Module):
         table_scale: float = 16.0,
         lookup: str = "table",
         chunk: int = 16384,
+        backend: str = "auto",
     ):
         super().__init__()
         if not isinstance(brdf, BRDF):
@@ -185,6 +190,10 @@ class SphericalIFD(torch.nn.Module):
         if lookup not in ("table", "sh"):
             raise ValueError(f"lookup must be 'table' or 'sh', got {lookup!r}")
         self.lookup = lookup
+        if backend not in ("auto", "torch", "numba"):
+            raise ValueError(f"backend must be 'auto', 'torch' or 'numba', got {backend!r}")
+        self.backend = backend
+        self._numba_cache = {}
         self.chunk = check_int(chunk, "chunk", minimum=1)
         N = self.order
         dirs = zh_directions(N)
@@ -219,6 +228,7 @@ class SphericalIFD(torch.nn.Module):
             atlas = build_band_atlas(sh, self.order, self.table_scale)
             self.atlas = atlas.atlas
             self._atlas_geometry(atlas)
+        self._numba_cache = {}
         self.prefilter_seconds = time.perf_counter() - t0
         return self
 
@@ -234,6 +244,7 @@ class SphericalIFD(torch.nn.Module):
             atlas = build_band_atlas(sh, self.order, self.table_scale)
             self.atlas = atlas.atlas
             self._atlas_geometry(atlas)
+        self._numba_cache = {}
         return self
 
     def _atlas_geometry(self, atlas) -> None:
@@ -245,6 +256,8 @@ class SphericalIFD(torch.nn.Module):
         self._oy = (r0 + 0.5) * 2 / (ha - 1) - 1
         self._sx = (2 * h / (2 * math.pi)) * 2 / (wa - 1)
         self._ox = torch.full_like(h, 0.5 * 2 / (wa - 1) - 1)
+        # the same map in texel units, for the fused kernel
+        self._texel_geometry = (h / math.pi, r0 + 0.5, h / math.pi, torch.full_like(h, 0.5))
 
     # ------------------------------------------------------------------ parameter tables
     def _param_table(self):
@@ -325,6 +338,11 @@ class SphericalIFD(torch.nn.Module):
         if sel is not None:
             idx_all = idx_all[sel]
         pieces = []
+        if self._use_numba(normal, view, tangent, param_map):
+            if idx_all.numel():
+                pieces.append((idx_all, self._shade_numba(n[idx_all], v[idx_all], None if t is None else t[idx_all],
+                                                          None if p is None else p[idx_all])))
+            idx_all = idx_all[:0]
         for s0 in range(0, idx_all.numel(), self.chunk):
             idx = idx_all[s0 : s0 + self.chunk]
             pieces.append((idx, self._shade(n[idx], v[idx], None if t is None else t[idx], None if p is None else p[idx])))
@@ -335,6 +353,70 @@ class SphericalIFD(torch.nn.Module):
         if albedo is not None:
             img = img * albedo
         return img
+
+    def _use_numba(self, *tensors) -> bool:
+        if self.lookup != "table" or self.backend == "torch":
+            return False
+        on_cpu = all(x is None or not isinstance(x, torch.Tensor) or x.device.type == "cpu" for x in tensors)
+        needs_grad = torch.is_grad_enabled() and (
+            any(isinstance(x, torch.Tensor) and x.requires_grad for x in tensors)
+            or self.atlas.requires_grad or self.light_power.requires_grad
+        )
+        if self.backend == "numba":
+            if not on_cpu or needs_grad:
+                raise ValueError("backend='numba' needs CPU tensors and no autograd; use backend='torch' or 'auto'")
+            return True
+        return on_cpu and not needs_grad and self.atlas.dtype in (torch.float32, torch.float64)
+
+    def _numba_arrays(self, dtype, with_param: bool):
+        key = (dtype, with_param)
+        if key not in self._numba_cache:
+            wt = self._param_table() if with_param else self._wt
+            C, S = wt.channels, self.order**2
+            tab = wt.table.reshape(C, S, *wt.table.shape[1:]).permute(2, 3, 4, 0, 1).contiguous()
+            npd = np.float32 if dtype == torch.float32 else np.float64
+            geo = [g.numpy().astype(npd) for g in self._texel_geometry]
+            self._numba_cache[key] = dict(
+                dirs=self.directions.numpy().astype(npd),
+                band_of=self.band_of.numpy().astype(np.int64),
+                dir_of=self.dir_index.numpy().astype(np.int64),
+                geo=geo,
+                atlas=np.ascontiguousarray(self.atlas.detach().permute(1, 2, 0).numpy().astype(npd)),
+                weights=tab.numpy().astype(npd),
+                theta_max=wt.theta_max,
+                np_=tab.shape[0],
+            )
+        return self._numba_cache[key]
+
+    def _shade_numba(self, n, v, t, p) -> torch.Tensor:
+        from ._shade_numba import shade_kernel
+
+        dtype = n.dtype
+        arr = self._numba_arrays(dtype, p is not None)
+        npd = np.float32 if dtype == torch.float32 else np.float64
+        nn = np.ascontiguousarray(n.detach().numpy().astype(npd))
+        vv = np.ascontiguousarray(v.detach().numpy().astype(npd))
+        tt = nn if t is None else np.ascontiguousarray(t.detach().numpy().astype(npd))
+        if p is not None:
+            lo, hi = self.brdf.param_range
+            u = (torch.log(p / lo) / math.log(hi / lo)) if self.brdf.param_log else (p - lo) / (hi - lo)
+            pc = np.ascontiguousarray((u * (arr["np_"] - 1)).detach().numpy().astype(npd))
+        else:
+            pc = np.zeros(1, dtype=npd)
+        out = np.empty((nn.shape[0], 3), dtype=npd)
+        sy, oy, sx, ox = arr["geo"]
+        shade_kernel(nn, vv, tt, t is not None, pc, arr["dirs"], arr["band_of"], arr["dir_of"], sy, oy, sx, ox,
+                     arr["atlas"], arr["weights"], arr["theta_max"], out)
+        res = torch.from_numpy(out)
+        if self.light_dirs.shape[0]:
+            lit = []
+            for s0 in range(0, n.shape[0], self.chunk):
+                sl = slice(s0, s0 + self.chunk)
+                x, y, wo = local_frames(n[sl], v[sl], None if t is None else t[sl])
+                val = self._shade_lights(n[sl], x, y, wo, None if p is None else p[sl])
+                lit.append(torch.where((wo[:, 2] > 0)[:, None], val, torch.zeros((), dtype=dtype)))
+            res = res + torch.cat(lit).to(res.dtype)
+        return res.to(dtype)
 
     def _weights(self, wo: torch.Tensor, p: Optional[torch.Tensor]) -> torch.Tensor:
         """Interpolated IFD weights ``(C, s, P)`` for local views ``(P, 3)``."""
