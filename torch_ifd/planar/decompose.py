@@ -301,7 +301,7 @@ class _Fitter:
         return self.D.adjoint(r) / self.norms
 
     def lasso(self, lam, z0=None, tol=1e-4):
-        res = sparsa(self.A, self.AT, self.Yn, lam, x0=z0, group=self.group, tol=tol, max_iter=500,
+        res = sparsa(self.A, self.AT, self.Yn, lam, x0=z0, group=self.group, tol=tol, max_iter=_PATH["max_iter"],
                      continuation=z0 is None, lipschitz=self.lipschitz)
         return res.x
 
@@ -345,7 +345,9 @@ class _Fitter:
         return score
 
 
-_PATH = dict(ratio=0.5, stage_tol=1e-3, max_bisection=6, fraction=0.5)
+# Without ``tol``, stop adding atoms once the relative kernel error is below this (>= ~100 dB in images).
+_ERROR_FLOOR = 1e-5
+_PATH = dict(ratio=0.5, stage_tol=1e-3, max_bisection=6, fraction=0.5, max_iter=200)
 
 
 def _fit(fitter: _Fitter, terms: int, tol: Optional[float], refine: bool = True):
@@ -360,6 +362,7 @@ def _fit(fitter: _Fitter, terms: int, tol: Optional[float], refine: bool = True)
     best = None  # (support, lam, z)
     lam_hi, lam_lo = lam_max, None
     z_hi = torch.zeros_like(corr0)
+    sizes = []
     # walk down the lambda path until the support exceeds the budget (or the fit meets tol)
     for _ in range(60):
         z = fitter.lasso(lam, z_hi, tol=_PATH["stage_tol"])
@@ -371,10 +374,12 @@ def _fit(fitter: _Fitter, terms: int, tol: Optional[float], refine: bool = True)
         best = (supp, lam, z)
         if len(supp) > 0:
             _, err, _ = fitter.debias(supp)
-            # already (numerically) exact on this support, or good enough: smaller lambda cannot help
-            if float(err.max()) <= (1e-7 if tol is None else tol):
+            # already accurate to the floor (or tol) on this support: smaller lambda cannot help
+            if float(err.max()) <= (_ERROR_FLOOR if tol is None else tol):
                 break
-        if lam < 1e-9 * lam_max:
+        sizes.append(len(supp))
+        # the support has stopped growing (e.g. the kernel is exactly a few atoms): greedy takes over
+        if len(sizes) >= 4 and sizes[-1] == sizes[-4] or lam < 1e-9 * lam_max:
             break
         lam *= ratio
     # bisection on log(lambda) between a feasible and an infeasible value
@@ -394,7 +399,7 @@ def _fit(fitter: _Fitter, terms: int, tol: Optional[float], refine: bool = True)
     support = best[0] if best is not None and len(best[0]) > 0 else torch.argmax(corr0.abs().amax(dim=0))[None]
     W, err, state = fitter.debias(support)
     # greedy completion up to the budget (or until tol is met)
-    while refine and len(support) < terms and (tol is None or float(err.max()) > tol):
+    while refine and len(support) < terms and float(err.max()) > (_ERROR_FLOOR if tol is None else tol):
         score = fitter.score_new(W, state)
         j = int(torch.argmax(score))
         if score[j] <= 0:
