@@ -14,7 +14,7 @@ How each kernel is computed:
   Gaussian (so it is exactly the derivative of the continuous unit-integral Gaussian up to the
   sampling normalisation, which is ``1 + O(exp(-2 pi^2 sigma^2))``).
 * ``disk``, ``box`` and ``motion_line`` are **area averaged**: each pixel holds the fraction of its
-  unit square covered by the shape (exact for the axis-aligned box, 16 x 16 supersampling for the
+  unit square covered by the shape (exact for the axis-aligned box, 32 x 32 supersampling for the
   others), then the kernel is normalised to unit sum.
 """
 from __future__ import annotations
@@ -36,7 +36,7 @@ __all__ = [
 ]
 
 _DERIVATIVE_ORDERS = ("x", "y", "xx", "xy", "yy")
-_SUPERSAMPLE = 16
+_SUPERSAMPLE = 32
 
 
 def _size(size: Optional[int], radius: float, name: str = "size") -> int:
