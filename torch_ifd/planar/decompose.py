@@ -16,7 +16,7 @@ Fitting (:func:`decompose2d`):
 2. **Support** by the lasso (paper Eq. 4) on unit-norm atoms, solved with SpaRSA
    (:func:`torch_ifd.sparse.sparsa`) along a warm-started decreasing path of ``lambda``, refined by
    bisection until the support has at most ``terms`` atoms (or the debiased fit reaches ``tol``).
-3. **Debiasing**: least squares on the support, constrained so that the weighted atom sums equal the
+3. **Debiasing**: least squares on the support, constrained so that the weights sum to the
    filter's sum exactly (``preserve_sum``): a normalised blur keeps constant images constant, a
    derivative filter sends them to zero.
 4. **Greedy completion**: while the support is smaller than ``terms`` (the lasso support jumps in
@@ -489,8 +489,10 @@ def _build_impl(targets: torch.Tensor, terms, tol, levels, spacing, min_sigma, p
     Y = _pad_to(targets, full).flatten(1)
     C = _atom_columns(full, offsets, torch.tensor(sigmas, dtype=torch.float64)[lev])
     G, b = C.T @ C, C.T @ Y.T
-    sums = C.sum(dim=0)
-    W = debias_normal(G, b, sums, Y.sum(dim=1), ridge=ridge) if preserve_sum else debias_normal(G, b, ridge=ridge)
+    # sum(w) = sum(g) exactly: the prefilter's discrete Gaussians have unit sum, so IFD maps a
+    # constant image c to c * sum(w) = c * sum(g) (the atoms' own grid sums differ from 1 by < 4e-6)
+    ones = torch.ones(C.shape[1], dtype=C.dtype)
+    W = debias_normal(G, b, ones, Y.sum(dim=1), ridge=ridge) if preserve_sum else debias_normal(G, b, ridge=ridge)
     err = (W @ C.T - Y).norm(dim=1) / Y.norm(dim=1)
     used = torch.unique(lev)
     remap = torch.full((len(sigmas),), -1, dtype=torch.int64)
@@ -536,8 +538,9 @@ def decompose2d(
     prune : float
         Drop atoms whose (unit-norm) correlation with ``|g|`` is below ``prune`` times the maximum.
     preserve_sum : bool
-        Constrain the debiased weights so the fit has exactly the filter's sum (``sum_i w_i c_i = sum g``,
-        ``c_i`` the atom sums on the grid, ~1): constant images stay constant.
+        Constrain the final debiased weights to ``sum_i w_i = sum(g)`` exactly (a KKT-constrained least
+        squares): with unit-sum prefilter kernels a constant image ``c`` is mapped to ``c * sum(g)``,
+        so normalised blurs keep constants and derivative filters send them to 0.
     ridge : float
         Relative Tikhonov term in debiasing (conditioning of nearly collinear supports).
 

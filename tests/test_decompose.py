@@ -1,0 +1,232 @@
+"""Tests of the Gaussian dictionary, decompose2d, decompose2d_family and Decomposition2d.
+
+Oracles: brute-force float64 sums of closed-form Gaussians, scipy correlation in the image domain
+(for a constant transform the IFD output is the image correlated with the rasterised fit).
+"""
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.signal import fftconvolve
+
+from torch_ifd.planar.decompose import Decomposition2d, decompose2d, decompose2d_family
+from torch_ifd.planar.dictionary import GaussianDictionary, choose_level_sigmas, detail_scale
+from torch_ifd.planar.kernels import anisotropic_gaussian, gaussian_derivative
+
+
+def _gauss(x, y, ox, oy, s):
+    return np.exp(-((x - ox) ** 2 + (y - oy) ** 2) / (2 * s * s)) / (2 * math.pi * s * s)
+
+
+def _grid(H, W):
+    y, x = np.meshgrid(np.arange(H) - H // 2, np.arange(W) - W // 2, indexing="ij")
+    return x.astype(float), y.astype(float)
+
+
+def _image():
+    # a deterministic natural-looking test image (no external data): smoothed noise plus edges
+    rng = np.random.default_rng(0)
+    img = fftconvolve(rng.standard_normal((160, 160)), np.ones((5, 5)) / 25, mode="same")
+    img = (img - img.min()) / (img.max() - img.min())
+    img[40:90, 30:100] += 0.5
+    return img / img.max()
+
+
+def _psnr(fit, g, derivative=False):
+    K = max(fit.shape[0], g.shape[0])
+    pad = lambda a: np.pad(a, ((K - a.shape[0]) // 2, (K - a.shape[1]) // 2))  # noqa: E731
+    fit, g = pad(fit), pad(g)
+    img = np.pad(_image(), K // 2, mode="reflect")
+    a = fftconvolve(img, fit[::-1, ::-1], mode="valid")
+    b = fftconvolve(img, g[::-1, ::-1], mode="valid")
+    peak = (b.max() - b.min()) if derivative else 1.0
+    return 10 * np.log10(peak**2 / np.mean((a - b) ** 2))
+
+
+# ------------------------------------------------------------------------- dictionary
+def test_dictionary_operator_matches_brute_force_and_is_adjoint():
+    D = GaussianDictionary((21, 25), [3.0, 1.5], (6.0, 4.0), spacing=1.0)
+    n = D.num_atoms
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(n, generator=gen, dtype=torch.float64)
+    img = D.apply(x).numpy()
+    X, Y = _grid(21, 25)
+    ref = np.zeros_like(X)
+    sig = np.array([3.0, 1.5])[D.levels.numpy()]
+    for w, (ox, oy), s in zip(x.numpy(), D.offsets.numpy(), sig):
+        ref += w * _gauss(X, Y, ox, oy, s)
+    np.testing.assert_allclose(img, ref, rtol=1e-12, atol=1e-14)
+    r = torch.randn(21, 25, generator=gen, dtype=torch.float64)
+    lhs = float((D.apply(x) * r).sum())
+    rhs = float((x * D.adjoint(r)).sum())
+    assert abs(lhs - rhs) <= 1e-12 * abs(lhs)
+    # dense columns, norms and sums agree with the operator
+    cols = D.columns(torch.arange(n))
+    torch.testing.assert_close(cols @ x, D.apply(x).flatten())
+    torch.testing.assert_close(D.column_norms(), cols.norm(dim=0))
+    torch.testing.assert_close(D.column_sums(), cols.sum(dim=0))
+    # grid spacing = sigma and symmetric about the centre (the origin is an atom)
+    fine = D.offsets[D.levels == 1]
+    assert torch.any((fine == 0).all(dim=1))
+    assert set(np.round(np.unique(fine[:, 0].numpy()), 6)) == set(np.round(np.arange(-4, 5) * 1.5, 6))
+
+
+def test_dictionary_prune_keeps_atoms_near_energy():
+    D = GaussianDictionary((41, 41), [2.0], (20.0, 20.0))
+    g = torch.zeros(41, 41, dtype=torch.float64)
+    g[20, 10:31] = 1.0  # a horizontal line
+    D.prune(g, 1e-3)
+    assert 0 < D.num_atoms < 21 * 21
+    assert float(D.offsets[:, 1].abs().max()) <= 8.0  # nothing far above or below the line
+
+
+def test_level_choice_anchored_at_detail():
+    g = anisotropic_gaussian(12.0, 3.0)
+    assert abs(detail_scale(g) - 3.0) < 0.02  # finest detail of a Gaussian is its smaller sigma
+    sig = choose_level_sigmas(g)
+    assert abs(min(sig) - detail_scale(g)) < 1e-12
+    assert all(abs(a / b - 2.0) < 1e-12 for a, b in zip(sig[:-1], sig[1:]))  # halving, coarse to fine
+    assert choose_level_sigmas(g, levels=2) == sorted(choose_level_sigmas(g, levels=2), reverse=True)
+    assert len(choose_level_sigmas(g, levels=2)) == 2
+    assert choose_level_sigmas(g, levels=[1.0, 4.0]) == [4.0, 1.0]
+    assert min(choose_level_sigmas(anisotropic_gaussian(4.0, 0.5))) == 0.8  # min_sigma floor
+
+
+# ------------------------------------------------------------------------- decompose2d
+def test_exact_mixture_is_recovered():
+    X, Y = _grid(31, 31)
+    g = 0.5 * _gauss(X, Y, 0, 0, 2.0) + 0.3 * _gauss(X, Y, 4, 0, 2.0) - 0.2 * _gauss(X, Y, 0, -6, 2.0)
+    dec = decompose2d(torch.from_numpy(g), terms=8, levels=[2.0])
+    assert dec.num_terms <= 8 and dec.kernel_error < 1e-6
+    np.testing.assert_allclose(dec.rasterize(31).numpy(), g, atol=1e-7 * np.abs(g).max())
+
+
+def test_anisotropic_gaussian_fit_image_psnr_sum_and_weights():
+    g = anisotropic_gaussian(8.0, 2.0)
+    dec = decompose2d(g, terms=32)
+    assert dec.num_terms <= 32 and not dec.is_family and dec.num_members == 1
+    assert dec.weights.shape == (dec.num_terms,) and dec.offsets.shape == (dec.num_terms, 2)
+    assert dec.levels.dtype == torch.int64 and int(dec.levels.max()) < len(dec.level_sigmas)
+    assert _psnr(dec.rasterize().numpy(), g.numpy()) > 55.0
+    # a normalised filter keeps constants: weights sum to the kernel's sum (atoms are unit-integral)
+    assert abs(float(dec.weights.sum()) - 1.0) < 1e-6
+    assert float(dec.weights.abs().max()) < 1.0  # sparse, no cancelling giants
+    assert dec.kernel_error < 1e-2
+    # kernel_error is what it claims: ||fit - g|| / ||g|| (fit on a grid large enough for both)
+    fit = dec.rasterize(size=dec.rasterize().shape[0])
+    big = torch.nn.functional.pad(g, [(fit.shape[0] - g.shape[0]) // 2] * 4)
+    assert abs(float((fit - big).norm() / big.norm()) - dec.kernel_error) < 1e-6
+    assert dec.reach >= float(dec.offsets.norm(dim=1).max())
+
+
+def test_thin_filter_more_terms_better():
+    g = anisotropic_gaussian(16.0, 1.5)
+    p = [_psnr(decompose2d(g, terms=T).rasterize().numpy(), g.numpy()) for T in (16, 48)]
+    assert p[1] > p[0] + 10 and p[1] > 50.0
+
+
+def test_second_derivative_fit():
+    g = gaussian_derivative(3.0, 2.0, order="yy")
+    dec = decompose2d(g, terms=48)
+    assert _psnr(dec.rasterize().numpy(), g.numpy(), derivative=True) > 43.0
+    assert abs(float(dec.weights.sum()) - float(g.sum())) < 1e-12  # constant images go to ~0
+
+
+def test_tol_stops_early():
+    g = anisotropic_gaussian(6.0, 2.0)
+    dec = decompose2d(g, terms=64, tol=1e-2)
+    assert dec.kernel_error <= 1e-2 and dec.num_terms < 64
+
+
+def test_rasterize_transform_matches_closed_form():
+    dec = Decomposition2d(torch.tensor([0.7, 0.3], dtype=torch.float64),
+                          torch.tensor([[3.0, 0.0], [0.0, -2.0]], dtype=torch.float64),
+                          torch.tensor([0, 1]), torch.tensor([2.0, 1.0], dtype=torch.float64))
+    X, Y = _grid(41, 41)
+    a, k = 0.6, 1.5
+    c, s = math.cos(a), math.sin(a)
+    # offset (x, y) -> k R(a) (x, y); sigma -> k sigma
+    ref = 0.7 * _gauss(X, Y, k * 3 * c, k * 3 * s, 3.0) + 0.3 * _gauss(X, Y, k * 2 * s, -k * 2 * c, 1.5)
+    np.testing.assert_allclose(dec.rasterize(41, angle=a, scale=k).numpy(), ref, rtol=1e-12, atol=1e-15)
+    # a scaled filter keeps its integral
+    assert abs(float(dec.rasterize(91, scale=3.0).sum()) - 1.0) < 1e-9
+    assert dec.rasterize().shape[0] == 2 * math.ceil(dec.reach) + 1
+    assert abs(dec.reach - (3.0 + 4 * 2.0)) < 1e-12
+
+
+def test_save_load_to_roundtrip(tmp_path):
+    dec = decompose2d(anisotropic_gaussian(3.0, 1.5), terms=12)
+    path = tmp_path / "dec.pt"
+    dec.save(path)
+    back = Decomposition2d.load(path)
+    for name in ("weights", "offsets", "levels", "level_sigmas", "target"):
+        torch.testing.assert_close(getattr(back, name), getattr(dec, name))
+    assert back.kernel_error == dec.kernel_error and back.num_terms == dec.num_terms
+    f32 = dec.to(torch.float32)
+    assert f32.weights.dtype == torch.float32 and f32.levels.dtype == torch.int64
+    assert dec.weights.dtype == torch.float64  # to() copies
+    torch.save({"something": 1}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="Decomposition2d"):
+        Decomposition2d.load(tmp_path / "other.pt")
+
+
+# ------------------------------------------------------------------------- families
+def test_family_shared_support_and_interpolation():
+    aspects = [1.0, 2.0, 4.0]
+    kern = [anisotropic_gaussian(3.0 * a**0.5, 3.0 / a**0.5, size=41) for a in aspects]
+    fam = decompose2d_family(kern, terms=48)
+    assert fam.is_family and fam.num_members == 3 and fam.weights.shape == (3, fam.num_terms)
+    assert fam.num_terms <= 48 and fam.kernel_error.shape == (3,)
+    assert fam.target.shape == (3, 41, 41)
+    for p in range(3):
+        assert _psnr(fam.rasterize(member=p).numpy(), kern[p].numpy()) > 50.0
+        assert abs(float(fam.weights[p].sum()) - 1.0) < 1e-6
+        m = fam.member(p)
+        assert not m.is_family
+        torch.testing.assert_close(m.rasterize(41), fam.rasterize(41, member=p))
+    # weights interpolate linearly, and the halfway filter is close to the in-between Gaussian
+    half = fam.rasterize(41, member=0.5)
+    torch.testing.assert_close(half, 0.5 * (fam.rasterize(41, member=0) + fam.rasterize(41, member=1)))
+    a = math.sqrt(2.0)
+    mid = anisotropic_gaussian(3.0 * a**0.5, 3.0 / a**0.5, size=41)
+    assert _psnr(half.numpy(), mid.numpy()) > 40.0
+    assert fam.rasterize(41).shape == (3, 41, 41)
+
+
+# ------------------------------------------------------------------------- bad input
+def test_bad_input():
+    g = anisotropic_gaussian(2.0)
+    with pytest.raises(ValueError, match="terms"):
+        decompose2d(g, terms=0)
+    with pytest.raises(TypeError, match="terms"):
+        decompose2d(g, terms=3.5)
+    with pytest.raises(ValueError, match="tol"):
+        decompose2d(g, tol=-1.0)
+    with pytest.raises(ValueError, match="odd"):
+        decompose2d(torch.ones(4, 4, dtype=torch.float64))
+    with pytest.raises(TypeError, match="kernel"):
+        decompose2d(torch.ones(3, 3, dtype=torch.int32))
+    with pytest.raises(ValueError, match="finite"):
+        decompose2d(torch.full((3, 3), float("inf")))
+    with pytest.raises(TypeError, match="levels"):
+        decompose2d(g, levels="many")
+    with pytest.raises(ValueError, match="levels"):
+        decompose2d(g, levels=[1.0, -2.0])
+    with pytest.raises(ValueError, match="at least one"):
+        decompose2d_family([])
+    with pytest.raises(ValueError, match=r"\(P, K, K\)"):
+        decompose2d_family(g)
+    with pytest.raises(TypeError, match="list"):
+        decompose2d_family("g")
+    with pytest.raises(ValueError, match=r"kernels\[1\]"):
+        decompose2d_family([g, torch.ones(2, 2)])
+    dec = decompose2d(g, terms=4)
+    with pytest.raises(ValueError, match="scale"):
+        dec.rasterize(scale=0.0)
+    with pytest.raises(ValueError, match="size"):
+        dec.rasterize(size=8)
+    with pytest.raises(ValueError, match="member"):
+        dec.rasterize(member=1)
+    with pytest.raises(ValueError, match="family"):
+        dec.member(0)
