@@ -204,20 +204,23 @@ def test_learnable_weights_learn_a_filter():
     mix = random_mixture(s=8, seed=8)
     target = random_mixture(s=8, seed=8)
     target.weights = torch.linspace(0.2, 1.8, 8, dtype=torch.float64) / 8
-    img = torch.rand(1, 1, 24, 24, dtype=torch.float64)
-    angle, _, _ = smooth_maps(24, 24)
+    img = torch.rand(1, 1, 16, 16, dtype=torch.float64)
+    angle, _, _ = smooth_maps(16, 16)
     want = ifd.ifd_filter2d(img, target, angle)
     layer = ifd.IFDFilter2d(mix, learnable_weights=True).double()
     assert isinstance(layer.weights, torch.nn.Parameter)
-    opt = torch.optim.Adam(layer.parameters(), lr=0.01)
-    first = None
-    for _ in range(100):
+    opt = torch.optim.LBFGS(layer.parameters(), lr=0.5, max_iter=25)
+    first = float((layer(img, angle=angle) - want).pow(2).mean().detach())
+
+    def closure():
         opt.zero_grad()
         loss = (layer(img, angle=angle) - want).pow(2).mean()
         loss.backward()
-        opt.step()
-        first = float(loss.detach()) if first is None else first
-    assert float(loss.detach()) < 0.1 * first
+        return loss
+
+    opt.step(closure)
+    last = float((layer(img, angle=angle) - want).pow(2).mean().detach())
+    assert last < 1e-2 * first
 
 
 def test_edge_cases_tiny_noncontiguous_batch():

@@ -93,3 +93,15 @@ def test_bad_inputs():
         gaussian_stack(torch.rand(1, 1, 8, 8), [-1.0])
     with pytest.raises(ValueError, match="sigmas"):
         gaussian_stack(torch.rand(1, 1, 8, 8), [])
+
+
+@pytest.mark.parametrize("sigma", [12.5, 30.0])
+def test_wide_slices_on_decimated_grid_are_accurate(sigma):
+    f = skimage.data.camera().astype(np.float64) / 255
+    ref = ndi.gaussian_filter(f, sigma, mode="mirror", truncate=TRUNCATE)
+    out = gaussian_stack(torch.from_numpy(f)[None, None], [sigma])[0, 0, 0].numpy()
+    exact = gaussian_stack(torch.from_numpy(f)[None, None], [sigma], exact=True)[0, 0, 0].numpy()
+    assert np.abs(exact - ref).max() < 1e-6
+    m = int(3 * sigma)
+    err = (out - ref)[:-m, :-m]  # the far border reflects about a point up to 1 px further
+    assert -20 * math.log10(float(np.sqrt((err**2).mean()))) > 70.0

@@ -45,8 +45,13 @@ __all__ = [
 
 #: Gaussian kernels are truncated at ``TRUNCATE * sigma`` (tail mass per axis below 6e-7).
 TRUNCATE = 5.0
-#: Below this sigma (pixels) the separable spatial path is used, above it the FFT path.
-FFT_MIN_SIGMA = 3.0
+#: Below this sigma (pixels) the separable spatial path is used, above it the FFT path. Torch's CPU
+#: conv2d with 1 x K kernels is slow (about 4x one FFT slice at 1024^2), so the FFT path starts early.
+FFT_MIN_SIGMA = 0.5
+#: Slices wider than ``DECIMATE_MIN_SIGMA_EFF * f`` are blurred on a grid decimated by ``f`` (a power
+#: of two) and upsampled bilinearly; with at least 6 coarse samples per sigma the upsampling error is
+#: below -77 dB on natural images (measured on skimage's camera), far under the fitting error.
+DECIMATE_MIN_SIGMA_EFF = 6.0
 
 
 def gaussian_kernel1d(sigma: float, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
@@ -107,12 +112,35 @@ def _fft_transfer(sigma: float, n: int, dtype, device) -> torch.Tensor:
     return torch.fft.fft(emb).real.to(dtype=dtype, device=device)
 
 
+def _smooth_size(n: int) -> int:
+    """Smallest 2^a 3^b 5^c >= n (FFT sizes with small prime factors are several times faster)."""
+    best = 1 << max(0, (n - 1).bit_length())
+    p5 = 1
+    while p5 < best:
+        p35 = p5
+        while p35 < best:
+            m = p35
+            while m < n:
+                m *= 2
+            best = min(best, m)
+            p35 *= 3
+        p5 *= 5
+    return best
+
+
 def _fft_blurs(image: torch.Tensor, sigmas: Sequence[float]) -> List[torch.Tensor]:
-    """Blur ``(N, H, W)`` by several wide Gaussians with one forward FFT of the padded image."""
+    """Blur ``(N, H, W)`` by several wide Gaussians with one forward FFT of the padded image.
+
+    The image is reflect-padded by at least the widest kernel radius, up to FFT-friendly sizes, so
+    the circular convolution equals the linear one on the kept region.
+    """
     N, H, W = image.shape
     rmax = max(int(math.ceil(TRUNCATE * s)) for s in sigmas)
+    Hp, Wp = _smooth_size(H + 2 * rmax), _smooth_size(W + 2 * rmax)
     x = reflect_pad(image, rmax, rmax)
-    Hp, Wp = x.shape[-2:]
+    # zeros beyond the reflected border: the kept region is more than a kernel radius away from
+    # them and from the wrap-around, so the circular convolution equals the linear one there
+    x = torch.nn.functional.pad(x, (0, Wp - x.shape[-1], 0, Hp - x.shape[-2]))
     spec = torch.fft.rfft2(x)
     real = image.dtype
     outs = []
@@ -121,6 +149,39 @@ def _fft_blurs(image: torch.Tensor, sigmas: Sequence[float]) -> List[torch.Tenso
         tx = _fft_transfer(s, Wp, real, image.device)[: Wp // 2 + 1]
         y = torch.fft.irfft2(spec * (ty[:, None] * tx[None, :]), s=(Hp, Wp))
         outs.append(y[:, rmax:rmax + H, rmax:rmax + W])
+    return outs
+
+
+def _decimation(sigma: float) -> int:
+    f = 1
+    while sigma >= DECIMATE_MIN_SIGMA_EFF * 2 * f:
+        f *= 2
+    return f
+
+
+def _decimated_blurs(image: torch.Tensor, sigmas: Sequence[float], f: int) -> List[torch.Tensor]:
+    """Wide blurs of ``(N, H, W)`` computed on a grid decimated by ``f`` and upsampled bilinearly.
+
+    The image is first blurred by ``sigma_b = 2 f`` at full resolution (so decimation aliases
+    nothing measurable), reflect-padded at the far end to ``(H_c - 1) f + 1`` rows/columns, then
+    sampled every ``f`` pixels; the remaining ``sqrt(sigma^2 - sigma_b^2) / f`` is applied on the
+    coarse grid, and bilinear interpolation (``align_corners=True``) maps coarse sample ``i`` back to
+    pixel ``f i``. Within ``sigma`` of the bottom/right border the reflection is about a point up to
+    ``f - 1`` pixels beyond the last pixel.
+    """
+    N, H, W = image.shape
+    sigma_b = 2.0 * f
+    base = _fft_blurs(image, [sigma_b])[0]
+    Hc, Wc = -(-(H - 1) // f) + 1, -(-(W - 1) // f) + 1
+    Hf, Wf = (Hc - 1) * f + 1, (Wc - 1) * f + 1
+    idx_y = reflect_indices(H, Hf, image.device)[Hf:Hf + Hf:f]  # rows 0, f, ..., reflected past H - 1
+    idx_x = reflect_indices(W, Wf, image.device)[Wf:Wf + Wf:f]
+    coarse = base.index_select(-2, idx_y).index_select(-1, idx_x)
+    rest = [math.sqrt(max(s * s - sigma_b * sigma_b, 0.0)) / f for s in sigmas]
+    outs = []
+    for y in _fft_blurs(coarse, rest):
+        up = torch.nn.functional.interpolate(y.unsqueeze(1), size=(Hf, Wf), mode="bilinear", align_corners=True)
+        outs.append(up[:, 0, :H, :W])
     return outs
 
 
@@ -136,19 +197,23 @@ def gaussian_blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
     -------
     Tensor, shape (B, C, H, W)
     """
-    return gaussian_stack(image, [sigma])[:, :, 0]
+    return gaussian_stack(image, [sigma], exact=True)[:, :, 0]
 
 
-def gaussian_stack(image: torch.Tensor, sigmas: Sequence[float]) -> torch.Tensor:
+def gaussian_stack(image: torch.Tensor, sigmas: Sequence[float], exact: bool = False) -> torch.Tensor:
     r"""Prefilter an image with several unit-sum Gaussians: :math:`f_j = f \circledast G_{\sigma_j}`.
 
-    Narrow Gaussians (``sigma < 3`` px) use separable convolution, wider ones share one forward
-    FFT of the reflect-padded image; both apply exactly the same sampled, truncated kernel.
+    Very narrow Gaussians (``sigma < 0.5`` px) use separable convolution, wider ones share one
+    forward FFT of the reflect-padded image; both apply exactly the same sampled, truncated kernel.
+    Unless ``exact``, Gaussians with ``sigma >= 12`` px are computed on a decimated grid and
+    upsampled (see :func:`_decimated_blurs`; error below -77 dB), which makes the cost of very wide
+    filters nearly that of narrow ones.
 
     Parameters
     ----------
     image : Tensor, shape (B, C, H, W), floating
     sigmas : sequence of float >= 0, pixels (0 means no blur)
+    exact : bool, compute every slice at full resolution
 
     Returns
     -------
@@ -165,8 +230,12 @@ def gaussian_stack(image: torch.Tensor, sigmas: Sequence[float]) -> torch.Tensor
     for i, s in enumerate(sigmas):
         if s < FFT_MIN_SIGMA:
             out[i] = flat if s == 0 else _separable_blur(flat, s)
-    if wide:
-        for i, y in zip(wide, _fft_blurs(flat, [sigmas[i] for i in wide])):
+    groups = {}
+    for i in wide:
+        groups.setdefault(_decimation(sigmas[i]) if exact is False else 1, []).append(i)
+    for f, idx in groups.items():
+        blurs = _fft_blurs if f == 1 else (lambda x, sg, f=f: _decimated_blurs(x, sg, f))
+        for i, y in zip(idx, blurs(flat, [sigmas[i] for i in idx])):
             out[i] = y
     return torch.stack(out, dim=1).reshape(B, C, len(sigmas), H, W)
 
