@@ -464,10 +464,13 @@ def _build_impl(targets: torch.Tensor, terms, tol, levels, spacing, min_sigma, p
             while len(sigmas) < levels:
                 sigmas.append(sigmas[-1] * 2.0)
         else:
-            while sigmas[-1] * 2.0 <= max(cap, finest) * 1.0001:
+            # at least two levels: a coarser one helps kernels whose finest detail is clamped at min_sigma
+            while sigmas[-1] * 2.0 <= max(cap, 2.0 * finest) * 1.0001:
                 sigmas.append(sigmas[-1] * 2.0)
         sigmas = sorted(sigmas, reverse=True)
     ex, ey = energy_extent(merged, 1e-6)
+    # atoms may sit up to one finest sigma outside the energy box (sharp edges are fitted from outside too)
+    ex, ey = ex + min(sigmas), ey + min(sigmas)
     margin = int(math.ceil(_FOOTPRINT * max(sigmas)))
     # Scale invariance: a kernel whose finest detail and finest atoms are >= q px wide is fitted on
     # the grid of every q-th pixel (sigmas, offsets and extents divided by q, values times q^2 so the

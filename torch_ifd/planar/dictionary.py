@@ -64,7 +64,18 @@ def detail_scale(kernel: torch.Tensor) -> float:
     cyy = (spec * wy * wy).sum() / total
     cxy = (spec * wx * wy).sum() / total
     lam = 0.5 * (cxx + cyy) + torch.sqrt(0.25 * (cxx - cyy) ** 2 + cxy**2)
-    return float(1.0 / torch.sqrt(2.0 * lam))
+    moment = float(1.0 / torch.sqrt(2.0 * lam))
+    # heavy spectral tails (sharp edges: disks, boxes, lines) are invisible to the second moment:
+    # also take the radius omega_0 outside which only a fraction eps of the energy lies, and the
+    # width sqrt(ln(1/eps)) / omega_0 (>= sigma_v for a Gaussian, whose tail is exp(-omega^2 sigma^2))
+    eps = 1e-6
+    radius = torch.sqrt(wx * wx + wy * wy).flatten()
+    order = torch.argsort(radius, descending=True)
+    tail = torch.cumsum(spec.flatten()[order], 0) / total
+    k = int(torch.searchsorted(tail, torch.tensor(eps, dtype=tail.dtype)))
+    omega0 = float(radius[order][min(k, len(order) - 1)])
+    tail_width = math.sqrt(math.log(1.0 / eps)) / max(omega0, 1e-12)
+    return min(moment, tail_width)
 
 
 def spatial_scale(kernel: torch.Tensor) -> float:
@@ -93,14 +104,14 @@ def choose_level_sigmas(
     The finest level is anchored at the kernel's finest detail (:func:`detail_scale` times
     ``detail_factor``, at least ``min_sigma``), so e.g. a Gaussian of width ``sigma_v`` across is
     fitted by atoms of exactly that width; coarser levels double up to half the kernel's largest
-    spatial standard deviation. ``levels`` overrides: an int keeps that many levels from the finest
+    spatial standard deviation (at least two levels). ``levels`` overrides: an int keeps that many levels from the finest
     up, a sequence gives the sigmas explicitly.
     """
     if levels is not None and not isinstance(levels, int):
         sig = sorted((float(s) for s in levels), reverse=True)
         return sig
     finest = max(min_sigma, detail_factor * detail_scale(kernel))
-    cap = max(finest, 0.5 * spatial_scale(kernel))
+    cap = max(2.0 * finest, 0.5 * spatial_scale(kernel))
     sig = [finest]
     if isinstance(levels, int):
         for _ in range(levels - 1):
