@@ -11,7 +11,9 @@ selected by three numbers, ``angle``, ``scale`` and the fractional member index 
 The edge measure is normalised by the image's noise level (estimated with
 :func:`estimate_noise_sigma` unless given): in flat regions the filter is an isotropic Gaussian of
 width ``sigma_along``; at an edge whose contrast is ``E`` times the noise its across-edge width
-shrinks like ``sigma_along / sqrt(1 + strength * (E - 1))``.
+shrinks like ``sigma_along / sqrt(1 + strength * (E - 1))``; where the structure runs in both
+directions (corners, texture) the result is blended back toward the input; and where the first
+estimate is flat a twice wider round Gaussian (the family's first member, also by IFD) takes over.
 """
 from __future__ import annotations
 
@@ -48,6 +50,12 @@ FAMILY_LEVELS = (0.3, 0.6, 1.2)
 BASE_SIGMA = 2.0
 #: how the base sigma grows with the noise level: sigma_along = BASE_SIGMA * (noise / 0.05) ** NOISE_EXPONENT
 NOISE_EXPONENT = 0.25
+#: flat regions: a round Gaussian FLAT_SCALE times wider, weighted by exp(-strength E / FLAT_TAU)
+#: with E the structure-tensor trace (integration scale FLAT_RHO px) of the first estimate over
+#: its noise expectation (tuned on camera and astronaut; it mostly helps smooth images like moon)
+FLAT_SCALE = 2.0
+FLAT_TAU = 0.5
+FLAT_RHO = 3.0
 #: exponent of the texture weight (1 + g (E2 - 1)_+) ** -TEXTURE_EXPONENT blending back to the input
 TEXTURE_EXPONENT = 0.5
 _GUIDANCE = ("structure", "hessian")
@@ -198,7 +206,8 @@ def smoothing_guidance(
     var = noise_sigma.to(image.dtype).clamp_min(1e-8).view(-1, 1, 1) ** 2
     g0, g1, g2 = gaussian_kernels1d(derivative_sigma)
     if guidance == "structure":
-        J = structure_tensor(image, sigma=derivative_sigma, rho=integration_sigma)[:, 0]
+        J = structure_tensor(image, sigma=derivative_sigma, rho=integration_sigma,
+                             border_type=_border(image, 4 * max(derivative_sigma, integration_sigma)))[:, 0]
         lam1, lam2, theta = eigen2x2(J)
         # E[fx^2] of white noise after the derivative filter, summed over channels
         nu = float((g1**2).sum() * (g0**2).sum()) * C
@@ -206,7 +215,7 @@ def smoothing_guidance(
         texture = lam2.clamp_min(0) / (nu * var)
         along = theta + math.pi / 2  # lam1's eigenvector is the gradient: smooth orthogonally to it
     else:
-        Hs = hessian(image, sigma=derivative_sigma).sum(dim=1)  # shared over channels
+        Hs = hessian(image, sigma=derivative_sigma, border_type=_border(image, 6 * derivative_sigma)).sum(dim=1)
         lam1, lam2, theta = eigen2x2(Hs)
         # the eigenvector of the eigenvalue of largest magnitude points across a ridge
         big_is_lam1 = lam1.abs() >= lam2.abs()
@@ -225,6 +234,11 @@ def smoothing_guidance(
 # ------------------------------------------------------------------------------------------------
 # the smoother
 # ------------------------------------------------------------------------------------------------
+def _border(image: torch.Tensor, radius: float) -> str:
+    """'reflect' borders, or 'replicate' for images too small to mirror a kernel of this radius."""
+    return "reflect" if min(image.shape[-2:]) > math.ceil(radius) else "replicate"
+
+
 def _check_guidance(guidance: str) -> str:
     if guidance not in _GUIDANCE:
         raise ValueError(f"guidance must be one of {_GUIDANCE}, got {guidance!r}")
@@ -246,7 +260,18 @@ def _smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale
         k_map = k.view(-1, 1, 1, 1) * (scale if isinstance(scale, torch.Tensor) else float(scale))
         k_eff = k_map.expand(image.shape[0], 1, *image.shape[-2:]).contiguous()
     smoothed = layer(image, angle=angle, scale=k_eff, param=param)
-    return image + weight * (smoothed - image)
+    out = image + weight * (smoothed - image)
+    if strength > 0:
+        # flat regions take a wider isotropic filter (the family's round member at FLAT_SCALE times
+        # the scale), weighted by how little structure the first estimate has left there
+        wide = layer(image, angle=0.0, scale=k_eff * FLAT_SCALE, param=0.0)
+        J = structure_tensor(out, sigma=1.0, rho=FLAT_RHO, border_type=_border(image, 4 * FLAT_RHO))[:, 0]
+        g0, g1, _ = gaussian_kernels1d(1.0)
+        nu = float((g1**2).sum() * (g0**2).sum()) * image.shape[1]
+        energy = (J[:, 0] + J[:, 2])[:, None] / (nu * noise.view(-1, 1, 1, 1).to(image.dtype) ** 2)
+        flat = torch.exp(-energy * strength / FLAT_TAU)
+        out = out + flat * (wide - out)
+    return out
 
 
 def _tiles(n: int, tile: int, halo: int):
@@ -362,7 +387,9 @@ def _smooth_tiled(image, noise, scale, strength, guidance, terms, per_pixel_scal
     if tile_size is None or (H <= tile_size and W <= tile_size):
         return _smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale)
     kmax = float(_base_sigma(noise).max()) / FAMILY_SIGMA * (float(scale.max()) if per_pixel_scale else float(scale))
-    halo = int(math.ceil(smoothing_family(terms).reach * kmax + 6 * 1.5 + 6 * 1.0)) + 2
+    # reach of the widest lookups + the guidance's structure tensor + the flat-region tensor
+    halo = int(math.ceil(smoothing_family(terms).reach * kmax * FLAT_SCALE + 6 * 1.5 + 4 * 1.0
+                         + 4 * FLAT_RHO + 4 * 1.0)) + 2
     out = torch.empty_like(image)
     for r0, r1, rr0, rr1 in _tiles(H, tile_size, halo):
         for c0, c1, cc0, cc1 in _tiles(W, tile_size, halo):
