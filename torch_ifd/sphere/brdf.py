@@ -215,7 +215,7 @@ class AnisotropicGGX(BRDF):
 
     def lobe_width(self, param=None):
         av = self.alpha_v if param is None else float(param)
-        return min(self.alpha_u, av)
+        return math.sqrt(self.alpha_u * av)  # the slice is smooth enough along the wide axis
 
     def _eval(self, wi, wo, param):
         au = self.alpha_u

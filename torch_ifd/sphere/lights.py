@@ -57,8 +57,8 @@ def extract_lights(env: torch.Tensor, count: int) -> Tuple[torch.Tensor, torch.T
     flat = env.reshape(3, -1)
     lum = luminance(flat.detach(), 0)
     top = torch.topk(lum, k + 1)
-    tau = top.values[k]
     idx = top.indices[:k]
+    tau = luminance(flat[:, top.indices[k]], 0)  # differentiable: the clamp level moves with that texel
     sel = flat[:, idx]  # (3, K), differentiable
     y = luminance(sel, 0)
     keep = torch.where(y > 0, tau / y.clamp_min(1e-30), torch.ones_like(y)).clamp(max=1.0)

@@ -139,6 +139,9 @@ class SphericalIFD(torch.nn.Module):
         expansion of ``f_l`` at every lookup (paper Eq. 11, last line; exact, slow, for checks).
     chunk : int
         Pixels per chunk (bounds peak memory to about ``chunk * (N**2 + K) * 40`` bytes).
+    param_range : (float, float), optional
+        Range over which the BRDF's varying parameter is tabulated (default ``brdf.param_range``);
+        a narrower range is cheaper to build and more accurate.
     backend : {"auto", "torch", "numba"}
         ``"torch"``: differentiable ``grid_sample`` path (any device). ``"numba"``: fused CPU kernel
         (no autograd; table lookups only). ``"auto"`` takes the kernel on CPU when no gradient is needed.
@@ -169,13 +172,14 @@ class SphericalIFD(torch.nn.Module):
         order: int = 12,
         lights: int = 256,
         *,
-        view_samples: int = 48,
+        view_samples: int = 64,
         azimuth_samples: int = 16,
         param_samples: int = 16,
         table_scale: float = 16.0,
         lookup: str = "table",
         chunk: int = 16384,
         backend: str = "auto",
+        param_range: Optional[tuple] = None,
     ):
         super().__init__()
         if not isinstance(brdf, BRDF):
@@ -193,6 +197,14 @@ class SphericalIFD(torch.nn.Module):
         if backend not in ("auto", "torch", "numba"):
             raise ValueError(f"backend must be 'auto', 'torch' or 'numba', got {backend!r}")
         self.backend = backend
+        if param_range is None:
+            self.param_range = tuple(brdf.param_range)
+        else:
+            if len(param_range) != 2:
+                raise ValueError(f"param_range must be (low, high), got {param_range!r}")
+            lo = check_real(param_range[0], "param_range[0]", minimum=0.0, strict_minimum=brdf.param_log)
+            hi = check_real(param_range[1], "param_range[1]", minimum=lo, strict_minimum=True)
+            self.param_range = (lo, hi)
         self._numba_cache = {}
         self.chunk = check_int(chunk, "chunk", minimum=1)
         N = self.order
@@ -263,7 +275,7 @@ class SphericalIFD(torch.nn.Module):
     def _param_table(self):
         if self._param_wt is None:
             b = self.brdf
-            lo, hi = b.param_range
+            lo, hi = self.param_range
             u = torch.linspace(0, 1, self.param_samples, dtype=torch.float64)
             vals = lo * (hi / lo) ** u if b.param_log else lo + (hi - lo) * u
             self._param_wt = build_weight_table(b, self.order, self.view_samples, self.azimuth_samples, vals.tolist())
@@ -309,9 +321,9 @@ class SphericalIFD(torch.nn.Module):
                     raise ValueError(f"params keys must be among {sorted(allowed)} for {type(b).__name__}, got {key!r}")
             if b.param_name in params:
                 param_map = check_scalar_or_map(params[b.param_name], f"params[{b.param_name!r}]", normal, positive=True)
-                lo, hi = b.param_range
-                pmin = float(param_map.min()) if isinstance(param_map, torch.Tensor) else param_map
-                pmax = float(param_map.max()) if isinstance(param_map, torch.Tensor) else param_map
+                lo, hi = self.param_range
+                pmin = float(param_map.detach().min()) if isinstance(param_map, torch.Tensor) else param_map
+                pmax = float(param_map.detach().max()) if isinstance(param_map, torch.Tensor) else param_map
                 if pmin < lo - 1e-9 or pmax > hi + 1e-9:
                     raise ValueError(
                         f"params[{b.param_name!r}] must lie in the tabulated range [{lo}, {hi}], got [{pmin:.4g}, {pmax:.4g}]"
@@ -398,7 +410,7 @@ class SphericalIFD(torch.nn.Module):
         vv = np.ascontiguousarray(v.detach().numpy().astype(npd))
         tt = nn if t is None else np.ascontiguousarray(t.detach().numpy().astype(npd))
         if p is not None:
-            lo, hi = self.brdf.param_range
+            lo, hi = self.param_range
             u = (torch.log(p / lo) / math.log(hi / lo)) if self.brdf.param_log else (p - lo) / (hi - lo)
             pc = np.ascontiguousarray((u * (arr["np_"] - 1)).detach().numpy().astype(npd))
         else:
@@ -430,7 +442,7 @@ class SphericalIFD(torch.nn.Module):
         if has_az:
             gaz = torch.atan2(wo[:, 1].abs(), wo[:, 0].abs()) * (4 / math.pi) - 1
         if p is not None:
-            lo, hi = self.brdf.param_range
+            lo, hi = self.param_range
             u = (torch.log(p / lo) / math.log(hi / lo)) if self.brdf.param_log else (p - lo) / (hi - lo)
             gp = u * 2 - 1
         if p is not None and has_az:

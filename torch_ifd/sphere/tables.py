@@ -52,9 +52,14 @@ def _hemisphere_quadrature(n_theta: int, order: int) -> Tuple[torch.Tensor, torc
 
 
 def quadrature_size(brdf: BRDF, order: int, param: Optional[float] = None) -> int:
-    """Gauss–Legendre nodes in θ used for a slice: ~24 per lobe width, at least 2N+16 and 48, at most 640."""
+    """Gauss–Legendre nodes in θ used for a slice: ``36 / lobe width`` (at least 2N+16 and 48, at most 768).
+
+    Measured on GGX α = 0.3 at order 12 (views up to 86°): 120 nodes give SH coefficients within
+    4.5e-4 (relative to the largest) of a 480-node reference, 160 nodes within 6e-5; grazing views
+    are the hardest.
+    """
     width = max(float(brdf.lobe_width(param)), 1e-3)
-    return int(min(640, max(2 * order + 16, 48, math.ceil(24.0 / width))))
+    return int(min(768, max(2 * order + 16, 48, math.ceil(36.0 / width))))
 
 
 def brdf_sh_slices(
@@ -98,7 +103,7 @@ class WeightTable:
 def build_weight_table(
     brdf: BRDF,
     order: int,
-    view_samples: int = 48,
+    view_samples: int = 64,
     azimuth_samples: int = 16,
     param_values: Optional[Sequence[float]] = None,
     n_theta: Optional[int] = None,
