@@ -347,7 +347,10 @@ class _Fitter:
 
 # Without ``tol``, stop adding atoms once the relative kernel error is below this (>= ~100 dB in images).
 _ERROR_FLOOR = 1e-5
-_PATH = dict(ratio=0.5, stage_tol=1e-3, max_bisection=6, fraction=0.5, max_iter=200)
+# lambda path: geometric ratio, SpaRSA duality-gap tolerance and iteration cap per stage, bisection
+# steps, fraction of `terms` the lasso support is pushed to, debiased error at which the greedy
+# completion takes over
+_PATH = dict(ratio=0.5, stage_tol=1e-3, max_bisection=6, fraction=0.5, max_iter=200, handover=1e-3)
 
 
 def _fit(fitter: _Fitter, terms: int, tol: Optional[float], refine: bool = True):
@@ -362,7 +365,7 @@ def _fit(fitter: _Fitter, terms: int, tol: Optional[float], refine: bool = True)
     best = None  # (support, lam, z)
     lam_hi, lam_lo = lam_max, None
     z_hi = torch.zeros_like(corr0)
-    sizes = []
+    errors = []
     # walk down the lambda path until the support exceeds the budget (or the fit meets tol)
     for _ in range(60):
         z = fitter.lasso(lam, z_hi, tol=_PATH["stage_tol"])
@@ -374,12 +377,13 @@ def _fit(fitter: _Fitter, terms: int, tol: Optional[float], refine: bool = True)
         best = (supp, lam, z)
         if len(supp) > 0:
             _, err, _ = fitter.debias(supp)
-            # already accurate to the floor (or tol) on this support: smaller lambda cannot help
-            if float(err.max()) <= (_ERROR_FLOOR if tol is None else tol):
+            # accurate enough on this support: the greedy completion polishes faster than more lasso stages
+            if float(err.max()) <= (_PATH["handover"] if tol is None else tol):
                 break
-        sizes.append(len(supp))
-        # the support has stopped growing (e.g. the kernel is exactly a few atoms): greedy takes over
-        if len(sizes) >= 4 and sizes[-1] == sizes[-4] or lam < 1e-9 * lam_max:
+            errors.append(float(err.max()))
+        # the debiased fit has stopped improving (e.g. the kernel is exactly a few atoms, or it is as
+        # good as the dictionary allows): the greedy completion takes over
+        if len(errors) >= 3 and errors[-1] > 0.5 * errors[-3] or lam < 1e-9 * lam_max:
             break
         lam *= ratio
     # bisection on log(lambda) between a feasible and an infeasible value
