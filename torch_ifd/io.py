@@ -148,15 +148,18 @@ def read_image(path: PathLike, dtype: torch.dtype = torch.float32) -> Tuple[torc
     if arr.dtype == np.bool_:
         arr = arr.astype(np.uint8) * 255
     if arr.dtype == np.uint8:
-        bits, data = 8, arr.astype(np.float32) / 255.0
+        bits, scale = 8, 255.0
     elif arr.dtype == np.uint16:
-        bits, data = 16, arr.astype(np.float32) / 65535.0
+        bits, scale, arr = 16, 65535.0, arr.astype(np.int32)  # torch has few uint16 kernels
     elif arr.dtype.kind == "f":
-        bits, data = 32, arr.astype(np.float32)
+        bits, scale = 32, 1.0
     else:
         raise ValueError(f"cannot read image '{path}': unsupported sample type {arr.dtype}")
-    image = torch.from_numpy(np.ascontiguousarray(data.transpose(2, 0, 1)))[None].to(dtype)
-    return image, ImageInfo(bit_depth=bits, channels=arr.shape[-1], format=fmt)
+    # one floating copy, already in (C, H, W) order
+    image = torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1).to(dtype, memory_format=torch.contiguous_format)
+    if scale != 1.0:
+        image.div_(scale)
+    return image[None], ImageInfo(bit_depth=bits, channels=arr.shape[-1], format=fmt)
 
 
 def _to_array(image: torch.Tensor, bit_depth: int) -> np.ndarray:
@@ -169,11 +172,17 @@ def _to_array(image: torch.Tensor, bit_depth: int) -> np.ndarray:
     if image.dim() != 3 or image.shape[0] not in (1, 2, 3, 4):
         raise ValueError(f"image must have shape (C, H, W) or (1, C, H, W) with C in 1..4, got {tuple(image.shape)}")
     check_image(image[None], "image", finite=True)
-    arr = image.detach().to("cpu", torch.float64).numpy().transpose(1, 2, 0)
+    src = image.detach().to("cpu")
+    C, H, W = src.shape
     if bit_depth == 32:
-        return arr.astype(np.float32)
+        return src.to(torch.float32).permute(1, 2, 0).contiguous().numpy()
     top = 2**bit_depth - 1
-    return np.round(np.clip(arr, 0.0, 1.0) * top).astype(_BIT_DEPTHS[bit_depth])
+    out = np.empty((H, W, C), dtype=_BIT_DEPTHS[bit_depth])
+    rows = max(1, 2**22 // max(1, W * C))  # quantise in blocks of rows: bounded float64 temporaries
+    for r in range(0, H, rows):
+        block = src[:, r : r + rows].to(torch.float64).permute(1, 2, 0).numpy()
+        out[r : r + rows] = np.round(np.clip(block, 0.0, 1.0) * top)
+    return out
 
 
 def _write_array(tmp: Path, arr: np.ndarray, fmt: str, bit_depth: int, quality: int) -> None:

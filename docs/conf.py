@@ -1,0 +1,97 @@
+"""Sphinx configuration for torch_ifd (numpydoc API reference, math, generated gallery page)."""
+import ast
+import re
+import sys
+from pathlib import Path
+
+DOCS = Path(__file__).resolve().parent
+ROOT = DOCS.parent
+sys.path.insert(0, str(ROOT))
+
+import torch_ifd  # noqa: E402
+
+project = "torch_ifd"
+author = "torch_ifd developers"
+copyright = "2026, torch_ifd developers"
+version = release = torch_ifd.__version__
+
+extensions = [
+    "sphinx.ext.autodoc",
+    "sphinx.ext.autosummary",
+    "sphinx.ext.mathjax",
+    "sphinx.ext.viewcode",
+    "numpydoc",
+]
+autosummary_generate = True
+autosummary_imported_members = False
+autodoc_default_options = {"members": True, "undoc-members": False}
+autodoc_typehints = "none"  # numpydoc sections carry the types
+numpydoc_show_class_members = False
+numpydoc_class_members_toctree = False
+numpydoc_validation_checks = set()
+templates_path = ["_templates"]
+exclude_patterns = ["_build", "Thumbs.db", ".DS_Store"]
+html_theme = "alabaster"
+html_static_path = ["_static"]
+html_theme_options = {"description": "Isotropic Filter Decomposition in PyTorch", "page_width": "1100px"}
+# the docs must build offline and quickly: no intersphinx, no example execution
+nitpicky = False
+
+
+# ------------------------------------------------------------------------------ gallery page
+def _example_doc(path: Path):
+    tree = ast.parse(path.read_text())
+    doc = ast.get_docstring(tree) or path.stem
+    lines = doc.strip().splitlines()
+    title = lines[0].strip().rstrip(".")
+    rest = lines[1:]
+    if rest and rest[0].strip() and set(rest[0].strip()) <= set("=-~^*#"):
+        rest = rest[1:]  # sphinx-gallery style underline
+    body = "\n".join(rest).strip()
+    return title, body
+
+
+def _example_pngs(path: Path, gallery: Path):
+    """PNGs of ``gallery`` that the script names in a string literal, or that start with its stem."""
+    names = set(re.findall(r"[\"']([\w.-]+\.png)[\"']", path.read_text()))
+    stem = path.stem
+    found = {p.name for p in gallery.glob("*.png") if p.name in names or p.name.startswith(stem)}
+    return sorted(found)
+
+
+def build_gallery(app=None):
+    """Write auto_examples/index.rst: one section per examples/plot_*.py with the PNGs it wrote.
+
+    Examples save their figures into ``docs/_static/gallery`` (``--out``; the PNGs are committed), so
+    the docs show them without running anything. A script's figures are the PNG names it spells out
+    in its source, or files starting with its name.
+    """
+    out_dir = DOCS / "auto_examples"
+    out_dir.mkdir(exist_ok=True)
+    gallery = DOCS / "_static" / "gallery"
+    parts = [
+        "Gallery",
+        "=======",
+        "",
+        "Figures written by the scripts in ``examples/``: ``python examples/<name>.py --out docs/_static/gallery``",
+        "regenerates them; the documentation build only shows the stored PNGs and runs nothing.",
+        "",
+    ]
+    for script in sorted((ROOT / "examples").glob("plot_*.py")):
+        title, body = _example_doc(script)
+        parts += [title, "-" * len(title), "", body, ""]
+        pngs = _example_pngs(script, gallery)
+        for png in pngs:
+            parts += [f".. image:: /_static/gallery/{png}", f"   :alt: {png}", "   :width: 100%", ""]
+        if not pngs:
+            parts += [f"*(no stored figure yet: run* ``python examples/{script.name} --out docs/_static/gallery`` *)*", ""]
+        parts += [f".. literalinclude:: ../../examples/{script.name}", "   :language: python", "   :lines: 1-",
+                  "   :caption: " + f"examples/{script.name}", ""]
+    text = "\n".join(parts) + "\n"
+    target = out_dir / "index.rst"
+    if not target.exists() or target.read_text() != text:
+        target.write_text(text)
+
+
+def setup(app):
+    app.connect("builder-inited", build_gallery)
