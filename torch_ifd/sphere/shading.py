@@ -42,21 +42,25 @@ ParamsLike = Optional[Dict[str, Union[float, torch.Tensor]]]
 
 # ---------------------------------------------------------------------------------------------- validation
 def _check_unit(x: torch.Tensor, name: str, mask: Optional[torch.Tensor], tol: float = 1e-3) -> None:
-    norm = x.detach().norm(dim=1)
+    # one pass: |x|^2 is NaN/Inf whenever a component is, so this also checks finiteness
+    sq = (x.detach() * x.detach()).sum(1, keepdim=True)
+    bad = ~((sq - 1).abs() <= 2 * tol)
     if mask is not None:
-        norm = norm[mask[:, 0].expand_as(norm)]
-    if norm.numel() and bool(((norm - 1).abs() > tol).any()):
+        bad = bad & mask
+    if bool(bad.any()):
+        vals = sq[bad].sqrt()
         raise ValueError(
-            f"{name} must hold unit vectors (|{name}| = 1 within {tol:g}) at every pixel, got norms in "
-            f"[{float(norm.min()):.4g}, {float(norm.max()):.4g}]; normalise it, or pass mask= to skip background pixels"
+            f"{name} must hold finite unit vectors (|{name}| = 1 within {tol:g}) at every pixel; {int(bad.sum())} "
+            f"pixels are not (norms in [{float(vals.min()):.4g}, {float(vals.max()):.4g}], NaN/Inf count as bad); "
+            f"normalise it, or pass mask= to skip background pixels"
         )
 
 
 def _check_gbuffer(normal, view, tangent, mask, need_tangent: bool):
-    check_image(normal, "normal", finite=True)
+    check_image(normal, "normal")  # finiteness is checked with the unit norm below
     if normal.shape[1] != 3:
         raise ValueError(f"normal must have shape (B, 3, H, W), got shape {tuple(normal.shape)}")
-    check_image(view, "view", finite=True)
+    check_image(view, "view")
     if view.shape != normal.shape:
         raise ValueError(f"view must have the shape of normal {tuple(normal.shape)}, got {tuple(view.shape)}")
     if mask is not None:
