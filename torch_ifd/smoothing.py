@@ -26,7 +26,7 @@ import torch
 from torch import nn
 
 from ._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor
-from .hessian import cached_decomposition, eigen2x2, gaussian_kernels1d, hessian, structure_tensor
+from .hessian import cached_decomposition, eigen2x2, gaussian_kernels1d, ifd_hessian, structure_tensor
 
 __all__ = [
     "anisotropic_smooth",
@@ -173,6 +173,7 @@ def smoothing_guidance(
     guidance: str = "structure",
     derivative_sigma: float = 1.0,
     integration_sigma: float = 1.5,
+    hessian_sigma: ScalarOrMap = 2.0,
 ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     r"""Per-pixel filter orientation, aspect ratio and smoothing weight from local image structure.
 
@@ -188,7 +189,10 @@ def smoothing_guidance(
         Eigen-analysis of the structure tensor :math:`J_\rho` (edges) or of the Hessian (ridges and
         edges, the paper's choice).
     derivative_sigma, integration_sigma : float
-        Gaussian scales (pixels) of the derivatives and, for the structure tensor, of the averaging.
+        Gaussian scales (pixels) of the derivatives and of the averaging of the structure tensor.
+    hessian_sigma : float or Tensor
+        Scale (pixels; a float or a ``(B, 1, H, W)`` map) of the Hessian, which is estimated by IFD
+        (:func:`torch_ifd.ifd_hessian`) as in the paper.
 
     Returns
     -------
@@ -215,12 +219,14 @@ def smoothing_guidance(
         texture = lam2.clamp_min(0) / (nu * var)
         along = theta + math.pi / 2  # lam1's eigenvector is the gradient: smooth orthogonally to it
     else:
-        Hs = hessian(image, sigma=derivative_sigma, border_type=_border(image, 6 * derivative_sigma)).sum(dim=1)
+        Hs = ifd_hessian(image, sigma=hessian_sigma).sum(dim=1)  # IFD, shared over channels
         lam1, lam2, theta = eigen2x2(Hs)
         # the eigenvector of the eigenvalue of largest magnitude points across a ridge
         big_is_lam1 = lam1.abs() >= lam2.abs()
         across = torch.where(big_is_lam1, theta, theta + math.pi / 2)
-        nu = float((g2**2).sum() * (g0**2).sum()) * C
+        # variance of d2/dx2 (G_s * white noise) per unit noise variance: 3 / (16 pi s^6)
+        s6 = hessian_sigma[:, 0] ** 6 if isinstance(hessian_sigma, torch.Tensor) else float(hessian_sigma) ** 6
+        nu = 3.0 / (16 * math.pi * s6) * C
         big = torch.maximum(lam1.abs(), lam2.abs())
         small = torch.minimum(lam1.abs(), lam2.abs())
         energy = (big - small) ** 2 / (nu * var) + 1.0
@@ -250,7 +256,8 @@ def _base_sigma(noise: torch.Tensor) -> torch.Tensor:
 
 
 def _smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale):
-    angle, aspect, weight = smoothing_guidance(image, noise, strength, guidance)
+    hessian_sigma = 2.0 * scale if guidance == "hessian" else 2.0
+    angle, aspect, weight = smoothing_guidance(image, noise, strength, guidance, hessian_sigma=hessian_sigma)
     param = _aspect_to_param(aspect)
     layer = _family_module(terms, image.dtype, str(image.device))
     k = (_base_sigma(noise) / FAMILY_SIGMA).to(image.dtype)  # (B,)
