@@ -44,6 +44,17 @@ def _psnr(fit, g, derivative=False):
     return 10 * np.log10(peak**2 / np.mean((a - b) ** 2))
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny products: intra-op threads only add overhead (a lot on a loaded machine); restored after."""
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(saved)
+
+
 # ------------------------------------------------------------------------- dictionary
 def test_dictionary_operator_matches_brute_force_and_is_adjoint():
     D = GaussianDictionary((21, 25), [3.0, 1.5], (6.0, 4.0), spacing=1.0)
@@ -70,6 +81,23 @@ def test_dictionary_operator_matches_brute_force_and_is_adjoint():
     fine = D.offsets[D.levels == 1]
     assert torch.any((fine == 0).all(dim=1))
     assert set(np.round(np.unique(fine[:, 0].numpy()), 6)) == set(np.round(np.arange(-4, 5) * 1.5, 6))
+
+
+def test_matrix_free_sparsa_on_dictionary_matches_sklearn_lasso(one_thread):
+    from sklearn.linear_model import Lasso
+
+    from torch_ifd.sparse import sparsa
+
+    D = GaussianDictionary((15, 19), [2.0, 1.0], (5.0, 3.0), spacing=1.5)
+    g = anisotropic_gaussian(3.0, 1.2, size=15)
+    y = torch.nn.functional.pad(g, (2, 2, 0, 0))
+    lam = 0.05 * float(D.adjoint(y).abs().max())
+    res = sparsa(D.apply, D.adjoint, y, lam, tol=1e-10, max_iter=50000)
+    A = D.columns(torch.arange(D.num_atoms)).numpy()
+    m = A.shape[0]  # sklearn's 1/(2 m) scaling: alpha = lam / m
+    sk = Lasso(alpha=lam / m, fit_intercept=False, tol=1e-12, max_iter=500000).fit(A, y.flatten().numpy())
+    np.testing.assert_allclose(res.x.numpy(), sk.coef_, atol=1e-6 * np.abs(sk.coef_).max())
+    assert np.count_nonzero(sk.coef_) < D.num_atoms  # the check is about a sparse solution
 
 
 def test_dictionary_prune_keeps_atoms_near_energy():
