@@ -4,7 +4,9 @@ For a spatially constant transform the IFD output equals the image correlated wi
 fit, so the image-domain accuracy of a decomposition is ``PSNR(f * fit, f * g)``, measured here on
 ``skimage.data.camera()`` (float64 in [0, 1], reflect padded so wide kernels keep the full 512 x 512
 output). PSNR is relative to peak 1 for blurs and to the exact output's range for derivative filters.
-Also reports fit time, relative kernel L2 error, max |w| and |sum(w) - sum(g)|.
+Also reports fit time (wall and process CPU time: the fit runs single-threaded, so on a shared,
+loaded machine the CPU time is what it takes on one idle core), relative kernel L2 error, max |w|
+and |sum(w) - sum(g)|.
 
 Run:  python benchmarks/bench_decompose.py [--quick]
 """
@@ -43,14 +45,14 @@ def image_psnr(fit: np.ndarray, g: np.ndarray, img: np.ndarray, derivative: bool
 
 
 def run_single(name, g, terms, img, derivative=False):
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     dec = dm.decompose2d(g, terms=terms)
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     fit = dec.rasterize().numpy()
     p = image_psnr(fit, g.numpy(), img, derivative)
     wsum = float(dec.weights.sum())
     print(
-        f"{name:<24} s={terms:>3} -> {dec.num_terms:>3}  t={dt:6.2f}s  kerr={dec.kernel_error:8.2e}  "
+        f"{name:<24} s={terms:>3} -> {dec.num_terms:>3}  t={dt:6.2f}s cpu={cpu:6.2f}s  kerr={dec.kernel_error:8.2e}  "
         f"PSNR={p:6.1f} dB  max|w|={float(dec.weights.abs().max()):.3g}  |sum w - sum g|={abs(wsum - float(g.sum())):.1e}  "
         f"levels={[round(float(s), 2) for s in dec.level_sigmas]}",
         flush=True,
@@ -92,11 +94,11 @@ def main():
     aspects = [1, 2, 4, 8, 16] if not args.quick else [1, 4, 16]
     kern = [anisotropic_gaussian(6.0 * a**0.5, 6.0 / a**0.5, size=193) for a in aspects]
     for T in ([64, 128] if not args.quick else [128]):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fam = dm.decompose2d_family(kern, terms=T)
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         ps = [image_psnr(fam.rasterize(member=p).numpy(), kern[p].numpy(), img, False) for p in range(len(aspects))]
-        print(f"family s={T}: t={dt:.2f}s kerr={[f'{float(e):.1e}' for e in fam.kernel_error]} "
+        print(f"family s={T}: t={dt:.2f}s cpu={cpu:.2f}s kerr={[f'{float(e):.1e}' for e in fam.kernel_error]} "
               f"PSNR={[round(v, 1) for v in ps]} max|w|={float(fam.weights.abs().max()):.3g}")
         # intermediate parameters: interpolate weights halfway in the index, compare with the exact
         # Gaussian at the geometric-mean aspect (the member list is geometric in aspect)
