@@ -103,6 +103,9 @@ def test_preserves_edges_better_than_gaussian_blur():
     iso = anisotropic_smooth(noisy, noise_sigma=0.1, strength=0.0)
     assert _psnr(ours, clean) > _psnr(iso, clean) + 2.0
     assert _psnr(ours, clean) > _psnr(noisy, clean) + 6.0
+    # the paper's variant: guidance from the IFD Hessian
+    hess = anisotropic_smooth(noisy, noise_sigma=0.1, guidance="hessian")
+    assert _psnr(hess, clean) > _psnr(iso, clean) + 1.0
 
 
 def test_guidance_orientation_follows_structures():
