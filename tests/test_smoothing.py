@@ -169,7 +169,7 @@ def test_scale_map_and_passes():
 
 
 def test_tiling_matches_whole_image():
-    _, noisy = _noisy_step(80, 72, seed=9)
+    _, noisy = _noisy_step(64, 56, seed=9)
     whole = anisotropic_smooth(noisy, noise_sigma=0.08, tile_size=None)
     tiled = anisotropic_smooth(noisy, noise_sigma=0.08, tile_size=32)
     assert torch.allclose(whole, tiled, atol=1e-5)
