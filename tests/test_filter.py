@@ -251,6 +251,11 @@ def test_module_prefilter_then_filter_many_times():
     for a in (0.0, 0.5, 2.0):
         assert torch.allclose(layer.filter(angle=a), layer(img, angle=a), atol=1e-6)
     assert "terms=12" in repr(layer)
+    # the stack is a buffer: it follows the module's dtype/device
+    assert layer.prefiltered_stack is layer.prefiltered.stack
+    layer.double()
+    assert layer.prefiltered.stack.dtype == torch.float64
+    assert torch.allclose(layer.filter(angle=0.5), layer(img.double(), angle=0.5), atol=1e-6)
 
 
 def test_bad_inputs_are_named():

@@ -613,6 +613,8 @@ class IFDFilter2d(nn.Module):
             self.weights = nn.Parameter(w.to(torch.get_default_dtype()))
         else:
             self.register_buffer("weights", w.to(torch.float64))
+        # the prefiltered stack is a (non-persistent) buffer so that .to(device) moves it along
+        self.register_buffer("prefiltered_stack", None, persistent=False)
         self._pre: Optional[PrefilteredStack] = None
 
     # the module's own view of the decomposition, so .to(device) moves everything
@@ -641,16 +643,20 @@ class IFDFilter2d(nn.Module):
         if image.device != self.offsets.device:
             raise ValueError(f"image is on device {image.device} but the layer is on {self.offsets.device}; call layer.to(device)")
         self._pre = prefilter_stack(image, self._dec(), scale_range, self.per_octave)
+        self.prefiltered_stack = self._pre.stack
         return self._pre
 
     @property
     def prefiltered(self) -> Optional[PrefilteredStack]:
         """The stack stored by :meth:`prefilter` (None before)."""
-        return self._pre
+        return self._need_pre() if self._pre is not None else None
 
     def _need_pre(self) -> PrefilteredStack:
-        if self._pre is None:
+        if self._pre is None or self.prefiltered_stack is None:
             raise RuntimeError("call layer.prefilter(image) before layer.filter(...) or layer.sample(...)")
+        if self._pre.stack is not self.prefiltered_stack:  # the module was moved (.to / .cuda / .double)
+            self._pre = PrefilteredStack(self.prefiltered_stack, self._pre.sigmas, self._pre.level_offsets,
+                                         self._pre.per_octave, self._pre.scale_ref, self._pre.scale_min, self._pre.scale_max)
         return self._pre
 
     def filter(self, angle: ScalarOrMap = 0.0, scale: ScalarOrMap = 1.0, param: Optional[ScalarOrMap] = None) -> torch.Tensor:
