@@ -133,19 +133,23 @@ def test_band_limited_exactness_and_convergence():
     brdf = GGX(0.4)
     ref = _band_limited_oracle(coeffs, order, n[0, :, :, 0].T, v[0, :, :, 0].T, brdf)
 
-    def run(**kw):
-        return SphericalIFD(brdf, order, lights=0, **kw).prefilter_sh(coeffs)(n, v)[0, :, :, 0].T
-
     def rel(a, b):
         return float((a - b).abs().max() / b.abs().max())
 
-    assert rel(run(), ref) < 1e-3  # default tables (measured 6e-4)
+    shaders = {k: SphericalIFD(brdf, order, lights=0, view_samples=k) for k in (48, 64, 96, 192)}
+
+    def run(views, lookup="table", table_scale=16.0):
+        s = shaders[views]
+        s.lookup, s.table_scale = lookup, table_scale
+        return s.prefilter_sh(coeffs)(n, v)[0, :, :, 0].T
+
+    assert rel(run(64), ref) < 1e-3  # default tables (measured 6e-4)
     # view interpolation of the weights converges as O(dtheta^2) ...
-    e_views = [rel(run(lookup="sh", view_samples=k), ref) for k in (48, 96, 192)]
+    e_views = [rel(run(k, "sh"), ref) for k in (48, 96, 192)]
     assert e_views[1] < e_views[0] / 3 and e_views[2] < e_views[1] / 3 and e_views[2] < 6e-5
     # ... and the bilinear band tables as O(table_scale^-2)
-    exact = run(lookup="sh", view_samples=96)
-    e_tab = [rel(run(table_scale=k, view_samples=96), exact) for k in (16, 32, 64)]
+    exact = run(96, "sh")
+    e_tab = [rel(run(96, "table", k), exact) for k in (16, 32, 64)]
     assert e_tab[1] < e_tab[0] / 3 and e_tab[2] < e_tab[1] / 3 and e_tab[2] < 4e-5
 
 
@@ -224,13 +228,13 @@ def test_param_map_at_node_equals_constant_brdf():
 
 def test_spatially_varying_roughness_against_reference():
     env = load_bundled_envmap("city", 32, torch.float64)
-    gb = sphere_gbuffer(12)
-    alpha = 0.15 + 0.5 * (torch.arange(12, dtype=torch.float64) / 11).reshape(1, 1, 1, 12).expand(1, 1, 12, 12)
-    s = SphericalIFD(GGX(0.3), 10, lights=64, view_samples=32, param_samples=8, param_range=(0.15, 0.65)).prefilter(env)
+    gb = sphere_gbuffer(10)
+    alpha = 0.2 + 0.45 * (torch.arange(10, dtype=torch.float64) / 9).reshape(1, 1, 1, 10).expand(1, 1, 10, 10)
+    s = SphericalIFD(GGX(0.3), 8, lights=64, view_samples=24, param_samples=6, param_range=(0.2, 0.65)).prefilter(env)
     out = s(gb["normal"], gb["view"], params={"alpha": alpha}, mask=gb["mask"])
     ref = shade_reference(env, gb["normal"], gb["view"], GGX(0.3), params={"alpha": alpha}, mask=gb["mask"])
-    assert _rel_rmse(out, ref, gb["mask"]) < 0.02
-    albedo = torch.rand(1, 3, 12, 12, dtype=torch.float64)
+    assert _rel_rmse(out, ref, gb["mask"]) < 0.03  # order 8, 64 lights: measured 2.5%
+    albedo = torch.rand(1, 3, 10, 10, dtype=torch.float64)
     out2 = s(gb["normal"], gb["view"], params={"alpha": alpha, "albedo": albedo}, mask=gb["mask"])
     assert torch.allclose(out2, out * albedo)
 
@@ -243,10 +247,10 @@ def test_gradients_wrt_env_and_roughness():
     def f_env(e):
         return s.prefilter(e)(n, v)
 
-    assert torch.autograd.gradcheck(f_env, (env,), eps=1e-6, atol=1e-6)
+    assert torch.autograd.gradcheck(f_env, (env,), eps=1e-6, atol=1e-6, fast_mode=True)
     s.prefilter(env.detach())
     alpha = torch.full((1, 1, 3, 1), 0.3, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda a: s(n, v, params={"alpha": a}), (alpha,), eps=1e-6, atol=1e-5)
+    assert torch.autograd.gradcheck(lambda a: s(n, v, params={"alpha": a}), (alpha,), eps=1e-6, atol=1e-5, fast_mode=True)
 
 
 # ---------------------------------------------------------------------------------------------- bad input

@@ -140,3 +140,98 @@ def _shade_pixel(p, n, v, t, aniso, pcoord, dirs, dir_of, sy, oy, sx, ox, atlas,
         out[p, 0] = acc0
         out[p, 1] = acc1
         out[p, 2] = acc2
+
+
+# BRDF codes of the fused light kernel (analytic BRDFs only; others use the torch path)
+LAMBERT, PHONG, GGX_CODE, ANISO_GGX = 0, 1, 2, 3
+
+
+@numba.njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
+def lights_kernel(n, v, t, aniso, pcoord, has_param, ldirs, lpow, code, color, a1, a2, out):
+    """Add ``Σ_k Φ_k ρ(ω_k, ω_o) max(n·ω_k, 0)`` to ``out`` (same frames as :func:`shade_kernel`)."""
+    P = n.shape[0]
+    K = ldirs.shape[0]
+    inv_pi = 1.0 / math.pi
+    for p in numba.prange(P):
+        nx, ny, nz = n[p, 0], n[p, 1], n[p, 2]
+        vx, vy, vz = v[p, 0], v[p, 1], v[p, 2]
+        vn = vx * nx + vy * ny + vz * nz
+        if vn <= 0.0:
+            continue
+        if aniso:
+            tx, ty, tz = t[p, 0], t[p, 1], t[p, 2]
+            tn = tx * nx + ty * ny + tz * nz
+            ax, ay, az = tx - tn * nx, ty - tn * ny, tz - tn * nz
+        else:
+            ax, ay, az = vx - vn * nx, vy - vn * ny, vz - vn * nz
+        an = math.sqrt(ax * ax + ay * ay + az * az)
+        if an < 1e-7:
+            if abs(nx) < 0.9:
+                ax, ay, az = 1.0 - nx * nx, -nx * ny, -nx * nz
+            else:
+                ax, ay, az = -ny * nx, 1.0 - ny * ny, -ny * nz
+            an = math.sqrt(ax * ax + ay * ay + az * az)
+        ax, ay, az = ax / an, ay / an, az / an
+        bx, by, bz = ny * az - nz * ay, nz * ax - nx * az, nx * ay - ny * ax
+        ox = vx * ax + vy * ay + vz * az
+        oy = vx * bx + vy * by + vz * bz
+        oz = vn
+        if aniso:
+            if ox < 0.0:
+                ax, ay, az, ox = -ax, -ay, -az, -ox
+            if oy < 0.0:
+                bx, by, bz, oy = -bx, -by, -bz, -oy
+        q1 = a1
+        q2 = a2
+        if has_param:
+            if code == ANISO_GGX:
+                q2 = pcoord[p]
+            else:
+                q1 = pcoord[p]
+        co = max(oz, 1e-12)
+        acc0 = 0.0
+        acc1 = 0.0
+        acc2 = 0.0
+        for k in range(K):
+            lx, ly, lz = ldirs[k, 0], ldirs[k, 1], ldirs[k, 2]
+            iz = lx * nx + ly * ny + lz * nz
+            if iz <= 0.0:
+                continue
+            ix = lx * ax + ly * ay + lz * az
+            iy = lx * bx + ly * by + lz * bz
+            r0 = r1 = r2 = 0.0
+            if code == LAMBERT:
+                r0, r1, r2 = color[0] * inv_pi, color[1] * inv_pi, color[2] * inv_pi
+            elif code == PHONG:
+                c = max(-ox * ix - oy * iy + oz * iz, 0.0)
+                val = (q1 + 2.0) / (2.0 * math.pi) * c**q1
+                r0, r1, r2 = color[0] * val, color[1] * val, color[2] * val
+            else:
+                hx, hy, hz = ix + ox, iy + oy, iz + oz
+                hn = max(math.sqrt(hx * hx + hy * hy + hz * hz), 1e-30)
+                hx, hy, hz = hx / hn, hy / hn, hz / hn
+                ci = max(iz, 1e-12)
+                if code == GGX_CODE:
+                    s2 = q1 * q1
+                    d = s2 / (math.pi * (hz * hz * (s2 - 1.0) + 1.0) ** 2)
+                    li = 0.5 * (math.sqrt(1.0 + s2 * (1.0 - ci * ci) / (ci * ci)) - 1.0)
+                    lo = 0.5 * (math.sqrt(1.0 + s2 * (1.0 - co * co) / (co * co)) - 1.0)
+                else:
+                    au, av = q1, q2
+                    e = (hx / au) ** 2 + (hy / av) ** 2 + hz * hz
+                    d = 1.0 / (math.pi * au * av * e * e)
+                    li = 0.5 * (math.sqrt(1.0 + (au * au * ix * ix + av * av * iy * iy) / (ci * ci)) - 1.0)
+                    lo = 0.5 * (math.sqrt(1.0 + (au * au * ox * ox + av * av * oy * oy) / (co * co)) - 1.0)
+                g2 = 1.0 / (1.0 + li + lo)
+                base = d * g2 / (4.0 * ci * co)
+                vh = min(max(ix * hx + iy * hy + iz * hz, 0.0), 1.0)
+                f5 = (1.0 - vh) ** 5
+                r0 = (color[0] + (1.0 - color[0]) * f5) * base
+                r1 = (color[1] + (1.0 - color[1]) * f5) * base
+                r2 = (color[2] + (1.0 - color[2]) * f5) * base
+            acc0 += r0 * iz * lpow[k, 0]
+            acc1 += r1 * iz * lpow[k, 1]
+            acc2 += r2 * iz * lpow[k, 2]
+        out[p, 0] += acc0
+        out[p, 1] += acc1
+        out[p, 2] += acc2

@@ -222,7 +222,9 @@ class SphericalIFD(torch.nn.Module):
         self.register_buffer("weights", wt.table, persistent=False)
         self._param_wt = None
         self.prefilter_seconds = None
-        self.env_sh = None
+        # filled by prefilter(); buffers so that .to(device) moves them (rebuildable: not persistent)
+        for name in ("env_sh", "atlas", "light_dirs", "light_power"):
+            self.register_buffer(name, None, persistent=False)
 
     # ------------------------------------------------------------------ prefilter
     def prefilter(self, env: torch.Tensor) -> "SphericalIFD":
@@ -376,13 +378,13 @@ class SphericalIFD(torch.nn.Module):
         on_cpu = all(x is None or not isinstance(x, torch.Tensor) or x.device.type == "cpu" for x in tensors)
         needs_grad = torch.is_grad_enabled() and (
             any(isinstance(x, torch.Tensor) and x.requires_grad for x in tensors)
-            or self.atlas.requires_grad or self.light_power.requires_grad
+            or (self.atlas is not None and self.atlas.requires_grad) or self.light_power.requires_grad
         )
         if self.backend == "numba":
             if not on_cpu or needs_grad:
                 raise ValueError("backend='numba' needs CPU tensors and no autograd; use backend='torch' or 'auto'")
             return True
-        return on_cpu and not needs_grad and self.atlas.dtype in (torch.float32, torch.float64)
+        return on_cpu and not needs_grad and self.atlas is not None
 
     def _numba_arrays(self, dtype, with_param: bool):
         key = (dtype, with_param)
@@ -424,6 +426,20 @@ class SphericalIFD(torch.nn.Module):
         shade_kernel(nn, vv, tt, t is not None, pc, arr["dirs"], arr["band_of"], arr["dir_of"], sy, oy, sx, ox,
                      arr["atlas"], arr["weights"], arr["theta_max"], out)
         res = torch.from_numpy(out)
+        spec = self._light_kernel_spec()
+        if self.light_dirs.shape[0] and spec is not None:
+            from ._shade_numba import lights_kernel
+
+            code, color, a1, a2 = spec
+            if p is not None:
+                pv = np.ascontiguousarray(p.detach().numpy().astype(npd))
+            else:
+                pv = np.zeros(1, dtype=npd)
+            lights_kernel(nn, vv, tt, t is not None, pv, p is not None,
+                          np.ascontiguousarray(self.light_dirs.detach().numpy().astype(npd)),
+                          np.ascontiguousarray(self.light_power.detach().numpy().astype(npd)),
+                          code, np.asarray(color, dtype=npd), float(a1), float(a2), out)
+            return torch.from_numpy(out).to(dtype)
         if self.light_dirs.shape[0]:
             lit = []
             for s0 in range(0, n.shape[0], self.chunk):
@@ -433,6 +449,23 @@ class SphericalIFD(torch.nn.Module):
                 lit.append(torch.where((wo[:, 2] > 0)[:, None], val, torch.zeros((), dtype=dtype)))
             res = res + torch.cat(lit).to(res.dtype)
         return res.to(dtype)
+
+    def _light_kernel_spec(self):
+        """(code, RGB colour, a1, a2) of an analytic BRDF for the fused light kernel, else None."""
+        from . import brdf as B
+        from ._shade_numba import ANISO_GGX, GGX_CODE, LAMBERT, PHONG
+
+        b = self.brdf
+        rgb = lambda c: tuple(c) * 3 if len(c) == 1 else tuple(c)  # noqa: E731
+        if type(b) is B.Lambert:
+            return LAMBERT, rgb(b.albedo), 0.0, 0.0
+        if type(b) is B.Phong:
+            return PHONG, rgb(b.albedo), b.exponent, 0.0
+        if type(b) is B.GGX:
+            return GGX_CODE, rgb(b.f0), b.alpha, 0.0
+        if type(b) is B.AnisotropicGGX:
+            return ANISO_GGX, rgb(b.f0), b.alpha_u, b.alpha_v
+        return None
 
     def _weights(self, wo: torch.Tensor, p: Optional[torch.Tensor]) -> torch.Tensor:
         """Interpolated IFD weights ``(C, s, P)`` for local views ``(P, 3)``."""
