@@ -167,6 +167,16 @@ def test_tol_stops_early():
     assert dec.kernel_error <= 1e-2 and dec.num_terms < 64
 
 
+def test_levels_and_min_sigma_are_honoured():
+    g = anisotropic_gaussian(5.0, 1.0)
+    one = decompose2d(g, terms=24, levels=1, min_sigma=1.2)
+    assert one.level_sigmas.tolist() == [1.2]
+    given = decompose2d(g, terms=24, levels=[2.0, 1.0])
+    assert set(given.level_sigmas.tolist()) <= {2.0, 1.0}
+    stack = torch.stack([g, anisotropic_gaussian(2.0, 2.0, size=g.shape[0])])
+    assert min(choose_level_sigmas(stack)) == min(choose_level_sigmas(g))  # the finest member decides
+
+
 def test_rasterize_transform_matches_closed_form():
     dec = Decomposition2d(torch.tensor([0.7, 0.3], dtype=torch.float64),
                           torch.tensor([[3.0, 0.0], [0.0, -2.0]], dtype=torch.float64),

@@ -458,20 +458,7 @@ def _build_impl(targets: torch.Tensor, terms, tol, levels, spacing, min_sigma, p
     """Shared driver: targets (P, Ky, Kx) float64 -> (weights, offsets, levels, level sigmas, errors)."""
     P, Ky, Kx = targets.shape
     merged = targets.abs().amax(dim=0)
-    if isinstance(levels, list):
-        sigmas = sorted(levels, reverse=True)
-    else:
-        finest = min(max(min_sigma, detail_scale(t)) for t in targets)
-        cap = max(spatial_scale(t) for t in targets) * 0.5
-        sigmas = [finest]
-        if isinstance(levels, int):
-            while len(sigmas) < levels:
-                sigmas.append(sigmas[-1] * 2.0)
-        else:
-            # at least two levels: a coarser one helps kernels whose finest detail is clamped at min_sigma
-            while sigmas[-1] * 2.0 <= max(cap, 2.0 * finest) * 1.0001:
-                sigmas.append(sigmas[-1] * 2.0)
-        sigmas = sorted(sigmas, reverse=True)
+    sigmas = choose_level_sigmas(targets, levels, min_sigma)
     ex, ey = energy_extent(merged, 1e-6)
     # atoms may sit up to one finest sigma outside the energy box (sharp edges are fitted from outside too)
     ex, ey = ex + min(sigmas), ey + min(sigmas)

@@ -97,21 +97,20 @@ def choose_level_sigmas(
     kernel: torch.Tensor,
     levels=None,
     min_sigma: float = 0.8,
-    detail_factor: float = 1.0,
 ) -> List[float]:
-    """Level sigmas (coarse to fine, halving per level) for a kernel.
+    """Level sigmas (coarse to fine, halving per level) for a kernel or a ``(P, K, K)`` stack of kernels.
 
-    The finest level is anchored at the kernel's finest detail (:func:`detail_scale` times
-    ``detail_factor``, at least ``min_sigma``), so e.g. a Gaussian of width ``sigma_v`` across is
-    fitted by atoms of exactly that width; coarser levels double up to half the kernel's largest
-    spatial standard deviation (at least two levels). ``levels`` overrides: an int keeps that many levels from the finest
-    up, a sequence gives the sigmas explicitly.
+    The finest level is anchored at the kernel's finest detail (:func:`detail_scale`, at least
+    ``min_sigma``; the finest over the members of a stack), so e.g. a Gaussian of width ``sigma_v``
+    across is fitted by atoms of exactly that width; coarser levels double up to half the largest
+    spatial standard deviation (at least two levels). ``levels`` overrides: an int keeps that many
+    levels from the finest up, a sequence gives the sigmas explicitly.
     """
     if levels is not None and not isinstance(levels, int):
-        sig = sorted((float(s) for s in levels), reverse=True)
-        return sig
-    finest = max(min_sigma, detail_factor * detail_scale(kernel))
-    cap = max(2.0 * finest, 0.5 * spatial_scale(kernel))
+        return sorted((float(s) for s in levels), reverse=True)
+    stack = kernel if kernel.dim() == 3 else kernel[None]
+    finest = min(max(min_sigma, detail_scale(k)) for k in stack)
+    cap = max(2.0 * finest, 0.5 * max(spatial_scale(k) for k in stack))
     sig = [finest]
     if isinstance(levels, int):
         for _ in range(levels - 1):
