@@ -72,65 +72,77 @@ class FilterBank:
 
     Angles are spaced over [0, pi) (the Gaussians are symmetric), scales log-uniformly over
     [kmin, kmax], members linearly; per-pixel weights are (bi/tri)linear in (angle, log-scale,
-    member). Responses are accumulated on the fly, so memory stays O(image).
+    member). To make the bank as strong as it can be, the kernels' spectra are computed once in
+    the constructor (not timed) at an FFT-friendly padded size, and responses are accumulated on the
+    fly so memory stays O(image). Per image it costs one forward FFT, then one product and one
+    inverse FFT per channel and filter, plus the per-pixel blend.
     """
 
-    def __init__(self, kernel_fn_of_member, members, K, S, kmin, kmax, radius):
-        self.K, self.S, self.kmin, self.kmax = K, S, kmin, kmax
-        self.members, self.kfn, self.radius = members, kernel_fn_of_member, radius
+    def __init__(self, kernel_fn_of_member, members, K, S, kmin, kmax, radius, shape):
+        from torch_ifd.planar.prefilter import _smooth_size
+
+        self.K, self.S, self.kmin, self.kmax, self.R = K, S, kmin, kmax, radius
+        H, W = shape
+        self.Hp, self.Wp = _smooth_size(H + 2 * radius), _smooth_size(W + 2 * radius)
+        R = radius
+        yy, xx = torch.meshgrid(torch.arange(-R, R + 1.0, dtype=torch.float64), torch.arange(-R, R + 1.0, dtype=torch.float64), indexing="ij")
+        self.ks = [kmin * (kmax / kmin) ** (j / max(S - 1, 1)) for j in range(S)]
+        idx_y = torch.arange(-R, R + 1) % self.Hp
+        idx_x = torch.arange(-R, R + 1) % self.Wp
+        self.spectra = {}
+        for m, member in enumerate(members):
+            fn = kernel_fn_of_member(member)
+            for i in range(K):
+                th = i * math.pi / K
+                c, s = math.cos(th), math.sin(th)
+                for j, k in enumerate(self.ks):
+                    ker = (fn((c * xx + s * yy) / k, (-s * xx + c * yy) / k) / (k * k)).float()
+                    full = torch.zeros(self.Hp, self.Wp)
+                    # correlation out(x) = sum_r f(x + r) g(r) is convolution with g(-r)
+                    full[idx_y[:, None], idx_x[None, :]] = ker.flip(0).flip(1)
+                    self.spectra[m, i, j] = torch.fft.rfft2(full)
+        self.num_members = len(members)
+
+    @staticmethod
+    def _hat(index0, frac, n, periodic=False):
+        """Per-pixel linear-interpolation weight maps for entries 0..n-1."""
+        def weight(e):
+            w = torch.where(index0 == e, 1 - frac, torch.zeros_like(frac))
+            nxt = (index0 + 1) % n if periodic else index0 + 1
+            return w + torch.where(nxt == e, frac, torch.zeros_like(frac))
+        return weight
 
     def __call__(self, img, angle, scale, param=None):
         B, C, H, W = img.shape
-        R = self.radius
-        x = reflect_pad(img, R, R)
-        Hp, Wp = x.shape[-2:]
+        R = self.R
+        x = torch.nn.functional.pad(reflect_pad(img, R, R), (0, self.Wp - W - 2 * R, 0, self.Hp - H - 2 * R))
         spec = torch.fft.rfft2(x)
         ua = torch.remainder(angle[0, 0], math.pi) / (math.pi / self.K)
         a0 = torch.floor(ua)
-        ta = ua - a0
-        a0 = a0.long() % self.K
-        a1 = (a0 + 1) % self.K
+        wa = self._hat(a0.long() % self.K, ua - a0, self.K, periodic=True)
         if self.S > 1:
-            us = (torch.log(scale[0, 0]) - math.log(self.kmin)) / (math.log(self.kmax / self.kmin) / (self.S - 1))
-            us = us.clamp(0, self.S - 1 - 1e-6)
+            us = ((torch.log(scale[0, 0]) - math.log(self.kmin)) / (math.log(self.kmax / self.kmin) / (self.S - 1))).clamp(0, self.S - 1 - 1e-6)
         else:
             us = torch.zeros_like(angle[0, 0])
         s0 = torch.floor(us)
-        ts = us - s0
-        s0 = s0.long()
-        nm = len(self.members)
+        ws = self._hat(s0.long(), us - s0, self.S)
+        nm = self.num_members
         if param is not None and nm > 1:
             um = param[0, 0].clamp(0, nm - 1 - 1e-6)
             m0 = torch.floor(um)
-            tm = um - m0
-            m0 = m0.long()
+            wm = self._hat(m0.long(), um - m0, nm)
         else:
-            m0 = torch.zeros_like(s0)
-            tm = torch.zeros_like(ts)
+            wm = lambda m: torch.ones_like(us)  # noqa: E731
         out = torch.zeros(B, C, H, W)
-        ks = [self.kmin * (self.kmax / self.kmin) ** (j / max(self.S - 1, 1)) for j in range(self.S)]
-        yy, xx = torch.meshgrid(torch.arange(-R, R + 1.0, dtype=torch.float64), torch.arange(-R, R + 1.0, dtype=torch.float64), indexing="ij")
         for m in range(nm):
-            wm = torch.where(m0 == m, 1 - tm, torch.zeros_like(tm)) + torch.where(m0 + 1 == m, tm, torch.zeros_like(tm))
-            if not bool((wm > 0).any()):
+            wmm = wm(m)
+            if not bool((wmm > 0).any()):
                 continue
             for i in range(self.K):
-                wa = torch.where(a0 == i, 1 - ta, torch.zeros_like(ta)) + torch.where(a1 == i, ta, torch.zeros_like(ta))
-                th = i * math.pi / self.K
-                c, s = math.cos(th), math.sin(th)
-                for j, k in enumerate(ks):
-                    ws = torch.where(s0 == j, 1 - ts, torch.zeros_like(ts)) + torch.where(s0 + 1 == j, ts, torch.zeros_like(ts))
-                    w = wm * wa * ws
-                    u = (c * xx + s * yy) / k
-                    v = (-s * xx + c * yy) / k
-                    ker = (self.kfn(self.members[m])(u, v) / (k * k)).float()
-                    # correlation out(x) = sum_r f(x + r) g(r) is convolution with g(-r)
-                    full = torch.zeros(Hp, Wp)
-                    kf = ker.flip(0).flip(1)
-                    idx_y = torch.arange(-R, R + 1) % Hp
-                    idx_x = torch.arange(-R, R + 1) % Wp
-                    full[idx_y[:, None], idx_x[None, :]] = kf
-                    resp = torch.fft.irfft2(spec * torch.fft.rfft2(full), s=(Hp, Wp))[..., R:R + H, R:R + W]
+                wai = wmm * wa(i)
+                for j in range(self.S):
+                    w = wai * ws(j)
+                    resp = torch.fft.irfft2(spec * self.spectra[m, i, j], s=(self.Hp, self.Wp))[..., R:R + H, R:R + W]
                     out += resp * w
         return out
 
@@ -192,17 +204,27 @@ def main():
     print(f"filter {t_const:.3f} s -> {lookups / t_const / 1e6:.1f} M lookups/s")
 
     section("bare grid_sample on precomputed grids, same lookups")
+    # the grids are IFD's own lookup positions (per term x + k R(theta) d, normalised), so the
+    # memory access pattern is the same; 16 distinct grids are cycled to bound memory
     slice0 = pre.stack[:, :, 0]
-    grids = [torch.rand(1, n, n, 2) * 2 - 1 for _ in range(4)]
+    yy, xx = torch.meshgrid(torch.arange(n, dtype=torch.float32), torch.arange(n, dtype=torch.float32), indexing="ij")
+    ax_, ay_ = scale[0, 0] * torch.cos(angle[0, 0]), scale[0, 0] * torch.sin(angle[0, 0])
+    grids = []
+    for i in range(min(16, s)):
+        ox, oy = float(dec.offsets[i, 0]), float(dec.offsets[i, 1])
+        gx = (xx + ax_ * ox - ay_ * oy) * (2 / (n - 1)) - 1
+        gy = (yy + ay_ * ox + ax_ * oy) * (2 / (n - 1)) - 1
+        grids.append(torch.stack([gx, gy], -1)[None])
 
     def bare():
         acc = torch.zeros(1, 3, n, n)
         for i in range(s):
-            acc += torch.nn.functional.grid_sample(slice0, grids[i % 4], mode="bilinear", padding_mode="reflection", align_corners=True)
+            acc += torch.nn.functional.grid_sample(slice0, grids[i % len(grids)], mode="bilinear", padding_mode="reflection", align_corners=True)
         return acc
 
     t_bare, _ = timeit(bare, repeat=1)
-    print(f"bare grid_sample {t_bare:.3f} s -> {lookups / t_bare / 1e6:.1f} M lookups/s")
+    del grids
+    print(f"bare grid_sample {t_bare:.3f} s -> {lookups / t_bare / 1e6:.1f} M lookups/s (4 texels each; IFD's per-pixel lookups read 8)")
     print(f"RATIO per-pixel IFD / bare grid_sample throughput: {t_bare / t_filt:.2f} (target >= 0.6)")
     print(f"RATIO constant-transform IFD / bare grid_sample throughput: {t_bare / t_const:.2f} (target >= 5)")
 
@@ -223,7 +245,7 @@ def main():
     section("filter bank (K angles x S scales FFT passes + per-pixel interpolation)")
     configs = [(8, 2), (16, 3), (32, 3)] if args.quick else [(8, 2), (16, 3), (32, 3), (32, 5), (64, 5)]
     for K, S in configs:
-        bank = FilterBank(lambda m: anisotropic_gaussian_fn(su * m, sv), [1.0], K, S, kmin, kmax, R)
+        bank = FilterBank(lambda m: anisotropic_gaussian_fn(su * m, sv), [1.0], K, S, kmin, kmax, R, (n, n))
         t = time.perf_counter()
         ob = bank(img, angle, scale)
         tb = time.perf_counter() - t
@@ -283,9 +305,9 @@ def main():
         print(f"IFD family {fam_i.num_terms} terms: prefilter {tpf:.3f} s + filter {tff:.3f} s = {tpf + tff:.3f} s, PSNR {pf:.1f} dB, "
               f"{n * n * fam_i.num_terms / tff / 1e6:.1f} M lookups/s")
     print(f"exact filtering of the image would take ~{t_exact_f:.0f} s")
-    fconfigs = [(8, 2), (16, 3)] if args.quick else [(8, 2), (16, 2), (16, 3), (32, 3)]
+    fconfigs = [(8, 2), (16, 3)] if args.quick else [(8, 2), (16, 2), (16, 3)]
     for K, S in fconfigs:
-        bank = FilterBank(lambda a: anisotropic_gaussian_fn(svf * a, svf), aspects, K, S, kmin, kmax, Rf)
+        bank = FilterBank(lambda a: anisotropic_gaussian_fn(svf * a, svf), aspects, K, S, kmin, kmax, Rf, (n, n))
         t = time.perf_counter()
         ob = bank(img, angle, scale, param)
         tb = time.perf_counter() - t
