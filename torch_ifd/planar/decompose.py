@@ -13,15 +13,21 @@ Fitting (:func:`decompose2d`):
 1. **Dictionary** (:mod:`torch_ifd.planar.dictionary`): Gaussian levels halving in width, the finest
    anchored at the filter's finest detail (at least ``min_sigma = 0.8`` px), centres on a grid of
    spacing ``spacing * sigma_l`` over the filter's energy box, atoms far from its energy pruned.
-2. **Support** by the lasso (paper Eq. 4) on unit-norm atoms, solved with SpaRSA
-   (:func:`torch_ifd.sparse.sparsa`) along a warm-started decreasing path of ``lambda``, refined by
-   bisection until the support has at most ``terms`` atoms (or the debiased fit reaches ``tol``).
-3. **Debiasing**: least squares on the support, constrained so that the weights sum to the
-   filter's sum exactly (``preserve_sum``): a normalised blur keeps constant images constant, a
-   derivative filter sends them to zero.
-4. **Greedy completion**: while the support is smaller than ``terms`` (the lasso support jumps in
-   steps), add the atom most correlated with the residual and re-debias (orthogonal matching pursuit
-   steps), so the budget of terms is used.
+2. **Support** by the lasso (paper Eq. 4) on unit-norm atoms and a unit-norm target, solved with
+   SpaRSA (:func:`torch_ifd.sparse.sparsa`) along a warm-started decreasing path of ``lambda``
+   (ratio 1/2), refined by bisection on ``log lambda`` until the support holds about half of
+   ``terms`` atoms, or earlier when the debiased fit reaches 1e-3 (or ``tol``) or stops improving.
+3. **Debiasing**: least squares on the support (SpaRSA's debiasing phase).
+4. **Greedy completion**: while the support is smaller than ``terms`` and the error above ``tol``
+   (1e-5 without ``tol``), add the atom most correlated with the residual and re-debias
+   (orthogonal matching pursuit steps with an incrementally updated Gram matrix). Measured on
+   anisotropic Gaussians, "lasso to half the budget, then greedy" beat "lasso to the full budget"
+   by 18-24 dB in the image domain at 64-128 terms (aspects 8-16).
+5. **Final debias at full resolution**, constrained to ``sum(w) = sum(g)`` exactly (``preserve_sum``):
+   with unit-sum prefilter kernels a normalised blur keeps constant images constant and a
+   derivative filter sends them to zero. Wide kernels (finest detail and atoms >= 2 px) are fitted
+   in steps 1-4 on a grid of every ``q``-th pixel (Gaussians are scale invariant), which cuts the
+   cost by ``~q^2``; this last step and ``kernel_error`` use the full-resolution grid.
 
 Families (:func:`decompose2d_family`) use the group lasso (L2,1 penalty: each atom's weights over all
 members form one group), so all members share **one** support and weights interpolate linearly.
@@ -516,8 +522,10 @@ def decompose2d(
     kernel : Tensor
         ``(K_y, K_x)`` filter, odd sizes, canonical frame, pixel units (any floating dtype; fitted in float64).
     terms : int
-        Maximum number of atoms ``s`` (the lookups per output value). The lasso support is pushed to
-        the budget, then completed greedily, so the result has ``terms`` atoms unless ``tol`` is met earlier.
+        Maximum number of atoms ``s`` (the lookups per output value). The lasso support is grown to
+        about half the budget, then completed greedily, so the result has ``terms`` atoms unless
+        ``tol`` (or, without ``tol``, a relative error of 1e-5) is reached earlier or the pruned
+        dictionary runs out of atoms.
     tol : float, optional
         Stop as soon as the relative kernel error ``||fit - g|| / ||g||`` is ``<= tol`` (``terms`` stays a cap).
     levels : int or sequence of float, optional
