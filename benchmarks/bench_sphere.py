@@ -109,7 +109,7 @@ def section_tables(order=12):
     t = time.perf_counter()
     s = SphericalIFD(GGX(0.3), order, lights=0)
     s._param_table()
-    print(f"GGX alpha-parameter table (16 alphas in [0.05, 1]): {time.perf_counter() - t:.2f} s")
+    print(f"GGX alpha-parameter table (16 alphas in [0.1, 1]): {time.perf_counter() - t:.2f} s")
 
 
 def section_accuracy(heights=(64, 128), size=24, names=None):

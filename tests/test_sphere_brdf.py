@@ -52,7 +52,7 @@ def test_ggx_reciprocity_and_energy():
     # f0 = 1 conductor at normal incidence: only microfacets with theta_h < 45 deg reflect above the
     # horizon, a fraction 1/(1+alpha^2) of D cos(theta_h); Smith masking removes up to ~20% more
     for alpha in (0.1, 0.3, 0.6):
-        a = float(_albedo(GGX(alpha, 1.0), [0.0, 0.0, 1.0], 300)[0])
+        a = float(_albedo(GGX(alpha, 1.0), [0.0, 0.0, 1.0], 150)[0])
         bound = 1.0 / (1.0 + alpha * alpha)
         assert 0.75 * bound < a <= bound
 

@@ -113,11 +113,11 @@ class Phong(BRDF):
 
     ``r = (-wo_x, -wo_y, wo_z)`` is the mirror direction of ``wo``. ``exponent`` ``n >= 0``; ``albedo``
     ``k_s`` (float or RGB). Spatially varying parameter: ``exponent`` (tabulated geometrically over
-    ``[1, 1000]``).
+    ``[1, 300]`` by default; see ``SphericalIFD(param_range=...)``).
     """
 
     param_name = "exponent"
-    param_range = (1.0, 1000.0)
+    param_range = (1.0, 300.0)
     param_log = True
 
     def __init__(self, exponent: float = 32.0, albedo: ColorLike = 1.0):
@@ -156,11 +156,12 @@ class GGX(BRDF):
     with :math:`\\Lambda = (\\sqrt{1+\\alpha^2\\tan^2\\theta}-1)/2` and Schlick's Fresnel
     :math:`F = f_0 + (1-f_0)(1-\\omega_i\\cdot h)^5`. ``alpha`` is the usual GGX roughness (not squared);
     ``f0=1`` gives a perfect mirror-coloured conductor. Spatially varying parameter: ``alpha``
-    (tabulated geometrically over ``[0.05, 1]``).
+    (tabulated geometrically over ``[0.1, 1]`` by default; narrower lobes need finer slice
+    quadrature, whose cost grows as ``alpha**-2``; see ``SphericalIFD(param_range=...)``).
     """
 
     param_name = "alpha"
-    param_range = (0.05, 1.0)
+    param_range = (0.1, 1.0)
     param_log = True
 
     def __init__(self, alpha: float = 0.3, f0: ColorLike = 0.04):
@@ -196,12 +197,12 @@ class AnisotropicGGX(BRDF):
 
     with height-correlated Smith :math:`G_2` and Schlick Fresnel as in :class:`GGX`. Needs a
     ``tangent`` when shading. Spatially varying parameter: ``alpha_v`` (``alpha_u`` fixed; tabulated
-    geometrically over ``[0.05, 1]``), which sweeps the anisotropy.
+    geometrically over ``[0.1, 1]`` by default), which sweeps the anisotropy.
     """
 
     isotropic = False
     param_name = "alpha_v"
-    param_range = (0.05, 1.0)
+    param_range = (0.1, 1.0)
     param_log = True
 
     def __init__(self, alpha_u: float = 0.2, alpha_v: float = 0.5, f0: ColorLike = 0.04):

@@ -387,12 +387,12 @@ class SphericalIFD(torch.nn.Module):
         return on_cpu and not needs_grad and self.atlas is not None
 
     def _numba_arrays(self, dtype, with_param: bool):
-        key = (dtype, with_param)
+        key = (torch.float64, with_param)
         if key not in self._numba_cache:
             wt = self._param_table() if with_param else self._wt
             C, S = wt.channels, self.order**2
             tab = wt.table.reshape(C, S, *wt.table.shape[1:]).permute(2, 3, 4, 0, 1).contiguous()
-            npd = np.float32 if dtype == torch.float32 else np.float64
+            npd = np.float64  # one compiled signature per kernel; results are cast back to the input dtype
             geo = [g.numpy().astype(npd) for g in self._texel_geometry]
             self._numba_cache[key] = dict(
                 dirs=self.directions.numpy().astype(npd),
@@ -411,7 +411,7 @@ class SphericalIFD(torch.nn.Module):
 
         dtype = n.dtype
         arr = self._numba_arrays(dtype, p is not None)
-        npd = np.float32 if dtype == torch.float32 else np.float64
+        npd = np.float64  # one compiled signature per kernel; results are cast back to the input dtype
         nn = np.ascontiguousarray(n.detach().numpy().astype(npd))
         vv = np.ascontiguousarray(v.detach().numpy().astype(npd))
         tt = nn if t is None else np.ascontiguousarray(t.detach().numpy().astype(npd))
