@@ -42,7 +42,7 @@ import torch
 
 from .._checks import check_int, check_real
 from ..sparse import debias_normal, operator_norm_squared, sparsa
-from .dictionary import GaussianDictionary, choose_level_sigmas, detail_scale, energy_extent, spatial_scale
+from .dictionary import _SIGNED_FACTOR, GaussianDictionary, _signed, choose_level_sigmas, detail_scale, energy_extent
 from .kernels import check_kernel
 
 __all__ = ["Decomposition2d", "decompose2d", "decompose2d_family"]
@@ -462,9 +462,23 @@ def _build(*args, **kwargs):
 def _build_impl(targets: torch.Tensor, terms, tol, levels, spacing, min_sigma, prune, preserve_sum, group, ridge,
                 refine=True):
     """Shared driver: targets (P, Ky, Kx) float64 -> (weights, offsets, levels, level sigmas, errors)."""
+    candidates = [choose_level_sigmas(targets, levels, min_sigma)]
+    if levels is None and any(_signed(t) for t in targets):
+        other = choose_level_sigmas(targets, levels, min_sigma, signed_factor=_SIGNED_FACTOR)
+        if other != candidates[0]:
+            candidates.append(other)
+    best = None
+    for sigmas in candidates:
+        result = _fit_on_levels(targets, sigmas, terms, tol, spacing, prune, preserve_sum, group, ridge, refine)
+        if best is None or float(result[-1].max()) < float(best[-1].max()):
+            best = result
+    return best
+
+
+def _fit_on_levels(targets, sigmas, terms, tol, spacing, prune, preserve_sum, group, ridge, refine):
+    """Fit on a dictionary with the given level sigmas (coarse to fine)."""
     P, Ky, Kx = targets.shape
     merged = targets.abs().amax(dim=0)
-    sigmas = choose_level_sigmas(targets, levels, min_sigma)
     ex, ey = energy_extent(merged, 1e-6)
     # atoms may sit up to one finest sigma outside the energy box (sharp edges are fitted from outside too)
     ex, ey = ex + min(sigmas), ey + min(sigmas)

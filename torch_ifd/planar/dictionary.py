@@ -93,23 +93,40 @@ def spatial_scale(kernel: torch.Tensor) -> float:
     return float(torch.sqrt(lam))
 
 
+# Band-pass (signed) kernels such as Gaussian derivatives have spectra ~ |omega|^n G(omega): the
+# spectral moment sees their high-frequency weighting and reports sigma/sqrt(3) (first derivative) or
+# sigma/sqrt(5) (second), finer than the atoms they are best built from, unless the detail comes
+# from the Gaussian profile across (a derivative along the long axis). decompose2d therefore fits
+# signed kernels with both anchors (1x and _SIGNED_FACTOR x) and keeps the better fit. Measured on
+# Gaussian derivatives (64 terms, image domain): the 1.4x anchor gains 5-15 dB where it wins
+# (e.g. yy of 4x2 px: 55 -> 65 dB, y of 8x2: 56 -> 67 dB).
+_SIGNED_FACTOR = 1.4
+
+
+def _signed(kernel: torch.Tensor) -> bool:
+    """Whether a kernel has significant negative lobes (a derivative-like, band-pass filter)."""
+    return bool(kernel.min() < -1e-3 * kernel.abs().max())
+
+
 def choose_level_sigmas(
     kernel: torch.Tensor,
     levels=None,
     min_sigma: float = 0.8,
+    signed_factor: float = 1.0,
 ) -> List[float]:
     """Level sigmas (coarse to fine, halving per level) for a kernel or a ``(P, K, K)`` stack of kernels.
 
-    The finest level is anchored at the kernel's finest detail (:func:`detail_scale`, at least
-    ``min_sigma``; the finest over the members of a stack), so e.g. a Gaussian of width ``sigma_v``
-    across is fitted by atoms of exactly that width; coarser levels double up to half the largest
+    The finest level is anchored at the kernel's finest detail (:func:`detail_scale`, times
+    ``signed_factor`` for kernels with negative lobes, at least ``min_sigma``; the finest over the
+    members of a stack), so e.g. a Gaussian of width ``sigma_v`` across is fitted by atoms of exactly
+    that width; coarser levels double up to half the largest
     spatial standard deviation (at least two levels). ``levels`` overrides: an int keeps that many
     levels from the finest up, a sequence gives the sigmas explicitly.
     """
     if levels is not None and not isinstance(levels, int):
         return sorted((float(s) for s in levels), reverse=True)
     stack = kernel if kernel.dim() == 3 else kernel[None]
-    finest = min(max(min_sigma, detail_scale(k)) for k in stack)
+    finest = min(max(min_sigma, signed_factor * detail_scale(k) if _signed(k) else detail_scale(k)) for k in stack)
     cap = max(2.0 * finest, 0.5 * max(spatial_scale(k) for k in stack))
     sig = [finest]
     if isinstance(levels, int):
