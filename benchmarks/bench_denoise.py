@@ -133,13 +133,14 @@ def tune(cases, quick):
 
 
 def timed(fn, *args, repeats=3):
-    """Result and the best of ``repeats`` wall-clock times (robust to other load on the machine)."""
-    best = float("inf")
+    """Result, best of ``repeats`` wall-clock times and best process CPU time (all threads)."""
+    best, cpu = float("inf"), float("inf")
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn(*args)
         best = min(best, time.perf_counter() - t0)
-    return out, best
+        cpu = min(cpu, time.process_time() - c0)
+    return out, best, cpu
 
 
 # peak RSS of the child itself: VmHWM of its own address space (ru_maxrss would include the RSS this
@@ -179,6 +180,7 @@ def main(argv=None):
     ap.add_argument("--4k", dest="uhd", action="store_true", help="also measure peak memory on a 4K image")
     ap.add_argument("--threads", type=int, default=None, help="torch/numba threads for ours (default: library default)")
     ap.add_argument("--images", default=",".join(IMAGES), help="comma-separated skimage image names")
+    ap.add_argument("--fixed", action="store_true", help="skip tuning, use the previously tuned baseline values")
     ap.add_argument("--repeats", type=int, default=3, help="timing: best of this many calls per method (default 3)")
     args = ap.parse_args(argv)
     if args.threads:
@@ -200,8 +202,12 @@ def main(argv=None):
 
     print(f"torch {torch.__version__}, {torch.get_num_threads()} torch threads, {os.cpu_count()} CPUs")
     t0 = time.perf_counter()
-    params = tune([c for c in cases if c["name"] in TUNING], args.quick)
-    print(f"baselines tuned on {', '.join(TUNING)} in {time.perf_counter() - t0:.0f} s: "
+    if args.fixed:  # the values the full tuning picked (see docs/_static/bench_denoise.txt)
+        params = {"gaussian_sigma": {0.05: 0.7, 0.1: 1.0}, "tv_factor": 0.8, "bilateral": (1.0, 1.5)}
+    else:
+        params = tune([c for c in cases if c["name"] in TUNING], args.quick)
+    how = "fixed (tuned earlier)" if args.fixed else f"tuned on {', '.join(TUNING)} in {time.perf_counter() - t0:.0f} s"
+    print(f"baselines {how}: "
           f"gaussian sigma {params['gaussian_sigma']}, TV weight = {params['tv_factor']} * sigma_hat, "
           f"bilateral sigma_color = {params['bilateral'][0]} * sigma_hat, sigma_spatial = {params['bilateral'][1]}")
     ours(cases[0]["noisy"], params)  # warm-up: numba JIT and decomposition loading
@@ -211,20 +217,21 @@ def main(argv=None):
         p = dict(params, sigma_hat=c["sigma_hat"], level=c["sigma"])
         row = dict(name=c["name"], sigma=c["sigma"], noisy=psnr(c["clean"], c["noisy"]))
         for m in METHODS:
-            out, dt = timed(RUN[m], c["noisy"], p, repeats=args.repeats)
-            row[m] = (psnr(c["clean"], out), ssim(c["clean"], out), dt)
+            out, dt, cpu = timed(RUN[m], c["noisy"], p, repeats=args.repeats)
+            row[m] = (psnr(c["clean"], out), ssim(c["clean"], out), dt, cpu)
         rows.append(row)
         print(f"{c['name']:>9} s={c['sigma']:.2f} noisy {row['noisy']:5.2f} | " + " | ".join(
             f"{m.split()[0]} {row[m][0]:5.2f} {row[m][1]:.3f} {row[m][2]:6.2f}s" for m in METHODS), flush=True)
 
     def table(sel, title):
         print(f"\n{title} ({len(sel)} cases)")
-        print(f"{'method':>14} | {'PSNR dB':>8} | {'SSIM':>6} | {'time s':>7}")
+        print(f"{'method':>14} | {'PSNR dB':>8} | {'SSIM':>6} | {'time s':>7} | {'CPU s':>6}")
         for m in METHODS:
             ps = np.mean([r[m][0] for r in sel])
             ss = np.mean([r[m][1] for r in sel])
             ts = np.mean([r[m][2] for r in sel])
-            print(f"{m:>14} | {ps:8.2f} | {ss:6.3f} | {ts:7.2f}")
+            cs = np.mean([r[m][3] for r in sel])
+            print(f"{m:>14} | {ps:8.2f} | {ss:6.3f} | {ts:7.2f} | {cs:6.2f}")
 
     print("\nper case: PSNR dB / SSIM / seconds")
     print("| image | noise | noisy | " + " | ".join(METHODS) + " |")
@@ -243,7 +250,9 @@ def main(argv=None):
     for m in ("gaussian", "bilateral", "tv_chambolle"):
         verdict = "MET" if mean["ours (IFD)"] > mean[m] else "MISSED"
         print(f"  mean PSNR ours {mean['ours (IFD)']:.2f} dB vs {m} {mean[m]:.2f} dB: {verdict} ({mean['ours (IFD)'] - mean[m]:+.2f} dB)")
-    print(f"  speed vs NL-means (mean time ratio): {speed:.1f}x: {'MET' if speed >= 10 else 'MISSED'} (target >= 10x)")
+    cpu_speed = np.mean([r["nl_means"][3] for r in rows]) / np.mean([r["ours (IFD)"][3] for r in rows])
+    print(f"  speed vs NL-means (mean wall-time ratio): {speed:.1f}x: {'MET' if speed >= 10 else 'MISSED'} (target >= 10x);"
+          f" CPU-time ratio {cpu_speed:.1f}x")
 
     if args.uhd:
         with tempfile.TemporaryDirectory() as tmp:
