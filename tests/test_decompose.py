@@ -157,7 +157,12 @@ def test_thin_filter_more_terms_better():
 def test_second_derivative_fit():
     g = gaussian_derivative(3.0, 2.0, order="yy")
     dec = decompose2d(g, terms=48)
-    assert _psnr(dec.rasterize().numpy(), g.numpy(), derivative=True) > 43.0
+    psnr = _psnr(dec.rasterize().numpy(), g.numpy(), derivative=True)
+    assert psnr > 50.0
+    # the coarser anchor chosen for signed kernels beats anchoring at the spectral detail sigma/sqrt(5)
+    fine = decompose2d(g, terms=48, levels=[2 * detail_scale(g), detail_scale(g)])
+    assert dec.kernel_error < fine.kernel_error
+    assert psnr > _psnr(fine.rasterize().numpy(), g.numpy(), derivative=True)
     assert abs(float(dec.weights.sum()) - float(g.sum())) < 1e-12  # constant images go to ~0
 
 
