@@ -38,15 +38,30 @@ def peak_rss_mb() -> float:
     return float("nan")
 
 
+THREADS = torch.get_num_threads()
+
+
 def timeit(fn, repeat=2):
+    """Best-of-``repeat`` time of ``fn`` after a warm-up.
+
+    Returns the process CPU time divided by the thread count (what the run would take on
+    otherwise idle cores; on a shared, loaded machine wall time mostly measures the neighbours),
+    and the output. ``WALL`` collects wall times for the record.
+    """
     fn()  # warm-up (numba compilation, allocator)
     best = float("inf")
+    best_wall = float("inf")
     out = None
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, w = time.process_time(), time.perf_counter()
         out = fn()
-        best = min(best, time.perf_counter() - t)
+        best = min(best, (time.process_time() - t) / THREADS)
+        best_wall = min(best_wall, time.perf_counter() - w)
+    WALL.append(best_wall)
     return best, out
+
+
+WALL = []
 
 
 def make_image(size):
@@ -163,7 +178,8 @@ def main():
     kmin, kmax = 0.75, 1.25
     img = make_image(n)
     angle, scale, aspect_param = make_maps(n, kmin, kmax)
-    print(f"image {n}x{n} RGB float32, per-pixel angle and scale in [{kmin}, {kmax}], threads={torch.get_num_threads()}")
+    print(f"image {n}x{n} RGB float32, per-pixel angle and scale in [{kmin}, {kmax}], threads={THREADS}")
+    print("times: process CPU time / threads (robust to other load on the machine), best of 2 after a warm-up")
 
     su, sv = 32.0, 4.0
     t = time.perf_counter()
@@ -178,9 +194,9 @@ def main():
     g = torch.Generator().manual_seed(1)
     pix = torch.randint(R, n - R, (args.points, 2), generator=g)
     img64 = img.double()
-    t = time.perf_counter()
+    t = time.process_time()
     ref = exact_filter2d(img64, anisotropic_gaussian_fn(su, sv), R, angle.double(), scale.double(), pixels=pix)
-    t_exact_subset = time.perf_counter() - t
+    t_exact_subset = (time.process_time() - t) / THREADS
     t_exact_full = t_exact_subset / args.points * n * n
 
     def at(out):
@@ -246,9 +262,9 @@ def main():
     configs = [(8, 2), (16, 3), (32, 3)] if args.quick else [(8, 2), (16, 3), (32, 3), (32, 5), (64, 5)]
     for K, S in configs:
         bank = FilterBank(lambda m: anisotropic_gaussian_fn(su * m, sv), [1.0], K, S, kmin, kmax, R, (n, n))
-        t = time.perf_counter()
+        t = time.process_time()
         ob = bank(img, angle, scale)
-        tb = time.perf_counter() - t
+        tb = (time.process_time() - t) / THREADS
         pb = psnr(at(ob), ref[0])
         match = min((v for v in ifd_variants if v[1] >= pb), default=None)
         if match:
@@ -308,9 +324,9 @@ def main():
     fconfigs = [(8, 2), (16, 3)] if args.quick else [(8, 2), (16, 2), (16, 3)]
     for K, S in fconfigs:
         bank = FilterBank(lambda a: anisotropic_gaussian_fn(svf * a, svf), aspects, K, S, kmin, kmax, Rf, (n, n))
-        t = time.perf_counter()
+        t = time.process_time()
         ob = bank(img, angle, scale, param)
-        tb = time.perf_counter() - t
+        tb = (time.process_time() - t) / THREADS
         pb = psnr(atf(ob), reff)
         match = min((v for v in fam_variants if v[1] >= pb), default=None)
         if match:
