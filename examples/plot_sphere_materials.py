@@ -3,12 +3,13 @@ Spherical IFD: glossiness, anisotropy and textured BRDFs (paper Figures 7-9)
 ============================================================================
 
 Once an environment map is prefiltered (one table per SH band, O(N n) time), any BRDF costs the
-same N^2 lookups per pixel, whatever its width, orientation or shape:
+same N^2 lookups per pixel, whatever its width, orientation or shape (N = 16 here):
 
 * **Glossiness** (Figure 7): a diffuse and a glossy GGX sphere under each of the five shipped CC0
-  maps; the diffuse lobe is wide, the glossy one narrow, the cost is the same.
-* **Anisotropy** (Figure 8): anisotropic GGX with ``alpha_u = 0.15`` along the tangent (the
-  direction of increasing longitude) and ``alpha_v`` going from 0.15 (isotropic) to 0.8; the
+  maps; the diffuse lobe is wide, the glossy one (GGX 0.25) narrow, the cost is the same.
+  Narrower lobes need more bands: GGX 0.1 at N = 12 visibly rings.
+* **Anisotropy** (Figure 8): anisotropic GGX with ``alpha_u = 0.25`` along the tangent (the
+  direction of increasing longitude) and ``alpha_v`` going from 0.25 (isotropic) to 0.9; the
   highlight stretches along the latitude lines.
 * **Textured BRDFs** (Figure 9): a height-field-free demo of spatially varying filters on one
   sphere, where a stripe texture drives ``alpha_v`` of the anisotropic lobe per pixel (IFD weights
@@ -59,7 +60,7 @@ def main():
     ap = argparse.ArgumentParser(description="spherical IFD material figures")
     ap.add_argument("--out", default="out")
     ap.add_argument("--size", type=int, default=160)
-    ap.add_argument("--order", type=int, default=12)
+    ap.add_argument("--order", type=int, default=16)
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
     gb = sphere_gbuffer(args.size, dtype=torch.float32)
@@ -69,14 +70,14 @@ def main():
     # Figure 7: glossiness x maps
     names = bundled_envmap_names()
     diffuse = SphericalIFD(Lambert(0.8), N, lights=64)
-    glossy = SphericalIFD(GGX(0.1, 0.9), N, lights=256)
+    glossy = SphericalIFD(GGX(0.25, 0.9), N, lights=256)
     fig, axes = plt.subplots(2, len(names), figsize=(2.4 * len(names), 5))
     for c, name in enumerate(names):
         env = load_bundled_envmap(name, 256)
         for r, s in enumerate((diffuse, glossy)):
             img = s.prefilter(env)(n, v, mask=m)
             axes[r, c].imshow(tonemap(img, exposure_of(img, m)))
-            axes[r, c].set_title(f"{name}: {'Lambert' if r == 0 else 'GGX 0.1'}", fontsize=8)
+            axes[r, c].set_title(f"{name}: {'Lambert' if r == 0 else 'GGX 0.25'}", fontsize=8)
     for a in axes.flat:
         a.set_xticks([])
         a.set_yticks([])
@@ -86,12 +87,12 @@ def main():
 
     # Figure 8: anisotropy sweep
     env = load_bundled_envmap("courtyard", 256)
-    alphas = (0.15, 0.3, 0.5, 0.8)
+    alphas = (0.25, 0.4, 0.6, 0.9)
     fig, axes = plt.subplots(1, len(alphas), figsize=(2.6 * len(alphas), 2.8))
     for c, av in enumerate(alphas):
-        img = SphericalIFD(AnisotropicGGX(0.15, av, 0.9), N, lights=256).prefilter(env)(n, v, t, mask=m)
+        img = SphericalIFD(AnisotropicGGX(0.25, av, 0.9), N, lights=256).prefilter(env)(n, v, t, mask=m)
         axes[c].imshow(tonemap(img, exposure_of(img, m)))
-        axes[c].set_title(f"alpha_u 0.15, alpha_v {av}", fontsize=8)
+        axes[c].set_title(f"alpha_u 0.25, alpha_v {av}", fontsize=8)
         axes[c].set_xticks([])
         axes[c].set_yticks([])
     fig.tight_layout()
@@ -102,11 +103,11 @@ def main():
     H = args.size
     cols = torch.arange(H, dtype=torch.float32)
     stripes = 0.5 + 0.5 * torch.sin(cols / H * 6 * 3.14159)
-    alpha_v = (0.15 + 0.6 * stripes).reshape(1, 1, 1, H).expand(1, 1, H, H).contiguous()
+    alpha_v = (0.25 + 0.6 * stripes).reshape(1, 1, 1, H).expand(1, 1, H, H).contiguous()
     ii, jj = torch.meshgrid(cols, cols, indexing="ij")
     checker = (((ii // (H / 8)).long() + (jj // (H / 8)).long()) % 2).float()
     albedo = torch.stack([0.2 + 0.6 * checker, 0.2 + 0.3 * checker, 0.6 - 0.4 * checker])[None]
-    spec = SphericalIFD(AnisotropicGGX(0.15, 0.5, 0.9), N, lights=256, param_range=(0.15, 0.75), param_samples=8).prefilter(env)
+    spec = SphericalIFD(AnisotropicGGX(0.25, 0.5, 0.9), N, lights=256, param_range=(0.25, 0.85), param_samples=8).prefilter(env)
     diff = SphericalIFD(Lambert(1.0), 8, lights=64).prefilter(env)
     a = spec(n, v, t, params={"alpha_v": alpha_v}, mask=m)
     b = diff(n, v, params={"albedo": albedo}, mask=m)
