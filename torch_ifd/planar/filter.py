@@ -29,6 +29,7 @@ the outermost pixel centres, for any reach (images smaller than the filter work)
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple, Union
@@ -338,13 +339,18 @@ def _torch_gather(
     return out
 
 
+@functools.lru_cache(maxsize=8)
+def _tile_order_cpu(H: int, W: int, tile: int) -> torch.Tensor:
+    Hp, Wp = -(-H // tile) * tile, -(-W // tile) * tile
+    idx = torch.arange(Hp * Wp).view(Hp // tile, tile, Wp // tile, tile).permute(0, 2, 1, 3).reshape(-1)
+    y, x = idx // Wp, idx % Wp
+    keep = (y < H) & (x < W)  # drop the padding of partial tiles
+    return (y * W + x)[keep]
+
+
 def _tile_order(H: int, W: int, device, tile: int = 16) -> torch.Tensor:
     """Permutation of the ``H * W`` row-major pixel indices that visits ``tile x tile`` blocks in turn."""
-    y = torch.arange(H, device=device).view(-1, 1).expand(H, W)
-    x = torch.arange(W, device=device).view(1, -1).expand(H, W)
-    tiles_x = -(-W // tile)
-    key = ((y // tile) * tiles_x + (x // tile)) * (tile * tile) + (y % tile) * tile + (x % tile)
-    return torch.argsort(key.reshape(-1))
+    return _tile_order_cpu(H, W, tile).to(device)
 
 
 def _numba_gather(pre, cx, cy, ax, ay, zs, pmap, weights, offsets, term_z) -> torch.Tensor:
