@@ -177,7 +177,7 @@ def section_exactness():
     ref = _band_limited_oracle(coeffs, order, gn, gv, brdf)
     for kw in (dict(), dict(table_scale=32), dict(table_scale=64, view_samples=256), dict(lookup="sh"),
                dict(lookup="sh", view_samples=256), dict(lookup="sh", view_samples=1024),
-               dict(lookup="sh", view_samples=2048)):
+               dict(lookup="sh", view_samples=2048), dict(lookup="sh", view_samples=1024, slice_nodes=200)):
         s = SphericalIFD(brdf, order, lights=0, **kw).prefilter_sh(coeffs)
         out = s(img(gn), img(gv))[0, :, :, 0].T
         print(f"{str(kw) or 'defaults':50s} {float((out - ref).abs().max() / ref.abs().max()):.2e}")

@@ -146,6 +146,9 @@ class SphericalIFD(torch.nn.Module):
     param_range : (float, float), optional
         Range over which the BRDF's varying parameter is tabulated (default ``brdf.param_range``);
         a narrower range is cheaper to build and more accurate.
+    slice_nodes : int, optional
+        Gauss–Legendre nodes in θ for projecting BRDF slices (default: from the lobe width, see
+        :func:`~torch_ifd.sphere.tables.quadrature_size`).
     backend : {"auto", "torch", "numba"}
         ``"torch"``: differentiable ``grid_sample`` path (any device). ``"numba"``: fused CPU kernel
         (no autograd; table lookups only). ``"auto"`` takes the kernel on CPU when no gradient is needed.
@@ -184,6 +187,7 @@ class SphericalIFD(torch.nn.Module):
         chunk: int = 16384,
         backend: str = "auto",
         param_range: Optional[tuple] = None,
+        slice_nodes: Optional[int] = None,
     ):
         super().__init__()
         if not isinstance(brdf, BRDF):
@@ -216,7 +220,8 @@ class SphericalIFD(torch.nn.Module):
         self.register_buffer("directions", dirs, persistent=False)
         self.register_buffer("dir_index", torch.tensor([j for l in range(N) for j in range(2 * l + 1)]), persistent=False)
         self.register_buffer("band_of", torch.tensor([l for l in range(N) for _ in range(2 * l + 1)]), persistent=False)
-        wt = build_weight_table(brdf, N, self.view_samples, self.azimuth_samples)
+        self.slice_nodes = None if slice_nodes is None else check_int(slice_nodes, "slice_nodes", minimum=4)
+        wt = build_weight_table(brdf, N, self.view_samples, self.azimuth_samples, n_theta=self.slice_nodes)
         self.table_seconds = wt.seconds
         self._wt = wt
         self.register_buffer("weights", wt.table, persistent=False)
@@ -284,7 +289,7 @@ class SphericalIFD(torch.nn.Module):
             lo, hi = self.param_range
             u = torch.linspace(0, 1, self.param_samples, dtype=torch.float64)
             vals = lo * (hi / lo) ** u if b.param_log else lo + (hi - lo) * u
-            self._param_wt = build_weight_table(b, self.order, self.view_samples, self.azimuth_samples, vals.tolist())
+            self._param_wt = build_weight_table(b, self.order, self.view_samples, self.azimuth_samples, vals.tolist(), n_theta=self.slice_nodes)
             self.param_table_seconds = self._param_wt.seconds
         return self._param_wt
 
