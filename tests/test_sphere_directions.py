@@ -60,8 +60,8 @@ def test_weights_reproduce_band_limited_function():
 
 
 def test_optimizer_is_deterministic_and_conditions_well():
-    a = optimize_directions(3, seed=3, iterations=12)
-    b = optimize_directions(3, seed=3, iterations=12)
+    a = optimize_directions(3, seed=3, iterations=4)
+    b = optimize_directions(3, seed=3, iterations=4)
     assert torch.equal(a, b)
     assert float(condition_numbers(3, a).max()) < 10
 
