@@ -335,7 +335,8 @@ class SphericalIFD(torch.nn.Module):
                 lo, hi = self.param_range
                 pmin = float(param_map.detach().min()) if isinstance(param_map, torch.Tensor) else param_map
                 pmax = float(param_map.detach().max()) if isinstance(param_map, torch.Tensor) else param_map
-                if pmin < lo - 1e-9 or pmax > hi + 1e-9:
+                slack = 1e-5 * hi  # float32 rounding of values on the boundary
+                if pmin < lo - slack or pmax > hi + slack:
                     raise ValueError(
                         f"params[{b.param_name!r}] must lie in the tabulated range [{lo}, {hi}], got [{pmin:.4g}, {pmax:.4g}]"
                     )
