@@ -15,6 +15,7 @@ setup(
     long_description_content_type="text/markdown",
     packages=find_packages(include=["torch_ifd", "torch_ifd.*"]),
     package_data={"torch_ifd": ["data/*", "data/*/*"]},
+    license="MIT",
     python_requires=">=3.9",
     # torch is deliberately unpinned beyond a floor: users elsewhere need other builds/versions.
     install_requires=[
@@ -37,7 +38,6 @@ setup(
     entry_points={"console_scripts": ["torch-ifd=torch_ifd.cli:main"]},
     classifiers=[
         "Programming Language :: Python :: 3",
-        "License :: OSI Approved :: MIT License",
         "Topic :: Scientific/Engineering :: Image Processing",
     ],
 )
