@@ -29,6 +29,7 @@ setup(
         "imageio>=2.30",
         "pypng>=0.20220715",
         "tifffile>=2023.1",
+        "imagecodecs>=2023.1",  # Radiance .hdr environment maps
         "tqdm>=4.60",
     ],
     extras_require={
