@@ -239,7 +239,7 @@ def main():
         return acc
 
     t_bare, _ = timeit(bare, repeat=1)
-    del grids
+    grids = None  # free the grids
     print(f"bare grid_sample {t_bare:.3f} s -> {lookups / t_bare / 1e6:.1f} M lookups/s (4 texels each; IFD's per-pixel lookups read 8)")
     print(f"RATIO per-pixel IFD / bare grid_sample throughput: {t_bare / t_filt:.2f} (target >= 0.6)")
     print(f"RATIO constant-transform IFD / bare grid_sample throughput: {t_bare / t_const:.2f} (target >= 5)")

@@ -1,5 +1,4 @@
 """The brute-force oracle itself, checked against scipy and the analytic kernels."""
-import math
 
 import numpy as np
 import pytest

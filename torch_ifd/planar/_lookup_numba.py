@@ -19,7 +19,6 @@ import math
 import numpy as np
 
 try:  # numba is a core dependency, but keep the library importable without it
-    import numba
     from numba import njit, prange
 
     HAVE_NUMBA = True

@@ -25,7 +25,7 @@ Atoms whose footprint sees negligible filter energy are pruned by a mask per lev
 from __future__ import annotations
 
 import math
-from typing import List, Optional, Sequence
+from typing import List, Sequence
 
 import torch
 
