@@ -92,7 +92,7 @@ def test_rotation_invariance_float64():
     R = torch.tensor([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]], dtype=torch.float64)
     rot = lambda x: torch.einsum("ij,bjhw->bihw", R, x)  # noqa: E731
     for brdf in (GGX(0.3), AnisotropicGGX(0.2, 0.5)):
-        s1 = SphericalIFD(brdf, 6, lights=3, lookup="sh", view_samples=16, azimuth_samples=4).prefilter(env)
+        s1 = SphericalIFD(brdf, 6, lights=3, lookup="sh", view_samples=16, azimuth_samples=4, light_block=1).prefilter(env)
         o1 = s1(n, v, t)
         o2 = s1.prefilter(torch.roll(env, k, dims=2))(rot(n), rot(v), rot(t))
         assert float((o1 - o2).abs().max() / o1.abs().max()) < 1e-9

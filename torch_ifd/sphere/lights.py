@@ -30,7 +30,9 @@ def luminance(rgb: torch.Tensor, dim: int = 0) -> torch.Tensor:
     return (rgb * w.reshape(shape)).sum(dim)
 
 
-def extract_lights(env: torch.Tensor, count: int) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def extract_lights(
+    env: torch.Tensor, count: int, block: int = 1
+) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Split a map into a residual map and ``count`` point lights.
 
     Parameters
@@ -38,31 +40,53 @@ def extract_lights(env: torch.Tensor, count: int) -> Tuple[torch.Tensor, torch.T
     env : Tensor, shape (3, H, 2H)
         Non-negative radiance.
     count : int
-        Number of lights ``K >= 0`` (at most ``H*W - 1``).
+        Number of lights ``K >= 0`` (at most the number of blocks minus one).
+    block : int
+        Lights are ``block x block`` texel clusters (``block`` must divide ``H``): clusters are
+        ranked by their brightest texel, every texel is clamped at the luminance ``τ`` of the
+        ``(K+1)``-th cluster's brightest texel (so the residual is bounded by ``τ`` everywhere), and
+        the excess of each of the ``K`` first clusters becomes one light at its excess-weighted mean
+        direction. ``block=1`` (single texels) is exact against texel quadrature; larger blocks cover
+        ``block**2`` times more of a large bright area with the same ``K`` at the price of a
+        point-light approximation of each cluster (good while the cluster is small against the
+        BRDF lobe; see ``SphericalIFD(light_block="auto")``).
 
     Returns
     -------
     residual : Tensor, shape (3, H, 2H)
     directions : Tensor, shape (K, 3)
-        Unit directions of the light texels' centres.
+        Unit directions of the lights.
     power : Tensor, shape (K, 3)
-        Excess radiance times texel solid angle (irradiance at normal incidence).
+        Excess radiance integrated over the light's texels (irradiance at normal incidence).
     """
     check_envmap(env)
     c, h, w = env.shape
-    k = check_int(count, "lights", minimum=0, maximum=h * w - 1)
-    dirs_all = envmap_directions(h, dtype=env.dtype, device=env.device).reshape(-1, 3)
+    b = check_int(block, "block", minimum=1, maximum=h)
+    if h % b:
+        raise ValueError(f"block must divide the map height {h}, got {b}")
+    hb, wb = h // b, w // b
+    k = check_int(count, "lights", minimum=0, maximum=hb * wb - 1)
+    dirs_all = envmap_directions(h, dtype=env.dtype, device=env.device)
     if k == 0:
-        return env, dirs_all[:0], env.new_zeros(0, 3)
-    flat = env.reshape(3, -1)
-    lum = luminance(flat.detach(), 0)
-    top = torch.topk(lum, k + 1)
+        return env, dirs_all.reshape(-1, 3)[:0], env.new_zeros(0, 3)
+    sa = envmap_solid_angles(h, dtype=env.dtype, device=env.device)[:, None].expand(h, w)
+    lum = luminance(env, 0)  # (H, W)
+    # clusters ranked by their brightest texel; tau = that of the (K+1)-th cluster, so that every
+    # texel above tau lies in one of the K chosen clusters and the residual is bounded by tau everywhere
+    peak = lum.detach().reshape(hb, b, wb, b).amax((1, 3)).reshape(-1)
+    top = torch.topk(peak, k + 1)
     idx = top.indices[:k]
-    tau = luminance(flat[:, top.indices[k]], 0)  # differentiable: the clamp level moves with that texel
-    sel = flat[:, idx]  # (3, K), differentiable
-    y = luminance(sel, 0)
-    keep = torch.where(y > 0, tau / y.clamp_min(1e-30), torch.ones_like(y)).clamp(max=1.0)
-    excess = sel * (1 - keep)
-    residual = flat.index_put((torch.arange(3, device=env.device)[:, None], idx[None, :]), sel * keep).reshape(c, h, w)
-    sa = envmap_solid_angles(h, dtype=env.dtype, device=env.device)[idx // w]
-    return residual, dirs_all[idx], (excess * sa[None]).transpose(0, 1)
+    kb = top.indices[k]
+    rows, cols = kb // wb, kb % wb
+    tau = lum[rows * b : (rows + 1) * b, cols * b : (cols + 1) * b].amax()  # differentiable clamp level
+    keep = torch.where(lum > tau, tau / lum.clamp_min(1e-30), torch.ones_like(lum))
+    residual = env * keep
+    excess = env * (1 - keep) * sa  # (3, H, W) excess power per texel, zero outside the chosen clusters
+    power = excess.reshape(3, hb, b, wb, b).sum((2, 4)).reshape(3, -1)[:, idx].transpose(0, 1)
+    if b == 1:
+        dirs = dirs_all.reshape(-1, 3)[idx]
+    else:
+        wl = luminance(excess.detach(), 0)
+        d = (dirs_all * wl[..., None]).reshape(hb, b, wb, b, 3).sum((1, 3)).reshape(-1, 3)[idx]
+        dirs = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    return residual, dirs, power
