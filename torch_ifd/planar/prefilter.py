@@ -159,30 +159,49 @@ def _decimation(sigma: float) -> int:
     return f
 
 
-def _decimated_blurs(image: torch.Tensor, sigmas: Sequence[float], f: int) -> List[torch.Tensor]:
-    """Wide blurs of ``(N, H, W)`` computed on a grid decimated by ``f`` and upsampled bilinearly.
+def _decimate2(x: torch.Tensor) -> torch.Tensor:
+    """Every other sample of ``(N, h, w)``, reflected past the end so the last sample is kept."""
+    h, w = x.shape[-2:]
+    hc, wc = -(-(h - 1) // 2) + 1, -(-(w - 1) // 2) + 1
+    hf, wf = 2 * (hc - 1) + 1, 2 * (wc - 1) + 1
+    iy = reflect_indices(h, hf, x.device)[hf:2 * hf:2]
+    ix = reflect_indices(w, wf, x.device)[wf:2 * wf:2]
+    return x.index_select(-2, iy).index_select(-1, ix)
 
-    The image is first blurred by ``sigma_b = 2 f`` at full resolution (so decimation aliases
-    nothing measurable), reflect-padded at the far end to ``(H_c - 1) f + 1`` rows/columns, then
-    sampled every ``f`` pixels; the remaining ``sqrt(sigma^2 - sigma_b^2) / f`` is applied on the
-    coarse grid, and bilinear interpolation (``align_corners=True``) maps coarse sample ``i`` back to
-    pixel ``f i``. Within ``sigma`` of the bottom/right border the reflection is about a point up to
-    ``f - 1`` pixels beyond the last pixel.
+
+def _upsample(coarse: torch.Tensor, f: int, H: int, W: int) -> torch.Tensor:
+    """Bilinear interpolation of a grid whose sample ``i`` sits on pixel ``f i``, cropped to ``(H, W)``."""
+    hc, wc = coarse.shape[-2:]
+    up = torch.nn.functional.interpolate(coarse.unsqueeze(1), size=((hc - 1) * f + 1, (wc - 1) * f + 1),
+                                         mode="bilinear", align_corners=True)
+    return up[:, 0, :H, :W]
+
+
+def _decimated_blurs(base: torch.Tensor, groups, H: int, W: int):
+    """Wide blurs computed on decimated grids, for each decimation factor ``f`` in ``groups``.
+
+    ``base`` is the image blurred by ``sigma_b = 4`` at full resolution. The grid of factor 2 takes
+    every other sample of it (the blur leaves nothing measurable above the new Nyquist rate); the
+    grid of factor ``2 f`` is the grid of factor ``f`` blurred to ``sigma_b = 4 f`` and decimated
+    again, so every level costs a quarter of the one before. A slice of sigma ``s`` on the grid of
+    factor ``f`` (blurred to ``2 f``) gets the remaining ``sqrt(s^2 - (2 f)^2) / f`` coarse pixels,
+    and bilinear interpolation (``align_corners=True``) maps coarse sample ``i`` back to pixel
+    ``f i``. Within ``s`` of the bottom/right border the reflection is about a point up to ``f - 1``
+    pixels beyond the last pixel.
+
+    ``groups`` maps factor -> list of sigmas; returns factor -> list of ``(N, H, W)`` blurs.
     """
-    N, H, W = image.shape
-    sigma_b = 2.0 * f
-    base = _fft_blurs(image, [sigma_b])[0]
-    Hc, Wc = -(-(H - 1) // f) + 1, -(-(W - 1) // f) + 1
-    Hf, Wf = (Hc - 1) * f + 1, (Wc - 1) * f + 1
-    idx_y = reflect_indices(H, Hf, image.device)[Hf:Hf + Hf:f]  # rows 0, f, ..., reflected past H - 1
-    idx_x = reflect_indices(W, Wf, image.device)[Wf:Wf + Wf:f]
-    coarse = base.index_select(-2, idx_y).index_select(-1, idx_x)
-    rest = [math.sqrt(max(s * s - sigma_b * sigma_b, 0.0)) / f for s in sigmas]
-    outs = []
-    for y in _fft_blurs(coarse, rest):
-        up = torch.nn.functional.interpolate(y.unsqueeze(1), size=(Hf, Wf), mode="bilinear", align_corners=True)
-        outs.append(up[:, 0, :H, :W])
-    return outs
+    out = {}
+    coarse, f = _decimate2(base), 2  # blurred to sigma 2 f = 4 at factor 2
+    top = max(groups)
+    while f <= top:
+        if f in groups:
+            rest = [math.sqrt(max(s * s - (2.0 * f) ** 2, 0.0)) / f for s in groups[f]]
+            out[f] = [_upsample(y, f, H, W) for y in _fft_blurs(coarse, rest)]
+        if 2 * f <= top:  # blur from 2 f to 4 f (coarse units: divide by f), then decimate
+            coarse = _decimate2(_fft_blurs(coarse, [math.sqrt((4.0 * f) ** 2 - (2.0 * f) ** 2) / f])[0])
+        f *= 2
+    return out
 
 
 def gaussian_blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -232,11 +251,20 @@ def gaussian_stack(image: torch.Tensor, sigmas: Sequence[float], exact: bool = F
             out[i] = flat if s == 0 else _separable_blur(flat, s)
     groups = {}
     for i in wide:
-        groups.setdefault(_decimation(sigmas[i]) if exact is False else 1, []).append(i)
-    for f, idx in groups.items():
-        blurs = _fft_blurs if f == 1 else (lambda x, sg, f=f: _decimated_blurs(x, sg, f))
-        for i, y in zip(idx, blurs(flat, [sigmas[i] for i in idx])):
+        groups.setdefault(1 if exact else _decimation(sigmas[i]), []).append(i)
+    full = groups.pop(1, [])
+    # one forward FFT at full resolution serves the full-resolution slices and, when some slices
+    # are decimated, the sigma-4 base of the decimated grids
+    full_sigmas = [sigmas[i] for i in full] + ([4.0] if groups else [])
+    if full_sigmas:
+        blurs = _fft_blurs(flat, full_sigmas)
+        for i, y in zip(full, blurs):
             out[i] = y
+    if groups:
+        coarse = _decimated_blurs(blurs[-1], {f: [sigmas[i] for i in idx] for f, idx in groups.items()}, H, W)
+        for f, idx in groups.items():
+            for i, y in zip(idx, coarse[f]):
+                out[i] = y
     return torch.stack(out, dim=1).reshape(B, C, len(sigmas), H, W)
 
 
