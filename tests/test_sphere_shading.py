@@ -199,7 +199,8 @@ def test_accuracy_lambert_order8(name):
 @pytest.mark.parametrize("name,tol", [("studio", 0.01), ("city", 0.015), ("courtyard", 0.025)])
 def test_accuracy_ggx_order12(name, tol):
     # city and courtyard miss the 1% target on this 16x16 G-buffer (large bright areas seen at
-    # grazing angles on the rim, where the GGX lobe is too sharp for order 12): measured 1.3%, 1.6%
+    # grazing angles on the rim, where the GGX lobe is too sharp for order 12): measured 1.35%, 1.7%
+    # (on the 24x24 G-buffer of benchmarks/bench_sphere.py: 0.84%, 1.30%)
     assert _accuracy(name, GGX(0.3), 12, 256) < tol
 
 
