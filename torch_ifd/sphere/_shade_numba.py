@@ -19,9 +19,7 @@ def shade_kernel(n, v, t, aniso, pcoord, dirs, band_of, dir_of, sy, oy, sx, ox, 
     P = n.shape[0]
     J = dirs.shape[0]
     S = band_of.shape[0]
-    NP, NA, NV, C = weights.shape[0], weights.shape[1], weights.shape[2], weights.shape[3]
-    Ha, Wa = atlas.shape[0], atlas.shape[1]
-    two_pi = 2.0 * math.pi
+    C = weights.shape[3]
     block = 128
     nblocks = (P + block - 1) // block
     for bi in numba.prange(nblocks):
@@ -32,114 +30,121 @@ def shade_kernel(n, v, t, aniso, pcoord, dirs, band_of, dir_of, sy, oy, sx, ox, 
             _shade_pixel(p, n, v, t, aniso, pcoord, dirs, dir_of, sy, oy, sx, ox, atlas, weights, theta_max, out, th, ph, g)
 
 
+@numba.njit(inline="always", error_model="numpy")
+def _local_frame(p, n, v, t, aniso):
+    """Shading frame of pixel ``p``: normal, tangent ``a`` (from ``t``, else from the view),
+    bitangent ``b = n x a``, and the view's local ``(x, y)`` and ``n . v``. For anisotropic BRDFs
+    the frame is flipped so the view lies in the first quadrant (the tables cover only that)."""
+    nx, ny, nz = n[p, 0], n[p, 1], n[p, 2]
+    vx, vy, vz = v[p, 0], v[p, 1], v[p, 2]
+    vn = vx * nx + vy * ny + vz * nz
+    if aniso:
+        tx, ty, tz = t[p, 0], t[p, 1], t[p, 2]
+        tn = tx * nx + ty * ny + tz * nz
+        ax, ay, az = tx - tn * nx, ty - tn * ny, tz - tn * nz
+    else:
+        ax, ay, az = vx - vn * nx, vy - vn * ny, vz - vn * nz
+    an = math.sqrt(ax * ax + ay * ay + az * az)
+    if an < 1e-7:
+        if abs(nx) < 0.9:
+            ax, ay, az = 1.0 - nx * nx, -nx * ny, -nx * nz
+        else:
+            ax, ay, az = -ny * nx, 1.0 - ny * ny, -ny * nz
+        an = math.sqrt(ax * ax + ay * ay + az * az)
+    ax, ay, az = ax / an, ay / an, az / an
+    bx, by, bz = ny * az - nz * ay, nz * ax - nx * az, nx * ay - ny * ax
+    wx = vx * ax + vy * ay + vz * az
+    wy = vx * bx + vy * by + vz * bz
+    if aniso:
+        if wx < 0.0:
+            ax, ay, az, wx = -ax, -ay, -az, -wx
+        if wy < 0.0:
+            bx, by, bz, wy = -bx, -by, -bz, -wy
+    return nx, ny, nz, ax, ay, az, bx, by, bz, wx, wy, vn
+
+
 @numba.njit(inline="always", fastmath=True, error_model="numpy")
 def _shade_pixel(p, n, v, t, aniso, pcoord, dirs, dir_of, sy, oy, sx, ox, atlas, weights, theta_max, out, th, ph, g):
     J = dirs.shape[0]
     S = dir_of.shape[0]
     NP, NA, NV, C = weights.shape[0], weights.shape[1], weights.shape[2], weights.shape[3]
-    Ha, Wa = atlas.shape[0], atlas.shape[1]
     two_pi = 2.0 * math.pi
-    if True:
-        nx, ny, nz = n[p, 0], n[p, 1], n[p, 2]
-        vx, vy, vz = v[p, 0], v[p, 1], v[p, 2]
-        vn = vx * nx + vy * ny + vz * nz
-        if vn <= 0.0:
-            out[p, 0] = 0.0
-            out[p, 1] = 0.0
-            out[p, 2] = 0.0
-            return
-        if aniso:
-            tx, ty, tz = t[p, 0], t[p, 1], t[p, 2]
-            tn = tx * nx + ty * ny + tz * nz
-            ax, ay, az = tx - tn * nx, ty - tn * ny, tz - tn * nz
-        else:
-            ax, ay, az = vx - vn * nx, vy - vn * ny, vz - vn * nz
-        an = math.sqrt(ax * ax + ay * ay + az * az)
-        if an < 1e-7:
-            if abs(nx) < 0.9:
-                ax, ay, az = 1.0 - nx * nx, -nx * ny, -nx * nz
-            else:
-                ax, ay, az = -ny * nx, 1.0 - ny * ny, -ny * nz
-            an = math.sqrt(ax * ax + ay * ay + az * az)
-        ax, ay, az = ax / an, ay / an, az / an
-        bx, by, bz = ny * az - nz * ay, nz * ax - nx * az, nx * ay - ny * ax
-        wx = vx * ax + vy * ay + vz * az
-        wy = vx * bx + vy * by + vz * bz
-        if aniso:
-            if wx < 0.0:
-                ax, ay, az, wx = -ax, -ay, -az, -wx
-            if wy < 0.0:
-                bx, by, bz, wy = -bx, -by, -bz, -wy
-        # table coordinates (index units), clamped like grid_sample's border padding
-        theta_o = math.atan2(math.sqrt(wx * wx + wy * wy), vn)
-        cv = min(max(theta_o / theta_max * (NV - 1), 0.0), NV - 1.0)
-        iv = min(int(cv), NV - 2) if NV > 1 else 0
-        fv = cv - iv if NV > 1 else 0.0
-        if NA > 1:
-            ca = min(max(math.atan2(wy, wx) / (0.5 * math.pi) * (NA - 1), 0.0), NA - 1.0)
-            ia = min(int(ca), NA - 2)
-            fa = ca - ia
-        else:
-            ia, fa = 0, 0.0
-        if NP > 1:
-            cp = min(max(pcoord[p], 0.0), NP - 1.0)
-            ip = min(int(cp), NP - 2)
-            fp = cp - ip
-        else:
-            ip, fp = 0, 0.0
-        iv1 = iv + 1 if NV > 1 else iv
-        ia1 = ia + 1 if NA > 1 else ia
-        ip1 = ip + 1 if NP > 1 else ip
-        for j in range(J):
-            zx, zy, zz = dirs[j, 0], dirs[j, 1], dirs[j, 2]
-            dx = zx * ax + zy * bx + zz * nx
-            dy = zx * ay + zy * by + zz * ny
-            dz = zx * az + zy * bz + zz * nz
-            th[j] = math.atan2(math.sqrt(dx * dx + dy * dy), dz)
-            f = math.atan2(dy, dx)
-            ph[j] = f + two_pi if f < 0.0 else f
-        # IFD weights of this pixel, interpolated from the table once
-        if NP == 1 and NA == 1:
-            for ch in range(C):
-                for k in range(S):
-                    g[ch, k] = (1 - fv) * weights[0, 0, iv, ch, k] + fv * weights[0, 0, iv1, ch, k]
-        else:
-            for ch in range(C):
-                for k in range(S):
-                    g[ch, k] = (
-                        (1 - fp) * ((1 - fa) * ((1 - fv) * weights[ip, ia, iv, ch, k] + fv * weights[ip, ia, iv1, ch, k])
-                                    + fa * ((1 - fv) * weights[ip, ia1, iv, ch, k] + fv * weights[ip, ia1, iv1, ch, k]))
-                        + fp * ((1 - fa) * ((1 - fv) * weights[ip1, ia, iv, ch, k] + fv * weights[ip1, ia, iv1, ch, k])
-                                + fa * ((1 - fv) * weights[ip1, ia1, iv, ch, k] + fv * weights[ip1, ia1, iv1, ch, k]))
-                    )
-        acc0 = 0.0
-        acc1 = 0.0
-        acc2 = 0.0
-        c1 = 1 if C == 3 else 0
-        c2 = 2 if C == 3 else 0
-        for k in range(S):
-            j = dir_of[k]
-            r = th[j] * sy[k] + oy[k]
-            c = ph[j] * sx[k] + ox[k]
-            # r >= 0.5 and c >= 0.5 by construction of the padded atlas, and both stay one texel
-            # inside its far edges, so truncation is floor and no clamping is needed
-            r0 = int(r)
-            c0 = int(c)
-            fr = r - r0
-            fc = c - c0
-            w00 = (1 - fr) * (1 - fc)
-            w01 = (1 - fr) * fc
-            w10 = fr * (1 - fc)
-            w11 = fr * fc
-            s0 = w00 * atlas[r0, c0, 0] + w01 * atlas[r0, c0 + 1, 0] + w10 * atlas[r0 + 1, c0, 0] + w11 * atlas[r0 + 1, c0 + 1, 0]
-            s1 = w00 * atlas[r0, c0, 1] + w01 * atlas[r0, c0 + 1, 1] + w10 * atlas[r0 + 1, c0, 1] + w11 * atlas[r0 + 1, c0 + 1, 1]
-            s2 = w00 * atlas[r0, c0, 2] + w01 * atlas[r0, c0 + 1, 2] + w10 * atlas[r0 + 1, c0, 2] + w11 * atlas[r0 + 1, c0 + 1, 2]
-            acc0 += g[0, k] * s0
-            acc1 += g[c1, k] * s1
-            acc2 += g[c2, k] * s2
-        out[p, 0] = acc0
-        out[p, 1] = acc1
-        out[p, 2] = acc2
+    nx, ny, nz, ax, ay, az, bx, by, bz, wx, wy, vn = _local_frame(p, n, v, t, aniso)
+    if vn <= 0.0:
+        out[p, 0] = 0.0
+        out[p, 1] = 0.0
+        out[p, 2] = 0.0
+        return
+    # table coordinates (index units), clamped like grid_sample's border padding
+    theta_o = math.atan2(math.sqrt(wx * wx + wy * wy), vn)
+    cv = min(max(theta_o / theta_max * (NV - 1), 0.0), NV - 1.0)
+    iv = min(int(cv), NV - 2) if NV > 1 else 0
+    fv = cv - iv if NV > 1 else 0.0
+    if NA > 1:
+        ca = min(max(math.atan2(wy, wx) / (0.5 * math.pi) * (NA - 1), 0.0), NA - 1.0)
+        ia = min(int(ca), NA - 2)
+        fa = ca - ia
+    else:
+        ia, fa = 0, 0.0
+    if NP > 1:
+        cp = min(max(pcoord[p], 0.0), NP - 1.0)
+        ip = min(int(cp), NP - 2)
+        fp = cp - ip
+    else:
+        ip, fp = 0, 0.0
+    iv1 = iv + 1 if NV > 1 else iv
+    ia1 = ia + 1 if NA > 1 else ia
+    ip1 = ip + 1 if NP > 1 else ip
+    for j in range(J):
+        zx, zy, zz = dirs[j, 0], dirs[j, 1], dirs[j, 2]
+        dx = zx * ax + zy * bx + zz * nx
+        dy = zx * ay + zy * by + zz * ny
+        dz = zx * az + zy * bz + zz * nz
+        th[j] = math.atan2(math.sqrt(dx * dx + dy * dy), dz)
+        f = math.atan2(dy, dx)
+        ph[j] = f + two_pi if f < 0.0 else f
+    # IFD weights of this pixel, interpolated from the table once
+    if NP == 1 and NA == 1:
+        for ch in range(C):
+            for k in range(S):
+                g[ch, k] = (1 - fv) * weights[0, 0, iv, ch, k] + fv * weights[0, 0, iv1, ch, k]
+    else:
+        for ch in range(C):
+            for k in range(S):
+                g[ch, k] = (
+                    (1 - fp) * ((1 - fa) * ((1 - fv) * weights[ip, ia, iv, ch, k] + fv * weights[ip, ia, iv1, ch, k])
+                                + fa * ((1 - fv) * weights[ip, ia1, iv, ch, k] + fv * weights[ip, ia1, iv1, ch, k]))
+                    + fp * ((1 - fa) * ((1 - fv) * weights[ip1, ia, iv, ch, k] + fv * weights[ip1, ia, iv1, ch, k])
+                            + fa * ((1 - fv) * weights[ip1, ia1, iv, ch, k] + fv * weights[ip1, ia1, iv1, ch, k]))
+                )
+    acc0 = 0.0
+    acc1 = 0.0
+    acc2 = 0.0
+    c1 = 1 if C == 3 else 0
+    c2 = 2 if C == 3 else 0
+    for k in range(S):
+        j = dir_of[k]
+        r = th[j] * sy[k] + oy[k]
+        c = ph[j] * sx[k] + ox[k]
+        # r >= 0.5 and c >= 0.5 by construction of the padded atlas, and both stay one texel
+        # inside its far edges, so truncation is floor and no clamping is needed
+        r0 = int(r)
+        c0 = int(c)
+        fr = r - r0
+        fc = c - c0
+        w00 = (1 - fr) * (1 - fc)
+        w01 = (1 - fr) * fc
+        w10 = fr * (1 - fc)
+        w11 = fr * fc
+        s0 = w00 * atlas[r0, c0, 0] + w01 * atlas[r0, c0 + 1, 0] + w10 * atlas[r0 + 1, c0, 0] + w11 * atlas[r0 + 1, c0 + 1, 0]
+        s1 = w00 * atlas[r0, c0, 1] + w01 * atlas[r0, c0 + 1, 1] + w10 * atlas[r0 + 1, c0, 1] + w11 * atlas[r0 + 1, c0 + 1, 1]
+        s2 = w00 * atlas[r0, c0, 2] + w01 * atlas[r0, c0 + 1, 2] + w10 * atlas[r0 + 1, c0, 2] + w11 * atlas[r0 + 1, c0 + 1, 2]
+        acc0 += g[0, k] * s0
+        acc1 += g[c1, k] * s1
+        acc2 += g[c2, k] * s2
+    out[p, 0] = acc0
+    out[p, 1] = acc1
+    out[p, 2] = acc2
 
 
 # BRDF codes of the fused light kernel (analytic BRDFs only; others use the torch path)
@@ -153,34 +158,9 @@ def lights_kernel(n, v, t, aniso, pcoord, has_param, ldirs, lpow, code, color, a
     K = ldirs.shape[0]
     inv_pi = 1.0 / math.pi
     for p in numba.prange(P):
-        nx, ny, nz = n[p, 0], n[p, 1], n[p, 2]
-        vx, vy, vz = v[p, 0], v[p, 1], v[p, 2]
-        vn = vx * nx + vy * ny + vz * nz
-        if vn <= 0.0:
+        nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz = _local_frame(p, n, v, t, aniso)
+        if oz <= 0.0:
             continue
-        if aniso:
-            tx, ty, tz = t[p, 0], t[p, 1], t[p, 2]
-            tn = tx * nx + ty * ny + tz * nz
-            ax, ay, az = tx - tn * nx, ty - tn * ny, tz - tn * nz
-        else:
-            ax, ay, az = vx - vn * nx, vy - vn * ny, vz - vn * nz
-        an = math.sqrt(ax * ax + ay * ay + az * az)
-        if an < 1e-7:
-            if abs(nx) < 0.9:
-                ax, ay, az = 1.0 - nx * nx, -nx * ny, -nx * nz
-            else:
-                ax, ay, az = -ny * nx, 1.0 - ny * ny, -ny * nz
-            an = math.sqrt(ax * ax + ay * ay + az * az)
-        ax, ay, az = ax / an, ay / an, az / an
-        bx, by, bz = ny * az - nz * ay, nz * ax - nx * az, nx * ay - ny * ax
-        ox = vx * ax + vy * ay + vz * az
-        oy = vx * bx + vy * by + vz * bz
-        oz = vn
-        if aniso:
-            if ox < 0.0:
-                ax, ay, az, ox = -ax, -ay, -az, -ox
-            if oy < 0.0:
-                bx, by, bz, oy = -bx, -by, -bz, -oy
         q1 = a1
         q2 = a2
         if has_param:
