@@ -40,7 +40,7 @@ from torch import nn
 
 from .._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor
 from ._lookup_numba import HAVE_NUMBA, gather_points, shift_accumulate
-from .prefilter import gaussian_stack, scale_space_sigmas
+from .prefilter import gaussian_stack, reflect_pad, scale_space_sigmas
 
 __all__ = [
     "PrefilteredStack",
@@ -187,7 +187,7 @@ def _check_scale_in_range(scale: ScalarOrMap, pre: PrefilteredStack) -> None:
         )
 
 
-def _check_param(param, num_members: int, like: torch.Tensor, spatial=None) -> Optional[ScalarOrMap]:
+def _check_param(param, num_members: int, like: torch.Tensor) -> Optional[ScalarOrMap]:
     if param is None:
         return None
     if num_members == 1:
@@ -195,7 +195,7 @@ def _check_param(param, num_members: int, like: torch.Tensor, spatial=None) -> O
             "param selects a member of a filter family, but the decomposition holds a single filter; "
             "build one with decompose2d_family([...]) or leave param=None"
         )
-    p = check_scalar_or_map(param, "param", like, spatial=spatial)
+    p = check_scalar_or_map(param, "param", like)
     lo, hi = _scale_range(p)
     if lo < -1e-9 or hi > num_members - 1 + 1e-9:
         raise ValueError(
@@ -261,8 +261,6 @@ def _shift_filter(pre: PrefilteredStack, w: torch.Tensor, d: torch.Tensor, z: to
         out = shift_accumulate(st, j.numpy(), dy.numpy(), dx.numpy(), np.ascontiguousarray(tw))
         return torch.from_numpy(out)
     # torch path (any device, differentiable w.r.t. the image and the weights)
-    from .prefilter import reflect_pad
-
     tw = tap.to(device=w.device, dtype=w.dtype) * w[idx.to(w.device)][:, None]
     ry = int(max(dy.abs().max(), (dy + 1).abs().max())) if dy.numel() else 0
     rx = int(max(dx.abs().max(), (dx + 1).abs().max())) if dx.numel() else 0
@@ -380,7 +378,7 @@ def _numba_gather(pre, cx, cy, ax, ay, zs, pmap, weights, offsets, term_z) -> to
 # --------------------------------------------------------------------------------------------
 # public functional API
 # --------------------------------------------------------------------------------------------
-def _flat_map(v: ScalarOrMap, B: int, like: torch.Tensor) -> torch.Tensor:
+def _flat_map(v: ScalarOrMap, like: torch.Tensor) -> torch.Tensor:
     """A float or (B|1, 1, H, W) map as a (B|1, N) tensor."""
     if isinstance(v, torch.Tensor):
         return v.reshape(v.shape[0], -1)
@@ -429,8 +427,8 @@ def filter_prefiltered(
         return _shift_filter(pre, w, d, z, _want_numba(backend, pre, stack, w))
 
     dt = stack.dtype
-    ang = _flat_map(angle, B, like)
-    sc = _flat_map(scale, B, like)
+    ang = _flat_map(angle, like)
+    sc = _flat_map(scale, like)
     ax, ay = sc * torch.cos(ang), sc * torch.sin(ang)
     zs = Q * torch.log2(sc / pre.scale_ref)
     ax, ay, zs = torch.broadcast_tensors(ax, ay, zs)
@@ -443,7 +441,7 @@ def filter_prefiltered(
         pmap = None
         wts = _member_weights(w_all, 0.0 if param is None else float(param))
     else:
-        pmap = _flat_map(param, B, like).expand(B, N)
+        pmap = _flat_map(param, like).expand(B, N)
         wts = w_all
     if _want_numba(backend, pre, stack, angle, scale, param, wts):
         # visit pixels in 16 x 16 tiles: the texels of a tile's lookups then stay in L2, where a
@@ -518,13 +516,13 @@ def sample_prefiltered(
     dt = stack.dtype
     offsets = offsets.to(stack.device)
     term_z = pre.level_offsets.to(stack.device)[levels.to(stack.device)]
-    ang, sc = _flat_map(angle, B, points), _flat_map(scale, B, points)
+    ang, sc = _flat_map(angle, points), _flat_map(scale, points)
     ax, ay = sc * torch.cos(ang), sc * torch.sin(ang)
     zs = pre.per_octave * torch.log2(sc / pre.scale_ref)
     ax, ay, zs = (t.to(dt).expand(Bo, Np) for t in (ax, ay, zs))
     cx, cy = points[..., 0].to(dt).expand(Bo, Np), points[..., 1].to(dt).expand(Bo, Np)
     if isinstance(param, torch.Tensor):
-        pmap, wts = _flat_map(param, B, points).to(dt).expand(Bo, Np), w_all
+        pmap, wts = _flat_map(param, points).to(dt).expand(Bo, Np), w_all
     else:
         pmap, wts = None, _member_weights(w_all, 0.0 if param is None else float(param))
     if _want_numba(backend, pre, stack, points, angle, scale, param, wts):
@@ -579,8 +577,7 @@ def ifd_filter2d(
     """
     check_image(image, "image")
     like = image[:, :1]
-    scale_v = check_scalar_or_map(scale, "scale", like, positive=True)
-    check_scalar_or_map(angle, "angle", like)
+    scale_v = check_scalar_or_map(scale, "scale", like, positive=True)  # its range picks the slices
     pre = prefilter_stack(image, decomposition, _scale_range(scale_v), per_octave)
     return filter_prefiltered(
         pre, decomposition, angle, scale, param, weights=weights, backend=backend, max_chunk_bytes=max_chunk_bytes
