@@ -1,25 +1,29 @@
-"""Denoising benchmark: IFD anisotropic smoothing vs Gaussian blur, bilateral, TV-Chambolle, NL-means.
+"""Denoising benchmark: ``torch_ifd.denoise`` vs NL-means (best h), TV-Chambolle, bilateral, Gaussian, BM3D.
 
 Protocol (one run, side by side)
 --------------------------------
-* Images: scikit-image's astronaut, coffee, chelsea (colour) and camera, moon (gray), as floats in
-  [0, 1]; additive white Gaussian noise sigma = 0.05 and 0.1 (seeded), clipped to [0, 1].
-* Every method gets only the noisy image; the noise level each one uses is the same estimate
-  (``torch_ifd.smoothing.estimate_noise_sigma``, Donoho's MAD of Haar HH coefficients).
-* Tuning: the baselines' parameters (Gaussian sigma, TV weight factor, bilateral colour/spatial
-  sigmas) are chosen here by grid search on the TUNING images (camera, astronaut) at both noise
-  levels and then used on all images. Ours (``anisotropic_smooth`` defaults) was tuned on the
-  same two images (prototype and ``torch_ifd.smoothing`` constants). NL-means uses the settings
-  of scikit-image's gallery: ``h = 0.8 sigma``, ``fast_mode=True``, ``patch_size=5``,
-  ``patch_distance=6``. Means are reported over all images and over the held-out ones.
-* Time: best of 3 wall-clock calls per method and image, after one warm-up call of ours (numba
-  JIT) — ours with torch's and numba's default threads (``--threads`` to change), the skimage
-  methods as they run (single-threaded C/Cython).
-* ``--4k``: peak resident memory of ``torch-ifd denoise`` on a 3840x2160 RGB PNG, in a child process.
+* Images: 8 photographs bundled with scikit-image, colour (astronaut, coffee, chelsea, rocket) and
+  gray (camera, moon, coins, brick), in [0, 1]; white Gaussian noise sigma = 0.05, 0.1, 0.2 (seeded),
+  clipped, and stored as 8-bit PNG as a user would have them. Every method reads the same PNG.
+* Tuning: ours was tuned on TUNING = (camera, astronaut) only; the other six images are held out and
+  reported separately. The baselines' parameters (Gaussian sigma per noise level, TV weight, bilateral
+  sigmas) are grid-searched on the tuning images here, in this run.
+* NL-means: scikit-image's ``denoise_nl_means`` with ``fast_mode=True``, ``patch_size=5``,
+  ``patch_distance=6``, sigma from ``skimage.restoration.estimate_sigma``; it gets its best
+  ``h in {0.6, 0.8, 1.0} * sigma_hat`` per image, chosen with the clean image (an oracle in its favour).
+* BM3D: the optional ``bm3d`` package (non-commercial licence: benchmarks only, never a dependency),
+  ``bm3d_rgb``/``bm3d`` with ``sigma_hat``. Without it the column is left out.
+* ``ours``: ``torch_ifd.denoise(image)`` with defaults (noise estimated); ``ours(σ)``: given the true sigma.
+* Time: wall clock, the minimum of ``--repeats`` interleaved calls per method and image. ``--folder``
+  also times the whole command line on the folder of noisy PNGs, start-up included:
+  ``torch-ifd denoise DIR -o OUT`` vs a Python script running NL-means (h = 0.8 sigma_hat) on the
+  same files.
+* ``--threads``: wall time of ours with 1 and 2 threads (child processes, interleaved), on a quiet
+  machine and beside one busy process.
+* ``--clean``: a clean 8-bit PNG and its JPEG q95 through ours (defaults).
 
-Run:  python benchmarks/bench_denoise.py            (about 3-5 minutes on 2 cores)
-      python benchmarks/bench_denoise.py --quick    (tuning and NL-means on fewer settings)
-      python benchmarks/bench_denoise.py --4k       (adds the 4K memory measurement)
+Run:  python benchmarks/bench_denoise.py --folder --threads --clean     (full; BM3D adds ~1-2 min per image)
+      python benchmarks/bench_denoise.py --quick                        (3 images, sigma 0.1, no BM3D)
 """
 from __future__ import annotations
 
@@ -34,28 +38,58 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from PIL import Image
 from scipy.ndimage import gaussian_filter
 from skimage import data
 from skimage.metrics import peak_signal_noise_ratio, structural_similarity
-from skimage.restoration import denoise_bilateral, denoise_nl_means, denoise_tv_chambolle
+from skimage.restoration import denoise_bilateral, denoise_nl_means, denoise_tv_chambolle, estimate_sigma
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from torch_ifd.smoothing import anisotropic_smooth, estimate_noise_sigma  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import torch_ifd  # noqa: E402
 
-IMAGES = ("astronaut", "coffee", "chelsea", "camera", "moon")
+COLOUR = ("astronaut", "coffee", "chelsea", "rocket")
+GRAY = ("camera", "moon", "coins", "brick")
 TUNING = ("camera", "astronaut")
-NOISE = (0.05, 0.1)
-METHODS = ("ours (IFD)", "gaussian", "bilateral", "tv_chambolle", "nl_means")
+NOISE = (0.05, 0.1, 0.2)
+NLM_H = (0.6, 0.8, 1.0)
+
+try:
+    import bm3d as _bm3d
+except ImportError:  # optional, benchmark only
+    _bm3d = None
 
 
+# ------------------------------------------------------------------------------------ data
 def load(name):
-    img = getattr(data, name)().astype(np.float64) / 255.0
-    return img  # (H, W) or (H, W, 3)
+    return getattr(data, name)().astype(np.float64) / 255.0  # (H, W) or (H, W, 3)
 
 
-def add_noise(img, sigma, seed):
-    rng = np.random.default_rng(seed)
-    return np.clip(img + sigma * rng.standard_normal(img.shape), 0.0, 1.0)
+def write_png(path, img):
+    arr = np.round(np.clip(img, 0, 1) * 255).astype(np.uint8)
+    Image.fromarray(arr).save(path)
+
+
+def read_png(path):
+    return np.asarray(Image.open(path), dtype=np.float64) / 255.0
+
+
+def make_cases(names, levels, folder: Path):
+    cases = []
+    for i, name in enumerate(names):
+        clean = load(name)
+        for j, level in enumerate(levels):
+            rng = np.random.default_rng(1000 * i + j)
+            path = folder / f"{name}_s{int(round(level * 100)):02d}.png"
+            write_png(path, clean + level * rng.standard_normal(clean.shape))
+            noisy = read_png(path)
+            cases.append(dict(name=name, sigma=level, clean=clean, noisy=noisy, path=path,
+                              sigma_hat=float(np.mean(estimate_sigma(noisy, channel_axis=axis(noisy))))))
+    return cases
+
+
+def axis(img):
+    return -1 if img.ndim == 3 else None
 
 
 def to_torch(img):
@@ -68,197 +102,266 @@ def to_numpy(t, like):
     return arr[..., 0] if like.ndim == 2 else arr
 
 
-def noise_estimate(noisy):
-    return float(estimate_noise_sigma(to_torch(noisy))[0])
-
-
-def channel_axis(img):
-    return -1 if img.ndim == 3 else None
-
-
-# ------------------------------------------------------------------------------------ methods
-def ours(noisy, p):
-    with torch.no_grad():
-        return to_numpy(anisotropic_smooth(to_torch(noisy)), noisy)
-
-
-def gaussian(noisy, p):
-    s = p["gaussian_sigma"][p["level"]]
-    if noisy.ndim == 2:
-        return gaussian_filter(noisy, s, mode="mirror")
-    return np.stack([gaussian_filter(noisy[..., c], s, mode="mirror") for c in range(3)], -1)
-
-
-def bilateral(noisy, p):
-    sc, ss = p["bilateral"]
-    return denoise_bilateral(noisy, sigma_color=sc * p["sigma_hat"], sigma_spatial=ss, channel_axis=channel_axis(noisy))
-
-
-def tv(noisy, p):
-    return denoise_tv_chambolle(noisy, weight=p["tv_factor"] * p["sigma_hat"], channel_axis=channel_axis(noisy))
-
-
-def nlm(noisy, p):
-    s = p["sigma_hat"]
-    return denoise_nl_means(noisy, h=0.8 * s, sigma=s, fast_mode=True, patch_size=5, patch_distance=6,
-                            channel_axis=channel_axis(noisy))
-
-
-RUN = {"ours (IFD)": ours, "gaussian": gaussian, "bilateral": bilateral, "tv_chambolle": tv, "nl_means": nlm}
-
-
 def psnr(clean, x):
     return peak_signal_noise_ratio(clean, np.clip(x, 0, 1), data_range=1.0)
 
 
 def ssim(clean, x):
-    return structural_similarity(clean, np.clip(x, 0, 1), data_range=1.0, channel_axis=channel_axis(clean))
+    return structural_similarity(clean, np.clip(x, 0, 1), data_range=1.0, channel_axis=axis(clean))
 
 
-# ------------------------------------------------------------------------------------ tuning
-def tune(cases, quick):
-    """Grid-search the baselines on the tuning cases; returns the chosen parameters."""
-    p = {}
+# ------------------------------------------------------------------------------------ methods
+def ours(c, p):
+    with torch.no_grad():
+        return to_numpy(torch_ifd.denoise(to_torch(c["noisy"])), c["noisy"])
+
+
+def ours_sigma(c, p):
+    with torch.no_grad():
+        return to_numpy(torch_ifd.denoise(to_torch(c["noisy"]), sigma=c["sigma"]), c["noisy"])
+
+
+def nlm(c, p, factor=0.8):
+    s = c["sigma_hat"]
+    return denoise_nl_means(c["noisy"], h=factor * s, sigma=s, fast_mode=True, patch_size=5, patch_distance=6,
+                            channel_axis=axis(c["noisy"]))
+
+
+def gaussian(c, p):
+    s = p["gaussian_sigma"][c["sigma"]]
+    x = c["noisy"]
+    if x.ndim == 2:
+        return gaussian_filter(x, s, mode="mirror")
+    return np.stack([gaussian_filter(x[..., k], s, mode="mirror") for k in range(3)], -1)
+
+
+def bilateral(c, p):
+    sc, ss = p["bilateral"]
+    return denoise_bilateral(c["noisy"], sigma_color=sc * c["sigma_hat"], sigma_spatial=ss, channel_axis=axis(c["noisy"]))
+
+
+def tv(c, p):
+    return denoise_tv_chambolle(c["noisy"], weight=p["tv_factor"] * c["sigma_hat"], channel_axis=axis(c["noisy"]))
+
+
+def bm3d(c, p):
+    x = c["noisy"]
+    return _bm3d.bm3d_rgb(x, c["sigma_hat"]) if x.ndim == 3 else _bm3d.bm3d(x, c["sigma_hat"])
+
+
+def tune(cases):
+    """Grid-search the simple baselines on the tuning cases."""
+    mean = lambda fn, p, sub: np.mean([psnr(c["clean"], fn(c, p)) for c in sub])  # noqa: E731
     gs = {}
-    for level in NOISE:
+    for level in sorted({c["sigma"] for c in cases}):
         sub = [c for c in cases if c["sigma"] == level]
-        grid = (0.5, 0.7, 1.0, 1.4, 2.0)
-        gs[level] = max(grid, key=lambda s: np.mean([psnr(c["clean"], gaussian(c["noisy"], {"gaussian_sigma": {level: s}, "level": level})) for c in sub]))
-    p["gaussian_sigma"] = gs
-    tv_grid = (0.5, 0.75, 1.0, 1.5) if quick else (0.4, 0.6, 0.8, 1.0, 1.3, 1.7)
-    p["tv_factor"] = max(tv_grid, key=lambda f: np.mean([psnr(c["clean"], tv(c["noisy"], {"tv_factor": f, "sigma_hat": c["sigma_hat"]})) for c in cases]))
-    bl_grid = list(itertools.product((1.0, 2.0) if quick else (0.5, 1.0, 2.0, 3.0), (1.0, 2.0) if quick else (1.0, 1.5, 2.5)))
-    p["bilateral"] = max(bl_grid, key=lambda g: np.mean([psnr(c["clean"], bilateral(c["noisy"], {"bilateral": g, "sigma_hat": c["sigma_hat"]})) for c in cases]))
-    return p
+        gs[level] = max((0.5, 0.7, 1.0, 1.4, 2.0), key=lambda s: mean(gaussian, {"gaussian_sigma": {level: s}}, sub))
+    tv_f = max((0.4, 0.6, 0.8, 1.0, 1.3, 1.7), key=lambda f: mean(tv, {"tv_factor": f}, cases))
+    grid = list(itertools.product((0.5, 1.0, 2.0, 3.0), (1.0, 1.5, 2.5)))
+    bl = max(grid, key=lambda g: mean(bilateral, {"bilateral": g}, cases))
+    return {"gaussian_sigma": gs, "tv_factor": tv_f, "bilateral": bl}
 
 
-def timed(fn, *args, repeats=3):
-    """Result, best of ``repeats`` wall-clock times and best process CPU time (all threads)."""
-    best, cpu = float("inf"), float("inf")
+def run_case(c, p, methods, repeats):
+    """PSNR, SSIM and min wall time of every method (repeats interleaved across methods)."""
+    times = {m: float("inf") for m in methods}
+    outs = {}
     for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        out = fn(*args)
-        best = min(best, time.perf_counter() - t0)
-        cpu = min(cpu, time.process_time() - c0)
-    return out, best, cpu
+        for m, fn in methods.items():
+            t0 = time.perf_counter()
+            outs[m] = fn(c, p)
+            times[m] = min(times[m], time.perf_counter() - t0)
+    row = {m: (psnr(c["clean"], outs[m]), ssim(c["clean"], outs[m]), times[m]) for m in methods}
+    # NL-means at its best h (oracle), timed at h = 0.8 (its time barely depends on h)
+    best = max(NLM_H, key=lambda f: psnr(c["clean"], nlm(c, p, f)))
+    out = nlm(c, p, best)
+    row["nl_means(best h)"] = (psnr(c["clean"], out), ssim(c["clean"], out), times["nl_means(h=0.8)"])
+    row["nlm_h"] = best
+    return row
 
 
-# peak RSS of the child itself: VmHWM of its own address space (ru_maxrss would include the RSS this
-# parent process had when it forked the child, which Linux carries across exec)
-_HWM = "[int(l.split()[1]) for l in open('/proc/self/status') if l.startswith('VmHWM')][0]"
+# ------------------------------------------------------------------------------------ command line timing
+NLM_SCRIPT = r"""
+import sys, pathlib, numpy as np
+from PIL import Image
+from skimage.restoration import denoise_nl_means, estimate_sigma
+src, dst = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2]); dst.mkdir(exist_ok=True)
+for f in sorted(src.glob('*.png')):
+    x = np.asarray(Image.open(f), dtype=np.float64) / 255
+    ax = -1 if x.ndim == 3 else None
+    s = float(np.mean(estimate_sigma(x, channel_axis=ax)))
+    y = denoise_nl_means(x, h=0.8 * s, sigma=s, fast_mode=True, patch_size=5, patch_distance=6, channel_axis=ax)
+    Image.fromarray(np.round(np.clip(y, 0, 1) * 255).astype(np.uint8)).save(dst / f.name)
+"""
 
 
-def peak_rss_4k(tmp: Path):
-    """Peak RSS (MiB) of `python -m torch_ifd denoise` on a 3840x2160 RGB PNG, in a child process."""
-    from torch_ifd.io import write_image
+def time_command(cmd, env=None):
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, capture_output=True, env=env, cwd=str(ROOT))
+    return time.perf_counter() - t0
 
-    base = load("astronaut")
-    reps = (int(np.ceil(2160 / 512)), int(np.ceil(3840 / 512)), 1)
-    big = np.tile(base, reps)[:2160, :3840]
-    big = add_noise(big, 0.08, seed=7)
-    src = tmp / "uhd.png"
-    write_image(src, to_torch(big))
-    code = (
-        "import sys, time; from torch_ifd.cli import main; t=time.perf_counter(); "
-        f"rc = main(['denoise', {str(src)!r}, '-o', {str(tmp / 'uhd_out.png')!r}, '-q', '--overwrite']); "
-        "print(time.perf_counter()-t, " + _HWM + "); sys.exit(rc)"
-    )
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         cwd=str(Path(__file__).resolve().parents[1]))
-    if res.returncode != 0:
-        raise RuntimeError(res.stderr)
-    seconds, kib = res.stdout.split()[-2:]
-    base_code = "import torch, torch_ifd; print(" + _HWM + ")"
-    base = subprocess.run([sys.executable, "-c", base_code], capture_output=True, text=True,
-                          cwd=str(Path(__file__).resolve().parents[1]))
-    return float(seconds), int(kib) / 1024, int(base.stdout.split()[-1]) / 1024
+
+def folder_timing(folder: Path, repeats: int):
+    out = Path(tempfile.mkdtemp())
+    ours_cmd = [sys.executable, "-m", "torch_ifd", "denoise", str(folder), "-o", str(out / "ours"), "-q", "--overwrite"]
+    nlm_cmd = [sys.executable, "-c", NLM_SCRIPT, str(folder), str(out / "nlm")]
+    best = {"ours": float("inf"), "nlm": float("inf")}
+    for _ in range(repeats):
+        best["ours"] = min(best["ours"], time_command(ours_cmd))
+        best["nlm"] = min(best["nlm"], time_command(nlm_cmd))
+    return best
+
+
+THREAD_SCRIPT = r"""
+import sys, time, torch, numpy as np, torch_ifd
+n = int(sys.argv[1]); torch.set_num_threads(n)
+try:
+    import numba; numba.set_num_threads(n)
+except Exception:
+    pass
+from skimage import data
+x = torch.from_numpy(data.rocket().astype(np.float32) / 255).permute(2, 0, 1)[None]
+x = (x + 0.1 * torch.randn(x.shape, generator=torch.Generator().manual_seed(0))).clamp(0, 1)
+torch_ifd.denoise(x[..., :64, :64])
+best = 1e9
+for _ in range(3):
+    t = time.perf_counter(); torch_ifd.denoise(x); best = min(best, time.perf_counter() - t)
+print(best)
+"""
+
+
+def thread_timing(repeats: int, busy: bool):
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
+    try:
+        best = {1: float("inf"), 2: float("inf")}
+        for _ in range(repeats):
+            for n in (1, 2):
+                res = subprocess.run([sys.executable, "-c", THREAD_SCRIPT, str(n)], capture_output=True, text=True,
+                                     check=True, cwd=str(ROOT))
+                best[n] = min(best[n], float(res.stdout.split()[-1]))
+        return best
+    finally:
+        if hog is not None:
+            hog.kill()
+
+
+def clean_check(tmp: Path):
+    """PSNR of ours vs its input for a clean PNG, and the change it makes to a JPEG q95."""
+    clean = load("astronaut")
+    png = tmp / "clean.png"
+    write_png(png, clean)
+    x = read_png(png)
+    y = to_numpy(torch_ifd.denoise(to_torch(x)), x)
+    jpg = tmp / "clean_q95.jpg"
+    Image.fromarray(np.round(clean * 255).astype(np.uint8)).save(jpg, quality=95)
+    j = read_png(jpg)
+    jy = to_numpy(torch_ifd.denoise(to_torch(j)), j)
+    return psnr(x, y), psnr(clean, j), psnr(clean, jy)
+
+
+# ------------------------------------------------------------------------------------ report
+def table(rows, methods, title):
+    print(f"\n{title} ({len(rows)} cases)")
+    print(f"| {'method':>18} | PSNR dB | SSIM  | time s |")
+    print("|---|---|---|---|")
+    for m in methods:
+        ps, ss, ts = (np.mean([r[m][k] for r in rows]) for k in range(3))
+        print(f"| {m:>18} | {ps:7.2f} | {ss:.3f} | {ts:6.2f} |")
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="smaller tuning grids")
-    ap.add_argument("--4k", dest="uhd", action="store_true", help="also measure peak memory on a 4K image")
-    ap.add_argument("--threads", type=int, default=None, help="torch/numba threads for ours (default: library default)")
-    ap.add_argument("--images", default=",".join(IMAGES), help="comma-separated skimage image names")
-    ap.add_argument("--fixed", action="store_true", help="skip tuning, use the previously tuned baseline values")
-    ap.add_argument("--repeats", type=int, default=3, help="timing: best of this many calls per method (default 3)")
+    ap.add_argument("--quick", action="store_true", help="3 images at sigma 0.1, no BM3D")
+    ap.add_argument("--images", default=None, help="comma-separated skimage names (default: the 8 photos)")
+    ap.add_argument("--no-bm3d", action="store_true", help="leave BM3D out even if installed")
+    ap.add_argument("--repeats", type=int, default=2, help="interleaved timing repeats (default 2)")
+    ap.add_argument("--folder", action="store_true", help="also time the command line on the folder of PNGs")
+    ap.add_argument("--threads", action="store_true", help="also measure 1 vs 2 threads (quiet and busy)")
+    ap.add_argument("--clean", action="store_true", help="also check clean and JPEG q95 inputs")
     args = ap.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-        try:
-            import numba
 
-            numba.set_num_threads(args.threads)
-        except Exception:
-            pass
-
-    names = args.images.split(",")
-    cases = []
-    for i, name in enumerate(names):
-        clean = load(name)
-        for j, level in enumerate(NOISE):
-            noisy = add_noise(clean, level, seed=100 * i + j)
-            cases.append(dict(name=name, sigma=level, clean=clean, noisy=noisy, sigma_hat=noise_estimate(noisy)))
-
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} torch threads, {os.cpu_count()} CPUs")
-    t0 = time.perf_counter()
-    if args.fixed:  # the values the full tuning picked (see docs/_static/bench_denoise.txt)
-        params = {"gaussian_sigma": {0.05: 0.7, 0.1: 1.0}, "tv_factor": 0.8, "bilateral": (1.0, 1.5)}
-    else:
-        params = tune([c for c in cases if c["name"] in TUNING], args.quick)
-    how = "fixed (tuned earlier)" if args.fixed else f"tuned on {', '.join(TUNING)} in {time.perf_counter() - t0:.0f} s"
-    print(f"baselines {how}: "
-          f"gaussian sigma {params['gaussian_sigma']}, TV weight = {params['tv_factor']} * sigma_hat, "
-          f"bilateral sigma_color = {params['bilateral'][0]} * sigma_hat, sigma_spatial = {params['bilateral'][1]}")
-    ours(cases[0]["noisy"], params)  # warm-up: numba JIT and decomposition loading
+    names = args.images.split(",") if args.images else COLOUR + GRAY
+    levels = NOISE
+    if args.quick:
+        names, levels = names[:3] if args.images else ("astronaut", "camera", "coffee"), (0.1,)
+    tmp = Path(tempfile.mkdtemp())
+    cases = make_cases(names, levels, tmp)
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} torch threads, {os.cpu_count()} CPUs; "
+          f"{len(cases)} cases; noisy PNGs in {tmp}")
+    params = tune([c for c in cases if c["name"] in TUNING] or cases)
+    print(f"baselines tuned on {', '.join(TUNING)}: gaussian sigma {params['gaussian_sigma']}, "
+          f"TV weight {params['tv_factor']} * sigma_hat, bilateral (sigma_color/sigma_hat, sigma_spatial) {params['bilateral']}")
+    methods = {"ours": ours, "ours(σ)": ours_sigma, "nl_means(h=0.8)": nlm, "tv_chambolle": tv,
+               "bilateral": bilateral, "gaussian": gaussian}
+    if _bm3d is not None and not args.no_bm3d and not args.quick:
+        methods["bm3d"] = bm3d
+    ours(cases[0], params)  # warm-up (numba JIT, decompositions)
 
     rows = []
     for c in cases:
-        p = dict(params, sigma_hat=c["sigma_hat"], level=c["sigma"])
-        row = dict(name=c["name"], sigma=c["sigma"], noisy=psnr(c["clean"], c["noisy"]))
-        for m in METHODS:
-            out, dt, cpu = timed(RUN[m], c["noisy"], p, repeats=args.repeats)
-            row[m] = (psnr(c["clean"], out), ssim(c["clean"], out), dt, cpu)
+        timed = {m: f for m, f in methods.items() if m != "bm3d"}
+        row = run_case(c, params, timed, args.repeats)
+        if "bm3d" in methods:
+            row.update(run_case_bm3d(c, params))
+        row.update(name=c["name"], sigma=c["sigma"], noisy=psnr(c["clean"], c["noisy"]))
         rows.append(row)
+        shown = ["ours", "ours(σ)", "nl_means(best h)", "bm3d"]
         print(f"{c['name']:>9} s={c['sigma']:.2f} noisy {row['noisy']:5.2f} | " + " | ".join(
-            f"{m.split()[0]} {row[m][0]:5.2f} {row[m][1]:.3f} {row[m][2]:6.2f}s" for m in METHODS), flush=True)
+            f"{m} {row[m][0]:5.2f} {row[m][2]:5.2f}s" for m in shown if m in row) + f" | nlm h={row['nlm_h']}", flush=True)
 
-    def table(sel, title):
-        print(f"\n{title} ({len(sel)} cases)")
-        print(f"{'method':>14} | {'PSNR dB':>8} | {'SSIM':>6} | {'time s':>7} | {'CPU s':>6}")
-        for m in METHODS:
-            ps = np.mean([r[m][0] for r in sel])
-            ss = np.mean([r[m][1] for r in sel])
-            ts = np.mean([r[m][2] for r in sel])
-            cs = np.mean([r[m][3] for r in sel])
-            print(f"{m:>14} | {ps:8.2f} | {ss:6.3f} | {ts:7.2f} | {cs:6.2f}")
-
+    cols = ["ours", "ours(σ)", "nl_means(best h)", "nl_means(h=0.8)", "tv_chambolle", "bilateral", "gaussian"]
+    cols += ["bm3d"] if "bm3d" in methods else []
     print("\nper case: PSNR dB / SSIM / seconds")
-    print("| image | noise | noisy | " + " | ".join(METHODS) + " |")
-    print("|---|---|---|" + "---|" * len(METHODS))
+    print("| image | noise | noisy | " + " | ".join(cols) + " |")
+    print("|---|---|---|" + "---|" * len(cols))
     for r in rows:
-        print(f"| {r['name']} | {r['sigma']} | {r['noisy']:.2f} | " + " | ".join(
-            f"{r[m][0]:.2f} / {r[m][1]:.3f} / {r[m][2]:.2f}" for m in METHODS) + " |")
-    table(rows, "ALL images")
+        print(f"| {r['name']} | {r['sigma']} | {r['noisy']:.2f} | "
+              + " | ".join(f"{r[m][0]:.2f} / {r[m][1]:.3f} / {r[m][2]:.2f}" for m in cols) + " |")
+    table(rows, cols, "ALL images")
+    for level in levels:
+        table([r for r in rows if r["sigma"] == level], cols, f"noise sigma = {level}")
     held = [r for r in rows if r["name"] not in TUNING]
-    if held:
-        table(held, f"HELD-OUT images ({', '.join(sorted({r['name'] for r in held}))})")
+    if held and len(held) < len(rows):
+        table(held, cols, f"HELD-OUT images ({', '.join(sorted({r['name'] for r in held}))})")
+        table([r for r in rows if r["name"] in TUNING], cols, "TUNING images")
 
-    mean = {m: np.mean([r[m][0] for r in rows]) for m in METHODS}
-    speed = np.mean([r["nl_means"][2] for r in rows]) / np.mean([r["ours (IFD)"][2] for r in rows])
-    print("\nTargets")
-    for m in ("gaussian", "bilateral", "tv_chambolle"):
-        verdict = "MET" if mean["ours (IFD)"] > mean[m] else "MISSED"
-        print(f"  mean PSNR ours {mean['ours (IFD)']:.2f} dB vs {m} {mean[m]:.2f} dB: {verdict} ({mean['ours (IFD)'] - mean[m]:+.2f} dB)")
-    cpu_speed = np.mean([r["nl_means"][3] for r in rows]) / np.mean([r["ours (IFD)"][3] for r in rows])
-    print(f"  speed vs NL-means (mean wall-time ratio): {speed:.1f}x: {'MET' if speed >= 10 else 'MISSED'} (target >= 10x);"
-          f" CPU-time ratio {cpu_speed:.1f}x")
+    summary(rows, levels, "bm3d" in methods)
+    if args.folder:
+        t = folder_timing(tmp, max(1, args.repeats))
+        print(f"\ncommand line on the folder of {len(cases)} PNGs (start-up included, min of {args.repeats}): "
+              f"torch-ifd denoise {t['ours']:.1f} s, NL-means script {t['nlm']:.1f} s, ratio {t['ours'] / t['nlm']:.2f}x")
+    if args.threads:
+        for busy in (False, True):
+            t = thread_timing(3, busy)
+            print(f"threads ({'beside one busy process' if busy else 'quiet'}): 1 thread {t[1]:.2f} s, "
+                  f"2 threads {t[2]:.2f} s, speed-up {t[1] / t[2]:.2f}x")
+    if args.clean:
+        p_clean, p_jpeg, p_jpeg_ours = clean_check(tmp)
+        print(f"\nclean 8-bit PNG: ours vs input {p_clean:.2f} dB; JPEG q95 vs original {p_jpeg:.2f} dB, "
+              f"after ours {p_jpeg_ours:.2f} dB ({p_jpeg_ours - p_jpeg:+.2f} dB)")
 
-    if args.uhd:
-        with tempfile.TemporaryDirectory() as tmp:
-            seconds, peak, baseline = peak_rss_4k(Path(tmp))
-        print(f"\n4K (3840x2160 RGB, 8-bit PNG) via `torch-ifd denoise`: {seconds:.1f} s, peak RSS {peak:.0f} MiB "
-              f"(import torch + torch_ifd alone: {baseline:.0f} MiB)")
+
+def run_case_bm3d(c, params):
+    t0 = time.perf_counter()
+    out = bm3d(c, params)
+    return {"bm3d": (psnr(c["clean"], out), ssim(c["clean"], out), time.perf_counter() - t0)}
+
+
+def summary(rows, levels, with_bm3d):
+    mean = lambda m, sel: float(np.mean([r[m][0] for r in sel]))  # noqa: E731
+    print("\nsummary (mean PSNR, dB)")
+    for title, sel in [("all", rows)] + [(f"sigma {lv}", [r for r in rows if r["sigma"] == lv]) for lv in levels]:
+        line = f"  {title:>10}: ours {mean('ours', sel):.2f}, NL-means(best h) {mean('nl_means(best h)', sel):.2f} " \
+               f"({mean('ours', sel) - mean('nl_means(best h)', sel):+.2f})"
+        if with_bm3d:
+            line += f", BM3D {mean('bm3d', sel):.2f} ({mean('ours', sel) - mean('bm3d', sel):+.2f})"
+        print(line)
+    t_ours = np.mean([r["ours"][2] for r in rows])
+    t_nlm = np.mean([r["nl_means(h=0.8)"][2] for r in rows])
+    line = f"  mean wall time per image: ours {t_ours:.2f} s, NL-means(h=0.8) {t_nlm:.2f} s (ours/NLM {t_ours / t_nlm:.2f}x)"
+    if with_bm3d:
+        line += f", BM3D {np.mean([r['bm3d'][2] for r in rows]):.1f} s (BM3D/ours {np.mean([r['bm3d'][2] for r in rows]) / t_ours:.0f}x)"
+    print(line)
 
 
 if __name__ == "__main__":

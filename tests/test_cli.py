@@ -43,14 +43,14 @@ def test_denoise_single_file_keeps_shape_depth_and_reduces_noise(tmp_path, capsy
 
 def test_16bit_gray_tiff_and_rgba_png_alpha_kept(tmp_path, capsys):
     src16 = write_image(tmp_path / "g.tif", _img(C=1), bit_depth=16)
-    code, _, err = _run(capsys, "denoise", src16, "-o", tmp_path / "g_out.tif", "-q", "--strength", "2", "--passes", "2")
+    code, _, err = _run(capsys, "denoise", src16, "-o", tmp_path / "g_out.tif", "-q", "--strength", "2")
     assert code == 0, err
     _, info = read_image(tmp_path / "g_out.tif")
     assert info.bit_depth == 16 and info.channels == 1
     rgba = _img(C=4)
     rgba[:, 3] = torch.linspace(0, 1, 48).expand(40, 48)
     src = write_image(tmp_path / "a.png", rgba)
-    code, _, err = _run(capsys, "denoise", src, "-o", tmp_path / "a_out.png", "-q", "--scale", "1.5")
+    code, _, err = _run(capsys, "denoise", src, "-o", tmp_path / "a_out.png", "-q", "--strength", "0.5")
     assert code == 0, err
     res, info = read_image(tmp_path / "a_out.png")
     back, _ = read_image(src)
@@ -148,10 +148,10 @@ def test_unreadable_image_fails_but_others_are_processed(tmp_path, capsys):
         (["denoise", "{d}/in.png", "{d}/in2.png", "-o", "{d}/mask.png"], ["must be a folder"]),
         (["denoise", "{d}/notes.txt", "-o", "{d}/o.png"], ["not a supported image"]),
         (["denoise", "{d}/empty", "-o", "{d}/o"], ["holds no images"]),
-        (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--scale", "-1"], ["--scale", "number > 0"]),
-        (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--scale", "big"], ["--scale", "'big'"]),
+        (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--strength", "5"], ["--strength", "[0, 4]"]),
+        (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--strength", "big"], ["--strength", "'big'"]),
         (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--strength", "-0.5"], ["--strength", ">= 0"]),
-        (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--passes", "0"], ["--passes", "integer >= 1"]),
+        (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--passes", "2"], ["unrecognized", "--passes"]),
         (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--noise", "0"], ["--noise"]),
         (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--device", "cuda:7" if not torch.cuda.is_available() else "nonsense"],
          ["--device"]),

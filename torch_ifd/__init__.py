@@ -17,6 +17,8 @@ from . import sphere
 from .sphere import SphericalIFD, read_envmap, spherical_ifd, write_envmap
 from .hessian import hessian, ifd_hessian
 from .smoothing import AnisotropicSmoothing, anisotropic_smooth
+from .denoising import Denoiser, denoise
 
 __all__ = ["__version__", *_planar_all, "sphere", "SphericalIFD", "spherical_ifd", "read_envmap", "write_envmap",
-           "hessian", "ifd_hessian", "anisotropic_smooth", "AnisotropicSmoothing"]
+           "hessian", "ifd_hessian", "anisotropic_smooth", "AnisotropicSmoothing",
+           "denoise", "Denoiser"]

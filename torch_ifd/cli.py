@@ -67,6 +67,13 @@ def _nonnegative_float(text: str) -> float:
     return v
 
 
+def _strength(text: str) -> float:
+    v = _nonnegative_float(text)
+    if v > 4.0:  # torch_ifd.denoising.MAX_STRENGTH (not imported here: --help must not import torch)
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 4], got {text!r}")
+    return v
+
+
 def _positive_int(text: str) -> int:
     try:
         v = int(text)
@@ -113,17 +120,17 @@ def build_parser() -> argparse.ArgumentParser:
         "denoise",
         help="edge-preserving anisotropic denoising of images",
         description=(
-            "Denoise PNG/JPEG/TIFF images (8/16-bit, gray/RGB(A)) by structure-guided anisotropic smoothing. "
+            "Denoise PNG/JPEG/TIFF images (8/16-bit, gray/RGB(A)): an IFD-steered pilot, a DCT Wiener refinement "
+            "and a per-pixel SURE blend (torch_ifd.denoise). "
             "Keeps bit depth and alpha. Without INPUT: denoise a bundled image with synthetic noise and write "
             "a before/after figure."
         ),
     )
     d.add_argument("inputs", nargs="*", metavar="INPUT", help="image files and/or folders of images")
     d.add_argument("-o", "--output", metavar="OUT", help="output file (one input) or folder (several inputs / a folder)")
-    d.add_argument("--scale", type=_positive_float, default=1.0, help="filter size multiplier (default 1)")
-    d.add_argument("--strength", type=_nonnegative_float, default=1.0,
-                   help="how strongly the filter follows edges, 0 = plain Gaussian (default 1)")
-    d.add_argument("--passes", type=_positive_int, default=1, help="number of smoothing passes (default 1)")
+    d.add_argument("--strength", type=_strength, default=1.0,
+                   help="multiplier of the noise level the denoiser assumes, in [0, 4]: higher removes more noise "
+                        "and more fine detail, lower keeps both, 0 leaves the image unchanged (default 1)")
     d.add_argument("--noise", type=_positive_float, default=None, metavar="SIGMA",
                    help="noise standard deviation in [0, 1] units (default: estimated per image)")
     d.add_argument("--mask", metavar="MASK", help="gray image: filter only where it is bright (same size as inputs)")
@@ -226,11 +233,11 @@ def _plan_outputs(inputs: List[Path], output: Optional[str], several: bool, over
 
 
 def _smooth(image, args, mask=None):
-    from .smoothing import anisotropic_smooth
+    """The one call of the denoiser (``torch_ifd.denoise``), with the optional mask blend."""
+    from .denoising import denoise
 
-    return anisotropic_smooth(
-        image, scale=args.scale, strength=args.strength, passes=args.passes, mask=mask, noise_sigma=args.noise
-    )
+    out = denoise(image, sigma=args.noise, strength=args.strength)
+    return out if mask is None else image + mask * (out - image)
 
 
 def _load_mask(path: str, device):

@@ -1,0 +1,400 @@
+r"""Image denoising: an IFD-steered pilot, a transform-domain Wiener refinement, and a SURE blend.
+
+The denoiser behind ``torch-ifd denoise``. For an image :math:`y = x + n` with white Gaussian noise
+of standard deviation :math:`\sigma` (estimated when not given) it runs three steps, each channel of
+a decorrelated colour space on its own:
+
+1. **Pilot (IFD).** Structure-guided anisotropic smoothing (:func:`torch_ifd.anisotropic_smooth`'s
+   filter): at every pixel an oriented Gaussian, elongated along the local structure and narrowed
+   across it, applied by IFD in ``s`` lookups whatever its shape. This is where per-pixel steering
+   wins: smooth regions and long edges.
+2. **Refinement (empirical Wiener).** Every 8×8 patch of the noisy image (on a grid of stride 2, 3
+   for chroma) is transformed by the 2D DCT and each coefficient :math:`c` is shrunk by the Wiener
+   gain :math:`p^2 / (p^2 + \sigma^2)` computed from the pilot's coefficient :math:`p` at the same
+   place and frequency. Patches are put back with the weights :math:`1 / \sum g^2` (the
+   second step of BM3D without the block matching, Dabov et al. 2007). This recovers texture the
+   Gaussian pilot cannot represent.
+3. **Blend (SURE).** At fixed guidance both results are linear in :math:`y`, so Stein's unbiased
+   risk estimate :math:`\|f(y) - y\|^2 + 2\sigma^2 \operatorname{div} f - N\sigma^2` is available
+   for each. Its local average (Gaussian window) picks, per pixel, the convex combination
+   :math:`\alpha\,f_\text{pilot} + (1 - \alpha)\,f_\text{Wiener}` of least estimated risk — without
+   the clean image. The Wiener step's divergence is exact (the sum of its centre weights); the
+   pilot's is a Monte-Carlo estimate with one Rademacher probe :math:`b`,
+   :math:`\operatorname{div} f \approx b^\top F b`, pushed through the same linear filter.
+
+Colour images are processed in an orthonormal opponent space (luminance and two chroma axes), which
+keeps the noise white with the same :math:`\sigma` and lets each axis choose its own smoothing.
+
+References
+----------
+H. Takeda, S. Farsiu, P. Milanfar, "Kernel regression for image processing and reconstruction",
+IEEE TIP 16(2), 2007. K. Dabov, A. Foi, V. Katkovnik, K. Egiazarian, "Image denoising by sparse 3-D
+transform-domain collaborative filtering", IEEE TIP 16(8), 2007. C. M. Stein, "Estimation of the mean
+of a multivariate normal distribution", Ann. Statist. 9(6), 1981. F. Luisier, T. Blu, M. Unser, "A new
+SURE approach to image denoising: interscale orthonormal wavelet thresholding", IEEE TIP 16(3), 2007.
+S. Ramani, T. Blu, M. Unser, "Monte-Carlo SURE", IEEE TIP 17(9), 2008.
+"""
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+from typing import Optional, Tuple, Union
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ._checks import check_image, check_int, check_real
+
+__all__ = ["denoise", "Denoiser"]
+
+#: side of the DCT patches of the Wiener step (pixels)
+PATCH = 8
+#: patch-grid stride of the Wiener step for luminance (and gray) and for the chroma axes
+STRIDE_LUMA = 2
+STRIDE_CHROMA = 3
+#: standard deviation (pixels) of the Gaussian window that averages the local risk estimates
+SURE_WINDOW = 4.0
+#: IFD terms of the pilot's filter family
+PILOT_TERMS = 24
+#: the largest accepted ``strength`` (the noise level used is ``strength * sigma``)
+MAX_STRENGTH = 4.0
+#: halo (pixels) of the tiles: the pilot's reach, a patch, and the risk window
+TILE_HALO = 48
+
+
+# ------------------------------------------------------------------------------------------------
+# colour space
+# ------------------------------------------------------------------------------------------------
+def opponent_matrix(dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
+    r"""Orthonormal RGB → opponent transform (rows: luminance, red–blue, green–magenta).
+
+    .. math:: M = \begin{pmatrix} 1/\sqrt3 & 1/\sqrt3 & 1/\sqrt3 \\ 1/\sqrt2 & 0 & -1/\sqrt2 \\
+              1/\sqrt6 & -2/\sqrt6 & 1/\sqrt6 \end{pmatrix}, \qquad M M^\top = I,
+
+    so white noise of level :math:`\sigma` in RGB stays white with the same level.
+    """
+    m = torch.tensor([[1.0, 1.0, 1.0], [1.0, 0.0, -1.0], [1.0, -2.0, 1.0]], dtype=torch.float64)
+    return (m / m.norm(dim=1, keepdim=True)).to(dtype=dtype, device=device)
+
+
+def _to_opponent(image: torch.Tensor) -> torch.Tensor:
+    if image.shape[1] != 3:
+        return image
+    return torch.einsum("ij,bjhw->bihw", opponent_matrix(image.dtype, image.device), image)
+
+
+def _from_opponent(image: torch.Tensor) -> torch.Tensor:
+    if image.shape[1] != 3:
+        return image
+    return torch.einsum("ji,bjhw->bihw", opponent_matrix(image.dtype, image.device), image)
+
+
+# ------------------------------------------------------------------------------------------------
+# step 2: sliding-DCT empirical Wiener filter
+# ------------------------------------------------------------------------------------------------
+@lru_cache(maxsize=8)
+def _dct2_matrix(n: int, dtype: torch.dtype, device: str) -> torch.Tensor:
+    """``(n², n²)`` orthonormal 2D DCT-II: coefficients = ``K @ vec(patch)`` (row-major patch)."""
+    k = torch.arange(n, dtype=torch.float64)[:, None]
+    i = torch.arange(n, dtype=torch.float64)[None]
+    d = torch.cos(math.pi * (2 * i + 1) * k / (2 * n)) * math.sqrt(2.0 / n)
+    d[0] /= math.sqrt(2.0)
+    return torch.kron(d, d).to(dtype=dtype, device=device)
+
+
+def _patch_grid_pad(image: torch.Tensor, n: int, step: int) -> torch.Tensor:
+    """Reflect-pad by ``n - 1`` (every pixel lies in the same number of patches), then extend so that
+    the last patch of the stride-``step`` grid ends on the last row/column."""
+    p = n - 1
+    mode = "reflect" if min(image.shape[-2:]) > p else "replicate"
+    padded = F.pad(image, (p, p, p, p), mode=mode)
+    eh, ew = (-(padded.shape[-2] - n)) % step, (-(padded.shape[-1] - n)) % step
+    return F.pad(padded, (0, ew, 0, eh), mode="replicate") if eh or ew else padded
+
+
+def wiener_dct(noisy: torch.Tensor, pilot: torch.Tensor, sigma: torch.Tensor, step: int = STRIDE_LUMA,
+               patch: int = PATCH) -> Tuple[torch.Tensor, torch.Tensor]:
+    r"""Sliding-window DCT empirical Wiener filter of ``noisy`` guided by ``pilot``.
+
+    Parameters
+    ----------
+    noisy, pilot : Tensor
+        ``(N, 1, H, W)`` noisy image and an estimate of the clean one.
+    sigma : Tensor
+        ``(N,)`` noise standard deviation per image.
+    step : int
+        Stride of the patch grid (1: every patch).
+    patch : int
+        Patch side ``n``.
+
+    Returns
+    -------
+    estimate : Tensor
+        ``(N, 1, H, W)``.
+    divergence : Tensor
+        ``(N, 1, H, W)`` :math:`\partial \hat x_i / \partial y_i` at fixed pilot (exact).
+
+    Notes
+    -----
+    For a patch :math:`P` with DCT coefficients :math:`c = K\,\mathrm{vec}(P)`, pilot coefficients
+    :math:`p` and gains :math:`g = p^2/(p^2+\sigma^2)`, the patch estimate is :math:`K^\top (g\odot c)`
+    with aggregation weight :math:`w = 1/\sum_k g_k^2`; the image is
+    :math:`\hat x_i = \sum_{P\ni i} w_P [K^\top (g_P \odot c_P)]_i / \sum_{P \ni i} w_P`. Its derivative
+    with respect to :math:`y_i` is :math:`\sum_{P\ni i} w_P \sum_k g_{P,k} K_{k,i}^2 / \sum_{P\ni i} w_P`
+    (reflections of :math:`y_i` into the border padding are neglected).
+    """
+    N, _, H, W = noisy.shape
+    n = patch
+    K = _dct2_matrix(n, noisy.dtype, str(noisy.device))
+    yp = _patch_grid_pad(noisy, n, step)
+    size = yp.shape[-2:]
+    coeffs = K @ F.unfold(yp, n, stride=step)                       # (N, n², L)
+    guide = K @ F.unfold(_patch_grid_pad(pilot, n, step), n, stride=step)
+    power = guide * guide
+    gain = power / (power + sigma.view(-1, 1, 1).to(noisy.dtype) ** 2)
+    weight = 1.0 / (gain * gain).sum(dim=1, keepdim=True).clamp_min(1e-6)  # (N, 1, L)
+    numerator = F.fold(K.T @ (gain * coeffs) * weight, size, n, stride=step)
+    centre = F.fold((K * K).T @ gain * weight, size, n, stride=step)
+    denominator = F.fold(weight.expand(-1, n * n, -1), size, n, stride=step)
+    p = n - 1
+    crop = (..., slice(p, p + H), slice(p, p + W))
+    return (numerator / denominator)[crop], (centre / denominator)[crop]
+
+
+# ------------------------------------------------------------------------------------------------
+# step 1: the IFD-steered pilot, with a probe for its divergence
+# ------------------------------------------------------------------------------------------------
+def steered_pilot(noisy: torch.Tensor, sigma: torch.Tensor, probe: torch.Tensor,
+                  terms: int = PILOT_TERMS) -> Tuple[torch.Tensor, torch.Tensor]:
+    r"""Structure-guided anisotropic smoothing by IFD, and the filter applied to a probe.
+
+    The filter is :func:`torch_ifd.anisotropic_smooth`'s (one pass, ``strength = 1``): guidance from
+    ``noisy``; an oriented Gaussian family member per pixel by IFD; texture blended back toward the
+    input; a wider round Gaussian in flat regions. With the guidance fixed, the result is a linear
+    filter :math:`F` of the input, and the same :math:`F` is applied to ``probe``.
+
+    Parameters
+    ----------
+    noisy, probe : Tensor
+        ``(N, 1, H, W)``; each image has its own guidance.
+    sigma : Tensor
+        ``(N,)`` noise standard deviation.
+
+    Returns
+    -------
+    pilot, filtered_probe : Tensor
+        ``(N, 1, H, W)`` :math:`F y` and :math:`F b`.
+    """
+    from . import smoothing as S
+    from .hessian import gaussian_kernels1d, structure_tensor
+
+    sigma = sigma.to(noisy.dtype)
+    angle, aspect, weight = S.smoothing_guidance(noisy, sigma)
+    layer = S._family_module(terms, noisy.dtype, str(noisy.device))
+    k = S._base_sigma(sigma) / S.FAMILY_SIGMA                       # (N,)
+    both = torch.cat([noisy, probe], dim=1)
+    scale = float(k[0]) if bool((k == k[0]).all()) else k.view(-1, 1, 1, 1).expand_as(noisy).contiguous()
+    smoothed = layer(both, angle=angle, scale=scale, param=S._aspect_to_param(aspect))
+    out = both + weight * (smoothed - both)
+    wide = layer(both, angle=0.0, scale=scale * S.FLAT_SCALE, param=0.0)
+    J = structure_tensor(out[:, :1], sigma=1.0, rho=S.FLAT_RHO, border_type=S._border(noisy, 4 * S.FLAT_RHO))[:, 0]
+    g0, g1, _ = gaussian_kernels1d(1.0)
+    nu = float((g1**2).sum() * (g0**2).sum())
+    energy = (J[:, 0] + J[:, 2])[:, None] / (nu * sigma.view(-1, 1, 1, 1) ** 2)
+    flat = torch.exp(-energy / S.FLAT_TAU)
+    out = out + flat * (wide - out)
+    return out[:, :1], out[:, 1:]
+
+
+# ------------------------------------------------------------------------------------------------
+# step 3: local SURE blend
+# ------------------------------------------------------------------------------------------------
+def _window(x: torch.Tensor, sigma: float) -> torch.Tensor:
+    from kornia.filters import gaussian_blur2d
+
+    r = int(math.ceil(3 * sigma))
+    border = "reflect" if min(x.shape[-2:]) > r else "replicate"
+    return gaussian_blur2d(x, (2 * r + 1, 2 * r + 1), (sigma, sigma), border_type=border)
+
+
+def sure_blend(noisy: torch.Tensor, a: torch.Tensor, div_a: torch.Tensor, b: torch.Tensor, div_b: torch.Tensor,
+               sigma: torch.Tensor, window: float = SURE_WINDOW) -> torch.Tensor:
+    r"""Per-pixel convex combination of two estimates with the least local SURE.
+
+    For :math:`f_\alpha = \alpha a + (1-\alpha) b`, the risk estimate averaged over a Gaussian window
+    :math:`\langle\cdot\rangle`,
+    :math:`\langle (f_\alpha - y)^2 + 2\sigma^2 (\alpha\,\mathrm{div}\,a + (1-\alpha)\,\mathrm{div}\,b)\rangle`,
+    is quadratic in :math:`\alpha`; its minimiser, clipped to :math:`[0, 1]`, is
+
+    .. math:: \alpha = \frac{\langle (y - b)(a - b) \rangle - \sigma^2 \langle \mathrm{div}\,a -
+              \mathrm{div}\,b \rangle}{\langle (a - b)^2 \rangle}.
+
+    Parameters
+    ----------
+    noisy, a, div_a, b, div_b : Tensor
+        ``(N, 1, H, W)``.
+    sigma : Tensor
+        ``(N,)``.
+    window : float
+        Standard deviation of the averaging window (pixels).
+
+    Returns
+    -------
+    Tensor
+        ``(N, 1, H, W)``.
+    """
+    var = sigma.view(-1, 1, 1, 1).to(noisy.dtype) ** 2
+    d = a - b
+    num = _window((noisy - b) * d - var * (div_a - div_b), window)
+    den = _window(d * d, window)
+    alpha = (num / den.clamp_min(1e-12)).clamp(0.0, 1.0)
+    return b + alpha * d
+
+
+# ------------------------------------------------------------------------------------------------
+# the denoiser
+# ------------------------------------------------------------------------------------------------
+def _denoise_planes(planes: torch.Tensor, sigma: torch.Tensor, chroma: torch.Tensor,
+                    generator: Optional[torch.Generator]) -> torch.Tensor:
+    """Denoise ``(N, 1, H, W)`` planes; ``chroma`` ``(N,)`` bool selects the chroma stride."""
+    probe = torch.randint(0, 2, planes.shape, generator=generator, device="cpu").to(planes) * 2 - 1
+    pilot, pilot_probe = steered_pilot(planes, sigma, probe)
+    div_pilot = probe * pilot_probe
+    out = torch.empty_like(planes)
+    for is_chroma, step in ((False, STRIDE_LUMA), (True, STRIDE_CHROMA)):
+        sel = (chroma == is_chroma).nonzero().flatten()
+        if sel.numel() == 0:
+            continue
+        wiener, div_wiener = wiener_dct(planes[sel], pilot[sel], sigma[sel], step=step)
+        out[sel] = sure_blend(planes[sel], pilot[sel], div_pilot[sel], wiener, div_wiener, sigma[sel])
+    return out
+
+
+def _tiles(n: int, tile: int, halo: int):
+    for a in range(0, n, tile):
+        b = min(a + tile, n)
+        yield a, b, max(0, a - halo), min(n, b + halo)
+
+
+def _denoise_tiled(planes, sigma, chroma, tile_size, generator):
+    H, W = planes.shape[-2:]
+    if tile_size is None or (H <= tile_size and W <= tile_size):
+        return _denoise_planes(planes, sigma, chroma, generator)
+    out = torch.empty_like(planes)
+    for r0, r1, rr0, rr1 in _tiles(H, tile_size, TILE_HALO):
+        for c0, c1, cc0, cc1 in _tiles(W, tile_size, TILE_HALO):
+            res = _denoise_planes(planes[..., rr0:rr1, cc0:cc1], sigma, chroma, generator)
+            out[..., r0:r1, c0:c1] = res[..., r0 - rr0:r1 - rr0, c0 - cc0:c1 - cc0]
+    return out
+
+
+def _noise_level(image: torch.Tensor, sigma) -> torch.Tensor:
+    from .smoothing import estimate_noise_sigma
+
+    B = image.shape[0]
+    if sigma is None:
+        if min(image.shape[-2:]) < 2:
+            raise ValueError(f"image must be at least 2x2 to estimate its noise, got {tuple(image.shape[-2:])}")
+        return estimate_noise_sigma(image).to(image.dtype)
+    if isinstance(sigma, torch.Tensor) and sigma.dim() > 0:
+        if sigma.shape not in ((B,), (1,)):
+            raise ValueError(f"sigma must be a float or a ({B},) tensor, got shape {tuple(sigma.shape)}")
+        if not bool(torch.isfinite(sigma).all()) or bool((sigma < 0).any()):
+            raise ValueError(f"sigma must be finite and >= 0, got {sigma.tolist()}")
+        return sigma.to(device=image.device, dtype=image.dtype).expand(B)
+    value = check_real(sigma, "sigma", minimum=0.0)
+    return torch.full((B,), value, dtype=image.dtype, device=image.device)
+
+
+def denoise(
+    image: torch.Tensor,
+    sigma: Optional[Union[float, torch.Tensor]] = None,
+    strength: float = 1.0,
+    tile_size: Optional[int] = 768,
+    seed: int = 0,
+) -> torch.Tensor:
+    r"""Remove white Gaussian noise from an image (IFD-steered pilot, DCT Wiener refinement, SURE blend).
+
+    Parameters
+    ----------
+    image : Tensor
+        ``(B, C, H, W)`` floating image, values nominally in ``[0, 1]`` (``sigma`` is in the same
+        units). ``C = 3`` is taken as RGB and denoised in an opponent colour space; any other
+        channel count is denoised channel by channel.
+    sigma : float or Tensor, optional
+        Noise standard deviation (a float, or a ``(B,)`` tensor). Estimated per image from the finest
+        diagonal wavelet coefficients (:func:`torch_ifd.smoothing.estimate_noise_sigma`) when omitted.
+    strength : float
+        Multiplier of the noise level the filters assume, in ``[0, 4]``: above 1 smooths more, below 1
+        keeps more detail (and more noise); 0 returns the input unchanged.
+    tile_size : int or None
+        Process images larger than this in overlapping tiles to bound memory (None: never).
+    seed : int
+        Seed of the Rademacher probe of the risk estimate (results are deterministic for a seed).
+
+    Returns
+    -------
+    Tensor
+        ``(B, C, H, W)``, same dtype and device. Not clipped.
+
+    Notes
+    -----
+    See the module docstring for the three steps. Cost per pixel and channel: the pilot's ``2 × 24``
+    IFD lookups on two planes (image and probe), three 64-point transforms per patch on a stride-2
+    grid (stride 3 for chroma), and a few separable blurs. Differentiable with respect to ``image``
+    (the noise estimate and the guidance are treated as fixed).
+
+    Examples
+    --------
+    >>> noisy = (torch.rand(1, 3, 64, 64) * 0.1 + 0.45)
+    >>> denoise(noisy, sigma=0.03).shape
+    torch.Size([1, 3, 64, 64])
+    """
+    check_image(image, "image", finite=True)
+    strength = check_real(strength, "strength", minimum=0.0, maximum=MAX_STRENGTH)
+    if tile_size is not None:
+        tile_size = check_int(tile_size, "tile_size", minimum=64)
+    seed = check_int(seed, "seed")
+    noise = _noise_level(image, sigma) * strength
+    if strength == 0.0 or not bool((noise > 0).any()):
+        return image.clone()
+    B, C, H, W = image.shape
+    planes = _to_opponent(image).reshape(B * C, 1, H, W)
+    sigma_planes = noise.clamp_min(1e-6).repeat_interleave(C)
+    chroma = torch.tensor([C == 3 and c > 0 for c in range(C)] * B, device=image.device)
+    generator = torch.Generator().manual_seed(seed)
+    out = _denoise_tiled(planes, sigma_planes, chroma, tile_size, generator)
+    return _from_opponent(out.reshape(B, C, H, W))
+
+
+class Denoiser(nn.Module):
+    r"""Module form of :func:`denoise` (arguments stored).
+
+    Parameters
+    ----------
+    sigma, strength, tile_size, seed
+        As in :func:`denoise`.
+
+    Examples
+    --------
+    >>> Denoiser(sigma=0.05)(torch.rand(2, 1, 48, 48)).shape
+    torch.Size([2, 1, 48, 48])
+    """
+
+    def __init__(self, sigma: Optional[float] = None, strength: float = 1.0, tile_size: Optional[int] = 768,
+                 seed: int = 0) -> None:
+        super().__init__()
+        if sigma is not None:
+            check_real(sigma, "sigma", minimum=0.0)
+        self.sigma = sigma
+        self.strength = check_real(strength, "strength", minimum=0.0, maximum=MAX_STRENGTH)
+        self.tile_size = tile_size
+        self.seed = check_int(seed, "seed")
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        """Denoise ``image`` ``(B, C, H, W)``."""
+        return denoise(image, sigma=self.sigma, strength=self.strength, tile_size=self.tile_size, seed=self.seed)
+
+    def extra_repr(self) -> str:
+        return f"sigma={self.sigma}, strength={self.strength}, tile_size={self.tile_size}"
