@@ -278,6 +278,10 @@ def main(argv=None):
     ap.add_argument("--folder", action="store_true", help="also time the command line on the folder of PNGs")
     ap.add_argument("--threads", action="store_true", help="also measure 1 vs 2 threads (quiet and busy)")
     ap.add_argument("--clean", action="store_true", help="also check clean and JPEG q95 inputs")
+    ap.add_argument("--bm3d-cache", metavar="JSON", default=None,
+                    help="reuse BM3D results (PSNR, SSIM, seconds) stored in this file by an earlier run on the same "
+                         "seeded PNGs, and store new ones there (BM3D takes 1-2 min per image)")
+    ap.add_argument("--bm3d-only", action="store_true", help="only compute BM3D into --bm3d-cache")
     args = ap.parse_args(argv)
 
     names = args.images.split(",") if args.images else COLOUR + GRAY
@@ -291,6 +295,10 @@ def main(argv=None):
     params = tune([c for c in cases if c["name"] in TUNING] or cases)
     print(f"baselines tuned on {', '.join(TUNING)}: gaussian sigma {params['gaussian_sigma']}, "
           f"TV weight {params['tv_factor']} * sigma_hat, bilateral (sigma_color/sigma_hat, sigma_spatial) {params['bilateral']}")
+    if args.bm3d_only:
+        for c in cases:
+            row_bm3d(c, params, args.bm3d_cache)
+        return
     methods = {"ours": ours, "ours(σ)": ours_sigma, "nl_means(h=0.8)": nlm, "tv_chambolle": tv,
                "bilateral": bilateral, "gaussian": gaussian}
     if _bm3d is not None and not args.no_bm3d and not args.quick:
@@ -302,7 +310,7 @@ def main(argv=None):
         timed = {m: f for m, f in methods.items() if m != "bm3d"}
         row = run_case(c, params, timed, args.repeats)
         if "bm3d" in methods:
-            row.update(run_case_bm3d(c, params))
+            row["bm3d"] = row_bm3d(c, params, args.bm3d_cache)
         row.update(name=c["name"], sigma=c["sigma"], noisy=psnr(c["clean"], c["noisy"]))
         rows.append(row)
         shown = ["ours", "ours(σ)", "nl_means(best h)", "bm3d"]
@@ -341,10 +349,20 @@ def main(argv=None):
               f"after ours {p_jpeg_ours:.2f} dB ({p_jpeg_ours - p_jpeg:+.2f} dB)")
 
 
-def run_case_bm3d(c, params):
-    t0 = time.perf_counter()
-    out = bm3d(c, params)
-    return {"bm3d": (psnr(c["clean"], out), ssim(c["clean"], out), time.perf_counter() - t0)}
+def row_bm3d(c, params, cache_path):
+    """BM3D's (PSNR, SSIM, seconds) for a case, from the cache file when it holds it."""
+    import json
+
+    key = f"{c['name']}_{c['sigma']}"
+    cache = json.loads(Path(cache_path).read_text()) if cache_path and Path(cache_path).is_file() else {}
+    if key not in cache:
+        t0 = time.perf_counter()
+        out = bm3d(c, params)
+        cache[key] = (psnr(c["clean"], out), ssim(c["clean"], out), time.perf_counter() - t0)
+        if cache_path:
+            Path(cache_path).write_text(json.dumps(cache, indent=1))
+        print(f"  bm3d {key}: {cache[key][0]:.2f} dB in {cache[key][2]:.0f} s", flush=True)
+    return tuple(cache[key])
 
 
 def summary(rows, levels, with_bm3d):

@@ -59,8 +59,11 @@ SURE_WINDOW = 4.0
 PILOT_TERMS = 24
 #: the largest accepted ``strength`` (the noise level used is ``strength * sigma``)
 MAX_STRENGTH = 4.0
-#: halo (pixels) of the tiles: the pilot's reach, a patch, and the risk window
-TILE_HALO = 48
+#: halo (pixels) of the tiles: the pilot's reach (lookups and structure tensors, about 40 px), plus a
+#: patch (7 px) and the risk window (3 * SURE_WINDOW) that read the pilot
+TILE_HALO = 66
+#: tile origins are multiples of this (both patch strides divide it), so tiles share the patch grids
+TILE_ALIGN = 6
 
 
 # ------------------------------------------------------------------------------------------------
@@ -186,15 +189,26 @@ def steered_pilot(noisy: torch.Tensor, sigma: torch.Tensor, probe: torch.Tensor,
     pilot, filtered_probe : Tensor
         ``(N, 1, H, W)`` :math:`F y` and :math:`F b`.
     """
+    sigma = sigma.to(noisy.dtype)
+    pilot, filtered = torch.empty_like(noisy), torch.empty_like(noisy)
+    # planes of one noise level share one filter scale: a constant scale keeps every image's result
+    # independent of the rest of the batch (a per-pixel scale map would span all images' scales)
+    for level in torch.unique(sigma):
+        sel = (sigma == level).nonzero().flatten()
+        out = _steered_pilot_one_scale(torch.cat([noisy[sel], probe[sel]], dim=1), sigma[sel], terms)
+        pilot[sel], filtered[sel] = out[:, :1], out[:, 1:]
+    return pilot, filtered
+
+
+def _steered_pilot_one_scale(both: torch.Tensor, sigma: torch.Tensor, terms: int) -> torch.Tensor:
+    """:func:`steered_pilot` for ``(N, 2, H, W)`` (image, probe) planes of one noise level."""
     from . import smoothing as S
     from .hessian import gaussian_kernels1d, structure_tensor
 
-    sigma = sigma.to(noisy.dtype)
+    noisy = both[:, :1]
     angle, aspect, weight = S.smoothing_guidance(noisy, sigma)
     layer = S._family_module(terms, noisy.dtype, str(noisy.device))
-    k = S._base_sigma(sigma) / S.FAMILY_SIGMA                       # (N,)
-    both = torch.cat([noisy, probe], dim=1)
-    scale = float(k[0]) if bool((k == k[0]).all()) else k.view(-1, 1, 1, 1).expand_as(noisy).contiguous()
+    scale = float(S._base_sigma(sigma[:1])[0]) / S.FAMILY_SIGMA
     smoothed = layer(both, angle=angle, scale=scale, param=S._aspect_to_param(aspect))
     out = both + weight * (smoothed - both)
     wide = layer(both, angle=0.0, scale=scale * S.FLAT_SCALE, param=0.0)
@@ -203,23 +217,24 @@ def steered_pilot(noisy: torch.Tensor, sigma: torch.Tensor, probe: torch.Tensor,
     nu = float((g1**2).sum() * (g0**2).sum())
     energy = (J[:, 0] + J[:, 2])[:, None] / (nu * sigma.view(-1, 1, 1, 1) ** 2)
     flat = torch.exp(-energy / S.FLAT_TAU)
-    out = out + flat * (wide - out)
-    return out[:, :1], out[:, 1:]
+    return out + flat * (wide - out)
 
 
 # ------------------------------------------------------------------------------------------------
 # step 3: local SURE blend
 # ------------------------------------------------------------------------------------------------
-def _window(x: torch.Tensor, sigma: float) -> torch.Tensor:
+def _window(x: torch.Tensor, sigma: Optional[float]) -> torch.Tensor:
     from kornia.filters import gaussian_blur2d
 
+    if sigma is None:  # one window over the whole image
+        return x.mean(dim=(-2, -1), keepdim=True)
     r = int(math.ceil(3 * sigma))
     border = "reflect" if min(x.shape[-2:]) > r else "replicate"
     return gaussian_blur2d(x, (2 * r + 1, 2 * r + 1), (sigma, sigma), border_type=border)
 
 
 def sure_blend(noisy: torch.Tensor, a: torch.Tensor, div_a: torch.Tensor, b: torch.Tensor, div_b: torch.Tensor,
-               sigma: torch.Tensor, window: float = SURE_WINDOW) -> torch.Tensor:
+               sigma: torch.Tensor, window: Optional[float] = SURE_WINDOW) -> torch.Tensor:
     r"""Per-pixel convex combination of two estimates with the least local SURE.
 
     For :math:`f_\alpha = \alpha a + (1-\alpha) b`, the risk estimate averaged over a Gaussian window
@@ -236,8 +251,8 @@ def sure_blend(noisy: torch.Tensor, a: torch.Tensor, div_a: torch.Tensor, b: tor
         ``(N, 1, H, W)``.
     sigma : Tensor
         ``(N,)``.
-    window : float
-        Standard deviation of the averaging window (pixels).
+    window : float or None
+        Standard deviation of the averaging window (pixels); None: one :math:`\alpha` per image.
 
     Returns
     -------
@@ -256,9 +271,9 @@ def sure_blend(noisy: torch.Tensor, a: torch.Tensor, div_a: torch.Tensor, b: tor
 # the denoiser
 # ------------------------------------------------------------------------------------------------
 def _denoise_planes(planes: torch.Tensor, sigma: torch.Tensor, chroma: torch.Tensor,
-                    generator: Optional[torch.Generator]) -> torch.Tensor:
-    """Denoise ``(N, 1, H, W)`` planes; ``chroma`` ``(N,)`` bool selects the chroma stride."""
-    probe = torch.randint(0, 2, planes.shape, generator=generator, device="cpu").to(planes) * 2 - 1
+                    probe: torch.Tensor) -> torch.Tensor:
+    """Denoise ``(N, 1, H, W)`` planes; ``chroma`` ``(N,)`` bool selects the chroma stride; ``probe``
+    ``(N, 1, H, W)`` of ±1 estimates the pilot's divergence."""
     pilot, pilot_probe = steered_pilot(planes, sigma, probe)
     div_pilot = probe * pilot_probe
     out = torch.empty_like(planes)
@@ -277,14 +292,24 @@ def _tiles(n: int, tile: int, halo: int):
         yield a, b, max(0, a - halo), min(n, b + halo)
 
 
-def _denoise_tiled(planes, sigma, chroma, tile_size, generator):
+def _probe(planes: torch.Tensor, planes_per_image: int, seed: int) -> torch.Tensor:
+    """±1 probe of the planes: the same pattern for every image of a batch (results do not depend on
+    the batch) and one pattern for a whole image (tiles see what an untiled pass sees)."""
+    g = torch.Generator().manual_seed(seed)
+    one = torch.randint(0, 2, (planes_per_image, *planes.shape[1:]), generator=g) * 2 - 1
+    return one.repeat(planes.shape[0] // planes_per_image, 1, 1, 1).to(planes)
+
+
+def _denoise_tiled(planes, sigma, chroma, tile_size, probe):
     H, W = planes.shape[-2:]
     if tile_size is None or (H <= tile_size and W <= tile_size):
-        return _denoise_planes(planes, sigma, chroma, generator)
+        return _denoise_planes(planes, sigma, chroma, probe)
+    tile_size = -(-tile_size // TILE_ALIGN) * TILE_ALIGN
     out = torch.empty_like(planes)
     for r0, r1, rr0, rr1 in _tiles(H, tile_size, TILE_HALO):
         for c0, c1, cc0, cc1 in _tiles(W, tile_size, TILE_HALO):
-            res = _denoise_planes(planes[..., rr0:rr1, cc0:cc1], sigma, chroma, generator)
+            window = (..., slice(rr0, rr1), slice(cc0, cc1))
+            res = _denoise_planes(planes[window], sigma, chroma, probe[window])
             out[..., r0:r1, c0:c1] = res[..., r0 - rr0:r1 - rr0, c0 - cc0:c1 - cc0]
     return out
 
@@ -363,8 +388,7 @@ def denoise(
     planes = _to_opponent(image).reshape(B * C, 1, H, W)
     sigma_planes = noise.clamp_min(1e-6).repeat_interleave(C)
     chroma = torch.tensor([C == 3 and c > 0 for c in range(C)] * B, device=image.device)
-    generator = torch.Generator().manual_seed(seed)
-    out = _denoise_tiled(planes, sigma_planes, chroma, tile_size, generator)
+    out = _denoise_tiled(planes, sigma_planes, chroma, tile_size, _probe(planes, C, seed))
     return _from_opponent(out.reshape(B, C, H, W))
 
 
