@@ -21,7 +21,7 @@ def test_lossless_round_trip(tmp_path, ext, bits, C):
     img = _rand(C, seed=C + bits)
     p = write_image(tmp_path / f"a{ext}", img, bit_depth=bits)
     back, info = read_image(p)
-    assert info == ImageInfo(bit_depth=bits, channels=C, format="png" if ext == ".png" else "tiff")
+    assert (info.bit_depth, info.channels, info.format) == (bits, C, "png" if ext == ".png" else "tiff")
     assert back.shape == img.shape and back.dtype == torch.float32
     top = 2**bits - 1
     assert torch.equal(torch.round(back.double() * top), torch.round(img.double().clamp(0, 1) * top))
@@ -128,3 +128,140 @@ def test_errors(tmp_path):
         write_image(tmp_path / "a.png", torch.zeros(1, 1, 2, 2, dtype=torch.uint8))
     with pytest.raises(FileNotFoundError, match="output folder"):
         write_image(tmp_path / "nope" / "a.png", _rand(1))
+
+
+# ------------------------------------------------------------------------------------------------
+# the odd-photo corpus (tests/photo_corpus.py): conversions, orientation, metadata, broken files
+# ------------------------------------------------------------------------------------------------
+import warnings  # noqa: E402
+
+from PIL import Image  # noqa: E402
+
+from photo_corpus import make_corpus, srgb_profile  # noqa: E402
+from torch_ifd.io import DEFAULT_MAX_PIXELS, ImageNotice, ImageReadError  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("corpus")
+    return folder, make_corpus(folder)
+
+
+def _read_with_notices(path, **kw):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        image, info = read_image(path, **kw)
+    return image, info, [str(w.message) for w in caught if issubclass(w.category, ImageNotice)]
+
+
+def _exif_make(info):
+    if not info.exif:
+        return None
+    exif = Image.Exif()
+    exif.load(info.exif)
+    return exif.get(0x010F), exif.get(0x0112, 1)
+
+
+def test_corpus_has_enough_odd_files(corpus):
+    _, expect = corpus
+    assert len([e for e in expect.values() if e.error is None]) >= 12
+
+
+def test_corpus_read_upright_converted_with_metadata(corpus):
+    folder, expect = corpus
+    for name, e in expect.items():
+        if e.error:
+            continue
+        image, info, notes = _read_with_notices(folder / name)
+        assert (info.channels, info.bit_depth) == (e.channels, e.bit_depth), name
+        assert image.shape == (1, e.channels, *e.upright.shape[:2]), name
+        got = image[0].double().permute(1, 2, 0).numpy()
+        assert np.abs(got - e.upright).max() <= e.tolerance + 1e-6, name
+        if e.notice:
+            assert len(notes) == 1 and e.notice in notes[0] and name in notes[0], (name, notes)
+        else:
+            assert notes == [], (name, notes)
+        assert info.icc_profile == e.icc, name
+        assert info.dpi == (pytest.approx(e.dpi, abs=0.03) if e.dpi else None), name  # PNG stores whole pixels per metre
+        assert info.text == e.text, name
+        if e.exif_make:
+            assert _exif_make(info) == (e.exif_make, 1), name  # orientation applied -> reset to 1
+
+
+def test_corpus_round_trip_keeps_pixels_depth_and_metadata(corpus, tmp_path):
+    folder, expect = corpus
+    for name, e in expect.items():
+        if e.error:
+            continue
+        image, info, _ = _read_with_notices(folder / name)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            dst = write_image(tmp_path / name, image, bit_depth=info.bit_depth, info=info)
+        assert not [w for w in caught if issubclass(w.category, ImageNotice)], name
+        back, info2, notes = _read_with_notices(dst)
+        assert notes == [], (name, notes)  # written in the converted mode: nothing to convert again
+        assert (info2.channels, info2.bit_depth, info2.orientation) == (info.channels, info.bit_depth, 1), name
+        tol = 0.03 if info.format == "jpeg" else 1e-6  # JPEG re-encodes
+        assert float((back - image).abs().mean()) <= tol, name
+        assert (info2.icc_profile, info2.text) == (info.icc_profile, info.text), name
+        assert info2.dpi == (pytest.approx(info.dpi, abs=0.03) if info.dpi else None), name
+        assert _exif_make(info2) == _exif_make(info), name
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no temp files
+
+
+def test_corpus_broken_files_are_errors_naming_the_file(corpus):
+    folder, expect = corpus
+    import tracemalloc
+
+    for name, e in expect.items():
+        if not e.error:
+            continue
+        tracemalloc.start()
+        with pytest.raises(ImageReadError) as err:
+            read_image(folder / name)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        message = str(err.value)
+        assert name in message and e.error in message and "\n" not in message, (name, message)
+        assert peak < 50e6, (name, peak)  # forged headers are refused before any pixel buffer is allocated
+
+
+def test_max_pixels_limit_is_documented_and_adjustable(corpus):
+    folder, _ = corpus
+    from torch_ifd.cli import DEFAULT_MAX_PIXELS as CLI_DEFAULT
+
+    assert DEFAULT_MAX_PIXELS == CLI_DEFAULT == 2**28
+    with pytest.raises(ImageReadError, match=r"28x20 = 560 pixels, over the limit of 559"):
+        read_image(folder / "icc_text.png", max_pixels=559)
+    with pytest.raises(ImageReadError, match="over the limit of 100"):
+        read_image(folder / "rgb16_icc.png", max_pixels=100)
+    with pytest.raises(ImageReadError, match="over the limit of 100"):
+        read_image(folder / "float32.tif", max_pixels=100)
+    assert read_image(folder / "icc_text.png", max_pixels=560)[0].shape == (1, 3, 20, 28)
+
+
+def test_orientation_matches_pillow_exif_transpose_for_all_eight(tmp_path):
+    from PIL import ImageOps
+
+    arr = (np.arange(5 * 7 * 3) % 251).astype(np.uint8).reshape(5, 7, 3)
+    for o in range(1, 9):
+        exif = Image.Exif()
+        exif[0x0112] = o
+        path = tmp_path / f"o{o}.png"
+        Image.fromarray(arr).save(path, exif=exif)
+        ref = np.asarray(ImageOps.exif_transpose(Image.open(path)))
+        image, info = read_image(path)
+        assert info.orientation == o
+        assert np.array_equal(np.round(image[0].numpy().transpose(1, 2, 0) * 255).astype(np.uint8), ref), o
+
+
+def test_metadata_a_format_cannot_store_is_announced(corpus, tmp_path):
+    folder, _ = corpus
+    image, info, _ = _read_with_notices(folder / "icc_text.png")
+    with pytest.warns(ImageNotice, match="PNG text chunks cannot be stored in JPEG"):
+        write_image(tmp_path / "t.jpg", image, info=info)
+    back, info2 = read_image(tmp_path / "t.jpg")
+    assert info2.icc_profile == srgb_profile() and info2.text == ()
+    image, info, _ = _read_with_notices(folder / "phone_rotated.jpg")
+    with pytest.warns(ImageNotice, match="EXIF cannot be stored in TIFF"):
+        write_image(tmp_path / "p.tif", image, info=info)

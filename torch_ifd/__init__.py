@@ -8,15 +8,56 @@ Subpackages
 -----------
 planar   : 2D images (``decompose2d``, ``IFDFilter2d``, analytic kernels, filter families)
 sphere   : spherical IFD with rotated zonal harmonics (``SphericalIFD``, BRDFs, environment maps)
+
+The public names are imported on first use (PEP 562 ``__getattr__``): ``import torch_ifd`` alone
+does not import torch or numba, so the ``torch-ifd`` command starts in a fraction of a second.
 """
+import sys as _sys
+import types as _types
+
 from ._version import __version__
-from .planar import *  # noqa: F401,F403  (re-exported below through __all__)
-from .planar import __all__ as _planar_all
 
-from . import sphere
-from .sphere import SphericalIFD, read_envmap, spherical_ifd, write_envmap
-from .hessian import hessian, ifd_hessian
-from .smoothing import AnisotropicSmoothing, anisotropic_smooth
 
-__all__ = ["__version__", *_planar_all, "sphere", "SphericalIFD", "spherical_ifd", "read_envmap", "write_envmap",
-           "hessian", "ifd_hessian", "anisotropic_smooth", "AnisotropicSmoothing"]
+class _Package(_types.ModuleType):
+    """The package module: importing the submodule ``torch_ifd.hessian`` keeps the *function*
+    ``torch_ifd.hessian`` (as the former eager ``from .hessian import hessian`` did)."""
+
+    def __setattr__(self, name, value):
+        if name == "hessian" and isinstance(value, _types.ModuleType):
+            value = value.hessian
+        super().__setattr__(name, value)
+
+
+_sys.modules[__name__].__class__ = _Package
+
+
+def _public_names() -> dict:
+    """Import the subpackages and return every public name of the package (the former eager imports)."""
+    from . import planar, sphere
+    from .planar import __all__ as planar_all
+    from .sphere import SphericalIFD, read_envmap, spherical_ifd, write_envmap
+    from .hessian import hessian, ifd_hessian
+    from .smoothing import AnisotropicSmoothing, anisotropic_smooth
+
+    names = {n: getattr(planar, n) for n in planar_all}
+    names.update(sphere=sphere, SphericalIFD=SphericalIFD, spherical_ifd=spherical_ifd, read_envmap=read_envmap,
+                 write_envmap=write_envmap, hessian=hessian, ifd_hessian=ifd_hessian,
+                 anisotropic_smooth=anisotropic_smooth, AnisotropicSmoothing=AnisotropicSmoothing)
+    names["__all__"] = ["__version__", *names]
+    return names
+
+
+def __getattr__(name: str):
+    if name.startswith("__") and name != "__all__":
+        raise AttributeError(name)
+    namespace = globals()
+    if not namespace.get("_loaded"):
+        namespace["_loaded"] = True
+        namespace.update(_public_names())
+        if name in namespace:
+            return namespace[name]
+    raise AttributeError(f"module 'torch_ifd' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__getattr__("__all__")))

@@ -3,15 +3,21 @@
 Sub-commands
 ------------
 ``torch-ifd denoise [INPUT ...] [-o OUT]``
-    Hessian/structure-guided anisotropic smoothing (:func:`torch_ifd.anisotropic_smooth`) of PNG,
-    JPEG or TIFF images (8/16-bit, gray/RGB(A)), one file, many files or folders in one go.
-    Without INPUT, denoises a bundled image with synthetic noise and writes a before/after figure.
+    Edge-preserving denoising of PNG, JPEG or TIFF photos (8/16-bit or float, gray/RGB(A)), one
+    file, many files or folders (``--recursive`` for sub-folders) in one go. Without INPUT,
+    denoises a bundled image with synthetic noise and writes a before/after figure.
 ``torch-ifd shade ENVMAP -o OUT``
     Renders a sphere lit by an environment map with a BRDF, by spherical IFD.
 
-Safety rules: an input is never overwritten; every output is written atomically (temporary file +
-rename); an existing output is refused unless ``--overwrite``. Errors are one line on stderr;
-exit status 0 = success, 1 = some image failed to process, 2 = bad command line or files.
+Safety rules: an input (images and ``--mask``) is never overwritten; every value is range-checked
+and every output (existence, folder writable) is checked before any image is processed; outputs
+are written atomically (temporary file + rename); an existing output is refused unless
+``--overwrite``. Errors are one line on stderr naming the argument or file; a file that fails is
+reported and the batch goes on. Exit status 0 = success, 1 = some image failed to process,
+2 = bad command line or files.
+
+Start-up is fast (``--help`` and ``--version`` import neither torch nor numba): the heavy
+modules are imported inside the commands.
 """
 from __future__ import annotations
 
@@ -20,11 +26,16 @@ import math
 import os
 import sys
 import time
+import warnings
+from contextlib import contextmanager
 from pathlib import Path
-from typing import List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 PROG = "torch-ifd"
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+#: kept equal to torch_ifd.io.DEFAULT_MAX_PIXELS (a test checks it) without importing torch here
+DEFAULT_MAX_PIXELS = 2**28
+_IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")  # == torch_ifd.io.SUPPORTED_EXTENSIONS
 
 
 class CLIError(Exception):
@@ -43,47 +54,47 @@ class _Parser(argparse.ArgumentParser):
 
 
 # ------------------------------------------------------------------------------------------------
-# argument types
+# argument types: every range is checked while parsing, so a bad value is exit 2 before any work
 # ------------------------------------------------------------------------------------------------
 
 
-def _positive_float(text: str) -> float:
+def _number(kind, low=None, high=None, low_open=False):
+    """An argparse type: a finite ``kind`` (int/float) in ``[low, high]`` (``(low, high]`` if low_open)."""
+    left = "(" if low_open else "["
+    if low is not None and high is not None:
+        wanted = f"{'an integer' if kind is int else 'a number'} in {left}{low:g}, {high:g}]"
+    elif low is not None:
+        wanted = f"{'an integer' if kind is int else 'a number'} {'>' if low_open else '>='} {low:g}"
+    else:
+        wanted = "a finite number"
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {wanted}, got {text!r}") from None
+        ok = math.isfinite(v)
+        if ok and low is not None:
+            ok = v > low if low_open else v >= low
+        if ok and high is not None:
+            ok = v <= high
+        if not ok:
+            raise argparse.ArgumentTypeError(f"expected {wanted}, got {text!r}")
+        return v
+
+    parse.__name__ = "number"
+    return parse
+
+
+def _exposure(text: str):
+    if text == "auto":
+        return "auto"
     try:
         v = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not (v > 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return v
-
-
-def _nonnegative_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
-    if not (v >= 0 and math.isfinite(v)):
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return v
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return v
-
-
-def _nonnegative_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+        v = math.nan
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a finite number of stops, got {text!r}")
     return v
 
 
@@ -103,53 +114,78 @@ def _device(text: str):
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``torch-ifd`` (exposed for the docs and tests)."""
-    parser = _Parser(prog=PROG, description="Fast anisotropic filtering by Isotropic Filter Decomposition.")
     from ._version import __version__
 
+    parser = _Parser(prog=PROG, description="Fast anisotropic filtering by Isotropic Filter Decomposition.")
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     d = sub.add_parser(
         "denoise",
-        help="edge-preserving anisotropic denoising of images",
+        help="edge-preserving denoising of photos",
         description=(
-            "Denoise PNG/JPEG/TIFF images (8/16-bit, gray/RGB(A)) by structure-guided anisotropic smoothing. "
-            "Keeps bit depth and alpha. Without INPUT: denoise a bundled image with synthetic noise and write "
-            "a before/after figure."
+            "Denoise PNG/JPEG/TIFF photos. Keeps bit depth, alpha, ICC profile, EXIF and DPI; applies the EXIF "
+            "orientation (the output is upright, orientation 1); converts CMYK, palette and 1-bit images "
+            "to RGB/RGB(A)/gray with a one-line note. Without INPUT: denoise a bundled image with synthetic "
+            "noise and write a before/after figure."
         ),
     )
     d.add_argument("inputs", nargs="*", metavar="INPUT", help="image files and/or folders of images")
-    d.add_argument("-o", "--output", metavar="OUT", help="output file (one input) or folder (several inputs / a folder)")
-    d.add_argument("--scale", type=_positive_float, default=1.0, help="filter size multiplier (default 1)")
-    d.add_argument("--strength", type=_nonnegative_float, default=1.0,
-                   help="how strongly the filter follows edges, 0 = plain Gaussian (default 1)")
-    d.add_argument("--passes", type=_positive_int, default=1, help="number of smoothing passes (default 1)")
-    d.add_argument("--noise", type=_positive_float, default=None, metavar="SIGMA",
-                   help="noise standard deviation in [0, 1] units (default: estimated per image)")
+    d.add_argument("-o", "--output", metavar="OUT",
+                   help="output file (one input file), or folder: several inputs, a folder input, or OUT ending in '/'")
+    d.add_argument("-r", "--recursive", action="store_true",
+                   help="also denoise images in sub-folders of folder inputs, keeping the tree under OUT")
     d.add_argument("--mask", metavar="MASK", help="gray image: filter only where it is bright (same size as inputs)")
+    d.add_argument("--max-megapixels", type=_number(float, 0, low_open=True), default=DEFAULT_MAX_PIXELS / 1e6,
+                   metavar="MP", help=f"refuse images whose header declares more pixels (default {DEFAULT_MAX_PIXELS / 1e6:.0f})")
+    # ---- denoiser options: passed on by _smooth() only (they follow the denoiser's own API) ----
+    d.add_argument("--scale", type=_number(float, 0.25, 4.0), default=1.0,
+                   help="filter size multiplier in [0.25, 4]: larger smooths more (default 1)")
+    d.add_argument("--strength", type=_number(float, 0.0, 10.0), default=1.0,
+                   help="how strongly the filter follows edges, in [0, 10]: 0 = plain Gaussian (default 1)")
+    d.add_argument("--passes", type=_number(int, 1, 10), default=1,
+                   help="smoothing passes in [1, 10]: more smooths more (default 1)")
+    d.add_argument("--noise", type=_number(float, 0.0, 0.5, low_open=True), default=None, metavar="SIGMA",
+                   help="noise standard deviation in (0, 0.5], image values in [0, 1]: larger smooths more "
+                        "(default: estimated per image)")
+    d.add_argument("--demo-noise", type=_number(float, 0.0, 0.5, low_open=True), default=0.1, metavar="SIGMA",
+                   help="noise in (0, 0.5] added to the bundled image when no INPUT is given (default 0.1)")
+    # ---- end of denoiser options ----
     d.add_argument("--device", type=_device, default=None, help="torch device (default cpu)")
-    d.add_argument("--overwrite", action="store_true", help="replace existing output files")
-    d.add_argument("--demo-noise", type=_positive_float, default=0.1, metavar="SIGMA",
-                   help="noise added to the bundled image when no INPUT is given (default 0.1)")
-    d.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
+    d.add_argument("--overwrite", action="store_true", help="replace existing output files (never an input)")
+    d.add_argument("-q", "--quiet", action="store_true",
+                   help="no progress bar or summary (the bar is shown only when stderr is a terminal)")
     d.set_defaults(run=_cmd_denoise)
 
     s = sub.add_parser(
         "shade",
         help="render a sphere lit by an environment map (spherical IFD)",
-        description="Render a sphere with a BRDF lit by an equirectangular environment map (EXR/HDR), by spherical IFD.",
+        description=(
+            "Render a sphere lit by an equirectangular environment map (EXR/HDR) by spherical IFD. The default "
+            "material is a plastic: Lambert diffuse (--albedo) plus GGX specular (--alpha, --f0). PNG/JPEG are "
+            "tone mapped (exposure, then gamma 2.2); TIFF keeps float radiance."
+        ),
     )
     s.add_argument("envmap", metavar="ENVMAP",
                    help="equirectangular .exr/.hdr map (2:1), or a bundled map: city, courtyard, forest, interior, studio")
     s.add_argument("-o", "--output", metavar="OUT", required=True, help="output image (.png/.jpg 8-bit tone-mapped, .tif float)")
-    s.add_argument("--brdf", choices=("ggx", "lambert", "phong"), default="ggx", help="BRDF model (default ggx)")
-    s.add_argument("--alpha", type=_positive_float, default=0.3, help="GGX roughness alpha (default 0.3)")
-    s.add_argument("--exponent", type=_positive_float, default=32.0, help="Phong exponent (default 32)")
-    s.add_argument("--order", type=_positive_int, default=12, help="number of SH bands N (default 12)")
-    s.add_argument("--lights", type=_nonnegative_int, default=256,
-                   help="brightest texels shaded exactly as point lights, 0 = plain IFD (default 256)")
-    s.add_argument("--size", type=_positive_int, default=256, help="output width and height in pixels (default 256)")
-    s.add_argument("--exposure", type=float, default=0.0, help="exposure in stops for tone mapping (default 0)")
+    s.add_argument("--brdf", choices=("plastic", "ggx", "lambert", "phong"), default="plastic",
+                   help="material: plastic = lambert + ggx (default), ggx = specular only, lambert = diffuse only, phong")
+    s.add_argument("--albedo", type=_number(float, 0.0, 1.0), default=None,
+                   help="diffuse reflectance in [0, 1] of lambert and plastic (default 1 for lambert, 0.5 for plastic)")
+    s.add_argument("--alpha", type=_number(float, 0.1, 1.0), default=0.3,
+                   help="GGX roughness in [0.1, 1] (the tabulated range): larger = blurrier highlight (default 0.3)")
+    s.add_argument("--f0", type=_number(float, 0.0, 1.0), default=0.04,
+                   help="GGX reflectance at normal incidence in [0, 1]: 0.04 plastic/glass, ~1 metal (default 0.04)")
+    s.add_argument("--exponent", type=_number(float, 1.0, 300.0), default=32.0,
+                   help="Phong exponent in [1, 300] (the tabulated range): larger = sharper (default 32)")
+    s.add_argument("--order", type=_number(int, 1, 32), default=12, help="number of SH bands N in [1, 32] (default 12)")
+    s.add_argument("--lights", type=_number(int, 0, 65536), default=256,
+                   help="brightest texels shaded exactly as point lights, in [0, 65536]; 0 = plain IFD (default 256)")
+    s.add_argument("--size", type=_number(int, 1, 8192), default=256, help="output width and height in [1, 8192] pixels (default 256)")
+    s.add_argument("--exposure", type=_exposure, default="auto", metavar="STOPS",
+                   help="tone-mapping exposure in stops (linear radiance x 2**STOPS before gamma 2.2); 'auto' (default) "
+                        "maps the sphere's median luminance to mid-grey 0.18")
     s.add_argument("--device", type=_device, default=None, help="torch device (default cpu)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     s.set_defaults(run=_cmd_shade)
@@ -157,67 +193,146 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # ------------------------------------------------------------------------------------------------
-# file planning: never overwrite inputs, refuse existing outputs
+# file planning: never overwrite inputs, refuse existing outputs, check folders are writable
 # ------------------------------------------------------------------------------------------------
 
 
-def _collect_inputs(items: Sequence[str]) -> List[Path]:
-    from .io import SUPPORTED_EXTENSIONS, is_image_path
+def _is_image_path(path: Path) -> bool:
+    return path.suffix.lower() in _IMAGE_EXTENSIONS
 
-    files: List[Path] = []
+
+def _scan_folder(root: Path, recursive: bool, skipped: Dict[str, int]) -> List[Path]:
+    """Images under ``root`` (sorted); counts what is skipped, by reason, into ``skipped``."""
+    found: List[Path] = []
+    for q in sorted(root.iterdir()):
+        if q.name.startswith("."):
+            skipped["hidden"] = skipped.get("hidden", 0) + 1
+        elif q.is_dir():
+            if recursive:
+                found.extend(_scan_folder(q, recursive, skipped))
+            else:
+                skipped["sub-folder (use --recursive)"] = skipped.get("sub-folder (use --recursive)", 0) + 1
+        elif q.is_file() and _is_image_path(q):
+            found.append(q)
+        else:
+            skipped["not a PNG/JPEG/TIFF"] = skipped.get("not a PNG/JPEG/TIFF", 0) + 1
+    return found
+
+
+def _collect_inputs(items: Sequence[str], recursive: bool) -> Tuple[List[Tuple[Path, Path]], Dict[str, int]]:
+    """``(file, path relative to its output folder)`` for every input, and the skipped counts."""
+    files: List[Tuple[Path, Path]] = []
+    skipped: Dict[str, int] = {}
     for item in items:
         p = Path(item)
         if p.is_dir():
-            found = sorted(q for q in p.iterdir() if q.is_file() and is_image_path(q) and not q.name.startswith("."))
+            found = _scan_folder(p, recursive, skipped)
             if not found:
-                raise CLIError(f"folder '{p}' holds no images ({', '.join(SUPPORTED_EXTENSIONS)})")
-            files.extend(found)
+                raise CLIError(f"folder '{p}' holds no images ({', '.join(_IMAGE_EXTENSIONS)})"
+                               + ("" if recursive else "; use --recursive for sub-folders"))
+            files.extend((f, f.relative_to(p)) for f in found)
         elif p.is_file():
-            if not is_image_path(p):
-                raise CLIError(f"'{p}' is not a supported image (expected {', '.join(SUPPORTED_EXTENSIONS)})")
-            files.append(p)
+            if not _is_image_path(p):
+                raise CLIError(f"'{p}' is not a supported image (expected {', '.join(_IMAGE_EXTENSIONS)})")
+            files.append((p, Path(p.name)))
         elif p.exists():
             raise CLIError(f"'{p}' is neither a file nor a folder")
         else:
             raise CLIError(f"no such file or folder: '{p}'")
     seen = set()
     unique = []
-    for f in files:
+    for f, rel in files:
         key = f.resolve()
         if key not in seen:
             seen.add(key)
-            unique.append(f)
-    return unique
+            unique.append((f, rel))
+    return unique, skipped
 
 
-def _plan_outputs(inputs: List[Path], output: Optional[str], several: bool, overwrite: bool) -> List[Tuple[Path, Path]]:
-    from .io import is_image_path
-
+def _plan_outputs(inputs: List[Tuple[Path, Path]], output: Optional[str], folder_mode: bool, overwrite: bool,
+                  protected: Sequence[Path] = ()) -> List[Tuple[Path, Path]]:
     if output is None:
         raise CLIError("an output is required: -o OUT (a file for one input, a folder for several)")
     out = Path(output)
-    if several or out.is_dir() or output.endswith(("/", os.sep)):
+    if folder_mode or out.is_dir() or output.endswith(("/", os.sep)):
         if out.exists() and not out.is_dir():
-            raise CLIError(f"output '{out}' must be a folder when denoising several images")
-        pairs = [(i, out / i.name) for i in inputs]
+            raise CLIError(f"-o '{out}' must be a folder when denoising several images or a folder")
+        if not out.exists() and _is_image_path(out) and not output.endswith(("/", os.sep)):
+            raise CLIError(f"-o '{out}' looks like an image file, but several images need an output folder "
+                           f"(a name without an image extension, or end it with '/')")
+        pairs = [(src, out / rel) for src, rel in inputs]
     else:
-        if not is_image_path(out):
-            raise CLIError(f"output '{out}' must end in .png, .jpg, .jpeg, .tif or .tiff")
-        pairs = [(inputs[0], out)]
-    input_keys = {i.resolve() for i in inputs}
+        if not _is_image_path(out):
+            raise CLIError(f"-o '{out}' must end in .png, .jpg, .jpeg, .tif or .tiff")
+        pairs = [(inputs[0][0], out)]
+    input_keys = {i.resolve(): i for i, _ in inputs}
+    input_keys.update({Path(p).resolve(): Path(p) for p in protected})
     targets = set()
     for src, dst in pairs:
         key = dst.resolve()
         if key in input_keys:
-            raise CLIError(f"output '{dst}' would overwrite the input '{src}'; choose another output")
+            raise CLIError(f"output '{dst}' would overwrite the input '{input_keys[key]}'; choose another output")
         if key in targets:
             raise CLIError(f"two inputs named '{src.name}' would both be written to '{dst}'")
         targets.add(key)
-        if dst.exists() and not overwrite:
-            raise CLIError(f"output '{dst}' exists; pass --overwrite to replace it")
         if dst.exists() and dst.is_dir():
             raise CLIError(f"output '{dst}' is a folder")
+        if dst.exists() and not overwrite:
+            raise CLIError(f"output '{dst}' exists; pass --overwrite to replace it")
     return pairs
+
+
+def _prepare_folders(pairs: List[Tuple[Path, Path]], create: bool) -> None:
+    """Create the output folders (folder mode) and prove each is writable, before any work.
+
+    A probe file is created and removed in each folder: permission bits alone do not tell (root,
+    read-only mounts, /proc). Folders created here are removed again when a check fails.
+    """
+    import tempfile
+
+    created: List[Path] = []
+    try:
+        for folder in sorted({dst.parent for _, dst in pairs}):
+            if not folder.is_dir():
+                if not create:
+                    raise CLIError(f"output folder does not exist: '{folder}' (for '{pairs[0][1]}')")
+                missing = [p for p in [folder, *folder.parents] if not p.exists()]
+                try:
+                    folder.mkdir(parents=True)
+                except OSError as e:
+                    raise CLIError(f"cannot create output folder '{folder}': {e.strerror or e}") from None
+                created.extend(reversed(missing))
+            try:
+                fd, probe = tempfile.mkstemp(prefix=".torch-ifd-probe.", dir=folder)
+                os.close(fd)
+                os.unlink(probe)
+            except OSError as e:
+                target = next(dst for _, dst in pairs if dst.parent == folder)
+                raise CLIError(f"cannot write '{target}': output folder '{folder}' is not writable ({e.strerror or e})") from None
+    except CLIError:
+        for p in reversed(created):
+            try:
+                p.rmdir()
+            except OSError:
+                pass
+        raise
+
+
+@contextmanager
+def _notes():
+    """Print torch_ifd.io's conversion/metadata notices as one line each on stderr."""
+    from .io import ImageNotice
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ImageNotice)
+        try:
+            yield
+        finally:
+            for w in caught:
+                if issubclass(w.category, ImageNotice):
+                    print(f"{PROG}: note: {' '.join(str(w.message).split())}", file=sys.stderr)
+                else:
+                    warnings.showwarning(w.message, w.category, w.filename, w.lineno)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -226,6 +341,7 @@ def _plan_outputs(inputs: List[Path], output: Optional[str], several: bool, over
 
 
 def _smooth(image, args, mask=None):
+    """THE call of the denoiser on a loaded (1, C, H, W) image in [0, 1]; every denoise path goes here."""
     from .smoothing import anisotropic_smooth
 
     return anisotropic_smooth(
@@ -233,13 +349,18 @@ def _smooth(image, args, mask=None):
     )
 
 
-def _load_mask(path: str, device):
+def _max_pixels(args) -> int:
+    return int(args.max_megapixels * 1e6)
+
+
+def _load_mask(path: str, args, device):
     from .io import read_image
 
     try:
-        m, info = read_image(path)
+        with _notes():
+            m, info = read_image(path, max_pixels=_max_pixels(args))
     except FileNotFoundError:
-        raise CLIError(f"no such mask file: '{path}'") from None
+        raise CLIError(f"--mask: no such mask file: '{path}'") from None
     except ValueError as e:
         raise CLIError(f"--mask: {e}") from None
     if info.channels in (3, 4):
@@ -254,25 +375,28 @@ def _denoise_one(src: Path, dst: Path, args, mask, device) -> None:
 
     from .io import read_image, write_image
 
-    image, info = read_image(src)
+    with _notes():
+        image, info = read_image(src, max_pixels=_max_pixels(args))
     colour = image[:, : 3 if info.channels >= 3 else 1]
-    m = None
-    if mask is not None:
-        if tuple(mask.shape[-2:]) != tuple(image.shape[-2:]):
-            raise ValueError(
-                f"mask is {mask.shape[-1]}x{mask.shape[-2]} but '{src}' is {image.shape[-1]}x{image.shape[-2]} (W x H)"
-            )
-        m = mask
+    if mask is not None and tuple(mask.shape[-2:]) != tuple(image.shape[-2:]):
+        raise ValueError(
+            f"--mask is {mask.shape[-1]}x{mask.shape[-2]} but '{src}' is {image.shape[-1]}x{image.shape[-2]} (W x H)"
+        )
     with torch.no_grad():
-        out = _smooth(colour.to(device), args, mask=m).cpu()
+        out = _smooth(colour.to(device), args, mask=mask).cpu()
     if info.channels in (2, 4):  # alpha is passed through untouched
         out = torch.cat([out, image[:, -1:]], dim=1)
     bits = info.bit_depth
-    if dst.suffix.lower() in (".jpg", ".jpeg"):
+    ext = dst.suffix.lower()
+    if ext in (".jpg", ".jpeg"):
         bits = 8
-    elif dst.suffix.lower() == ".png" and bits == 32:
+        if out.shape[1] in (2, 4):
+            raise ValueError(f"'{src}' has an alpha channel, which JPEG '{dst}' cannot store; write .png or .tif")
+    elif ext == ".png" and bits == 32:
         bits = 16
-    write_image(dst, out.clamp(0, 1) if bits != 32 else out, bit_depth=bits, overwrite=args.overwrite)
+    dst.parent.mkdir(parents=True, exist_ok=True)  # --recursive sub-folders (the top one was checked)
+    with _notes():
+        write_image(dst, out.clamp(0, 1) if bits != 32 else out, bit_depth=bits, overwrite=args.overwrite, info=info)
 
 
 def _demo_image():
@@ -286,19 +410,16 @@ def _demo_image():
 
 
 def _cmd_denoise_demo(args) -> int:
+    out = Path(args.output) if args.output else Path("torch_ifd_denoise_demo.png")
+    if out.suffix.lower() not in (".png", ".tif", ".tiff"):
+        raise CLIError(f"-o: demo output '{out}' must end in .png or .tif")
+    if out.exists() and not args.overwrite:
+        raise CLIError(f"output '{out}' exists; pass --overwrite to replace it")
+    _prepare_folders([(out, out)], create=False)
     import torch
 
     from .io import write_image
 
-    out = Path(args.output) if args.output else Path("torch_ifd_denoise_demo.png")
-    from .io import is_image_path
-
-    if not is_image_path(out) or out.suffix.lower() not in (".png", ".tif", ".tiff"):
-        raise CLIError(f"demo output '{out}' must end in .png or .tif")
-    if out.exists() and not args.overwrite:
-        raise CLIError(f"output '{out}' exists; pass --overwrite to replace it")
-    if not out.parent.is_dir():
-        raise CLIError(f"output folder does not exist: '{out.parent}'")
     device = args.device or torch.device("cpu")
     clean = _demo_image()
     gen = torch.Generator().manual_seed(0)
@@ -326,41 +447,58 @@ def _psnr(a, b) -> float:
     return 10 * math.log10(1.0 / max(mse, 1e-20))
 
 
-def _cmd_denoise(args) -> int:
-    import torch
+def _skipped_line(skipped: Dict[str, int]) -> str:
+    total = sum(skipped.values())
+    reasons = ", ".join(f"{n} {why}" for why, n in sorted(skipped.items()))
+    return f"{PROG}: note: skipped {total} entr{'y' if total == 1 else 'ies'} in input folders: {reasons}"
 
+
+def _cmd_denoise(args) -> int:
     if not args.inputs:
         if args.mask:
             raise CLIError("--mask needs INPUT images")
         return _cmd_denoise_demo(args)
-    inputs = _collect_inputs(args.inputs)
-    several = len(inputs) > 1 or any(Path(i).is_dir() for i in args.inputs)
-    pairs = _plan_outputs(inputs, args.output, several, args.overwrite)
-    out_dir = pairs[0][1].parent
-    if several and not out_dir.exists():
-        out_dir.mkdir(parents=True)
-    elif not out_dir.is_dir():
-        raise CLIError(f"output folder does not exist: '{out_dir}'")
+    inputs, skipped = _collect_inputs(args.inputs, args.recursive)
+    folder_mode = len(inputs) > 1 or any(Path(i).is_dir() for i in args.inputs)
+    if args.mask and not Path(args.mask).is_file():
+        raise CLIError(f"--mask: no such mask file: '{args.mask}'")
+    pairs = _plan_outputs(inputs, args.output, folder_mode, args.overwrite, protected=[args.mask] if args.mask else [])
+    folder_mode = folder_mode or pairs[0][1] != Path(args.output)
+    _prepare_folders(pairs, create=folder_mode)
+    if skipped:
+        print(_skipped_line(skipped), file=sys.stderr)
+
+    import torch
+
     device = args.device or torch.device("cpu")
-    mask = _load_mask(args.mask, device) if args.mask else None
-    show_bar = not args.quiet and len(pairs) > 1
+    mask = _load_mask(args.mask, args, device) if args.mask else None
     iterator = pairs
-    if show_bar:
+    if not args.quiet and len(pairs) > 1 and sys.stderr.isatty():  # no '\r' progress lines in logs
         from tqdm import tqdm
 
         iterator = tqdm(pairs, desc="denoise", unit="image", file=sys.stderr)
-    failures = 0
+    failed: List[Path] = []
     t0 = time.perf_counter()
     for src, dst in iterator:
         try:
             _denoise_one(src, dst, args, mask, device)
-        except (ValueError, OSError) as e:
-            failures += 1
-            _print_error(f"{src}: {e}")
+        except KeyboardInterrupt:
+            raise
+        except Exception as e:  # one bad file must not end the batch: report it on one line and go on
+            failed.append(src)
+            text = str(e)
+            if str(src) not in text:
+                text = f"'{src}': {type(e).__name__}: {text}"
+            _print_error(f"{text}; nothing written for it")
+    done = len(pairs) - len(failed)
     if not args.quiet:
-        done = len(pairs) - failures
-        print(f"denoised {done} of {len(pairs)} image(s) in {time.perf_counter() - t0:.2f} s -> {out_dir if several else pairs[0][1]}")
-    return EXIT_FAILED if failures else EXIT_OK
+        where = pairs[0][1].parent if folder_mode else pairs[0][1]
+        line = f"denoised {done} of {len(pairs)} image(s) in {time.perf_counter() - t0:.2f} s"
+        line += f" -> {where}" if done else "; nothing was written"
+        if failed and done:
+            line += f"; {len(failed)} failed (see above), nothing written for them"
+        print(line)
+    return EXIT_FAILED if failed else EXIT_OK
 
 
 # ------------------------------------------------------------------------------------------------
@@ -370,40 +508,50 @@ def _cmd_denoise(args) -> int:
 
 def _make_brdf(sphere, args):
     if args.brdf == "ggx":
-        return sphere.GGX(alpha=args.alpha)
+        return sphere.GGX(alpha=args.alpha, f0=args.f0)
     if args.brdf == "lambert":
-        return sphere.Lambert()
+        return sphere.Lambert(albedo=1.0 if args.albedo is None else args.albedo)
+    if args.brdf == "plastic":
+        return sphere.SumBRDF(sphere.GGX(alpha=args.alpha, f0=args.f0),
+                              sphere.Lambert(albedo=0.5 if args.albedo is None else args.albedo))
     return sphere.Phong(exponent=args.exponent)
 
 
-def _cmd_shade(args) -> int:
-    import torch
+def _auto_exposure(radiance, inside) -> float:
+    """Stops that map the median luminance of the pixels inside the sphere to mid-grey 0.18."""
+    lum = 0.2126 * radiance[:, 0] + 0.7152 * radiance[:, 1] + 0.0722 * radiance[:, 2]
+    values = lum[inside[:, 0] > 0.5]
+    median = float(values.median()) if values.numel() else 0.0
+    return math.log2(0.18 / median) if median > 0 else 0.0
 
-    try:
-        from . import sphere
-    except ImportError as e:  # pragma: no cover - the subpackage ships with torch_ifd
-        raise CLIError(f"'shade' needs torch_ifd.sphere, which failed to import ({e})", code=EXIT_FAILED) from None
+
+def _cmd_shade(args) -> int:
+    from .sphere.envmap import bundled_envmap_names
+
+    names = bundled_envmap_names()
     env_path = Path(args.envmap)
-    bundled = not env_path.exists() and args.envmap in sphere.bundled_envmap_names()
+    bundled = not env_path.exists() and args.envmap in names
     if not bundled and not env_path.is_file():
         raise CLIError(
-            f"no such environment map: '{env_path}' (give an .exr/.hdr file or one of the bundled maps: "
-            f"{', '.join(sphere.bundled_envmap_names())})"
+            f"no such environment map: '{env_path}' (give an .exr/.hdr file or one of the bundled maps: {', '.join(names)})"
         )
     out = Path(args.output)
-    from .io import is_image_path
-
     if not bundled and out.resolve() == env_path.resolve():
         raise CLIError(f"output '{out}' would overwrite the input environment map")
-    if not is_image_path(out):
-        raise CLIError(f"output '{out}' must end in .png, .jpg, .jpeg, .tif or .tiff")
+    if not _is_image_path(out):
+        raise CLIError(f"-o '{out}' must end in .png, .jpg, .jpeg, .tif or .tiff")
     if out.exists() and not args.overwrite:
         raise CLIError(f"output '{out}' exists; pass --overwrite to replace it")
-    if not out.parent.is_dir():
-        raise CLIError(f"output folder does not exist: '{out.parent}'")
+    _prepare_folders([(env_path, out)], create=False)
+
+    import torch
+
+    from . import sphere
+
     device = args.device or torch.device("cpu")
     try:
-        env = sphere.load_bundled_envmap(args.envmap) if bundled else sphere.read_envmap(env_path)
+        with _notes():
+            env = sphere.load_bundled_envmap(args.envmap) if bundled else sphere.read_envmap(env_path)
         sphere.check_envmap(env)
     except (ValueError, OSError, ImportError, TypeError) as e:
         raise CLIError(f"cannot read environment map '{env_path}': {e}", code=EXIT_FAILED) from None
@@ -415,19 +563,22 @@ def _cmd_shade(args) -> int:
         g = sphere.sphere_gbuffer(args.size, eye=(0.0, -1.0, 0.0), dtype=torch.float32)
         inside = g["mask"].to(device)
         radiance = shader(g["normal"].to(device), g["view"].to(device), tangent=g["tangent"].to(device), mask=inside)
-        radiance = (radiance * inside).cpu().float()
+        radiance = (radiance * inside).cpu().float().clamp_min(0)
         inside = inside.cpu()
     elapsed = time.perf_counter() - t0
     from .io import write_image
 
+    stops = None
     if out.suffix.lower() in (".tif", ".tiff"):
-        write_image(out, radiance.clamp_min(0), bit_depth=32, overwrite=args.overwrite)
+        write_image(out, radiance, bit_depth=32, overwrite=args.overwrite)
     else:
-        ldr = ((radiance.clamp_min(0) * 2.0**args.exposure) ** (1 / 2.2)).clamp(0, 1)
+        stops = _auto_exposure(radiance, inside) if args.exposure == "auto" else args.exposure
+        ldr = ((radiance * 2.0**stops) ** (1 / 2.2)).clamp(0, 1)
         if out.suffix.lower() == ".png":  # transparent background around the sphere
             ldr = torch.cat([ldr, inside.float()], dim=1)
         write_image(out, ldr, bit_depth=8, overwrite=args.overwrite)
-    print(f"rendered a {args.size}x{args.size} sphere ({args.brdf}, N={args.order}, {args.lights} lights) "
+    exposure = "" if stops is None else f", exposure {stops:+.2f} stops"
+    print(f"rendered a {args.size}x{args.size} sphere ({args.brdf}, N={args.order}, {args.lights} lights{exposure}) "
           f"in {elapsed:.2f} s -> {out}")
     return EXIT_OK
 

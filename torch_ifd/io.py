@@ -1,34 +1,81 @@
-"""Reading and writing 8/16-bit PNG, JPEG and TIFF images as ``(1, C, H, W)`` tensors.
+"""Reading and writing photos (PNG, JPEG, TIFF) as ``(1, C, H, W)`` tensors, metadata kept.
 
 Images are returned as floating tensors in ``[0, 1]`` with ``C`` = 1 (gray), 2 (gray + alpha),
-3 (RGB) or 4 (RGBA), together with an :class:`ImageInfo` that remembers the file's bit depth so
-that a filtered image can be written back at the same depth. Writes are atomic: the data go to a
-temporary file in the destination folder which is then renamed over the target with
-:func:`os.replace`, so a crash never leaves a half-written image behind.
+3 (RGB) or 4 (RGBA), together with an :class:`ImageInfo` that remembers the file's bit depth and
+its metadata, so that a filtered image can be written back alike with
+``write_image(path, image, info.bit_depth, info=info)``.
 
-PNG and JPEG go through imageio/Pillow; 16-bit PNG through ``pypng`` (Pillow cannot write 16-bit
-colour PNG and reads it as 8-bit); TIFF through ``tifffile`` (8, 16 bit and float32).
+What happens to each kind of file
+---------------------------------
+* **Orientation** (EXIF/TIFF tag 274) is *applied on read*: the tensor is upright as a viewer
+  shows it, and the EXIF copied to the output says "orientation 1" so that it is not rotated twice.
+* **ICC profile, EXIF, DPI and PNG text chunks** are kept in :class:`ImageInfo` and written to the
+  output when its format can store them; what it cannot store is named in an
+  :class:`ImageNotice` warning (e.g. EXIF into TIFF, text into JPEG).
+* **CMYK** is converted to RGB (through its ICC profile to sRGB when it has one, else the plain
+  formula), **palette** images to RGB or RGBA, **1-bit** images to 8-bit gray, a transparent
+  colour key to an alpha channel; each conversion emits one :class:`ImageNotice`. The output is
+  written in the converted mode.
+* **16-bit** PNG/TIFF and **float** TIFF are read at full depth (16-bit PNG through ``pypng``:
+  Pillow reads 16-bit colour PNG as 8-bit), everything else through Pillow.
+* **Corrupt or truncated** files raise :class:`ImageReadError` (a ``ValueError``) naming the file.
+  PNG and TIFF damage is caught by the decoders (PNG has checksums). JPEG has no checksum: a
+  truncated file or broken markers are errors, but flipped bytes inside the compressed data decode
+  to wrong pixels that no reader can tell from right ones.
+* **Size limit.** A header that declares more than ``max_pixels`` pixels (default
+  :data:`DEFAULT_MAX_PIXELS` = 2**28, e.g. 16384 x 16384) is rejected *before* any pixel memory is
+  allocated, so a forged 100 000 x 100 000 header costs nothing; raise ``max_pixels`` for bigger
+  images.
+
+Writes are atomic: the data go to a temporary file in the destination folder which is then renamed
+over the target with :func:`os.replace`, so a crash never leaves a half-written image behind.
 """
 from __future__ import annotations
 
+import io as _bytes_io
 import os
+import struct
 import tempfile
-from dataclasses import dataclass
+import threading
+import warnings
+import zlib
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Tuple, Union
+from typing import Dict, List, Optional, Tuple, Union
 
 import numpy as np
 import torch
 
-from ._checks import check_image
+from ._checks import check_image, check_tensor
 
-__all__ = ["ImageInfo", "read_image", "write_image", "SUPPORTED_EXTENSIONS", "is_image_path"]
+__all__ = [
+    "ImageInfo",
+    "ImageNotice",
+    "ImageReadError",
+    "read_image",
+    "write_image",
+    "SUPPORTED_EXTENSIONS",
+    "DEFAULT_MAX_PIXELS",
+    "is_image_path",
+]
 
 PathLike = Union[str, os.PathLike]
 
 #: file extensions (lower case) understood by :func:`read_image` and :func:`write_image`
 SUPPORTED_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
+#: largest image (width x height) that :func:`read_image` decodes unless told otherwise
+DEFAULT_MAX_PIXELS = 2**28
 _BIT_DEPTHS = {8: np.uint8, 16: np.uint16, 32: np.float32}
+_EXT_FORMAT = {".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg", ".tif": "tiff", ".tiff": "tiff"}
+_ORIENTATION_TAG = 0x0112
+
+
+class ImageNotice(UserWarning):
+    """A conversion or a piece of metadata that could not be kept, announced as a warning."""
+
+
+class ImageReadError(ValueError):
+    """An image file that cannot be read (corrupt, truncated, too large, unsupported layout)."""
 
 
 @dataclass(frozen=True)
@@ -38,16 +85,35 @@ class ImageInfo:
     Attributes
     ----------
     bit_depth : int
-        8, 16, or 32 (float32 TIFF).
+        8, 16, or 32 (float TIFF).
     channels : int
-        1 gray, 2 gray + alpha, 3 RGB, 4 RGBA.
+        1 gray, 2 gray + alpha, 3 RGB, 4 RGBA (after the conversions listed in :mod:`torch_ifd.io`).
     format : str
         ``'png'``, ``'jpeg'`` or ``'tiff'``.
+    mode : str
+        How the file stored its pixels (Pillow mode names: ``'RGB'``, ``'CMYK'``, ``'P'``,
+        ``'1'``, ``'I;16'`` ...); empty when unknown.
+    orientation : int
+        The EXIF orientation found in the file (1..8); it has been applied to the pixels.
+    icc_profile : bytes or None
+        The embedded colour profile, copied to the output.
+    exif : bytes or None
+        The EXIF block, with orientation reset to 1 when it was applied.
+    dpi : tuple of float or None
+        Horizontal and vertical resolution in dots per inch.
+    text : tuple of (str, str)
+        PNG text chunks (``tEXt``/``zTXt``/``iTXt``) in file order.
     """
 
     bit_depth: int
     channels: int
     format: str
+    mode: str = ""
+    orientation: int = 1
+    icc_profile: Optional[bytes] = field(default=None, repr=False)
+    exif: Optional[bytes] = field(default=None, repr=False)
+    dpi: Optional[Tuple[float, float]] = None
+    text: Tuple[Tuple[str, str], ...] = ()
 
     @property
     def has_alpha(self) -> bool:
@@ -55,12 +121,12 @@ class ImageInfo:
 
 
 def _format_of(path: Path) -> str:
-    ext = path.suffix.lower()
-    if ext not in SUPPORTED_EXTENSIONS:
+    fmt = _EXT_FORMAT.get(path.suffix.lower())
+    if fmt is None:
         raise ValueError(
             f"unsupported image extension {path.suffix!r} for '{path}'; expected one of {', '.join(SUPPORTED_EXTENSIONS)}"
         )
-    return {".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg", ".tif": "tiff", ".tiff": "tiff"}[ext]
+    return fmt
 
 
 def is_image_path(path: PathLike) -> bool:
@@ -68,47 +134,233 @@ def is_image_path(path: PathLike) -> bool:
     return Path(path).suffix.lower() in SUPPORTED_EXTENSIONS
 
 
+def _notice(path: Path, message: str) -> None:
+    warnings.warn(f"{path.name}: {message}", ImageNotice, stacklevel=3)
+
+
+# ------------------------------------------------------------------------------------------------
+# reading
+# ------------------------------------------------------------------------------------------------
+
+
+def _check_size(width: int, height: int, max_pixels: Optional[int]) -> None:
+    if width < 1 or height < 1:
+        raise ImageReadError(f"header declares an empty image ({width}x{height})")
+    if max_pixels is not None and width * height > max_pixels:
+        raise ImageReadError(
+            f"header declares {width}x{height} = {width * height:,} pixels, over the limit of {max_pixels:,} "
+            "(a forged or huge image; raise max_pixels / --max-megapixels to read it)"
+        )
+
+
+def _orient(arr: np.ndarray, orientation: int) -> np.ndarray:
+    """Apply an EXIF orientation to an ``(H, W, C)`` array (the transform Pillow's ``exif_transpose`` does)."""
+    ops = {
+        1: lambda a: a,
+        2: lambda a: a[:, ::-1],
+        3: lambda a: a[::-1, ::-1],
+        4: lambda a: a[::-1],
+        5: lambda a: a.swapaxes(0, 1),
+        6: lambda a: np.rot90(a, -1),
+        7: lambda a: np.rot90(a, 2).swapaxes(0, 1),
+        8: lambda a: np.rot90(a, 1),
+    }
+    return ops.get(orientation, ops[1])(arr)
+
+
+_PIL_LOCK = threading.Lock()
+
+
+def _pil_open(path: Path, max_pixels: Optional[int]):
+    """Open with Pillow and check the declared size; Pillow's own bomb limit is replaced by ours."""
+    from PIL import Image
+
+    with _PIL_LOCK, warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+        saved, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
+        try:
+            im = Image.open(path)
+        finally:
+            Image.MAX_IMAGE_PIXELS = saved
+    try:
+        _check_size(im.width, im.height, max_pixels)
+    except ImageReadError:
+        im.close()
+        raise
+    return im
+
+
+def _exif_of(im, path: Path) -> Tuple[Optional[bytes], int]:
+    """The EXIF bytes (orientation reset to 1 if it is not) and the orientation found."""
+    raw = im.info.get("exif")
+    exif = im.getexif()
+    orientation = int(exif.get(_ORIENTATION_TAG, 1) or 1)
+    if orientation not in range(1, 9):
+        _notice(path, f"ignored an invalid EXIF orientation {orientation}")
+        orientation = 1
+    if orientation != 1:
+        exif[_ORIENTATION_TAG] = 1
+        raw = exif.tobytes()
+    return (bytes(raw) if raw else None), orientation
+
+
+def _text_of(im) -> Tuple[Tuple[str, str], ...]:
+    return tuple((k, str(v)) for k, v in getattr(im, "text", {}).items()) if im.format == "PNG" else ()
+
+
+def _dpi_of(info: dict) -> Optional[Tuple[float, float]]:
+    dpi = info.get("dpi")
+    return (float(dpi[0]), float(dpi[1])) if dpi else None
+
+
+def _cmyk_to_rgb(im, icc: Optional[bytes], path: Path):
+    """CMYK -> RGB through the file's profile when it has one (-> sRGB), else Pillow's formula."""
+    if icc:
+        try:
+            from PIL import ImageCms
+
+            srgb = ImageCms.createProfile("sRGB")
+            src = ImageCms.ImageCmsProfile(_bytes_io.BytesIO(icc))
+            rgb = ImageCms.profileToProfile(im, src, srgb, outputMode="RGB")
+            _notice(path, "CMYK image converted to RGB through its ICC profile; the output carries an sRGB profile")
+            return rgb, ImageCms.ImageCmsProfile(srgb).tobytes()
+        except Exception as e:  # a damaged or non-CMYK profile: fall back to the plain formula
+            _notice(path, f"CMYK colour profile unusable ({e}); using the plain conversion")
+    _notice(path, "CMYK image converted to RGB (plain formula, no colour profile); the output is RGB")
+    return im.convert("RGB"), None
+
+
+def _pil_to_array(im, path: Path, icc: Optional[bytes]):
+    """Pillow image -> (H, W, C) array in a mode we write back; announces every conversion."""
+    mode = im.mode
+    has_key = "transparency" in im.info
+    if mode == "1":
+        _notice(path, "1-bit image read as 8-bit gray (black 0, white 1); the output is 8-bit gray")
+        im = im.convert("L")
+    elif mode in ("P", "PA"):
+        target = "RGBA" if (mode == "PA" or has_key) else "RGB"
+        _notice(path, f"palette image converted to {target}; the output is {target}")
+        im = im.convert(target)
+    elif mode == "CMYK":
+        im, icc = _cmyk_to_rgb(im, icc, path)
+    elif mode in ("L", "RGB") and has_key:
+        target = "LA" if mode == "L" else "RGBA"
+        _notice(path, f"transparent colour key converted to an alpha channel; the output is {target}")
+        im = im.convert(target)
+    elif mode in ("La", "RGBa"):
+        im = im.convert(mode.upper())  # premultiplied -> straight alpha
+    elif mode in ("I;16", "I;16L", "I;16B", "I;16N"):
+        return np.array(im).astype(np.uint16), icc
+    elif mode == "F":
+        return np.array(im, dtype=np.float32), icc
+    elif mode not in ("L", "LA", "RGB", "RGBA"):
+        _notice(path, f"{mode} image converted to RGB; the output is RGB")
+        im = im.convert("RGB")
+    return np.array(im), icc  # a writable copy (torch.from_numpy wants one)
+
+
+def _read_pillow(path: Path, max_pixels: Optional[int]):
+    im = _pil_open(path, max_pixels)
+    with im:
+        im.load()
+        icc = im.info.get("icc_profile") or None
+        exif, orientation = _exif_of(im, path)
+        meta = dict(mode=im.mode, dpi=_dpi_of(im.info), text=_text_of(im))
+        arr, icc = _pil_to_array(im, path, icc)
+    return arr, dict(meta, icc_profile=icc, exif=exif, orientation=orientation)
+
+
 def _png_bit_depth(path: Path) -> int:
     with open(path, "rb") as f:
         head = f.read(26)
     if len(head) < 26 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
-        raise ValueError("not a PNG file")
+        return 0  # not a PNG: Pillow tells what it is
     return head[24]
 
 
-def _read_png16(path: Path) -> np.ndarray:
-    png = _pypng()
-    width, height, rows, meta = png.Reader(filename=str(path)).asDirect()
-    planes = meta["planes"]
-    arr = np.vstack([np.asarray(r, dtype=np.uint16) for r in rows]).reshape(height, width, planes)
-    return arr
+def _read_png16(path: Path, max_pixels: Optional[int]):
+    """16-bit PNG: pixels through pypng (full depth), metadata through Pillow's header reader."""
+    import png  # pypng
+
+    im = _pil_open(path, max_pixels)  # checks the declared size before pypng allocates anything
+    with im:
+        icc = im.info.get("icc_profile") or None
+        exif, orientation = _exif_of(im, path)
+        mode, dpi = im.mode, _dpi_of(im.info)
+    with open(path, "rb") as f:
+        width, height, rows, info = png.Reader(file=f).asDirect()
+        arr = np.vstack([np.asarray(r, dtype=np.uint16) for r in rows]).reshape(height, width, info["planes"])
+    text = tuple((k, str(v)) for k, v in im.info.items() if isinstance(v, str))
+    return arr, dict(mode=mode, dpi=dpi, text=text, icc_profile=icc, exif=exif, orientation=orientation)
 
 
-def _pypng():
-    try:
-        import png  # pypng
-    except ImportError as e:  # pragma: no cover - depends on the environment
-        raise ImportError("16-bit PNG needs the 'pypng' package: pip install pypng") from e
-    return png
+def _tiff_dpi(page) -> Optional[Tuple[float, float]]:
+    tags = page.tags
+    if "XResolution" not in tags or "YResolution" not in tags:
+        return None
+    unit = int(tags["ResolutionUnit"].value) if "ResolutionUnit" in tags else 2
+    per_inch = {2: 1.0, 3: 2.54}.get(unit)
+    if per_inch is None:
+        return None
+
+    def value(tag):
+        v = tags[tag].value
+        return v[0] / v[1] if isinstance(v, tuple) else float(v)
+
+    return (value("XResolution") * per_inch, value("YResolution") * per_inch)
 
 
-def _read_array(path: Path, fmt: str) -> np.ndarray:
-    if fmt == "tiff":
-        import tifffile
+def _read_tiff(path: Path, max_pixels: Optional[int]):
+    import tifffile
 
-        arr = tifffile.imread(str(path))
-        if arr.ndim == 3 and arr.shape[0] in (1, 2, 3, 4) and arr.shape[-1] not in (1, 2, 3, 4):
-            arr = np.moveaxis(arr, 0, -1)  # planar (C, H, W) TIFF
-        return arr
-    if fmt == "png" and _png_bit_depth(path) == 16:
-        return _read_png16(path)
-    import imageio.v3 as iio
+    with tifffile.TiffFile(str(path)) as tif:
+        page = tif.pages.first
+        _check_size(int(page.imagewidth), int(page.imagelength), max_pixels)
+        if len(tif.pages) > 1:
+            _notice(path, f"TIFF holds {len(tif.pages)} pages; only the first is read")
+        arr = page.asarray()
+        photometric = int(page.photometric)
+        axes = page.axes
+        tags = page.tags
+        icc = bytes(tags["InterColorProfile"].value) if "InterColorProfile" in tags else None
+        orientation = int(tags["Orientation"].value) if "Orientation" in tags else 1
+        has_exif = "ExifTag" in tags
+        dpi = _tiff_dpi(page)
+        colormap = page.colormap
+    if "S" in axes and axes.index("S") < axes.index("Y"):
+        arr = np.moveaxis(arr, axes.index("S"), -1)  # planar (C, H, W) TIFF
+    if arr.ndim == 2:
+        arr = arr[..., None]
+    mode = {0: "MINISWHITE", 1: "MINISBLACK", 2: "RGB", 3: "P", 5: "CMYK"}.get(photometric, f"photometric {photometric}")
+    if arr.dtype == np.bool_:
+        _notice(path, "1-bit image read as 8-bit gray (black 0, white 1); the output is 8-bit gray")
+        arr = arr.astype(np.uint8) * 255
+        mode = "1"
+    if photometric == 0:
+        _notice(path, "min-is-white TIFF inverted to ordinary gray; the output is min-is-black")
+        top = np.iinfo(arr.dtype).max if arr.dtype.kind == "u" else 1.0
+        arr = top - arr
+    elif photometric == 3 and colormap is not None:
+        _notice(path, "palette TIFF converted to 16-bit RGB; the output is RGB")
+        arr = np.moveaxis(colormap[:, arr[..., 0]], 0, -1).astype(np.uint16)
+    elif photometric == 5:
+        _notice(path, "CMYK TIFF converted to RGB (plain formula, profile dropped); the output is RGB")
+        top = float(np.iinfo(arr.dtype).max) if arr.dtype.kind == "u" else 1.0
+        cmyk = arr[..., :4].astype(np.float64) / top
+        rgb = (1 - cmyk[..., :3]) * (1 - cmyk[..., 3:4])
+        arr = np.round(rgb * top).astype(arr.dtype) if arr.dtype.kind == "u" else rgb.astype(np.float32)
+        icc = None
+    elif photometric not in (1, 2):
+        raise ImageReadError(f"unsupported TIFF colour space ({mode})")
+    if has_exif:
+        _notice(path, "TIFF EXIF block is not carried to the output")
+    return arr, dict(mode=mode, dpi=dpi, text=(), icc_profile=icc, exif=None, orientation=orientation)
 
-    return iio.imread(str(path))
 
-
-def read_image(path: PathLike, dtype: torch.dtype = torch.float32) -> Tuple[torch.Tensor, ImageInfo]:
-    """Read an image file into a ``(1, C, H, W)`` tensor in ``[0, 1]``.
+def read_image(
+    path: PathLike, dtype: torch.dtype = torch.float32, max_pixels: Optional[int] = DEFAULT_MAX_PIXELS
+) -> Tuple[torch.Tensor, ImageInfo]:
+    """Read an image file into a ``(1, C, H, W)`` tensor in ``[0, 1]``, upright, with its metadata.
 
     Parameters
     ----------
@@ -116,53 +368,77 @@ def read_image(path: PathLike, dtype: torch.dtype = torch.float32) -> Tuple[torc
         A ``.png``, ``.jpg``/``.jpeg`` or ``.tif``/``.tiff`` file.
     dtype : torch.dtype
         Floating dtype of the result.
+    max_pixels : int or None
+        Refuse files whose header declares more than this many pixels (width x height), before
+        decoding; ``None`` removes the limit.
 
     Returns
     -------
     image : Tensor
         ``(1, C, H, W)``, ``C`` in {1, 2, 3, 4}; integer images are divided by ``2**bits - 1``,
-        float TIFFs are returned as stored.
+        float TIFFs are returned as stored. EXIF orientation is applied.
     info : ImageInfo
-        Bit depth, channel count and format, for writing the result back alike.
+        Bit depth, channels, format and metadata (ICC, EXIF, DPI, text), for writing back alike.
+
+    Warns
+    -----
+    ImageNotice
+        One line for each conversion (CMYK, palette, 1-bit, colour key) or dropped metadata.
 
     Raises
     ------
     FileNotFoundError
         When ``path`` does not exist.
+    ImageReadError
+        (a ``ValueError``) Corrupt, truncated or over-large file, or an unsupported layout; the
+        message names the file.
     ValueError
-        Unsupported extension, unreadable or corrupt file, or an unsupported layout.
+        Unsupported extension.
     """
     path = Path(path)
     fmt = _format_of(path)
     if not path.is_file():
         raise FileNotFoundError(f"no such image file: '{path}'")
     try:
-        arr = _read_array(path, fmt)
-    except (OSError, ValueError, SyntaxError, KeyError, RuntimeError) as e:
-        raise ValueError(f"cannot read image '{path}': {e}") from None
+        if fmt == "tiff":
+            arr, meta = _read_tiff(path, max_pixels)
+        elif fmt == "png" and _png_bit_depth(path) == 16:
+            arr, meta = _read_png16(path, max_pixels)
+        else:
+            arr, meta = _read_pillow(path, max_pixels)
+    except ImageReadError as e:
+        raise ImageReadError(f"cannot read image '{path}': {e}") from None
+    except (MemoryError, Exception) as e:  # noqa: B014 - decoders raise many types (OSError, png.Error, ...)
+        # one message for every decoder failure, naming the file, so a batch can go on with the next
+        raise ImageReadError(f"cannot read image '{path}': {type(e).__name__}: {e}") from None
     arr = np.asarray(arr)
     if arr.ndim == 2:
         arr = arr[..., None]
     if arr.ndim != 3 or arr.shape[-1] not in (1, 2, 3, 4):
-        raise ValueError(f"cannot read image '{path}': unsupported array layout of shape {arr.shape}")
-    if arr.dtype == np.bool_:
-        arr = arr.astype(np.uint8) * 255
+        raise ImageReadError(f"cannot read image '{path}': unsupported array layout of shape {arr.shape}")
+    arr = _orient(arr, meta["orientation"])
     if arr.dtype == np.uint8:
         bits, scale = 8, 255.0
     elif arr.dtype == np.uint16:
         bits, scale, arr = 16, 65535.0, arr.astype(np.int32)  # torch has few uint16 kernels
     elif arr.dtype.kind == "f":
-        bits, scale = 32, 1.0
+        bits, scale, arr = 32, 1.0, arr.astype(np.float32, copy=False)
     else:
-        raise ValueError(f"cannot read image '{path}': unsupported sample type {arr.dtype}")
+        raise ImageReadError(f"cannot read image '{path}': unsupported sample type {arr.dtype}")
     # one floating copy, already in (C, H, W) order
     image = torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1).to(dtype, memory_format=torch.contiguous_format)
     if scale != 1.0:
         image.div_(scale)
-    return image[None], ImageInfo(bit_depth=bits, channels=arr.shape[-1], format=fmt)
+    return image[None], ImageInfo(bit_depth=bits, channels=arr.shape[-1], format=fmt, **meta)
+
+
+# ------------------------------------------------------------------------------------------------
+# writing
+# ------------------------------------------------------------------------------------------------
 
 
 def _to_array(image: torch.Tensor, bit_depth: int) -> np.ndarray:
+    check_tensor(image, "image")
     if image.dim() == 4:
         if image.shape[0] != 1:
             raise ValueError(f"image must hold one image (batch size 1), got shape {tuple(image.shape)}")
@@ -185,25 +461,75 @@ def _to_array(image: torch.Tensor, bit_depth: int) -> np.ndarray:
     return out
 
 
-def _write_array(tmp: Path, arr: np.ndarray, fmt: str, bit_depth: int, quality: int) -> None:
+def _metadata_for(fmt: str, bit_depth: int, info: Optional[ImageInfo], path: Path) -> Dict[str, object]:
+    """The metadata of ``info`` that ``fmt`` can store; a notice names what it cannot."""
+    if info is None:
+        return {}
+    meta: Dict[str, object] = {"icc_profile": info.icc_profile, "exif": info.exif, "dpi": info.dpi, "text": info.text}
+    dropped: List[str] = []
+    if fmt == "jpeg" and info.text:
+        dropped.append("PNG text chunks")
+        meta["text"] = ()
+    if fmt == "tiff" and info.exif:
+        dropped.append("EXIF")
+        meta["exif"] = None
+    if dropped:
+        _notice(path, f"{' and '.join(dropped)} cannot be stored in {fmt.upper()} and were not written")
+    return {k: v for k, v in meta.items() if v}
+
+
+def _png_chunks(meta: Dict[str, object]) -> List[Tuple[bytes, bytes]]:
+    """Metadata chunks for a PNG written by pypng (which writes none of these itself)."""
+    chunks = []
+    if "icc_profile" in meta:
+        chunks.append((b"iCCP", b"ICC Profile\x00\x00" + zlib.compress(meta["icc_profile"])))
+    if "dpi" in meta:
+        x, y = (int(round(d / 0.0254)) for d in meta["dpi"])
+        chunks.append((b"pHYs", struct.pack(">IIB", x, y, 1)))
+    if "exif" in meta:
+        exif = meta["exif"]
+        chunks.append((b"eXIf", exif[6:] if exif.startswith(b"Exif\x00\x00") else exif))
+    for key, value in meta.get("text", ()):
+        chunks.append((b"iTXt", key.encode("latin-1", "replace")[:79] + b"\x00\x00\x00\x00\x00" + value.encode("utf-8")))
+    return chunks
+
+
+def _write_array(tmp: Path, arr: np.ndarray, fmt: str, bit_depth: int, quality: int, meta: Dict[str, object]) -> None:
     if fmt == "tiff":
         import tifffile
 
         photometric = "minisblack" if arr.shape[-1] in (1, 2) else "rgb"
         extra = ("unassalpha",) if arr.shape[-1] in (2, 4) else None
-        tifffile.imwrite(str(tmp), arr if arr.shape[-1] != 1 else arr[..., 0], photometric=photometric, extrasamples=extra)
+        kwargs: Dict[str, object] = {}
+        if "icc_profile" in meta:
+            kwargs["iccprofile"] = meta["icc_profile"]
+        if "dpi" in meta:
+            kwargs.update(resolution=tuple(meta["dpi"]), resolutionunit="INCH")
+        tifffile.imwrite(str(tmp), arr if arr.shape[-1] != 1 else arr[..., 0], photometric=photometric,
+                         extrasamples=extra, metadata=None, **kwargs)
     elif fmt == "png" and bit_depth == 16:
-        png = _pypng()
-        H, W, C = arr.shape
-        writer = png.Writer(W, H, greyscale=C in (1, 2), alpha=C in (2, 4), bitdepth=16)
-        with open(tmp, "wb") as f:
-            writer.write(f, arr.reshape(H, W * C))
-    else:
-        import imageio.v3 as iio
+        import png  # pypng: Pillow cannot write 16-bit colour PNG
 
-        data = arr[..., 0] if arr.shape[-1] == 1 else arr
-        kwargs = {"quality": quality} if fmt == "jpeg" else {}
-        iio.imwrite(str(tmp), data, extension=tmp.suffix, **kwargs)
+        H, W, C = arr.shape
+        buffer = _bytes_io.BytesIO()
+        png.Writer(W, H, greyscale=C in (1, 2), alpha=C in (2, 4), bitdepth=16).write(buffer, arr.reshape(H, W * C))
+        chunks = list(png.Reader(bytes=buffer.getvalue()).chunks())
+        chunks[1:1] = _png_chunks(meta)  # right after IHDR, before IDAT as the PNG spec requires
+        with open(tmp, "wb") as f:
+            png.write_chunks(f, chunks)
+    else:
+        from PIL import Image, PngImagePlugin
+
+        im = Image.fromarray(arr[..., 0] if arr.shape[-1] == 1 else arr)
+        kwargs = {k: meta[k] for k in ("icc_profile", "exif", "dpi") if k in meta}
+        if fmt == "jpeg":
+            kwargs.update(quality=quality, subsampling=0)  # 4:4:4: no colour blur on top of the filter's
+        elif meta.get("text"):
+            pnginfo = PngImagePlugin.PngInfo()
+            for key, value in meta["text"]:
+                pnginfo.add_itxt(key, value)
+            kwargs["pnginfo"] = pnginfo
+        im.save(tmp, format="JPEG" if fmt == "jpeg" else "PNG", **kwargs)
 
 
 def _umask() -> int:
@@ -212,12 +538,26 @@ def _umask() -> int:
     return mask
 
 
+def _temp_prefix(path: Path) -> str:
+    """A hidden temporary name beside ``path`` that stays within the file system's name limit."""
+    try:
+        name_max = os.pathconf(path.parent, "PC_NAME_MAX")
+    except (OSError, ValueError, AttributeError):
+        name_max = 255
+    room = name_max - len(path.suffix.encode()) - 8 - 2  # mkstemp adds 8 random characters, we add 2 dots
+    stem = path.stem
+    while len(stem.encode()) > room:
+        stem = stem[:-1]
+    return f".{stem}."
+
+
 def write_image(
     path: PathLike,
     image: torch.Tensor,
     bit_depth: int = 8,
     overwrite: bool = True,
     quality: int = 95,
+    info: Optional[ImageInfo] = None,
 ) -> Path:
     """Write a ``(C, H, W)`` or ``(1, C, H, W)`` image in ``[0, 1]`` atomically.
 
@@ -233,6 +573,9 @@ def write_image(
         If False, raise ``FileExistsError`` when ``path`` exists.
     quality : int
         JPEG quality (1-95).
+    info : ImageInfo, optional
+        Metadata to carry over, usually from :func:`read_image`: ICC profile, EXIF, DPI and PNG
+        text are written where the format can store them (an :class:`ImageNotice` names the rest).
 
     Returns
     -------
@@ -260,13 +603,20 @@ def write_image(
         raise FileNotFoundError(f"output folder does not exist: '{path.parent}'")
     if not overwrite and path.exists():
         raise FileExistsError(f"output exists: '{path}' (pass overwrite=True to replace it)")
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    meta = _metadata_for(fmt, bit_depth, info, path)
+    try:
+        fd, tmp_name = tempfile.mkstemp(prefix=_temp_prefix(path), suffix=path.suffix, dir=path.parent)
+    except OSError as e:
+        raise OSError(f"cannot write '{path}': {e.strerror or e}") from None
     os.close(fd)
     tmp = Path(tmp_name)
     try:
-        _write_array(tmp, arr, fmt, bit_depth, quality)
+        _write_array(tmp, arr, fmt, bit_depth, quality, meta)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files; give the usual permissions
         os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise OSError(f"cannot write '{path}': {e.strerror or e}") from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
