@@ -137,7 +137,7 @@ import warnings  # noqa: E402
 
 from PIL import Image  # noqa: E402
 
-from photo_corpus import make_corpus, srgb_profile  # noqa: E402
+from photo_corpus import make_corpus  # noqa: E402
 from torch_ifd.io import DEFAULT_MAX_PIXELS, ImageNotice, ImageReadError  # noqa: E402
 
 
@@ -261,7 +261,7 @@ def test_metadata_a_format_cannot_store_is_announced(corpus, tmp_path):
     with pytest.warns(ImageNotice, match="PNG text chunks cannot be stored in JPEG"):
         write_image(tmp_path / "t.jpg", image, info=info)
     back, info2 = read_image(tmp_path / "t.jpg")
-    assert info2.icc_profile == srgb_profile() and info2.text == ()
+    assert info2.icc_profile == info.icc_profile and info2.text == ()
     image, info, _ = _read_with_notices(folder / "phone_rotated.jpg")
     with pytest.warns(ImageNotice, match="EXIF cannot be stored in TIFF"):
         write_image(tmp_path / "p.tif", image, info=info)
