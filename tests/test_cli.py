@@ -30,6 +30,13 @@ def _one_line_error(err, *needles):
         assert n in lines[0], (n, err)
 
 
+def _one_line_note(err, *needles):
+    lines = [l for l in err.splitlines() if "note:" in l]
+    assert len(lines) == 1, err
+    for n in needles:
+        assert n in lines[0], (n, err)
+
+
 def test_denoise_single_file_keeps_shape_depth_and_reduces_noise(tmp_path, capsys):
     noisy = _img()
     src = write_image(tmp_path / "in.png", noisy)
@@ -66,7 +73,9 @@ def test_folder_and_many_files_with_progress(tmp_path, capsys):
     code, out, err = _run(capsys, "denoise", folder, "-o", tmp_path / "clean")
     assert code == 0, err
     assert sorted(p.name for p in (tmp_path / "clean").iterdir()) == ["a.png", "b.jpg"]
-    assert "denoised 2 of 2" in out and "denoise" in err  # tqdm progress bar on stderr
+    assert "denoised 2 of 2" in out
+    assert "\r" not in err and "it/s" not in err and "image/s" not in err  # stderr is no terminal here: no bar
+    _one_line_note(err, "skipped 1 entry", "1 not a PNG/JPEG/TIFF")
     other = write_image(tmp_path / "c.png", _img(seed=3))
     code, _, err = _run(capsys, "denoise", other, folder / "a.png", "-o", tmp_path / "clean2", "-q")
     assert code == 0, err
@@ -134,7 +143,7 @@ def test_unreadable_image_fails_but_others_are_processed(tmp_path, capsys):
     (folder / "bad.png").write_bytes(b"garbage, not a png")
     code, _, err = _run(capsys, "denoise", folder, "-o", tmp_path / "out", "-q")
     assert code == 1
-    _one_line_error(err, "bad.png", "cannot read image")
+    _one_line_error(err, "bad.png", "cannot read image", "nothing written for it")
     assert (tmp_path / "out" / "good.png").is_file() and not (tmp_path / "out" / "bad.png").exists()
 
 
@@ -148,10 +157,10 @@ def test_unreadable_image_fails_but_others_are_processed(tmp_path, capsys):
         (["denoise", "{d}/in.png", "{d}/in2.png", "-o", "{d}/mask.png"], ["must be a folder"]),
         (["denoise", "{d}/notes.txt", "-o", "{d}/o.png"], ["not a supported image"]),
         (["denoise", "{d}/empty", "-o", "{d}/o"], ["holds no images"]),
-        (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--scale", "-1"], ["--scale", "number > 0"]),
+        (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--scale", "-1"], ["--scale", "a number in [0.25, 4]", "'-1'"]),
         (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--scale", "big"], ["--scale", "'big'"]),
-        (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--strength", "-0.5"], ["--strength", ">= 0"]),
-        (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--passes", "0"], ["--passes", "integer >= 1"]),
+        (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--strength", "-0.5"], ["--strength", "in [0, 10]"]),
+        (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--passes", "0"], ["--passes", "an integer in [1, 10]"]),
         (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--noise", "0"], ["--noise"]),
         (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--device", "cuda:7" if not torch.cuda.is_available() else "nonsense"],
          ["--device"]),
@@ -185,7 +194,7 @@ def test_mask_size_mismatch_is_a_processing_error(tmp_path, capsys):
     m = write_image(tmp_path / "mask.png", torch.ones(1, 1, 10, 10))
     code, _, err = _run(capsys, "denoise", src, "--mask", m, "-o", tmp_path / "o.png", "-q")
     assert code == 1
-    _one_line_error(err, "mask is 10x10", "48x40")
+    _one_line_error(err, "--mask is 10x10", "48x40")
     assert not (tmp_path / "o.png").exists()
 
 
@@ -228,3 +237,230 @@ def test_help_version_and_module_entry_point(capsys):
     assert main(["--version"]) == 0
     res = subprocess.run([sys.executable, "-m", "torch_ifd", "denoise", "--help"], capture_output=True, text=True)
     assert res.returncode == 0 and "--overwrite" in res.stdout
+
+
+# ------------------------------------------------------------------------------------------------
+# issue 9: odd photos through the command line, and every trap a new user walked into
+# ------------------------------------------------------------------------------------------------
+import os  # noqa: E402
+import warnings  # noqa: E402
+
+from photo_corpus import make_corpus  # noqa: E402
+
+
+def test_odd_photo_corpus_round_trips_through_denoise(tmp_path, capsys):
+    src = tmp_path / "corpus"
+    expect = make_corpus(src)
+    code, out, err = _run(capsys, "denoise", src, "-o", tmp_path / "out", "-q")
+    assert code == 1  # the broken files failed, all others were written
+    errors = [l for l in err.splitlines() if l.startswith("torch-ifd: error: ")]
+    notes = [l for l in err.splitlines() if l.startswith("torch-ifd: note: ")]
+    assert len(errors) + len(notes) == len(err.splitlines()), err  # nothing but one-line messages
+    broken = sorted(n for n, e in expect.items() if e.error)
+    assert len(errors) == len(broken)
+    for name in broken:
+        line = [l for l in errors if name in l]
+        assert len(line) == 1 and expect[name].error in line[0] and "nothing written" in line[0], (name, err)
+        assert not (tmp_path / "out" / name).exists()
+    written = sorted(p.name for p in (tmp_path / "out").iterdir())
+    assert written == sorted(n for n, e in expect.items() if not e.error)  # no temp files, long name fits
+    for name in written:
+        e = expect[name]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            orig, info_in = read_image(src / name)
+        res, info = read_image(tmp_path / "out" / name)
+        assert (info.channels, info.bit_depth, info.orientation) == (e.channels, e.bit_depth, 1), name
+        assert res.shape == orig.shape, name  # upright (the rotated phone photo is 28 x 20 now)
+        assert info.icc_profile == e.icc and info.text == e.text, name
+        assert info.dpi == (pytest.approx(e.dpi, abs=0.03) if e.dpi else None), name
+        if info.has_alpha:
+            assert torch.equal(res[:, -1], orig[:, -1]), name  # alpha untouched
+        if e.notice:
+            assert sum(name in n and e.notice in n for n in notes) == 1, (name, notes)
+    noted = {line.split(": ")[2] for line in notes}  # "torch-ifd: note: NAME: message"
+    assert noted == {n for n, e in expect.items() if e.notice}, notes  # no other file was changed
+
+
+def test_several_inputs_need_a_folder_not_a_file_name(tmp_path, capsys):
+    a = write_image(tmp_path / "a.png", _img())
+    b = write_image(tmp_path / "b.png", _img(seed=1))
+    code, _, err = _run(capsys, "denoise", a, b, "-o", tmp_path / "two.png")
+    assert code == 2 and not (tmp_path / "two.png").exists()
+    _one_line_error(err, "-o", "two.png", "output folder")
+    code, _, err = _run(capsys, "denoise", a, b, "-o", tmp_path / "two", "-q")  # a new folder is fine
+    assert code == 0, err
+    assert sorted(p.name for p in (tmp_path / "two").iterdir()) == ["a.png", "b.png"]
+
+
+def test_trailing_slash_makes_a_folder_for_one_input(tmp_path, capsys):
+    a = write_image(tmp_path / "a.png", _img())
+    code, _, err = _run(capsys, "denoise", a, "-o", f"{tmp_path / 'new' / 'dir'}/", "-q")
+    assert code == 0, err
+    assert [p.name for p in (tmp_path / "new" / "dir").iterdir()] == ["a.png"]
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs a /proc file system (Linux)")
+def test_unwritable_output_is_refused_before_any_work(tmp_path, capsys, monkeypatch):
+    import torch_ifd.cli as cli
+
+    def never(*a, **k):
+        raise AssertionError("an image was processed")
+
+    monkeypatch.setattr(cli, "_smooth", never)
+    a = write_image(tmp_path / "a.png", _img())
+    code, _, err = _run(capsys, "denoise", a, "-o", "/proc/x.png")
+    assert code == 2
+    _one_line_error(err, "cannot write '/proc/x.png'", "not writable")
+    assert ".torch-ifd" not in err and "tmp" not in err.split("cannot write")[1]  # names the output, no temp file
+    code, _, err = _run(capsys, "shade", "courtyard", "-o", "/proc/s.png")
+    assert code == 2
+    _one_line_error(err, "cannot write '/proc/s.png'")
+
+
+def test_failed_read_says_nothing_was_written(tmp_path, capsys):
+    (tmp_path / "text.png").write_text("not an image")
+    code, out, err = _run(capsys, "denoise", tmp_path / "text.png", "-o", tmp_path / "o_text.png")
+    assert code == 1 and not (tmp_path / "o_text.png").exists()
+    _one_line_error(err, "text.png", "cannot read image", "nothing written")
+    assert "nothing was written" in out and "->" not in out
+
+
+def test_recursive_keeps_the_tree_and_skips_are_summarised(tmp_path, capsys):
+    src = tmp_path / "src"
+    (src / "sub" / "deeper").mkdir(parents=True)
+    write_image(src / "top.png", _img())
+    write_image(src / "sub" / "mid.png", _img(seed=1))
+    write_image(src / "sub" / "deeper" / "low.tif", _img(C=1, seed=2), bit_depth=16)
+    (src / "sub" / "readme.md").write_text("x")
+    (src / ".hidden.png").write_bytes(b"")
+    code, _, err = _run(capsys, "denoise", src, "-o", tmp_path / "flat", "-q")
+    assert code == 0, err
+    assert [p.name for p in (tmp_path / "flat").iterdir()] == ["top.png"]
+    _one_line_note(err, "skipped 2 entries", "1 hidden", "1 sub-folder (use --recursive)")
+    code, _, err = _run(capsys, "denoise", src, "-o", tmp_path / "tree", "-q", "--recursive")
+    assert code == 0, err
+    got = sorted(str(p.relative_to(tmp_path / "tree")) for p in (tmp_path / "tree").rglob("*") if p.is_file())
+    assert got == ["sub/deeper/low.tif", "sub/mid.png", "top.png"]
+    assert read_image(tmp_path / "tree" / "sub" / "deeper" / "low.tif")[1].bit_depth == 16
+    _one_line_note(err, "skipped 2 entries", "1 hidden", "1 not a PNG/JPEG/TIFF")
+
+
+def test_mask_is_protected_as_an_input(tmp_path, capsys):
+    src = write_image(tmp_path / "photo.png", _img(C=1))
+    mask = write_image(tmp_path / "brush.png", torch.ones(1, 1, 40, 48))
+    before = mask.read_bytes()
+    code, _, err = _run(capsys, "denoise", src, "--mask", mask, "-o", mask, "--overwrite")
+    assert code == 2 and mask.read_bytes() == before
+    _one_line_error(err, "would overwrite the input", "brush.png")
+
+
+@pytest.mark.parametrize(
+    "argv, needles",
+    [
+        (["shade", "courtyard", "-o", "{d}/s.png", "--exposure", "nan"], ["--exposure", "'nan'", "finite"]),
+        (["shade", "courtyard", "-o", "{d}/s.png", "--alpha", "5"], ["--alpha", "a number in [0.1, 1]", "'5'"]),
+        (["shade", "courtyard", "-o", "{d}/s.png", "--alpha", "-1"], ["--alpha", "a number in [0.1, 1]", "'-1'"]),
+        (["shade", "courtyard", "-o", "{d}/s.png", "--alpha", "0.01"], ["--alpha", "a number in [0.1, 1]"]),
+        (["shade", "courtyard", "-o", "{d}/s.png", "--f0", "2"], ["--f0", "[0, 1]"]),
+        (["shade", "courtyard", "-o", "{d}/s.png", "--albedo", "-0.1"], ["--albedo", "[0, 1]"]),
+        (["shade", "courtyard", "-o", "{d}/s.png", "--exponent", "0.5"], ["--exponent", "[1, 300]"]),
+        (["shade", "courtyard", "-o", "{d}/s.png", "--order", "33"], ["--order", "[1, 32]"]),
+        (["shade", "courtyard", "-o", "{d}/s.png", "--size", "100000"], ["--size", "[1, 8192]"]),
+        (["shade", "courtyard", "-o", "{d}/s.png", "--lights", "-1"], ["--lights", "[0, 65536]"]),
+        (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--noise", "5"], ["--noise", "(0, 0.5]", "'5'"]),
+        (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--noise", "nan"], ["--noise", "(0, 0.5]"]),
+        (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--scale", "20"], ["--scale", "[0.25, 4]", "'20'"]),
+        (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--scale", "inf"], ["--scale", "[0.25, 4]"]),
+        (["denoise", "{d}/in.png", "-o", "{d}/o.png", "--max-megapixels", "0"], ["--max-megapixels", "> 0"]),
+        (["denoise", "-o", "{d}/demo.png", "--demo-noise", "2"], ["--demo-noise", "(0, 0.5]"]),
+        (["denoise", "{d}/in.png", "-o", "{d}/sub"], ["-o", "sub", "must end in .png", "'/' to write into a folder"]),
+        (["denoise", "{d}", "-o", "{d}/out"], ["holds no images", "--recursive"]),
+    ],
+)
+def test_out_of_range_values_are_status_2_before_any_work(tmp_path, capsys, monkeypatch, argv, needles):
+    import torch_ifd.cli as cli
+
+    def never(*a, **k):
+        raise AssertionError("work started")
+
+    monkeypatch.setattr(cli, "_smooth", never)
+    if argv[1] == "{d}":
+        (tmp_path / "notes.txt").write_text("x")
+    else:
+        write_image(tmp_path / "in.png", _img())
+    before = sorted(p.name for p in tmp_path.iterdir())
+    code, _, err = _run(capsys, *[a.format(d=tmp_path) for a in argv])
+    assert code == 2, (code, err)
+    _one_line_error(err, *needles)
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing written
+
+
+def test_forged_header_is_one_error_and_the_batch_goes_on(tmp_path, capsys):
+    from photo_corpus import forged_png, forged_tiff
+
+    src = tmp_path / "in"
+    src.mkdir()
+    (src / "a_bomb.png").write_bytes(forged_png(20000, 20000))
+    (src / "b_bomb.tif").write_bytes(forged_tiff(100000, 100000))
+    write_image(src / "c_good.png", _img())
+    code, _, err = _run(capsys, "denoise", src, "-o", tmp_path / "out", "-q")
+    assert code == 1
+    lines = err.splitlines()
+    assert len(lines) == 2 and all("over the limit" in l and "--max-megapixels" in l for l in lines), err
+    assert [p.name for p in (tmp_path / "out").iterdir()] == ["c_good.png"]
+    # the limit is a flag: a small limit refuses the good file too
+    code, _, err = _run(capsys, "denoise", src / "c_good.png", "-o", tmp_path / "small.png", "--max-megapixels", "0.001")
+    assert code == 1 and "48x40 = 1,920 pixels, over the limit of 1,000" in err
+
+
+def test_rgba_exr_map_is_read_as_rgb_with_a_note(tmp_path, capsys):
+    import numpy as np
+    import OpenEXR
+
+    rgba = np.ones((8, 16, 4), np.float32)
+    rgba[..., 3] = 0.0  # a transparent alpha must not darken or hide anything
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, {"RGBA": rgba}) as f:
+        f.write(str(tmp_path / "rgba.exr"))
+    code, _, err = _run(capsys, "shade", tmp_path / "rgba.exr", "-o", tmp_path / "s.tif", "--brdf", "lambert",
+                        "--order", "3", "--lights", "0", "--size", "16")
+    assert code == 0, err
+    _one_line_note(err, "rgba.exr", "alpha ignored")
+    hdr, _ = read_image(tmp_path / "s.tif")
+    assert abs(float(hdr[0, :, 8, 8].mean()) - 1.0) < 0.05  # white Lambert in a uniform unit sky: radiance 1
+
+
+def test_shade_default_plastic_with_auto_exposure_is_neither_black_nor_white(tmp_path, capsys):
+    for name in ("courtyard", "studio"):
+        code, out, err = _run(capsys, "shade", name, "-o", tmp_path / f"{name}.png", "--size", "32", "--order", "6",
+                              "--lights", "16")
+        assert code == 0, err
+        assert "plastic" in out and "exposure" in out
+        img, _ = read_image(tmp_path / f"{name}.png")
+        inside = img[0, 3] > 0.5
+        lum = (0.2126 * img[0, 0] + 0.7152 * img[0, 1] + 0.0722 * img[0, 2])[inside]
+        # auto exposure puts the median at mid-grey: 0.18 linear = 0.18 ** (1 / 2.2) = 0.46 after gamma
+        assert abs(float(lum.median()) - 0.18 ** (1 / 2.2)) < 0.06, name
+        assert float((lum > 0.99).float().mean()) < 0.2 and float((lum < 0.02).float().mean()) < 0.2, name
+    code, out, _ = _run(capsys, "shade", "courtyard", "-o", tmp_path / "fixed.png", "--size", "16", "--order", "4",
+                        "--lights", "0", "--exposure", "-1.5")
+    assert code == 0 and "exposure -1.50 stops" in out
+
+
+def test_help_and_version_do_not_import_torch():
+    code = ("import sys, contextlib, io; from torch_ifd.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()) as f: r = main(['--help']); v = main(['--version'])\n"
+            "assert r == 0 and v == 0 and 'denoise' in f.getvalue(), f.getvalue()\n"
+            "heavy = [m for m in ('torch', 'numba', 'PIL', 'numpy') if m in sys.modules]\n"
+            "assert not heavy, heavy\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+
+
+def test_package_names_still_resolve_after_lazy_import():
+    res = subprocess.run([sys.executable, "-c", (
+        "import torch_ifd.hessian, torch_ifd as ifd\n"
+        "assert callable(ifd.hessian) and ifd.IFDFilter2d and ifd.SphericalIFD and ifd.sphere.GGX\n"
+        "ns = {}; exec('from torch_ifd import *', ns); assert 'anisotropic_smooth' in ns and 'hessian' in ns\n")],
+        capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr

@@ -263,7 +263,7 @@ def _plan_outputs(inputs: List[Tuple[Path, Path]], output: Optional[str], folder
         pairs = [(src, out / rel) for src, rel in inputs]
     else:
         if not _is_image_path(out):
-            raise CLIError(f"-o '{out}' must end in .png, .jpg, .jpeg, .tif or .tiff")
+            raise CLIError(f"-o '{out}' must end in .png, .jpg, .jpeg, .tif or .tiff (or in '/' to write into a folder)")
         pairs = [(inputs[0][0], out)]
     input_keys = {i.resolve(): i for i, _ in inputs}
     input_keys.update({Path(p).resolve(): Path(p) for p in protected})

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from pathlib import Path
 from typing import List, Optional, Tuple, Union
 
@@ -70,7 +71,9 @@ def read_envmap(path: PathLike, dtype: torch.dtype = torch.float32) -> torch.Ten
     Parameters
     ----------
     path : str or PathLike
-        File to read. The image must be ``W = 2H`` equirectangular, row 0 at the zenith.
+        File to read, or the name of a bundled map (``'courtyard'``, see :func:`bundled_envmap_names`).
+        The image must be ``W = 2H`` equirectangular, row 0 at the zenith. RGBA EXR files are read
+        as RGB (alpha ignored, with an :class:`torch_ifd.io.ImageNotice`).
     dtype : torch.dtype
         Floating dtype of the result.
 
@@ -85,8 +88,12 @@ def read_envmap(path: PathLike, dtype: torch.dtype = torch.float32) -> torch.Ten
         Missing file, unknown extension, truncated or malformed file, wrong aspect ratio, NaN/Inf.
     """
     p = Path(path)
+    if not p.is_file() and isinstance(path, str) and path in bundled_envmap_names():
+        p = bundled_envmap_path(path)  # a bundled map's name, as the command line accepts it
     if not p.is_file():
-        raise FileNotFoundError(f"path: no such environment map file: {str(p)!r}")
+        raise FileNotFoundError(
+            f"path: no such environment map file: {str(p)!r} (bundled maps, by name: {', '.join(bundled_envmap_names())})"
+        )
     ext = p.suffix.lower()
     if ext == ".exr":
         arr = _read_exr(p)
@@ -108,6 +115,12 @@ def _read_exr(p: Path) -> np.ndarray:
                 arr = np.asarray(ch["RGB"].pixels, dtype=np.float32)
             elif all(c in ch for c in "RGB"):
                 arr = np.stack([np.asarray(ch[c].pixels, dtype=np.float32) for c in "RGB"], -1)
+            elif "RGBA" in ch or all(c in ch for c in "RGBA"):
+                rgba = ch["RGBA"].pixels if "RGBA" in ch else np.stack([ch[c].pixels for c in "RGBA"], -1)
+                arr = np.asarray(rgba, dtype=np.float32)[..., :3]
+                from ..io import ImageNotice
+
+                warnings.warn(f"{p.name}: RGBA environment map: RGB read, alpha ignored", ImageNotice, stacklevel=3)
             elif "Y" in ch:
                 y = np.asarray(ch["Y"].pixels, dtype=np.float32)
                 arr = np.stack([y, y, y], -1)
