@@ -599,6 +599,16 @@ class IFDFilter2d(nn.Module):
     backend : {"auto", "torch", "numba"}
     max_chunk_bytes : int, temporary-memory bound of the torch lookup path
 
+    Notes
+    -----
+    Calling the layer: ``layer(image, angle=0.0, scale=1.0, param=None)`` with ``image`` ``(B, C, H, W)`` float and
+    ``angle`` (radians), ``scale`` (> 0) and ``param`` each a float or a ``(B, 1, H, W)`` map.
+    ``param`` selects the profile of a *family* (:func:`decompose2d_family` with ``P`` members):
+    it is a fractional **member index** in ``[0, P - 1]`` (weights interpolated linearly between
+    neighbouring members), not a ``[0, 1]`` fraction; a ``0..1`` map only blends the first two
+    members. It is ignored for a single filter. ``prefilter`` + ``filter`` split the work;
+    ``sample`` evaluates at arbitrary points. See :func:`ifd_filter2d` for the maths.
+
     Examples
     --------
     >>> import torch, torch_ifd as ifd
@@ -617,6 +627,7 @@ class IFDFilter2d(nn.Module):
         backend: str = "auto",
         max_chunk_bytes: int = DEFAULT_CHUNK_BYTES,
     ) -> None:
+        """Build the layer from a decomposition; the parameters are described in the class docstring."""
         super().__init__()
         w, offsets, levels, sigmas = _terms(decomposition)
         self.decomposition = decomposition
