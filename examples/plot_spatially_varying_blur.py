@@ -8,7 +8,9 @@ prefiltered with the few isotropic kernels, and every output pixel is 64 lookups
 with the filter turned to follow circles around the image centre and growing from half to twice
 its size toward the corners — a different filter at every pixel, at the cost of one.
 
-The script writes ``spatially_varying_blur.png`` (input | output) into ``--out``.
+The script writes ``spatially_varying_blur.png`` into ``--out``, four labelled panels: the input,
+the per-pixel angle map (hue = filter direction, mod 180 degrees), the per-pixel scale map (black
+0.5, white 2) and the output.
 """
 import argparse
 import math
@@ -20,7 +22,9 @@ import skimage.data
 import torch
 
 import torch_ifd as ifd
-from torch_ifd.io import write_image
+from skimage.color import hsv2rgb
+
+from torch_ifd.io import labelled_row, write_image
 
 
 def main(argv=None):
@@ -51,7 +55,14 @@ def main(argv=None):
     t_filter = time.perf_counter() - t
 
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    path = write_image(Path(args.out) / "spatially_varying_blur.png", torch.cat([img, out.clamp(0, 1)], dim=-1))
+    hue = (angle[0, 0] % math.pi) / math.pi  # a filter turned by 180 degrees is the same filter
+    angle_rgb = torch.from_numpy(hsv2rgb(torch.stack([hue, torch.full_like(hue, 0.8), torch.ones_like(hue)], -1).numpy()))
+    scale_gray = (scale[0] - 0.5) / 1.5
+    figure = labelled_row(
+        [img, angle_rgb.permute(2, 0, 1).float(), scale_gray, out.clamp(0, 1)],
+        ["input", "angle map (hue: direction)", "scale map (0.5 black .. 2 white)", f"output, {dec.num_terms} lookups/pixel"],
+    )
+    path = write_image(Path(args.out) / "spatially_varying_blur.png", figure)
     print(f"decomposition: {dec.num_terms} terms, kernel error {dec.kernel_error:.1e}, fitted in {t_fit:.2f} s")
     print(f"filtered {W}x{H} RGB with per-pixel angle and scale in {t_filter:.2f} s -> {path}")
     return path

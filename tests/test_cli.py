@@ -100,7 +100,12 @@ def test_demo_writes_before_after_figure(tmp_path, capsys):
     code, out, err = _run(capsys, "denoise", "-o", tmp_path / "demo.png")
     assert code == 0, err
     fig, info = read_image(tmp_path / "demo.png")
-    assert info.channels == 3 and fig.shape[-2] == 512 and fig.shape[-1] == 3 * 512 + 16
+    assert info.channels == 3 and fig.shape[-2] > 512 and fig.shape[-1] == 3 * 512 + 16  # captions on top
+    from skimage import data
+
+    clean = torch.from_numpy(data.astronaut()).permute(2, 0, 1).float() / 255
+    assert torch.allclose(fig[0, :, -512:, -512:], clean, atol=0.5 / 255)  # right panel: the clean image
+    assert float(fig[0, :, 2:20, 520:1000].min()) < 0.3  # a dark caption is drawn above the denoised panel
     psnrs = [float(t) for t in out.split("PSNR")[1].split("dB")[:2] for t in [t.replace("->", "").strip()]]
     assert psnrs[1] > psnrs[0] + 5
     code, _, err = _run(capsys, "denoise", "-o", tmp_path / "demo.png")

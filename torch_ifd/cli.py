@@ -418,7 +418,7 @@ def _cmd_denoise_demo(args) -> int:
     _prepare_folders([(out, out)], create=False)
     import torch
 
-    from .io import write_image
+    from .io import labelled_row, write_image
 
     device = args.device or torch.device("cpu")
     clean = _demo_image()
@@ -430,8 +430,7 @@ def _cmd_denoise_demo(args) -> int:
     elapsed = time.perf_counter() - t0
     psnr_in = _psnr(noisy, clean)
     psnr_out = _psnr(den, clean)
-    gap = torch.ones(1, 3, clean.shape[-2], 8)
-    figure = torch.cat([noisy, gap, den, gap, clean], dim=-1)
+    figure = labelled_row([noisy, den, clean], [f"noisy, PSNR {psnr_in:.2f} dB", f"denoised, PSNR {psnr_out:.2f} dB", "clean"])
     write_image(out, figure, overwrite=args.overwrite)
     if not args.quiet:
         print(

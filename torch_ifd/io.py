@@ -57,6 +57,7 @@ __all__ = [
     "SUPPORTED_EXTENSIONS",
     "DEFAULT_MAX_PIXELS",
     "is_image_path",
+    "labelled_row",
 ]
 
 PathLike = Union[str, os.PathLike]
@@ -621,3 +622,39 @@ def write_image(
         tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+def labelled_row(panels, labels, gap: int = 8, font_size: int = 0) -> torch.Tensor:
+    """Put images side by side with a caption above each, for figures (``(1, 3, H', W')`` in [0, 1]).
+
+    Parameters
+    ----------
+    panels : sequence of Tensor
+        ``(1, C, H, W)`` or ``(C, H, W)`` images in ``[0, 1]`` of one height; ``C`` = 1 is shown gray.
+    labels : sequence of str
+        One caption per panel, drawn in black on a white strip above it.
+    gap : int
+        White pixels between panels.
+    font_size : int
+        Caption height in pixels; 0 picks ``max(12, H // 20)``.
+    """
+    from PIL import Image, ImageDraw, ImageFont
+
+    if len(panels) != len(labels) or not panels:
+        raise ValueError(f"panels and labels must be non-empty and of one length, got {len(panels)} and {len(labels)}")
+    rows = [p[0] if p.dim() == 4 else p for p in panels]
+    heights = {int(p.shape[-2]) for p in rows}
+    if len(heights) != 1:
+        raise ValueError(f"panels must share one height, got heights {sorted(heights)}")
+    H = heights.pop()
+    rgb = [p.expand(3, -1, -1) if p.shape[0] == 1 else p[:3] for p in rows]
+    size = font_size or max(12, H // 20)
+    strip = size + size // 2
+    white = torch.ones(3, H + strip, gap)
+    parts = []
+    for i, (p, text) in enumerate(zip(rgb, labels)):
+        caption = Image.new("L", (int(p.shape[-1]), strip), 255)
+        ImageDraw.Draw(caption).text((size // 3, size // 6), text, fill=0, font=ImageFont.load_default(size))
+        head = torch.from_numpy(np.asarray(caption, dtype=np.float32) / 255.0).expand(3, -1, -1)
+        parts += ([white] if i else []) + [torch.cat([head, p.detach().float().cpu().clamp(0, 1)], dim=-2)]
+    return torch.cat(parts, dim=-1)[None]
