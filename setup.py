@@ -27,6 +27,7 @@ setup(
         "numba>=0.59",
         "OpenEXR>=3.2",
         "imageio>=2.30",
+        "Pillow>=10.1",  # photos: EXIF orientation, ICC, CMYK/palette; labelled figures (ImageFont size)
         "pypng>=0.20220715",
         "tifffile>=2023.1",
         "imagecodecs>=2023.1",  # Radiance .hdr environment maps
@@ -34,7 +35,7 @@ setup(
     ],
     extras_require={
         "dev": ["pytest>=7", "pytest-xdist>=3", "scikit-learn>=1.2", "matplotlib>=3.6"],
-        "docs": ["sphinx>=7", "numpydoc>=1.6", "matplotlib>=3.6"],
+        "docs": ["sphinx>=7", "numpydoc>=1.6", "matplotlib>=3.6", "sphinx-mathjax-offline>=0.0.2"],
     },
     entry_points={"console_scripts": ["torch-ifd=torch_ifd.cli:main"]},
     classifiers=[

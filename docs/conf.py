@@ -19,6 +19,7 @@ extensions = [
     "sphinx.ext.autodoc",
     "sphinx.ext.autosummary",
     "sphinx.ext.mathjax",
+    "sphinx-mathjax-offline",  # MathJax 3 shipped in the docs (_static/mathjax): math renders offline
     "sphinx.ext.viewcode",
     "numpydoc",
 ]
@@ -34,7 +35,7 @@ exclude_patterns = ["_build", "Thumbs.db", ".DS_Store"]
 html_theme = "alabaster"
 html_static_path = ["_static"]
 html_theme_options = {"description": "Isotropic Filter Decomposition in PyTorch", "page_width": "1100px"}
-# the docs must build offline and quickly: no intersphinx, no example execution
+# the docs must build and read offline: no intersphinx, no example execution, no CDN (MathJax is bundled)
 nitpicky = False
 
 
@@ -74,7 +75,9 @@ def build_gallery(app=None):
         "=======",
         "",
         "Figures written by the scripts in ``examples/``: ``python examples/<name>.py --out docs/_static/gallery``",
-        "regenerates them; the documentation build only shows the stored PNGs and runs nothing.",
+        "regenerates them, and ``python docs/record_gallery.py`` records the script's hash next to each",
+        "(``tests/test_gallery.py`` fails on a figure older than its script). The documentation build",
+        "only shows the stored PNGs and runs nothing.",
         "",
     ]
     for script in sorted((ROOT / "examples").glob("plot_*.py")):
