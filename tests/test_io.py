@@ -265,3 +265,11 @@ def test_metadata_a_format_cannot_store_is_announced(corpus, tmp_path):
     image, info, _ = _read_with_notices(folder / "phone_rotated.jpg")
     with pytest.warns(ImageNotice, match="EXIF cannot be stored in TIFF"):
         write_image(tmp_path / "p.tif", image, info=info)
+
+
+def test_content_that_does_not_match_the_extension_is_announced(tmp_path):
+    arr = (np.arange(6 * 8 * 3) % 255).astype(np.uint8).reshape(6, 8, 3)
+    Image.fromarray(arr).save(tmp_path / "really_png.jpg", format="PNG")
+    image, info, notes = _read_with_notices(tmp_path / "really_png.jpg")
+    assert len(notes) == 1 and "holds PNG data, not JPEG" in notes[0]
+    assert np.array_equal(np.round(image[0].numpy().transpose(1, 2, 0) * 255).astype(np.uint8), arr)  # read losslessly

@@ -260,9 +260,11 @@ def _pil_to_array(im, path: Path, icc: Optional[bytes]):
     return np.array(im), icc  # a writable copy (torch.from_numpy wants one)
 
 
-def _read_pillow(path: Path, max_pixels: Optional[int]):
+def _read_pillow(path: Path, max_pixels: Optional[int], fmt: str):
     im = _pil_open(path, max_pixels)
     with im:
+        if (im.format or "").lower() != fmt:
+            _notice(path, f"the file holds {im.format} data, not {fmt.upper()} as its extension says; read as {im.format}")
         im.load()
         icc = im.info.get("icc_profile") or None
         exif, orientation = _exif_of(im, path)
@@ -406,7 +408,7 @@ def read_image(
         elif fmt == "png" and _png_bit_depth(path) == 16:
             arr, meta = _read_png16(path, max_pixels)
         else:
-            arr, meta = _read_pillow(path, max_pixels)
+            arr, meta = _read_pillow(path, max_pixels, fmt)
     except ImageReadError as e:
         raise ImageReadError(f"cannot read image '{path}': {e}") from None
     except (MemoryError, Exception) as e:  # noqa: B014 - decoders raise many types (OSError, png.Error, ...)
