@@ -164,6 +164,14 @@ def make_corpus(folder: Path) -> Dict[str, Expect]:
     jpeg = (folder / "phone_rotated.jpg").read_bytes()
     (folder / "truncated.jpg").write_bytes(jpeg[: len(jpeg) // 2])
     out["truncated.jpg"] = Expect(error="OSError")
+    sos = jpeg.find(b"\xff\xda")  # corrupt bytes in the structure: the start-of-scan marker broken
+    (folder / "corrupt_marker.jpg").write_bytes(jpeg[:sos] + b"\xff\xf1" + jpeg[sos + 2 :])
+    out["corrupt_marker.jpg"] = Expect(error="OSError")
+    flipped = bytearray((folder / "icc_text.png").read_bytes())  # a flipped byte inside the pixel data
+    idat = flipped.find(b"IDAT")
+    flipped[idat + 20] ^= 0xFF
+    (folder / "flipped_byte.png").write_bytes(bytes(flipped))
+    out["flipped_byte.png"] = Expect(error="Error")
     p16 = (folder / "rgb16_icc.png").read_bytes()
     (folder / "truncated16.png").write_bytes(p16[: len(p16) * 2 // 3])
     out["truncated16.png"] = Expect(error="Error")
