@@ -155,3 +155,25 @@ def test_downsample_preserves_integral():
     assert torch.allclose(i_big, i_small, rtol=1e-13)
     with pytest.raises(ValueError, match="factor"):
         downsample_envmap(env, 3)
+
+
+def test_read_envmap_accepts_bundled_names_and_rgba_exr(tmp_path):
+    import warnings
+
+    import numpy as np
+    import OpenEXR
+
+    from torch_ifd.io import ImageNotice
+    from torch_ifd.sphere import bundled_envmap_path, read_envmap
+
+    assert torch.equal(read_envmap("courtyard"), read_envmap(bundled_envmap_path("courtyard")))
+    with pytest.raises(FileNotFoundError, match="bundled maps, by name: city, courtyard"):
+        read_envmap("courtyardd")
+    rgba = np.random.default_rng(0).random((4, 8, 4)).astype(np.float32)
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, {"RGBA": rgba}) as f:
+        f.write(str(tmp_path / "rgba.exr"))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        env = read_envmap(tmp_path / "rgba.exr")
+    assert [str(w.message) for w in caught if w.category is ImageNotice] == ["rgba.exr: RGBA environment map: RGB read, alpha ignored"]
+    assert torch.equal(env, torch.from_numpy(rgba[..., :3]).permute(2, 0, 1))
