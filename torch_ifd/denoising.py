@@ -224,13 +224,29 @@ def _steered_pilot_one_scale(both: torch.Tensor, sigma: torch.Tensor, terms: int
 # step 3: local SURE blend
 # ------------------------------------------------------------------------------------------------
 def _window(x: torch.Tensor, sigma: Optional[float]) -> torch.Tensor:
-    from kornia.filters import gaussian_blur2d
+    """Local average of ``(N, 1, H, W)`` over a window of standard deviation ``sigma`` pixels.
+
+    The window is smooth and wide, so it is computed on a grid ``f = sigma // 2`` times coarser: the
+    means of ``f × f`` blocks, blurred by a sampled Gaussian of ``sigma / f`` cells, interpolated back
+    bilinearly (an order of magnitude cheaper than the full-resolution blur, and as smooth).
+    """
+    from .planar.prefilter import gaussian_kernel1d
 
     if sigma is None:  # one window over the whole image
         return x.mean(dim=(-2, -1), keepdim=True)
-    r = int(math.ceil(3 * sigma))
-    border = "reflect" if min(x.shape[-2:]) > r else "replicate"
-    return gaussian_blur2d(x, (2 * r + 1, 2 * r + 1), (sigma, sigma), border_type=border)
+    H, W = x.shape[-2:]
+    f = max(1, min(int(sigma // 2), H, W))
+    eh, ew = (-H) % f, (-W) % f
+    coarse = F.avg_pool2d(F.pad(x, (0, ew, 0, eh), mode="replicate") if eh or ew else x, f)
+    k = gaussian_kernel1d(sigma / f, x.dtype, x.device)
+    r = k.numel() // 2
+    mode = "reflect" if min(coarse.shape[-2:]) > r else "replicate"
+    coarse = F.conv2d(F.pad(coarse, (r, r, 0, 0), mode=mode), k.view(1, 1, 1, -1))
+    coarse = F.conv2d(F.pad(coarse, (0, 0, r, r), mode=mode), k.view(1, 1, -1, 1))
+    if f == 1:
+        return coarse
+    fine = F.interpolate(coarse, scale_factor=f, mode="bilinear", align_corners=False)
+    return fine[..., :H, :W]
 
 
 def sure_blend(noisy: torch.Tensor, a: torch.Tensor, div_a: torch.Tensor, b: torch.Tensor, div_b: torch.Tensor,
