@@ -282,6 +282,8 @@ def main(argv=None):
                     help="reuse BM3D results (PSNR, SSIM, seconds) stored in this file by an earlier run on the same "
                          "seeded PNGs, and store new ones there (BM3D takes 1-2 min per image)")
     ap.add_argument("--bm3d-only", action="store_true", help="only compute BM3D into --bm3d-cache")
+    ap.add_argument("--bm3d-wait", action="store_true",
+                    help="take BM3D from --bm3d-cache after the other methods, waiting for a concurrent --bm3d-only run")
     args = ap.parse_args(argv)
 
     names = args.images.split(",") if args.images else COLOUR + GRAY
@@ -309,13 +311,15 @@ def main(argv=None):
     for c in cases:
         timed = {m: f for m, f in methods.items() if m != "bm3d"}
         row = run_case(c, params, timed, args.repeats)
-        if "bm3d" in methods:
+        if "bm3d" in methods and not args.bm3d_wait:
             row["bm3d"] = row_bm3d(c, params, args.bm3d_cache)
         row.update(name=c["name"], sigma=c["sigma"], noisy=psnr(c["clean"], c["noisy"]))
         rows.append(row)
         shown = ["ours", "ours(σ)", "nl_means(best h)", "bm3d"]
         print(f"{c['name']:>9} s={c['sigma']:.2f} noisy {row['noisy']:5.2f} | " + " | ".join(
             f"{m} {row[m][0]:5.2f} {row[m][2]:5.2f}s" for m in shown if m in row) + f" | nlm h={row['nlm_h']}", flush=True)
+    if "bm3d" in methods and args.bm3d_wait:
+        wait_for_bm3d(rows, cases, args.bm3d_cache)
 
     cols = ["ours", "ours(σ)", "nl_means(best h)", "nl_means(h=0.8)", "tv_chambolle", "bilateral", "gaussian"]
     cols += ["bm3d"] if "bm3d" in methods else []
@@ -347,6 +351,22 @@ def main(argv=None):
         p_clean, p_jpeg, p_jpeg_ours = clean_check(tmp)
         print(f"\nclean 8-bit PNG: ours vs input {p_clean:.2f} dB; JPEG q95 vs original {p_jpeg:.2f} dB, "
               f"after ours {p_jpeg_ours:.2f} dB ({p_jpeg_ours - p_jpeg:+.2f} dB)")
+
+
+def wait_for_bm3d(rows, cases, cache_path, timeout=5400):
+    """Fill the BM3D column from the cache written by a concurrent ``--bm3d-only`` run."""
+    import json
+
+    keys = [f"{c['name']}_{c['sigma']}" for c in cases]
+    t0 = time.perf_counter()
+    while True:
+        cache = json.loads(Path(cache_path).read_text()) if Path(cache_path).is_file() else {}
+        if all(k in cache for k in keys) or time.perf_counter() - t0 > timeout:
+            break
+        time.sleep(20)
+    for r, k in zip(rows, keys):
+        r["bm3d"] = tuple(cache[k])  # KeyError here: the BM3D run did not finish in time
+    print(f"BM3D (PSNR, SSIM, seconds) read from {cache_path}, computed by a concurrent run on the same PNGs")
 
 
 def row_bm3d(c, params, cache_path):
