@@ -1,15 +1,18 @@
-"""Edge-preserving denoising with Hessian/structure-guided anisotropic smoothing.
+"""Denoising photos: ``torch_ifd.denoise`` next to NL-means and BM3D, on a face, a flat sky and thin struts.
 
-``torch_ifd.anisotropic_smooth`` estimates the noise level, reads the local orientation and
-eccentricity of the image from the structure tensor, and applies — with IFD, ``24`` lookups per
-pixel — an anisotropic Gaussian that is long along edges and thin across them, blended back to
-the input in textured regions and widened in flat ones. The top row compares it with total
-variation (``skimage.restoration.denoise_tv_chambolle``) on a crop of scikit-image's ``astronaut``
-with noise sigma 0.1; the bottom row shows the guidance: filter orientation (hue), aspect ratio
-(along / across width) and the smoothing weight. Run ``python examples/plot_denoise.py``.
+``torch_ifd.denoise`` estimates the noise level, smooths each opponent-colour channel with an
+IFD-steered anisotropic Gaussian (the pilot, 24 lookups per pixel), refines it with a sliding-DCT
+empirical Wiener filter guided by the pilot, and blends the two per pixel where Stein's unbiased
+risk estimate says each is better. Three crops of scikit-image photographs with noise sigma 0.1,
+stored as 8-bit as a user would have them, show the three artifacts a denoiser is judged by:
+texture on a face (astronaut), colour blotches on a flat area (the rocket's sky), and thin lines
+(the camera tripod). Columns: noisy, ours, NL-means at its best ``h`` (scikit-image,
+``fast_mode``, patch 5, distance 6, ``h`` in {0.6, 0.8, 1.0} x sigma chosen with the clean crop),
+BM3D (only where the optional ``bm3d`` package is installed; it is never a dependency), clean.
+PSNR is over the crop. Run ``python examples/plot_denoise.py``.
 """
-import math
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -19,59 +22,83 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from matplotlib.colors import hsv_to_rgb  # noqa: E402
 from skimage import data  # noqa: E402
-from skimage.restoration import denoise_tv_chambolle  # noqa: E402
+from skimage.restoration import denoise_nl_means, estimate_sigma  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch_ifd as ifd  # noqa: E402
-from torch_ifd.smoothing import estimate_noise_sigma, smoothing_guidance  # noqa: E402
 
 GALLERY = Path(__file__).resolve().parents[1] / "docs" / "_static" / "gallery"
+SIGMA = 0.1
+#: (image, rows, cols, what the crop shows): a margin of 16 px is denoised with the crop and cut off
+CROPS = [("astronaut", (20, 180), (150, 310), "face"),
+         ("rocket", (0, 160), (0, 160), "flat sky"),
+         ("camera", (250, 410), (300, 460), "thin struts")]
+MARGIN = 16
 
 
 def psnr(a, b):
     return 10 * math.log10(1.0 / float(np.mean((np.clip(a, 0, 1) - b) ** 2)))
 
 
+def nl_means_best(noisy, clean):
+    ax = -1 if noisy.ndim == 3 else None
+    s = float(np.mean(estimate_sigma(noisy, channel_axis=ax)))
+    outs = [denoise_nl_means(noisy, h=f * s, sigma=s, fast_mode=True, patch_size=5, patch_distance=6, channel_axis=ax)
+            for f in (0.6, 0.8, 1.0)]
+    return max(outs, key=lambda o: psnr(o, clean))
+
+
+def bm3d_or_none(noisy):
+    try:
+        import bm3d
+    except ImportError:
+        return None
+    s = float(np.mean(estimate_sigma(noisy, channel_axis=-1 if noisy.ndim == 3 else None)))
+    return bm3d.bm3d_rgb(noisy, s) if noisy.ndim == 3 else bm3d.bm3d(noisy, s)
+
+
+def panels(name, rows, cols, seed):
+    img = getattr(data, name)().astype(np.float64) / 255
+    r0, r1 = max(0, rows[0] - MARGIN), rows[1] + MARGIN
+    c0, c1 = max(0, cols[0] - MARGIN), cols[1] + MARGIN
+    clean = img[r0:r1, c0:c1]
+    rng = np.random.default_rng(seed)
+    noisy = np.round(np.clip(clean + SIGMA * rng.standard_normal(clean.shape), 0, 1) * 255) / 255
+    x = torch.from_numpy(np.atleast_3d(noisy).transpose(2, 0, 1).copy())[None].float()
+    with torch.no_grad():
+        ours = ifd.denoise(x)[0].double().numpy().transpose(1, 2, 0)
+    ours = ours[..., 0] if noisy.ndim == 2 else ours
+    out = [("noisy", noisy), ("ours (torch_ifd)", ours), ("NL-means, best h", nl_means_best(noisy, clean))]
+    b = bm3d_or_none(noisy)
+    if b is not None:
+        out.append(("BM3D", b))
+    out.append(("clean", clean))
+    cut = (slice(rows[0] - r0, rows[1] - r0), slice(cols[0] - c0, cols[1] - c0))
+    return [(t, im[cut]) for t, im in out], clean[cut]
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(GALLERY), help="output folder (default: docs/_static/gallery)")
-    OUT = Path(ap.parse_args().out)
-    OUT.mkdir(parents=True, exist_ok=True)
-    clean = data.astronaut()[30:286, 100:356].astype(np.float32) / 255.0
-    rng = np.random.default_rng(0)
-    noisy = np.clip(clean + 0.1 * rng.standard_normal(clean.shape), 0, 1).astype(np.float32)
-    x = torch.from_numpy(noisy.transpose(2, 0, 1).copy())[None]
-    with torch.no_grad():
-        ours = ifd.anisotropic_smooth(x)[0].numpy().transpose(1, 2, 0)
-        sigma = estimate_noise_sigma(x)
-        angle, aspect, weight = smoothing_guidance(x, sigma)
-    tv = denoise_tv_chambolle(noisy, weight=0.8 * float(sigma[0]), channel_axis=-1)
-
-    fig, ax = plt.subplots(2, 4, figsize=(13, 6.8))
-    panels = [(noisy, f"noisy ({psnr(noisy, clean):.2f} dB)"), (ours, f"ours, IFD ({psnr(ours, clean):.2f} dB)"),
-              (tv, f"TV-Chambolle ({psnr(tv, clean):.2f} dB)"), (clean, "clean")]
-    for a, (im, title) in zip(ax[0], panels):
-        a.imshow(np.clip(im, 0, 1))
-        a.set_title(title)
-    hue = ((angle[0, 0].numpy() % math.pi) / math.pi)
-    sat = np.clip((aspect[0, 0].numpy() - 1) / 3, 0, 1)
-    ax[1, 0].imshow(hsv_to_rgb(np.stack([hue, sat, np.ones_like(hue)], -1)))
-    ax[1, 0].set_title("orientation (hue), anisotropy", fontsize=10)
-    im = ax[1, 1].imshow(aspect[0, 0].numpy(), cmap="magma", vmin=1, vmax=6.67)
-    ax[1, 1].set_title("aspect ratio along / across")
-    fig.colorbar(im, ax=ax[1, 1], fraction=0.046)
-    im = ax[1, 2].imshow(weight[0, 0].numpy(), cmap="gray", vmin=0, vmax=1)
-    ax[1, 2].set_title("smoothing weight (texture -> 0)")
-    fig.colorbar(im, ax=ax[1, 2], fraction=0.046)
-    ax[1, 3].imshow(np.clip(np.abs(ours - clean) * 5, 0, 1))
-    ax[1, 3].set_title("|ours - clean| x 5")
-    for a in ax.ravel():
-        a.set_axis_off()
+    out_dir = Path(ap.parse_args().out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    grid = [panels(name, rows, cols, seed) + (what,) for seed, (name, rows, cols, what) in enumerate(CROPS)]
+    ncol = len(grid[0][0])
+    fig, ax = plt.subplots(len(grid), ncol, figsize=(2.6 * ncol, 2.8 * len(grid)))
+    for i, (row, clean, what) in enumerate(grid):
+        for j, (title, im) in enumerate(row):
+            a = ax[i, j]
+            a.imshow(np.clip(im, 0, 1), cmap="gray" if im.ndim == 2 else None, vmin=0, vmax=1)
+            label = title if title == "clean" else f"{title}\n{psnr(im, clean):.2f} dB"
+            a.set_title(label if i == 0 or title != "clean" else "clean", fontsize=9)
+            a.set_xticks([])
+            a.set_yticks([])
+        ax[i, 0].set_ylabel(what, fontsize=10)
+    fig.suptitle(f"white noise sigma = {SIGMA}, 8-bit; PSNR over each crop", fontsize=10)
     fig.tight_layout()
-    path = OUT / "plot_denoise.png"
-    fig.savefig(path, dpi=60)
+    path = out_dir / "plot_denoise.png"
+    fig.savefig(path, dpi=70)
     print(f"wrote {path}")
 
 
