@@ -273,3 +273,78 @@ def test_bad_input():
         dec.rasterize(member=1)
     with pytest.raises(ValueError, match="family"):
         dec.member(0)
+
+
+# ------------------------------------------------------------------------- exact low-order moments
+# Order of the moment vectors below: 1, x, y, xx, xy, yy (sum_y g(y) y^a, y = pixel offset, x along W).
+_POWERS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))
+
+
+def _target_moments(g, angle=0.0, scale=1.0):
+    """Discrete moments of the kernel rotated by ``angle`` and scaled by ``scale``, by brute force:
+    sum over its pixels of g(y) (k R y)^a (the transformed filter's moments, not re-sampled)."""
+    g = g.numpy()
+    K = g.shape[0]
+    x, y = _grid(K, K)
+    c, s = math.cos(angle), math.sin(angle)
+    u, v = scale * (c * x - s * y), scale * (s * x + c * y)
+    return np.array([(g * u**a * v**b).sum() for a, b in _POWERS])
+
+
+def _applied_moments(dec, angle=0.0, scale=1.0, bilinear=True):
+    """Moments of the filter the pipeline applies, texel by texel: each term is the prefilter's sampled
+    unit-sum Gaussian (prefilter.gaussian_kernel1d) read bilinearly at k R o_i, i.e. convolved with the
+    four bilinear taps; separable, so its 2D moments are products of 1D sums over explicit taps.
+    ``bilinear=False``: the taps read at k R o_i exactly (positions shifted, no interpolation)."""
+    from torch_ifd.planar.prefilter import gaussian_kernel1d
+
+    c, s = math.cos(angle), math.sin(angle)
+    total = np.zeros(6)
+    for w, o, sig in zip(dec.weights.numpy(), dec.offsets.numpy(), dec.term_sigmas.numpy()):
+        h = gaussian_kernel1d(scale * float(sig)).numpy()
+        taps = np.arange(len(h)) - len(h) // 2
+        axes = []
+        for p in (scale * (c * o[0] - s * o[1]), scale * (s * o[0] + c * o[1])):
+            p0, f = math.floor(p), p - math.floor(p)
+            pos = np.concatenate([p0 + taps, p0 + 1 + taps]).astype(float)
+            wt = np.concatenate([(1 - f) * h, f * h])
+            if not bilinear:
+                pos, wt = p + taps.astype(float), h
+            axes.append([(wt * pos**n).sum() for n in range(3)])
+        total += w * np.array([axes[0][a] * axes[1][b] for a, b in _POWERS])
+    return total
+
+
+@pytest.mark.parametrize("make,terms", [
+    (lambda: gaussian_derivative(2.0, order="xx"), 48),
+    (lambda: gaussian_derivative(2.5, 1.5, order="xy"), 40),
+    (lambda: anisotropic_gaussian(4.0, 1.5), 32),
+])
+def test_moments_of_applied_filter_equal_the_targets(make, terms):
+    g = make()
+    dec = decompose2d(g, terms=terms, moment_transforms=[(0.0, 1.0)])  # moments=2 by default
+    assert dec.num_terms <= terms
+    scale = np.array([1, 1, 1, 1, 1, 1.0]) * max(1.0, float(np.abs(_target_moments(g)).max()))
+    for angle in (0.0, math.pi / 2, math.pi):  # constrained at 0; quarter turns permute the lookups
+        np.testing.assert_allclose(_applied_moments(dec, angle) / scale, _target_moments(g, angle) / scale, atol=1e-10)
+    # orders 0 and 1 hold at every transform (bilinear interpolation is exact for linear functions)
+    np.testing.assert_allclose(_applied_moments(dec, 0.7, 1.3)[:3], _target_moments(g, 0.7, 1.3)[:3], atol=1e-10)
+    # without the constraint the second moments are off (so the test above is not vacuous)
+    plain = decompose2d(g, terms=terms, moments=0)
+    assert np.abs(_applied_moments(plain)[3:] - _target_moments(g)[3:]).max() > 1e-5 * scale[0]
+    np.testing.assert_allclose(_applied_moments(plain)[0], _target_moments(g)[0], atol=1e-12)
+    # default transforms (None): the moments without the lookups' share, at any angle (scale 1: the
+    # sampled Gaussians' variance scales with k only to ~1e-6)
+    free = decompose2d(g, terms=terms)
+    assert free.num_terms <= terms
+    for angle, k in ((0.0, 1.0), (0.7, 1.0)):
+        np.testing.assert_allclose(_applied_moments(free, angle, k, bilinear=False) / scale,
+                                   _target_moments(g, angle, k) / scale, atol=1e-9)
+
+
+def test_moment_constraints_at_several_transforms():
+    g = gaussian_derivative(2.0, order="xy")
+    transforms = ((0.0, 1.0), (0.4, 1.0), (0.0, 1.5))
+    dec = decompose2d(g, terms=48, moment_transforms=transforms)
+    for angle, scale in transforms:
+        np.testing.assert_allclose(_applied_moments(dec, angle, scale), _target_moments(g, angle, scale), atol=1e-10)

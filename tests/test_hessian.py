@@ -180,3 +180,55 @@ def test_ifd_hessian_errors():
         ifd_hessian(torch.zeros(1, 1, 16, 16), torch.ones(1, 1, 8, 8))
     with pytest.raises(ValueError, match="terms"):
         ifd_hessian(torch.zeros(1, 1, 16, 16), 2.0, terms=0)
+
+
+def _random_quadratic(H, W, seed):
+    """f = c + b.y + y^T A y / 2 about the image centre, random coefficients; returns (f, (A_xx, A_xy, A_yy))."""
+    rng = np.random.default_rng(seed)
+    a = torch.from_numpy(rng.standard_normal(6))
+    x, y = _grid(H, W)
+    x, y = x - W / 2, y - H / 2
+    f = 0.5 * a[0] * x**2 + a[1] * x * y + 0.5 * a[2] * y**2 + a[3] * x + a[4] * y + a[5]
+    return f, a[:3]
+
+
+def _ifd_margin(sigma: float, terms: int = 64) -> int:
+    """Pixels from the border where ifd_hessian's lookups and prefilter taps stay inside the image."""
+    from torch_ifd.hessian import _BASE_SIGMA, _hessian_decompositions
+
+    k = sigma / _BASE_SIGMA
+    reach = max(float(d.offsets.norm(dim=1).max() + 5.0 * d.level_sigmas.max()) for d in _hessian_decompositions(terms))
+    return int(math.ceil(k * reach)) + 2
+
+
+@pytest.mark.parametrize("sigma", [2.0, 1.5, 3.0])
+def test_ifd_hessian_exact_on_random_quadratics(sigma):
+    # oracle: the closed-form Hessian of the quadratic. Before the moment-constrained fits the relative
+    # error was 5.5e-2 (sigma 2), 7.8e-2 (1.5), 2.9e-2 (3); the issue's target is 1e-3.
+    from torch_ifd.hessian import ifd_hessian
+
+    r = _ifd_margin(sigma)
+    n = 2 * r + 12
+    for seed in range(3):
+        f, A = _random_quadratic(n, n + 6, seed)
+        h = ifd_hessian(f[None, None], sigma)[0, 0, :, r:-r, r:-r]
+        err = float((h - A[:, None, None]).abs().max() / A.norm())
+        assert err < 1e-8, (seed, err)
+
+
+def test_ifd_hessian_sigma_map_exact_where_sigma_is_the_fitted_scale():
+    from torch_ifd.hessian import ifd_hessian
+
+    r = _ifd_margin(3.0)
+    f, A = _random_quadratic(2 * r + 40, 2 * r + 40, seed=7)
+    sigma = torch.full((1, 1, *f.shape), 2.0, dtype=torch.float64)
+    h = ifd_hessian(f[None, None], sigma)[0, 0, :, r:-r, r:-r]  # a constant map: the exact-scale path
+    assert float((h - A[:, None, None]).abs().max() / A.norm()) < 1e-8
+    sigma[..., f.shape[-1] // 2:] = 3.0  # two scales: a scale space, interpolated in log sigma
+    h = ifd_hessian(f[None, None], sigma)[0, 0]
+    # each output pixel depends on its own sigma only (the scale space is global): no margin at the step
+    left = h[:, r:-r, r:f.shape[-1] // 2]
+    right = h[:, r:-r, f.shape[-1] // 2:-r]
+    assert float((left - A[:, None, None]).abs().max() / A.norm()) < 1e-8
+    # where the map is not 2 the bilinear lookups' share of the second moment is not matched (~1e-2)
+    assert float((right - A[:, None, None]).abs().max() / A.norm()) < 3e-2

@@ -257,14 +257,37 @@ def cached_decomposition(spec: tuple, fit: Callable[[], object], prefix: str):
     return dec
 
 
+def _hessian_kernel(order: str) -> "torch.Tensor":
+    """``xx`` or ``xy`` 2D kernel at ``_BASE_SIGMA`` with exactly the moments of a second derivative.
+
+    Outer products of :func:`gaussian_kernels1d` (the kernels of :func:`hessian`): their discrete
+    moments of order <= 2 are exactly those of the ideal operator (``xx``: 2 for ``x^2``, 0 for the
+    others; ``xy``: 1 for ``xy``), which the moment-constrained fit then carries over.
+    """
+    g0, g1, g2 = gaussian_kernels1d(_BASE_SIGMA)
+    return torch.outer(g0, g2) if order == "xx" else torch.outer(g1, g1)
+
+
 def hessian_decomposition_specs(terms: int):
     """The (spec, fit) pairs of the xx and xy filters used by :func:`ifd_hessian`."""
-    from .planar import decompose2d, gaussian_derivative
+    from .planar import decompose2d
+    from .planar.decompose import FITTER_VERSION
 
+    # exact at scale 1 (sigma = 2) and at quarter turns; other float sigmas: see _quadratic_response.
+    # Constraining more scales was measured far too costly (xx fit 42.5 -> 18.7 dB for scales 1, 1.5):
+    # the bilinear terms frac(p)(1 - frac(p)) vary from scale to scale almost independently.
+    transforms = ((0.0, 1.0),)
+    # xy on one level at its spectral detail sigma / sqrt(3): the default 1.4x anchor fits the kernel
+    # better (45.9 vs 41.9 dB) but is worse in the image domain, where the bilinear lookups dominate
+    # (7.3% vs 5.7% relative error against `hessian` on smoothed noise, sigma = 2)
+    levels = {"xx": None, "xy": [_BASE_SIGMA / math.sqrt(3.0)]}
     out = []
     for order in ("xx", "xy"):
-        spec = ("gaussian_derivative", _BASE_SIGMA, order, int(terms), "decompose2d/1")
-        out.append((spec, (lambda o=order: decompose2d(gaussian_derivative(_BASE_SIGMA, order=o), terms=terms))))
+        # the fitter version is part of the spec (and so of the file name): refits never meet stale files
+        spec = ("gaussian_kernels1d", _BASE_SIGMA, order, int(terms), transforms, levels[order],
+                f"decompose2d/{FITTER_VERSION}")
+        out.append((spec, (lambda o=order: decompose2d(_hessian_kernel(o), terms=terms, levels=levels[o], moments=2,
+                                                       moment_transforms=transforms))))
     return out
 
 
@@ -306,6 +329,13 @@ def ifd_hessian(image: torch.Tensor, sigma: Union[float, torch.Tensor] = 2.0, te
     90 degrees. A scale :math:`k = \sigma / \sigma_0` turns the unit-integral filter :math:`g` into
     :math:`g(y/k)/k^2`; a second derivative of :math:`G_{k\sigma_0}` is :math:`1/k^2` times that, so
     the result is multiplied by :math:`k^{-2}`.
+
+    Exact on quadratic images (interior pixels): the fits keep the filters' discrete moments of
+    order <= 2 exactly as the prefilter and the bilinear lookups apply them at ``sigma = 2``
+    (:mod:`torch_ifd.planar.moments`), and for another float ``sigma`` the 3 x 3 map the lookups
+    then apply to ``(xx, xy, yy)`` is inverted (:func:`_quadratic_response`). A per-pixel
+    ``sigma`` map is exact where it equals 2; elsewhere the bilinear lookups leave a relative error
+    of about 1e-2 on quadratics (their share of the second moment depends on the scale).
     Cost: the Gaussian stack of the image plus ``3 * terms`` lookups per pixel, whatever ``sigma``.
     """
     check_image(image, "image")
@@ -319,4 +349,30 @@ def ifd_hessian(image: torch.Tensor, sigma: Union[float, torch.Tensor] = 2.0, te
     hyy = fxx(image, angle=math.pi / 2, scale=k)
     hxy = fxy(image, angle=0.0, scale=k)
     inv_k2 = 1.0 / (k * k)
-    return torch.stack((hxx, hxy, hyy), dim=2) * (inv_k2 if isinstance(k, float) else inv_k2[:, :, None])
+    out = torch.stack((hxx, hxy, hyy), dim=2) * (inv_k2 if isinstance(k, float) else inv_k2[:, :, None])
+    if isinstance(k, float) and k != 1.0:
+        # exact on quadratics at this scale too: undo the 3 x 3 map the lookups apply to (xx, xy, yy)
+        fix = torch.linalg.inv(_quadratic_response(terms, k)).to(dtype=out.dtype, device=out.device)
+        out = torch.einsum("ij,bcjhw->bcihw", fix, out)
+    return out
+
+
+@lru_cache(maxsize=32)
+def _quadratic_response(terms: int, k: float) -> torch.Tensor:
+    r"""``(3, 3)`` matrix ``M`` with ``ifd_hessian(f) = M (f_xx, f_xy, f_yy)`` on quadratic images ``f``.
+
+    On ``f = c + b.y + y^T H y / 2`` a filter returns ``m_0 f + m_1 . grad f + (H_xx m_xx + 2 H_xy m_xy
+    + H_yy m_yy) / 2`` from the moments of the filter *as applied* (sampled prefilter Gaussians,
+    bilinear lookups; :func:`torch_ifd.planar.moments.applied_moments`). The fits make them exact
+    (``m_0 = m_1 = 0`` at every scale, ``M = I`` at ``k = 1``); at another scale ``k`` the bilinear
+    lookups add :math:`\sum_i w_i \mathrm{frac}(p)(1 - \mathrm{frac}(p)) / k^2` to ``m_xx`` and
+    ``m_yy`` (``p`` the lookup offsets), which ``M^{-1}`` undoes exactly. ``M`` is within ~1% of ``I``.
+    """
+    from .planar.moments import applied_moments
+
+    dxx, dxy = _hessian_decompositions(terms)
+    rows = []
+    for dec, angle in ((dxx, 0.0), (dxy, 0.0), (dxx, math.pi / 2)):
+        m = applied_moments(dec.offsets, dec.term_sigmas, angle, k) @ dec.weights.to(torch.float64)
+        rows.append(torch.stack([0.5 * m[3], m[4], 0.5 * m[5]]))
+    return torch.stack(rows)

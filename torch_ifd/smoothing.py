@@ -111,7 +111,9 @@ def _family_spec(terms: int) -> tuple:
 def _fit_family(terms: int):
     from .planar import decompose2d_family
 
-    return decompose2d_family(_family_kernels(), terms=terms, levels=list(FAMILY_LEVELS), min_sigma=min(FAMILY_LEVELS))
+    # a blur: only its sum is constrained (moments=0), the packaged fit's definition
+    return decompose2d_family(_family_kernels(), terms=terms, levels=list(FAMILY_LEVELS), min_sigma=min(FAMILY_LEVELS),
+                              moments=0)
 
 
 @lru_cache(maxsize=4)

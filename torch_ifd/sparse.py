@@ -239,15 +239,17 @@ def debias(
     sum_target: Optional[torch.Tensor] = None,
     ridge: float = 1e-10,
 ) -> torch.Tensor:
-    r"""Least squares on a fixed support, optionally with one linear equality constraint.
+    r"""Least squares on a fixed support, optionally under linear equality constraints.
 
-    Solves ``min_w ||C w - y||^2 (+ ridge * tr(C^T C)/s * ||w||^2)`` subject to
-    ``sum_vector . w = sum_target`` (when given) through the KKT system
+    Solves ``min_w ||C w - y||^2 (+ rho ||w||^2, rho = ridge * tr(C^T C)/s)`` subject to
+    ``A w = t`` (when given), i.e. the KKT system
 
-    .. math:: \begin{pmatrix} C^T C + \rho I & c \\ c^T & 0 \end{pmatrix}
-              \begin{pmatrix} w \\ \mu \end{pmatrix} = \begin{pmatrix} C^T y \\ t \end{pmatrix}
+    .. math:: \begin{pmatrix} C^T C + \rho I & A^T \\ A & 0 \end{pmatrix}
+              \begin{pmatrix} w \\ \mu \end{pmatrix} = \begin{pmatrix} C^T y \\ t \end{pmatrix},
 
-    Removing the shrinkage bias of the L1 fit this way is SpaRSA's "debiasing" phase.
+    solved by the null-space method (see :func:`debias_normal`), so the constraints hold to rounding
+    even when some rows of ``A`` are (nearly) dependent. Removing the shrinkage bias of the L1 fit
+    this way is SpaRSA's "debiasing" phase.
 
     Parameters
     ----------
@@ -256,9 +258,11 @@ def debias(
     y : Tensor
         ``(m,)`` or ``(P, m)`` targets (``P`` right-hand sides on the same support).
     sum_vector : Tensor, optional
-        ``(s,)`` constraint vector ``c`` (e.g. the sum of each atom, so the fit keeps the target's sum).
+        Constraint matrix ``A``: ``(s,)`` for one constraint (e.g. the sum of each atom, so the fit
+        keeps the target's sum) or ``(r, s)`` for ``r`` constraints (e.g. moments).
     sum_target : Tensor, optional
-        Scalar or ``(P,)`` constraint values ``t``.
+        Constraint values ``t``: for one constraint a scalar or ``(P,)``; for ``r > 1`` an ``(r,)``
+        vector shared by all right-hand sides or ``(P, r)``.
     ridge : float
         Relative Tikhonov term that keeps nearly collinear supports well conditioned.
 
@@ -273,6 +277,23 @@ def debias(
     return w[0] if squeeze else w
 
 
+def _constraints(sum_vector, sum_target, P: int, like: torch.Tensor):
+    """``(r, s)`` matrix and ``(r, P)`` values from the forms :func:`debias` accepts."""
+    A = sum_vector.to(like)
+    A = A[None] if A.dim() == 1 else A
+    r = A.shape[0]
+    t = torch.as_tensor(sum_target, dtype=like.dtype, device=like.device)
+    if r == 1:
+        t = t.reshape(1, -1)
+    elif t.dim() == 1:
+        if t.numel() != r:
+            raise ValueError(f"sum_target must be ({r},) or (P, {r}) for {r} constraints, got shape {tuple(t.shape)}")
+        t = t[:, None]
+    else:
+        t = t.T
+    return A, t.expand(r, P)
+
+
 def debias_normal(
     gram: torch.Tensor,
     rhs: torch.Tensor,
@@ -280,9 +301,19 @@ def debias_normal(
     sum_target: Optional[torch.Tensor] = None,
     ridge: float = 1e-10,
 ) -> torch.Tensor:
-    """:func:`debias` from the normal equations: ``gram = C^T C`` ``(s, s)``, ``rhs = C^T Y^T`` ``(s, P)``.
+    r""":func:`debias` from the normal equations: ``gram = C^T C`` ``(s, s)``, ``rhs = C^T Y^T`` ``(s, P)``.
 
     Returns ``(P, s)`` weights. Lets callers that grow a support update ``gram`` incrementally.
+
+    Notes
+    -----
+    Null-space method for ``min w^T G w - 2 w^T b`` s.t. ``A w = t`` (``G`` ridge-regularised):
+    with the SVD of the row-normalised ``A = U S V^T`` of numerical rank ``q``,
+    ``w_0 = V_q S_q^{-1} U_q^T t`` satisfies the constraints (in the least-squares sense if they
+    are inconsistent) and ``N = V_{q:}`` spans ``ker A``; then ``w = w_0 + N z`` with
+    ``(N^T G N) z = N^T (b - G w_0)``. It equals the KKT solution when ``A`` has full row rank and,
+    unlike the KKT matrix, stays regular when rows repeat (e.g. moments a symmetric support has
+    anyway).
     """
     s = gram.shape[0]
     gram = gram + ridge * (torch.diagonal(gram).mean() + torch.finfo(gram.dtype).tiny) * torch.eye(
@@ -290,11 +321,14 @@ def debias_normal(
     )
     if sum_vector is None:
         return torch.linalg.solve(gram, rhs).T
-    c = sum_vector.to(gram)
-    kkt = torch.zeros(s + 1, s + 1, dtype=gram.dtype, device=gram.device)
-    kkt[:s, :s] = gram
-    kkt[:s, s] = c
-    kkt[s, :s] = c
-    t = torch.as_tensor(sum_target, dtype=gram.dtype, device=gram.device).reshape(-1)
-    t = t.expand(rhs.shape[1])
-    return torch.linalg.solve(kkt, torch.cat([rhs, t[None, :]], dim=0))[:s].T
+    A, t = _constraints(sum_vector, sum_target, rhs.shape[1], gram)
+    norms = A.norm(dim=1).clamp(min=torch.finfo(gram.dtype).tiny)
+    A, t = A / norms[:, None], t / norms[:, None]
+    U, S, Vh = torch.linalg.svd(A, full_matrices=True)
+    q = int((S > S.max() * 1e-12).sum()) if S.numel() else 0
+    w0 = Vh[:q].T @ ((U[:, :q].T @ t) / S[:q, None])
+    N = Vh[q:].T  # (s, s - q)
+    if N.shape[1] == 0:
+        return w0.T
+    z = torch.linalg.solve(N.T @ gram @ N, N.T @ (rhs - gram @ w0))
+    return (w0 + N @ z).T

@@ -23,9 +23,13 @@ Fitting (:func:`decompose2d`):
    (orthogonal matching pursuit steps with an incrementally updated Gram matrix). Measured on
    anisotropic Gaussians, "lasso to half the budget, then greedy" beat "lasso to the full budget"
    by 18-24 dB in the image domain at 64-128 terms (aspects 8-16).
-5. **Final debias at full resolution**, constrained to ``sum(w) = sum(g)`` exactly (``preserve_sum``):
-   with unit-sum prefilter kernels a normalised blur keeps constant images constant and a
-   derivative filter sends them to zero. Wide kernels (finest detail and atoms >= 2 px) are fitted
+5. **Final debias at full resolution**, an equality-constrained least squares: the filter *as the
+   pipeline applies it* (sampled unit-sum prefilter Gaussians, bilinear lookups) gets the target's
+   discrete moments of order <= ``moments`` (default 2) exactly (:mod:`torch_ifd.planar.moments`).
+   Order 0 (``sum(w) = sum(g)``) keeps constant images constant under a normalised blur and sends
+   them to zero under a derivative; order 2 makes Hessians and local-regression kernels exact on
+   quadratic images, at the transforms ``moment_transforms`` (default: the canonical frame, and
+   with it every quarter turn; orders 0 and 1 hold at every transform). Wide kernels (finest detail and atoms >= 2 px) are fitted
    in steps 1-4 on a grid of every ``q``-th pixel (Gaussians are scale invariant), which cuts the
    cost by ``~q^2``; this last step and ``kernel_error`` use the full-resolution grid.
 
@@ -44,8 +48,13 @@ from .._checks import check_int, check_real
 from ..sparse import debias_normal, operator_norm_squared, sparsa
 from .dictionary import _SIGNED_FACTOR, GaussianDictionary, _signed, choose_level_sigmas, detail_scale, energy_extent
 from .kernels import check_kernel
+from .moments import check_moment_transforms, moment_rows
 
-__all__ = ["Decomposition2d", "decompose2d", "decompose2d_family"]
+__all__ = ["Decomposition2d", "decompose2d", "decompose2d_family", "FITTER_VERSION"]
+
+#: Version of the fitting procedure; cached or packaged decompositions hash it into their file
+#: names, so a change of the fitter never serves stale fits. 2: moment-constrained final debias.
+FITTER_VERSION = 2
 
 _FOOTPRINT = 4.0  # a Gaussian atom is treated as reaching 4 sigma
 
@@ -256,6 +265,17 @@ def _check_common(terms, tol, spacing, min_sigma, prune):
     return terms, tol, spacing, min_sigma, prune
 
 
+def _check_moments(preserve_sum, moments, transforms):
+    """``None`` (no constraint) or ``(order, transforms)`` for the final debias."""
+    if not isinstance(preserve_sum, bool):
+        raise TypeError(f"preserve_sum must be a bool, got {type(preserve_sum).__name__}")
+    if moments is not None and (isinstance(moments, bool) or moments not in (0, 1, 2)):
+        raise ValueError(f"moments must be None, 0, 1 or 2 (the highest moment order matched), got {moments!r}")
+    if not preserve_sum or moments is None:
+        return None
+    return int(moments), check_moment_transforms(transforms)
+
+
 def _check_levels(levels):
     if levels is None:
         return None
@@ -283,19 +303,17 @@ def _pad_to(k: torch.Tensor, shape) -> torch.Tensor:
 class _Fitter:
     """Support search + debiasing for a stack of targets ``(P, Hy, Hx)`` on one dictionary."""
 
-    def __init__(self, dictionary: GaussianDictionary, targets: torch.Tensor, group: bool, preserve_sum: bool,
-                 ridge: float):
+    def __init__(self, dictionary: GaussianDictionary, targets: torch.Tensor, group: bool, constraint, ridge: float):
         self.D = dictionary
         self.Y = targets  # (P, Hy, Hx)
         self.P = targets.shape[0]
         self.group = group
         self.norms = dictionary.column_norms()
-        self.sums = dictionary.column_sums()
         self.y_norm = targets.flatten(1).norm(dim=1)  # (P,)
         # solve the lasso on unit-norm atoms and unit-norm targets (members on an equal footing)
         self.Yn = targets / self.y_norm[:, None, None]
-        self.preserve_sum = preserve_sum
-        self.target_sums = targets.flatten(1).sum(dim=1)
+        # support -> (rows (r, s), values (P, r)) of the equality constraints of every debias, or None
+        self.constraint = constraint
         self.ridge = ridge
         self.lipschitz = float(operator_norm_squared(self.A, self.AT, (self.P, self.D.num_atoms), torch.float64,
                                                      targets.device))
@@ -332,8 +350,8 @@ class _Fitter:
             C = self.D.columns(support)
             G = C.T @ C
             b = C.T @ Y.T
-        if self.preserve_sum:
-            W = debias_normal(G, b, self.sums[support], self.target_sums, ridge=self.ridge)
+        if self.constraint is not None:
+            W = debias_normal(G, b, *self.constraint(support), ridge=self.ridge)
         else:
             W = debias_normal(G, b, ridge=self.ridge)
         # ||C w - y||^2 = w^T G w - 2 w^T b + ||y||^2, without forming the fit
@@ -459,7 +477,7 @@ def _build(*args, **kwargs):
         return _build_impl(*args, **kwargs)
 
 
-def _build_impl(targets: torch.Tensor, terms, tol, levels, spacing, min_sigma, prune, preserve_sum, group, ridge,
+def _build_impl(targets: torch.Tensor, terms, tol, levels, spacing, min_sigma, prune, moments, group, ridge,
                 refine=True):
     """Shared driver: targets (P, Ky, Kx) float64 -> (weights, offsets, levels, level sigmas, errors)."""
     candidates = [choose_level_sigmas(targets, levels, min_sigma)]
@@ -469,14 +487,17 @@ def _build_impl(targets: torch.Tensor, terms, tol, levels, spacing, min_sigma, p
             candidates.append(other)
     best = None
     for sigmas in candidates:
-        result = _fit_on_levels(targets, sigmas, terms, tol, spacing, prune, preserve_sum, group, ridge, refine)
+        result = _fit_on_levels(targets, sigmas, terms, tol, spacing, prune, moments, group, ridge, refine)
         if best is None or float(result[-1].max()) < float(best[-1].max()):
             best = result
     return best
 
 
-def _fit_on_levels(targets, sigmas, terms, tol, spacing, prune, preserve_sum, group, ridge, refine):
-    """Fit on a dictionary with the given level sigmas (coarse to fine)."""
+def _fit_on_levels(targets, sigmas, terms, tol, spacing, prune, moments, group, ridge, refine):
+    """Fit on a dictionary with the given level sigmas (coarse to fine).
+
+    ``moments`` is ``None`` (unconstrained) or ``(order, transforms)`` for the final debias.
+    """
     P, Ky, Kx = targets.shape
     merged = targets.abs().amax(dim=0)
     ex, ey = energy_extent(merged, 1e-6)
@@ -494,19 +515,34 @@ def _fit_on_levels(targets, sigmas, terms, tol, spacing, prune, preserve_sum, gr
     D = GaussianDictionary(grid, [sg / q for sg in sigmas], (ex / q, ey / q), spacing=spacing)
     if prune > 0:
         D.prune(Yq.abs().amax(dim=0), prune)
-    fitter = _Fitter(D, Yq, group=group, preserve_sum=preserve_sum, ridge=ridge)
+    level_sigmas_px = torch.tensor(sigmas, dtype=torch.float64)
+    constraint = None
+    if moments is not None:
+        # the support search keeps only the sum (on the fitting grid); the moments are imposed in the
+        # final debias. Imposing them in every greedy step too was measured worse: twice the weights'
+        # L1 norm on the Hessian's xx filter (hence larger bilinear-lookup errors at other scales),
+        # and unstable on supports smaller than the number of constraints.
+        sums, target_sums = D.column_sums(), Yq.flatten(1).sum(dim=1)
+
+        def constraint(support):
+            return sums[support], target_sums
+    fitter = _Fitter(D, Yq, group=group, constraint=constraint, ridge=ridge)
     support, W, err = _fit(fitter, terms, tol, refine=refine)
     offsets = D.offsets[support] * q
     lev = D.levels[support]
-    # final debias on the full-resolution grid (honest error, exact sum constraint)
+    # final debias on the full-resolution grid (honest error, exact moment constraints)
     full = (2 * (int(ey) + margin) + 1, 2 * (int(ex) + margin) + 1)
     Y = _pad_to(targets, full).flatten(1)
-    C = _atom_columns(full, offsets, torch.tensor(sigmas, dtype=torch.float64)[lev])
+    atom_sigmas = level_sigmas_px[lev]
+    C = _atom_columns(full, offsets, atom_sigmas)
     G, b = C.T @ C, C.T @ Y.T
-    # sum(w) = sum(g) exactly: the prefilter's discrete Gaussians have unit sum, so IFD maps a
-    # constant image c to c * sum(w) = c * sum(g) (the atoms' own grid sums differ from 1 by < 4e-6)
-    ones = torch.ones(C.shape[1], dtype=C.dtype)
-    W = debias_normal(G, b, ones, Y.sum(dim=1), ridge=ridge) if preserve_sum else debias_normal(G, b, ridge=ridge)
+    if moments is None:
+        W = debias_normal(G, b, ridge=ridge)
+    else:
+        # the applied filter (sampled unit-sum prefilter Gaussians, bilinear lookups) gets the
+        # target's discrete moments of order <= `order` exactly (see .moments)
+        rows, values = moment_rows(offsets, atom_sigmas, targets, moments[0], moments[1])
+        W = debias_normal(G, b, rows, values, ridge=ridge)
     err = (W @ C.T - Y).norm(dim=1) / Y.norm(dim=1)
     used = torch.unique(lev)
     remap = torch.full((len(sigmas),), -1, dtype=torch.int64)
@@ -527,6 +563,8 @@ def decompose2d(
     min_sigma: float = 0.8,
     prune: float = 1e-3,
     preserve_sum: bool = True,
+    moments: Optional[int] = 2,
+    moment_transforms: Optional[Sequence] = None,
     ridge: float = 1e-10,
 ) -> Decomposition2d:
     r"""Fit the isotropic filter decomposition of a 2D filter.
@@ -554,9 +592,26 @@ def decompose2d(
     prune : float
         Drop atoms whose (unit-norm) correlation with ``|g|`` is below ``prune`` times the maximum.
     preserve_sum : bool
-        Constrain the final debiased weights to ``sum_i w_i = sum(g)`` exactly (a KKT-constrained least
-        squares): with unit-sum prefilter kernels a constant image ``c`` is mapped to ``c * sum(g)``,
-        so normalised blurs keep constants and derivative filters send them to 0.
+        ``False`` turns every constraint of the final debias off (plain least squares on the support).
+    moments : {2, 1, 0, None}
+        Constrain the final debiased weights (equality-constrained least squares) so that the
+        filter *as IFD applies it* (the prefilter's sampled unit-sum Gaussians, whose variance is
+        not exactly ``sigma^2`` for narrow ones; see ``moment_transforms`` for the lookups) has the
+        target's discrete moments :math:`\sum_y g(y) y^a` of every order :math:`|a| \le` ``moments``
+        exactly (:mod:`torch_ifd.planar.moments`): the zeroth alone keeps constants
+        (``sum w = sum g``), up to the first linear ramps, up to the second (default) quadratics,
+        which a Hessian or local-regression kernel needs. ``None``: no constraint.
+    moment_transforms : None or sequence of (angle, scale) or of angles
+        Where the order-2 constraints hold *including the bilinear lookups*, which add
+        :math:`\mathrm{frac}(p)(1-\mathrm{frac}(p))` per axis to the second moment of a term read
+        at sub-pixel position ``p``, a share that depends on the angle and scale the filter is
+        applied at. List the transforms a filter is used at (e.g. ``[(0.0, 1.0)]`` for a Hessian
+        applied unrotated at scale 1; quarter turns of a listed transform then hold too). ``None``
+        (default): match the moments without that share (exact where lookups fall on pixel centres):
+        for filters applied at per-pixel angles, where it cannot be matched everywhere, this is
+        measured better (fitting ``dxx G(6, 2)`` with the share at angle 0 dropped its kernel fit
+        from 95 to 25 dB and its per-pixel-angle PSNR from 58 to 49 dB). Orders 0 and 1 hold at every
+        transform either way.
     ridge : float
         Relative Tikhonov term in debiasing (conditioning of nearly collinear supports).
 
@@ -574,7 +629,8 @@ def decompose2d(
     g = check_kernel(kernel, "kernel").cpu()
     terms, tol, spacing, min_sigma, prune = _check_common(terms, tol, spacing, min_sigma, prune)
     levels = _check_levels(levels)
-    W, offsets, lev, sig, err = _build(g[None], terms, tol, levels, spacing, min_sigma, prune, preserve_sum,
+    constraint = _check_moments(preserve_sum, moments, moment_transforms)
+    W, offsets, lev, sig, err = _build(g[None], terms, tol, levels, spacing, min_sigma, prune, constraint,
                                        group=False, ridge=ridge)
     return Decomposition2d(W[0], offsets, lev, sig, float(err[0]), g, is_family=False)
 
@@ -589,6 +645,8 @@ def decompose2d_family(
     min_sigma: float = 0.8,
     prune: float = 1e-3,
     preserve_sum: bool = True,
+    moments: Optional[int] = 2,
+    moment_transforms: Optional[Sequence] = None,
     ridge: float = 1e-10,
 ) -> Decomposition2d:
     r"""Fit a family of filters on ONE shared support (joint sparsity), weights ``(P, s)``.
@@ -604,8 +662,9 @@ def decompose2d_family(
     ----------
     kernels : sequence of Tensor
         ``P >= 1`` odd-sized 2D kernels (sizes may differ; they are zero padded about their centres).
-    terms, tol, levels, spacing, min_sigma, prune, preserve_sum, ridge
-        As in :func:`decompose2d`; ``tol`` applies to the worst member.
+    terms, tol, levels, spacing, min_sigma, prune, preserve_sum, moments, moment_transforms, ridge
+        As in :func:`decompose2d`; ``tol`` applies to the worst member, each member gets its own
+        moments.
 
     Returns
     -------
@@ -626,6 +685,7 @@ def decompose2d_family(
     targets = torch.stack([_pad_to(k, (Ky, Kx)) for k in ks])
     terms, tol, spacing, min_sigma, prune = _check_common(terms, tol, spacing, min_sigma, prune)
     levels = _check_levels(levels)
-    W, offsets, lev, sig, err = _build(targets, terms, tol, levels, spacing, min_sigma, prune, preserve_sum,
+    constraint = _check_moments(preserve_sum, moments, moment_transforms)
+    W, offsets, lev, sig, err = _build(targets, terms, tol, levels, spacing, min_sigma, prune, constraint,
                                        group=True, ridge=ridge)
     return Decomposition2d(W, offsets, lev, sig, err, targets, is_family=True)
