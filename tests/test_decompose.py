@@ -348,3 +348,87 @@ def test_moment_constraints_at_several_transforms():
     dec = decompose2d(g, terms=48, moment_transforms=transforms)
     for angle, scale in transforms:
         np.testing.assert_allclose(_applied_moments(dec, angle, scale), _target_moments(g, angle, scale), atol=1e-10)
+
+
+def _regression_kernel(h=2.0, K=21):
+    """Equivalent kernel of second-order local polynomial regression with a Gaussian window (Takeda et al.
+    2007): e_1^T (B^T W B)^{-1} B^T W; reproduces quadratics exactly (discrete moments 1, 0, ..., 0)."""
+    x, y = _grid(K, K)
+    w = np.exp(-(x**2 + y**2) / (2 * h * h)).ravel()
+    B = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], -1).reshape(-1, 6)
+    coef = np.linalg.solve(B.T @ (w[:, None] * B), np.eye(6)[0])
+    return torch.from_numpy((w * (B @ coef)).reshape(K, K))
+
+
+def _quadratic(H, W, seed):
+    rng = np.random.default_rng(seed)
+    a = rng.standard_normal(6)
+    x, y = _grid(H, W)
+    f = 0.5 * a[0] * x**2 + a[1] * x * y + 0.5 * a[2] * y**2 + a[3] * x + a[4] * y + a[5]
+    fx, fy = a[0] * x + a[1] * y + a[3], a[1] * x + a[2] * y + a[4]
+    return f, fx, fy, a[:3]
+
+
+@pytest.mark.parametrize("name", ["x", "xx", "xy", "regression"])
+def test_fitted_kernels_are_exact_on_random_quadratics(name):
+    from torch_ifd.planar.filter import ifd_filter2d
+
+    g = _regression_kernel() if name == "regression" else gaussian_derivative(2.0, order=name)
+    dec = decompose2d(g, terms=32, moment_transforms=[(0.0, 1.0)])
+    assert dec.num_terms <= 32
+    # interior: lookups (+1 bilinear) and prefilter taps (5 sigma) stay inside the image
+    r = int(math.ceil(float((dec.offsets.norm(dim=1) + 5.0 * dec.term_sigmas).max()))) + 2
+    H = W = 2 * r + 16
+    inner = (slice(r, H - r), slice(r, W - r))
+    for seed, angle in ((0, 0.0), (1, math.pi / 2)):
+        f, fx, fy, (axx, axy, ayy) = _quadratic(H, W, seed)
+        out = ifd_filter2d(torch.from_numpy(f)[None, None], dec, angle)[0, 0].numpy()[inner]
+        c, s = math.cos(angle), math.sin(angle)
+        # ideal operators (correlation): -d/du, d2/du2, d2/dudv along the rotated axes u, v; identity
+        ideal = {"x": -(c * fx + s * fy), "xx": axx * c * c + 2 * axy * c * s + ayy * s * s,
+                 "xy": (ayy - axx) * c * s + axy * (c * c - s * s), "regression": f}[name]
+        ideal = np.broadcast_to(ideal, f.shape)[inner]
+        size = np.abs(fx[inner]).max() if name == "x" else math.sqrt(axx**2 + axy**2 + ayy**2)
+        assert np.abs(out - ideal).max() / size < 1e-3, (angle, np.abs(out - ideal).max() / size)
+        # and to rounding the value the kernel's own discrete moments give (its sampling and truncation)
+        m = _target_moments(g, angle)
+        closed = m[0] * f + m[1] * fx + m[2] * fy + 0.5 * (axx * m[3] + 2 * axy * m[4] + ayy * m[5])
+        assert np.abs(out - closed[inner]).max() / size < 1e-9
+
+
+def test_linear_images_are_exact_at_per_pixel_angle_and_scale():
+    # orders 0 and 1 are transform invariant: bilinear lookups are exact on linear functions
+    from torch_ifd.planar.filter import ifd_filter2d
+
+    g = gaussian_derivative(2.0, 1.5, order="x")
+    dec = decompose2d(g, terms=24)
+    r = int(math.ceil(1.3 * float((dec.offsets.norm(dim=1) + 5.0 * dec.term_sigmas).max()))) + 2
+    H = W = 2 * r + 12
+    x, y = _grid(H, W)
+    f = torch.from_numpy(0.7 * x - 1.3 * y + 2.0)[None, None]
+    angle = torch.from_numpy(0.4 + 0.05 * x - 0.03 * y)[None, None]
+    scale = torch.from_numpy(1.0 + 0.25 * np.sin(x / 5.0))[None, None]
+    out = ifd_filter2d(f, dec, angle, scale)[0, 0].numpy()[r:-r, r:-r]
+    m = _target_moments(g)
+    th, k = angle[0, 0].numpy()[r:-r, r:-r], scale[0, 0].numpy()[r:-r, r:-r]
+    # moments of the rotated, scaled filter: m0, k R (m_x, m_y)
+    mx = k * (np.cos(th) * m[1] - np.sin(th) * m[2])
+    my = k * (np.sin(th) * m[1] + np.cos(th) * m[2])
+    expected = m[0] * f[0, 0].numpy()[r:-r, r:-r] + 0.7 * mx - 1.3 * my
+    np.testing.assert_allclose(out, expected, atol=1e-9)
+
+
+def test_bad_moment_arguments():
+    g = anisotropic_gaussian(2.0)
+    with pytest.raises(ValueError, match="moments"):
+        decompose2d(g, terms=4, moments=3)
+    with pytest.raises(ValueError, match="moments"):
+        decompose2d(g, terms=4, moments=True)
+    with pytest.raises(ValueError, match="moment_transforms"):
+        decompose2d(g, terms=4, moment_transforms=[(0.0, -1.0)])
+    with pytest.raises(ValueError, match="moment_transforms"):
+        decompose2d(g, terms=4, moment_transforms=[])
+    with pytest.raises(TypeError, match="moment_transforms"):
+        decompose2d(g, terms=4, moment_transforms="canonical")
+    with pytest.raises(TypeError, match="preserve_sum"):
+        decompose2d(g, terms=4, preserve_sum=1)

@@ -137,3 +137,26 @@ def test_debias_with_sum_constraint_matches_null_space_solution():
         z = np.linalg.lstsq(C @ N, Y[p] - C @ w0, rcond=None)[0]
         np.testing.assert_allclose(W[p].numpy(), w0 + N @ z, rtol=1e-9, atol=1e-11)
         assert abs(float(W[p] @ torch.from_numpy(c)) - t[p]) < 1e-12
+
+
+def test_debias_with_several_constraints_dependent_and_zero_rows():
+    # oracle: scipy's null space of the independent rows, least squares inside it
+    rng = np.random.default_rng(6)
+    C = rng.standard_normal((60, 9))
+    Y = rng.standard_normal((3, 60))
+    A = rng.standard_normal((2, 9))
+    A = np.vstack([A, A[0] + 2 * A[1], np.zeros(9)])  # a dependent row and a zero row
+    T = rng.standard_normal((3, 2))
+    T = np.hstack([T, T[:, :1] + 2 * T[:, 1:2], np.zeros((3, 1))])  # consistent values
+    W = debias(torch.from_numpy(C), torch.from_numpy(Y), torch.from_numpy(A), torch.from_numpy(T), ridge=0.0)
+    N = scipy.linalg.null_space(A[:2])
+    for p in range(3):
+        w0 = np.linalg.lstsq(A[:2], T[p, :2], rcond=None)[0]
+        z = np.linalg.lstsq(C @ N, Y[p] - C @ w0, rcond=None)[0]
+        np.testing.assert_allclose(W[p].numpy(), w0 + N @ z, rtol=1e-9, atol=1e-11)
+        np.testing.assert_allclose(A @ W[p].numpy(), T[p], atol=1e-12)
+    # values shared by all right-hand sides: an (r,) vector
+    W1 = debias(torch.from_numpy(C), torch.from_numpy(Y), torch.from_numpy(A), torch.from_numpy(T[0]), ridge=0.0)
+    np.testing.assert_allclose(A @ W1.numpy().T, np.repeat(T[0][:, None], 3, axis=1), atol=1e-12)
+    with pytest.raises(ValueError, match="sum_target"):
+        debias(torch.from_numpy(C), torch.from_numpy(Y), torch.from_numpy(A), torch.zeros(3, dtype=torch.float64))

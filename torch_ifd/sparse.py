@@ -312,8 +312,8 @@ def debias_normal(
     ``w_0 = V_q S_q^{-1} U_q^T t`` satisfies the constraints (in the least-squares sense if they
     are inconsistent) and ``N = V_{q:}`` spans ``ker A``; then ``w = w_0 + N z`` with
     ``(N^T G N) z = N^T (b - G w_0)``. It equals the KKT solution when ``A`` has full row rank and,
-    unlike the KKT matrix, stays regular when rows repeat (e.g. moments a symmetric support has
-    anyway).
+    unlike the KKT matrix, stays regular when rows repeat or vanish (e.g. the ``y`` moments of
+    atoms that all lie on the ``x`` axis); vanishing rows are dropped.
     """
     s = gram.shape[0]
     gram = gram + ridge * (torch.diagonal(gram).mean() + torch.finfo(gram.dtype).tiny) * torch.eye(
@@ -322,8 +322,10 @@ def debias_normal(
     if sum_vector is None:
         return torch.linalg.solve(gram, rhs).T
     A, t = _constraints(sum_vector, sum_target, rhs.shape[1], gram)
-    norms = A.norm(dim=1).clamp(min=torch.finfo(gram.dtype).tiny)
-    A, t = A / norms[:, None], t / norms[:, None]
+    norms = A.norm(dim=1)
+    # a (numerically) zero row cannot be influenced by w: drop it rather than divide by its norm
+    keep = norms > 1e-12 * norms.max().clamp(min=torch.finfo(gram.dtype).tiny)
+    A, t = A[keep] / norms[keep, None], t[keep] / norms[keep, None]
     U, S, Vh = torch.linalg.svd(A, full_matrices=True)
     q = int((S > S.max() * 1e-12).sum()) if S.numel() else 0
     w0 = Vh[:q].T @ ((U[:, :q].T @ t) / S[:q, None])

@@ -28,10 +28,17 @@ Fitting (:func:`decompose2d`):
    discrete moments of order <= ``moments`` (default 2) exactly (:mod:`torch_ifd.planar.moments`).
    Order 0 (``sum(w) = sum(g)``) keeps constant images constant under a normalised blur and sends
    them to zero under a derivative; order 2 makes Hessians and local-regression kernels exact on
-   quadratic images, at the transforms ``moment_transforms`` (default: the canonical frame, and
-   with it every quarter turn; orders 0 and 1 hold at every transform). Wide kernels (finest detail and atoms >= 2 px) are fitted
-   in steps 1-4 on a grid of every ``q``-th pixel (Gaussians are scale invariant), which cuts the
-   cost by ``~q^2``; this last step and ``kernel_error`` use the full-resolution grid.
+   quadratic images. Bilinear lookups add ``frac(p)(1 - frac(p))`` per axis to the second moment
+   of a term read at sub-pixel ``p``, a share that depends on the angle and scale: it is matched
+   at the listed ``moment_transforms`` (and their quarter turns) only. By default (``None``) it is
+   left out, which is exact where lookups fall on pixel centres and measured better for filters
+   used at per-pixel angles (matching it at angle 0 took ``dxx G(6, 2)`` from 95 to 25 dB kernel
+   fit and from 58 to 49 dB image PSNR at per-pixel angles: that share is costly to steer with
+   the weights). Orders 0 and 1 hold at every transform. The six order-2 constraints cost < 0.2 dB
+   of kernel fit on Gaussians and Gaussian derivatives (measured, 32-128 terms).
+   Wide kernels (finest detail and atoms >= 2 px) are fitted in steps 1-4 on a grid of every
+   ``q``-th pixel (Gaussians are scale invariant), which cuts the cost by ``~q^2``; this last step
+   and ``kernel_error`` use the full-resolution grid.
 
 Families (:func:`decompose2d_family`) use the group lasso (L2,1 penalty: each atom's weights over all
 members form one group), so all members share **one** support and weights interpolate linearly.
@@ -554,64 +561,39 @@ def _fit_on_levels(targets, sigmas, terms, tol, spacing, prune, moments, group, 
 
 
 def decompose2d(
-    kernel: torch.Tensor,
-    terms: int = 64,
-    tol: Optional[float] = None,
-    levels=None,
-    *,
-    spacing: float = 1.0,
-    min_sigma: float = 0.8,
-    prune: float = 1e-3,
-    preserve_sum: bool = True,
-    moments: Optional[int] = 2,
-    moment_transforms: Optional[Sequence] = None,
-    ridge: float = 1e-10,
+    kernel: torch.Tensor, terms: int = 64, tol: Optional[float] = None, levels=None, *,
+    spacing: float = 1.0, min_sigma: float = 0.8, prune: float = 1e-3, preserve_sum: bool = True,
+    moments: Optional[int] = 2, moment_transforms: Optional[Sequence] = None, ridge: float = 1e-10,
 ) -> Decomposition2d:
-    r"""Fit the isotropic filter decomposition of a 2D filter.
+    r"""Fit the isotropic filter decomposition of a 2D filter (steps 1-5 of the module notes).
 
     Parameters
     ----------
     kernel : Tensor
         ``(K_y, K_x)`` filter, odd sizes, canonical frame, pixel units (any floating dtype; fitted in float64).
     terms : int
-        Maximum number of atoms ``s`` (the lookups per output value). The lasso support is grown to
-        about half the budget, then completed greedily, so the result has ``terms`` atoms unless
-        ``tol`` (or, without ``tol``, a relative error of 1e-5) is reached earlier or the pruned
-        dictionary runs out of atoms.
+        Maximum number of atoms ``s`` (lookups per output value); fewer only when ``tol`` (without it
+        a relative error of 1e-5) is met earlier or the pruned dictionary runs out of atoms.
     tol : float, optional
         Stop as soon as the relative kernel error ``||fit - g|| / ||g||`` is ``<= tol`` (``terms`` stays a cap).
     levels : int or sequence of float, optional
-        Number of levels (from the finest up, doubling) or the level sigmas themselves (pixels).
-        Default: finest = the filter's finest detail (>= ``min_sigma``), doubling up to half the
-        filter's largest spatial standard deviation.
+        Number of levels (from the finest up, doubling) or the level sigmas (pixels). Default: finest =
+        the filter's finest detail (>= ``min_sigma``), doubling up to half its largest spatial std.
     spacing : float
         Grid spacing of each level in units of its sigma (1 = the paper's Nyquist grid).
     min_sigma : float
-        Smallest level sigma (pixels). 0.8 keeps point-sampled atoms within 4e-6 of the discrete
-        unit-sum Gaussians the prefilter uses; raise it if the lookups interpolate coarsely.
+        Smallest level sigma (pixels); 0.8 keeps point-sampled atoms within 4e-6 of the prefilter's.
     prune : float
         Drop atoms whose (unit-norm) correlation with ``|g|`` is below ``prune`` times the maximum.
     preserve_sum : bool
         ``False`` turns every constraint of the final debias off (plain least squares on the support).
     moments : {2, 1, 0, None}
-        Constrain the final debiased weights (equality-constrained least squares) so that the
-        filter *as IFD applies it* (the prefilter's sampled unit-sum Gaussians, whose variance is
-        not exactly ``sigma^2`` for narrow ones; see ``moment_transforms`` for the lookups) has the
-        target's discrete moments :math:`\sum_y g(y) y^a` of every order :math:`|a| \le` ``moments``
-        exactly (:mod:`torch_ifd.planar.moments`): the zeroth alone keeps constants
-        (``sum w = sum g``), up to the first linear ramps, up to the second (default) quadratics,
-        which a Hessian or local-regression kernel needs. ``None``: no constraint.
+        The applied filter (sampled prefilter Gaussians, bilinear lookups) gets the target's discrete
+        moments :math:`\sum_y g(y) y^a`, :math:`|a| \le` ``moments``, exactly (step 5): 0 keeps
+        constants, 1 linear ramps, 2 quadratics. ``None``: unconstrained.
     moment_transforms : None or sequence of (angle, scale) or of angles
-        Where the order-2 constraints hold *including the bilinear lookups*, which add
-        :math:`\mathrm{frac}(p)(1-\mathrm{frac}(p))` per axis to the second moment of a term read
-        at sub-pixel position ``p``, a share that depends on the angle and scale the filter is
-        applied at. List the transforms a filter is used at (e.g. ``[(0.0, 1.0)]`` for a Hessian
-        applied unrotated at scale 1; quarter turns of a listed transform then hold too). ``None``
-        (default): match the moments without that share (exact where lookups fall on pixel centres):
-        for filters applied at per-pixel angles, where it cannot be matched everywhere, this is
-        measured better (fitting ``dxx G(6, 2)`` with the share at angle 0 dropped its kernel fit
-        from 95 to 25 dB and its per-pixel-angle PSNR from 58 to 49 dB). Orders 0 and 1 hold at every
-        transform either way.
+        Where order 2 holds *with* the lookups' share (and at their quarter turns), e.g. ``[(0, 1)]``;
+        ``None`` (default, for per-pixel angles): without it. Orders 0, 1 hold at every transform.
     ridge : float
         Relative Tikhonov term in debiasing (conditioning of nearly collinear supports).
 
