@@ -125,7 +125,10 @@ def test_level_choice_anchored_at_detail():
 def test_exact_mixture_is_recovered():
     X, Y = _grid(31, 31)
     g = 0.5 * _gauss(X, Y, 0, 0, 2.0) + 0.3 * _gauss(X, Y, 4, 0, 2.0) - 0.2 * _gauss(X, Y, 0, -6, 2.0)
-    dec = decompose2d(torch.from_numpy(g), terms=8, levels=[2.0])
+    # moments=0 (the sum only): with the default moments=2 the fit also makes up for the prefilter's
+    # truncation at 5 sigma (its variance is 3.4e-6 short of sigma^2) and the 31 px crop, which moves
+    # it 1.8e-6 away from the exact mixture (4 terms)
+    dec = decompose2d(torch.from_numpy(g), terms=8, levels=[2.0], moments=0)
     assert dec.num_terms <= 8 and dec.kernel_error < 1e-6
     np.testing.assert_allclose(dec.rasterize(31).numpy(), g, atol=1e-7 * np.abs(g).max())
 
@@ -322,7 +325,7 @@ def _applied_moments(dec, angle=0.0, scale=1.0, bilinear=True):
 ])
 def test_moments_of_applied_filter_equal_the_targets(make, terms):
     g = make()
-    dec = decompose2d(g, terms=terms, moment_transforms=[(0.0, 1.0)])  # moments=2 by default
+    dec = decompose2d(g, terms=terms)  # moments=2 at the canonical frame by default
     assert dec.num_terms <= terms
     scale = np.array([1, 1, 1, 1, 1, 1.0]) * max(1.0, float(np.abs(_target_moments(g)).max()))
     for angle in (0.0, math.pi / 2, math.pi):  # constrained at 0; quarter turns permute the lookups
@@ -333,9 +336,9 @@ def test_moments_of_applied_filter_equal_the_targets(make, terms):
     plain = decompose2d(g, terms=terms, moments=0)
     assert np.abs(_applied_moments(plain)[3:] - _target_moments(g)[3:]).max() > 1e-5 * scale[0]
     np.testing.assert_allclose(_applied_moments(plain)[0], _target_moments(g)[0], atol=1e-12)
-    # default transforms (None): the moments without the lookups' share, at any angle (scale 1: the
+    # transforms None: the moments without the lookups' share, at any angle (scale 1: the
     # sampled Gaussians' variance scales with k only to ~1e-6)
-    free = decompose2d(g, terms=terms)
+    free = decompose2d(g, terms=terms, moment_transforms=None)
     assert free.num_terms <= terms
     for angle, k in ((0.0, 1.0), (0.7, 1.0)):
         np.testing.assert_allclose(_applied_moments(free, angle, k, bilinear=False) / scale,
@@ -374,7 +377,7 @@ def test_fitted_kernels_are_exact_on_random_quadratics(name):
     from torch_ifd.planar.filter import ifd_filter2d
 
     g = _regression_kernel() if name == "regression" else gaussian_derivative(2.0, order=name)
-    dec = decompose2d(g, terms=32, moment_transforms=[(0.0, 1.0)])
+    dec = decompose2d(g, terms=32)
     assert dec.num_terms <= 32
     # interior: lookups (+1 bilinear) and prefilter taps (5 sigma) stay inside the image
     r = int(math.ceil(float((dec.offsets.norm(dim=1) + 5.0 * dec.term_sigmas).max()))) + 2

@@ -274,7 +274,7 @@ def hessian_decomposition_specs(terms: int):
     from .planar.decompose import FITTER_VERSION
 
     # exact at scale 1 (sigma = 2) and at quarter turns; other float sigmas: see _quadratic_response.
-    # Constraining more scales was measured far too costly (xx fit 42.5 -> 18.7 dB for scales 1, 1.5):
+    # Constraining more scales was measured far too costly (xx fit 42.5 -> 27.6 dB for scales 1, 1.5):
     # the bilinear terms frac(p)(1 - frac(p)) vary from scale to scale almost independently.
     transforms = ((0.0, 1.0),)
     # xy on one level at its spectral detail sigma / sqrt(3): the default 1.4x anchor fits the kernel

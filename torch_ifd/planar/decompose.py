@@ -30,12 +30,14 @@ Fitting (:func:`decompose2d`):
    them to zero under a derivative; order 2 makes Hessians and local-regression kernels exact on
    quadratic images. Bilinear lookups add ``frac(p)(1 - frac(p))`` per axis to the second moment
    of a term read at sub-pixel ``p``, a share that depends on the angle and scale: it is matched
-   at the listed ``moment_transforms`` (and their quarter turns) only. By default (``None``) it is
-   left out, which is exact where lookups fall on pixel centres and measured better for filters
-   used at per-pixel angles (matching it at angle 0 took ``dxx G(6, 2)`` from 95 to 25 dB kernel
-   fit and from 58 to 49 dB image PSNR at per-pixel angles: that share is costly to steer with
-   the weights). Orders 0 and 1 hold at every transform. The six order-2 constraints cost < 0.2 dB
-   of kernel fit on Gaussians and Gaussian derivatives (measured, 32-128 terms).
+   at the listed ``moment_transforms`` (default the canonical frame; quarter turns of them hold
+   too) and nowhere else, so at other per-pixel angles order 2 is off by that share (measured on
+   random quadratics, 48 terms: 1.5e-2 of the curvature for ``dxx G(2)``, 0.16 for a local-regression
+   kernel). Orders 0 and 1 hold at every transform. Measured cost, 32-128 terms: <= 0.4 dB of
+   kernel fit and <= 0.4 dB of image PSNR at per-pixel angle and scale (Gaussians, aspect 1-16, and
+   Gaussian derivatives; ``benchmarks/accuracy_filter2d.py`` cases). Matching more transforms is
+   costly (the Hessian's xx filter at scales 1 and 1.5: 42.5 -> 27.6 dB): the shares vary from
+   transform to transform almost independently and steering them takes large weights.
    Wide kernels (finest detail and atoms >= 2 px) are fitted in steps 1-4 on a grid of every
    ``q``-th pixel (Gaussians are scale invariant), which cuts the cost by ``~q^2``; this last step
    and ``kernel_error`` use the full-resolution grid.
@@ -563,7 +565,7 @@ def _fit_on_levels(targets, sigmas, terms, tol, spacing, prune, moments, group, 
 def decompose2d(
     kernel: torch.Tensor, terms: int = 64, tol: Optional[float] = None, levels=None, *,
     spacing: float = 1.0, min_sigma: float = 0.8, prune: float = 1e-3, preserve_sum: bool = True,
-    moments: Optional[int] = 2, moment_transforms: Optional[Sequence] = None, ridge: float = 1e-10,
+    moments: Optional[int] = 2, moment_transforms: Optional[Sequence] = ((0.0, 1.0),), ridge: float = 1e-10,
 ) -> Decomposition2d:
     r"""Fit the isotropic filter decomposition of a 2D filter (steps 1-5 of the module notes).
 
@@ -591,9 +593,9 @@ def decompose2d(
         The applied filter (sampled prefilter Gaussians, bilinear lookups) gets the target's discrete
         moments :math:`\sum_y g(y) y^a`, :math:`|a| \le` ``moments``, exactly (step 5): 0 keeps
         constants, 1 linear ramps, 2 quadratics. ``None``: unconstrained.
-    moment_transforms : None or sequence of (angle, scale) or of angles
-        Where order 2 holds *with* the lookups' share (and at their quarter turns), e.g. ``[(0, 1)]``;
-        ``None`` (default, for per-pixel angles): without it. Orders 0, 1 hold at every transform.
+    moment_transforms : sequence of (angle, scale) or of angles, or None
+        Where order 2 holds *with* the bilinear lookups' share (and at their quarter turns); default
+        the canonical frame. ``None``: without that share. Orders 0, 1 hold at every transform.
     ridge : float
         Relative Tikhonov term in debiasing (conditioning of nearly collinear supports).
 
@@ -628,7 +630,7 @@ def decompose2d_family(
     prune: float = 1e-3,
     preserve_sum: bool = True,
     moments: Optional[int] = 2,
-    moment_transforms: Optional[Sequence] = None,
+    moment_transforms: Optional[Sequence] = ((0.0, 1.0),),
     ridge: float = 1e-10,
 ) -> Decomposition2d:
     r"""Fit a family of filters on ONE shared support (joint sparsity), weights ``(P, s)``.
