@@ -277,10 +277,12 @@ def hessian_decomposition_specs(terms: int):
     # Constraining more scales was measured far too costly (xx fit 42.5 -> 27.6 dB for scales 1, 1.5):
     # the bilinear terms frac(p)(1 - frac(p)) vary from scale to scale almost independently.
     transforms = ((0.0, 1.0),)
-    # xy on one level at its spectral detail sigma / sqrt(3): the default 1.4x anchor fits the kernel
-    # better (45.9 vs 41.9 dB) but is worse in the image domain, where the bilinear lookups dominate
-    # (7.3% vs 5.7% relative error against `hessian` on smoothed noise, sigma = 2)
-    levels = {"xx": None, "xy": [_BASE_SIGMA / math.sqrt(3.0)]}
+    # Levels of 2 and 1 px put every atom (grid spacing = sigma) on a pixel centre: at sigma = 2 the
+    # lookups then read texels without interpolation. Measured against `hessian` on smoothed noise
+    # (relative L2, xx / xy): 0.29% / 0.25% at sigma = 2, 1.5% / 2.2% at sigma = 3, where the default
+    # levels (2.5, 1.25 / 1.62 px; kernel fits 42.5 / 45.9 dB instead of 36.4 / 40.1 dB) gave
+    # 3.2% / 7.7% and 1.4% / 4.1%: the bilinear lookups, not the kernel fit, dominate the error.
+    levels = {"xx": [2.0, 1.0], "xy": [1.0]}
     out = []
     for order in ("xx", "xy"):
         # the fitter version is part of the spec (and so of the file name): refits never meet stale files
@@ -335,7 +337,8 @@ def ifd_hessian(image: torch.Tensor, sigma: Union[float, torch.Tensor] = 2.0, te
     (:mod:`torch_ifd.planar.moments`), and for another float ``sigma`` the 3 x 3 map the lookups
     then apply to ``(xx, xy, yy)`` is inverted (:func:`_quadratic_response`). A per-pixel
     ``sigma`` map is exact where it equals 2; elsewhere the bilinear lookups leave a relative error
-    of about 1e-2 on quadratics (their share of the second moment depends on the scale).
+    of up to ~1e-2 on quadratics (measured 3e-3 to 8e-3 for sigma 1.5 to 3): their share of the
+    second moment depends on the scale, and the 3 x 3 correction is only applied for a float.
     Cost: the Gaussian stack of the image plus ``3 * terms`` lookups per pixel, whatever ``sigma``.
     """
     check_image(image, "image")
