@@ -204,7 +204,7 @@ def _ifd_margin(sigma: float, terms: int = 64) -> int:
 @pytest.mark.parametrize("sigma", [2.0, 1.5, 3.0])
 def test_ifd_hessian_exact_on_random_quadratics(sigma):
     # oracle: the closed-form Hessian of the quadratic. Before the moment-constrained fits the relative
-    # error was 5.5e-2 (sigma 2), 7.8e-2 (1.5), 2.9e-2 (3); the issue's target is 1e-3.
+    # error was 7.8e-2 (sigma 2), 9.3e-2 (1.5), 4.5e-2 (3) on 110 px images; the issue target is 1e-3.
     from torch_ifd.hessian import ifd_hessian
 
     r = _ifd_margin(sigma)

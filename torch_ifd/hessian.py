@@ -369,7 +369,8 @@ def _quadratic_response(terms: int, k: float) -> torch.Tensor:
     bilinear lookups; :func:`torch_ifd.planar.moments.applied_moments`). The fits make them exact
     (``m_0 = m_1 = 0`` at every scale, ``M = I`` at ``k = 1``); at another scale ``k`` the bilinear
     lookups add :math:`\sum_i w_i \mathrm{frac}(p)(1 - \mathrm{frac}(p)) / k^2` to ``m_xx`` and
-    ``m_yy`` (``p`` the lookup offsets), which ``M^{-1}`` undoes exactly. ``M`` is within ~1% of ``I``.
+    ``m_yy`` (``p`` the lookup offsets), which ``M^{-1}`` undoes exactly (``M - I``: 4e-2 at k = 0.5,
+    4e-3 at 1.5, 1.5e-3 at 2.5, 0 where the pixel-aligned lookups stay on pixel centres: k = 1, 2).
     """
     from .planar.moments import applied_moments
 
