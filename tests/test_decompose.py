@@ -125,7 +125,10 @@ def test_level_choice_anchored_at_detail():
 def test_exact_mixture_is_recovered():
     X, Y = _grid(31, 31)
     g = 0.5 * _gauss(X, Y, 0, 0, 2.0) + 0.3 * _gauss(X, Y, 4, 0, 2.0) - 0.2 * _gauss(X, Y, 0, -6, 2.0)
-    dec = decompose2d(torch.from_numpy(g), terms=8, levels=[2.0])
+    # moments=0 (the sum only): with the default moments=2 the fit also makes up for the prefilter's
+    # truncation at 5 sigma (its variance is 3.4e-6 short of sigma^2) and the 31 px crop, which moves
+    # it 1.8e-6 away from the exact mixture (4 terms)
+    dec = decompose2d(torch.from_numpy(g), terms=8, levels=[2.0], moments=0)
     assert dec.num_terms <= 8 and dec.kernel_error < 1e-6
     np.testing.assert_allclose(dec.rasterize(31).numpy(), g, atol=1e-7 * np.abs(g).max())
 
@@ -273,3 +276,162 @@ def test_bad_input():
         dec.rasterize(member=1)
     with pytest.raises(ValueError, match="family"):
         dec.member(0)
+
+
+# ------------------------------------------------------------------------- exact low-order moments
+# Order of the moment vectors below: 1, x, y, xx, xy, yy (sum_y g(y) y^a, y = pixel offset, x along W).
+_POWERS = ((0, 0), (1, 0), (0, 1), (2, 0), (1, 1), (0, 2))
+
+
+def _target_moments(g, angle=0.0, scale=1.0):
+    """Discrete moments of the kernel rotated by ``angle`` and scaled by ``scale``, by brute force:
+    sum over its pixels of g(y) (k R y)^a (the transformed filter's moments, not re-sampled)."""
+    g = g.numpy()
+    K = g.shape[0]
+    x, y = _grid(K, K)
+    c, s = math.cos(angle), math.sin(angle)
+    u, v = scale * (c * x - s * y), scale * (s * x + c * y)
+    return np.array([(g * u**a * v**b).sum() for a, b in _POWERS])
+
+
+def _applied_moments(dec, angle=0.0, scale=1.0, bilinear=True):
+    """Moments of the filter the pipeline applies, texel by texel: each term is the prefilter's sampled
+    unit-sum Gaussian (prefilter.gaussian_kernel1d) read bilinearly at k R o_i, i.e. convolved with the
+    four bilinear taps; separable, so its 2D moments are products of 1D sums over explicit taps.
+    ``bilinear=False``: the taps read at k R o_i exactly (positions shifted, no interpolation)."""
+    from torch_ifd.planar.prefilter import gaussian_kernel1d
+
+    c, s = math.cos(angle), math.sin(angle)
+    total = np.zeros(6)
+    for w, o, sig in zip(dec.weights.numpy(), dec.offsets.numpy(), dec.term_sigmas.numpy()):
+        h = gaussian_kernel1d(scale * float(sig)).numpy()
+        taps = np.arange(len(h)) - len(h) // 2
+        axes = []
+        for p in (scale * (c * o[0] - s * o[1]), scale * (s * o[0] + c * o[1])):
+            p0, f = math.floor(p), p - math.floor(p)
+            pos = np.concatenate([p0 + taps, p0 + 1 + taps]).astype(float)
+            wt = np.concatenate([(1 - f) * h, f * h])
+            if not bilinear:
+                pos, wt = p + taps.astype(float), h
+            axes.append([(wt * pos**n).sum() for n in range(3)])
+        total += w * np.array([axes[0][a] * axes[1][b] for a, b in _POWERS])
+    return total
+
+
+@pytest.mark.parametrize("make,terms", [
+    (lambda: gaussian_derivative(2.0, order="xx"), 48),
+    (lambda: gaussian_derivative(2.5, 1.5, order="xy"), 40),
+    (lambda: anisotropic_gaussian(4.0, 1.5), 32),
+])
+def test_moments_of_applied_filter_equal_the_targets(make, terms):
+    g = make()
+    dec = decompose2d(g, terms=terms)  # moments=2 at the canonical frame by default
+    assert dec.num_terms <= terms
+    scale = np.array([1, 1, 1, 1, 1, 1.0]) * max(1.0, float(np.abs(_target_moments(g)).max()))
+    for angle in (0.0, math.pi / 2, math.pi):  # constrained at 0; quarter turns permute the lookups
+        np.testing.assert_allclose(_applied_moments(dec, angle) / scale, _target_moments(g, angle) / scale, atol=1e-10)
+    # orders 0 and 1 hold at every transform (bilinear interpolation is exact for linear functions)
+    np.testing.assert_allclose(_applied_moments(dec, 0.7, 1.3)[:3], _target_moments(g, 0.7, 1.3)[:3], atol=1e-10)
+    # without the constraint the second moments are off (so the test above is not vacuous)
+    plain = decompose2d(g, terms=terms, moments=0)
+    assert np.abs(_applied_moments(plain)[3:] - _target_moments(g)[3:]).max() > 1e-5 * scale[0]
+    np.testing.assert_allclose(_applied_moments(plain)[0], _target_moments(g)[0], atol=1e-12)
+    # transforms None: the moments without the lookups' share, at any angle (scale 1: the
+    # sampled Gaussians' variance scales with k only to ~1e-6)
+    free = decompose2d(g, terms=terms, moment_transforms=None)
+    assert free.num_terms <= terms
+    for angle, k in ((0.0, 1.0), (0.7, 1.0)):
+        np.testing.assert_allclose(_applied_moments(free, angle, k, bilinear=False) / scale,
+                                   _target_moments(g, angle, k) / scale, atol=1e-9)
+
+
+def test_moment_constraints_at_several_transforms():
+    g = gaussian_derivative(2.0, order="xy")
+    transforms = ((0.0, 1.0), (0.4, 1.0), (0.0, 1.5))
+    dec = decompose2d(g, terms=48, moment_transforms=transforms)
+    for angle, scale in transforms:
+        np.testing.assert_allclose(_applied_moments(dec, angle, scale), _target_moments(g, angle, scale), atol=1e-10)
+
+
+def _regression_kernel(h=2.0, K=21):
+    """Equivalent kernel of second-order local polynomial regression with a Gaussian window (Takeda et al.
+    2007): e_1^T (B^T W B)^{-1} B^T W; reproduces quadratics exactly (discrete moments 1, 0, ..., 0)."""
+    x, y = _grid(K, K)
+    w = np.exp(-(x**2 + y**2) / (2 * h * h)).ravel()
+    B = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], -1).reshape(-1, 6)
+    coef = np.linalg.solve(B.T @ (w[:, None] * B), np.eye(6)[0])
+    return torch.from_numpy((w * (B @ coef)).reshape(K, K))
+
+
+def _quadratic(H, W, seed):
+    rng = np.random.default_rng(seed)
+    a = rng.standard_normal(6)
+    x, y = _grid(H, W)
+    f = 0.5 * a[0] * x**2 + a[1] * x * y + 0.5 * a[2] * y**2 + a[3] * x + a[4] * y + a[5]
+    fx, fy = a[0] * x + a[1] * y + a[3], a[1] * x + a[2] * y + a[4]
+    return f, fx, fy, a[:3]
+
+
+@pytest.mark.parametrize("name", ["x", "xx", "xy", "regression"])
+def test_fitted_kernels_are_exact_on_random_quadratics(name):
+    from torch_ifd.planar.filter import ifd_filter2d
+
+    g = _regression_kernel() if name == "regression" else gaussian_derivative(2.0, order=name)
+    dec = decompose2d(g, terms=32)
+    assert dec.num_terms <= 32
+    # interior: lookups (+1 bilinear) and prefilter taps (5 sigma) stay inside the image
+    r = int(math.ceil(float((dec.offsets.norm(dim=1) + 5.0 * dec.term_sigmas).max()))) + 2
+    H = W = 2 * r + 16
+    inner = (slice(r, H - r), slice(r, W - r))
+    for seed, angle in ((0, 0.0), (1, math.pi / 2)):
+        f, fx, fy, (axx, axy, ayy) = _quadratic(H, W, seed)
+        out = ifd_filter2d(torch.from_numpy(f)[None, None], dec, angle)[0, 0].numpy()[inner]
+        c, s = math.cos(angle), math.sin(angle)
+        # ideal operators (correlation): -d/du, d2/du2, d2/dudv along the rotated axes u, v; identity
+        ideal = {"x": -(c * fx + s * fy), "xx": axx * c * c + 2 * axy * c * s + ayy * s * s,
+                 "xy": (ayy - axx) * c * s + axy * (c * c - s * s), "regression": f}[name]
+        ideal = np.broadcast_to(ideal, f.shape)[inner]
+        size = np.abs(fx[inner]).max() if name == "x" else math.sqrt(axx**2 + axy**2 + ayy**2)
+        assert np.abs(out - ideal).max() / size < 1e-3, (angle, np.abs(out - ideal).max() / size)
+        # and to rounding the value the kernel's own discrete moments give (its sampling and truncation)
+        m = _target_moments(g, angle)
+        closed = m[0] * f + m[1] * fx + m[2] * fy + 0.5 * (axx * m[3] + 2 * axy * m[4] + ayy * m[5])
+        assert np.abs(out - closed[inner]).max() / size < 1e-9
+
+
+def test_linear_images_are_exact_at_per_pixel_angle_and_scale():
+    # orders 0 and 1 are transform invariant: bilinear lookups are exact on linear functions
+    from torch_ifd.planar.filter import ifd_filter2d
+
+    g = gaussian_derivative(2.0, 1.5, order="x")
+    dec = decompose2d(g, terms=24)
+    r = int(math.ceil(1.3 * float((dec.offsets.norm(dim=1) + 5.0 * dec.term_sigmas).max()))) + 2
+    H = W = 2 * r + 12
+    x, y = _grid(H, W)
+    f = torch.from_numpy(0.7 * x - 1.3 * y + 2.0)[None, None]
+    angle = torch.from_numpy(0.4 + 0.05 * x - 0.03 * y)[None, None]
+    scale = torch.from_numpy(1.0 + 0.25 * np.sin(x / 5.0))[None, None]
+    out = ifd_filter2d(f, dec, angle, scale)[0, 0].numpy()[r:-r, r:-r]
+    m = _target_moments(g)
+    th, k = angle[0, 0].numpy()[r:-r, r:-r], scale[0, 0].numpy()[r:-r, r:-r]
+    # moments of the rotated, scaled filter: m0, k R (m_x, m_y)
+    mx = k * (np.cos(th) * m[1] - np.sin(th) * m[2])
+    my = k * (np.sin(th) * m[1] + np.cos(th) * m[2])
+    expected = m[0] * f[0, 0].numpy()[r:-r, r:-r] + 0.7 * mx - 1.3 * my
+    np.testing.assert_allclose(out, expected, atol=1e-9)
+
+
+def test_bad_moment_arguments():
+    g = anisotropic_gaussian(2.0)
+    with pytest.raises(ValueError, match="moments"):
+        decompose2d(g, terms=4, moments=3)
+    with pytest.raises(ValueError, match="moments"):
+        decompose2d(g, terms=4, moments=True)
+    with pytest.raises(ValueError, match="moment_transforms"):
+        decompose2d(g, terms=4, moment_transforms=[(0.0, -1.0)])
+    with pytest.raises(ValueError, match="moment_transforms"):
+        decompose2d(g, terms=4, moment_transforms=[])
+    with pytest.raises(TypeError, match="moment_transforms"):
+        decompose2d(g, terms=4, moment_transforms="canonical")
+    with pytest.raises(TypeError, match="preserve_sum"):
+        decompose2d(g, terms=4, preserve_sum=1)
