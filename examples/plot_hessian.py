@@ -22,7 +22,7 @@ from skimage import data  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch_ifd as ifd  # noqa: E402
-from torch_ifd.hessian import eigen2x2  # noqa: E402
+from torch_ifd.derivatives import eigen2x2  # noqa: E402
 
 GALLERY = Path(__file__).resolve().parents[1] / "docs" / "_static" / "gallery"
 

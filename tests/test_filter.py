@@ -294,3 +294,86 @@ def test_bad_inputs_are_named():
         layer.prefilter(img, scale_range=(2.0, 1.0))
     with pytest.raises(ValueError, match="numba"):
         ifd.ifd_filter2d(img.requires_grad_(True), mix, backend="numba")
+
+
+# ---------------------------------------------------------------------------------------------
+# found by fuzzing the layer as a PyTorch user would (each failed before its fix)
+# ---------------------------------------------------------------------------------------------
+def test_weights_override_is_validated():
+    mix = random_mixture(s=8)
+    img, ang = camera_patch(12, 14), torch.rand(1, 1, 12, 14, dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"weights must have the shape of decomposition.weights \(8,\).*\(3,\)"):
+        ifd.ifd_filter2d(img, mix, angle=ang, weights=torch.ones(3, dtype=torch.float64))  # before: 2e18 / NaN
+    with pytest.raises(TypeError, match="weights must be a torch.Tensor"):
+        ifd.ifd_filter2d(img, mix, angle=ang, weights=[1.0] * 8)  # before: AttributeError
+    with pytest.raises(TypeError, match="weights must have a floating dtype"):
+        ifd.ifd_filter2d(img, mix, angle=ang, weights=torch.ones(8, dtype=torch.int64))
+
+
+def test_zero_dim_parameter_angle_and_scale_get_gradients():
+    mix = random_mixture(s=8)
+    img = camera_patch(12, 14)
+    angle = torch.nn.Parameter(torch.tensor(0.3, dtype=torch.float64))
+    scale = torch.nn.Parameter(torch.tensor(1.2, dtype=torch.float64))
+    ifd.ifd_filter2d(img, mix, angle=angle, scale=scale).sum().backward()
+    assert angle.grad is not None and scale.grad is not None  # before: turned into floats, no gradient
+    eps = 1e-6
+    f = lambda a, s: float(ifd.ifd_filter2d(img, mix, angle=a, scale=s).sum())  # noqa: E731
+    # the scale space is anchored at the (detached) scale, so compare at a fixed stack (see the gradcheck test)
+    assert abs(float(angle.grad) - (f(0.3 + eps, 1.2) - f(0.3 - eps, 1.2)) / (2 * eps)) < 1e-5 * (1 + abs(float(angle.grad)))
+    pre = prefilter_stack(img, mix, (1.0, 1.5))
+    g = lambda s: float(filter_prefiltered(pre, mix, 0.3, s).sum())  # noqa: E731
+    s_ = torch.tensor(1.2, dtype=torch.float64, requires_grad=True)
+    filter_prefiltered(pre, mix, 0.3, s_).sum().backward()
+    assert abs(float(s_.grad) - (g(1.2 + eps) - g(1.2 - eps)) / (2 * eps)) < 1e-5 * (1 + abs(float(s_.grad)))
+
+
+def test_gradcheck_wrt_scale_map_holds_with_the_scale_space_anchor_fixed():
+    # the scale space is anchored at min(scale) without a gradient path (documented in ifd_filter2d):
+    # the gradient is that of the filter on a fixed stack, so gradcheck holds at every pixel,
+    # the one holding min(scale) included, once the stack is fixed
+    mix = random_mixture(s=6)
+    img = camera_patch(7, 8)
+    g = torch.Generator().manual_seed(3)
+    scale = (0.8 + torch.rand(1, 1, 7, 8, generator=g, dtype=torch.float64)).requires_grad_(True)
+    pre = prefilter_stack(img, mix, (0.7, 1.9))
+    assert torch.autograd.gradcheck(lambda s: filter_prefiltered(pre, mix, 0.3, s, backend="torch"), (scale,),
+                                    eps=1e-6, atol=1e-6)
+    # and ifd_filter2d's gradient is exactly that one (its own stack spans [min, max] of the map)
+    s1 = scale.detach().clone().requires_grad_(True)
+    ifd.ifd_filter2d(img, mix, 0.3, s1).sum().backward()
+    s2 = scale.detach().clone().requires_grad_(True)
+    pre2 = prefilter_stack(img, mix, (float(scale.detach().min()), float(scale.detach().max())))
+    filter_prefiltered(pre2, mix, 0.3, s2).sum().backward()
+    assert torch.equal(s1.grad, s2.grad)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_and_bfloat16_modules_compute_in_float32(dtype):
+    dec = ifd.decompose2d(ifd.anisotropic_gaussian(5.0, 2.0), terms=12)
+    img = camera_patch(20, 22).float()
+    ang = torch.rand(1, 1, 20, 22)
+    want = ifd.IFDFilter2d(dec)(img, angle=ang)
+    layer = ifd.IFDFilter2d(dec).to(dtype)
+    assert layer.offsets.dtype == torch.float64 and layer.weights.dtype == torch.float64  # tables kept, cast at use
+    got = layer(img.to(dtype), angle=ang.to(dtype))  # before: "Unsupported dtype Half" from deep inside
+    assert got.dtype == dtype
+    tol = 4e-3 if dtype == torch.float16 else 3e-2  # the rounding of the inputs and the output
+    assert float((got.float() - want).abs().max()) < tol
+    layer.prefilter(img.to(dtype), (1.0, 1.0))
+    assert layer.filter(angle=0.5).dtype == dtype
+
+
+def test_state_dict_identifies_the_decomposition():
+    a = ifd.IFDFilter2d(ifd.decompose2d(ifd.anisotropic_gaussian(5.0, 2.0), terms=12), learnable_weights=True)
+    b = ifd.IFDFilter2d(ifd.decompose2d(ifd.anisotropic_gaussian(5.0, 1.0), terms=12), learnable_weights=True)
+    assert a.weights.shape == b.weights.shape
+    state = a.state_dict()
+    assert {"weights", "offsets", "levels", "level_sigmas"} <= set(state)
+    with pytest.raises(ValueError, match="another decomposition"):
+        b.load_state_dict(state)  # before: loaded, and the output was 15% off
+    c = ifd.IFDFilter2d(a.decomposition, learnable_weights=True)
+    with torch.no_grad():
+        a.weights.mul_(1.5)
+    c.load_state_dict(a.state_dict())
+    assert torch.equal(c.weights, a.weights)

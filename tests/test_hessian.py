@@ -1,4 +1,4 @@
-"""Tests for torch_ifd.hessian: quadratics (closed form), skimage reference, signs, errors, autograd."""
+"""Tests for torch_ifd.derivatives: quadratics (closed form), skimage reference, signs, errors, autograd."""
 import math
 
 import numpy as np
@@ -6,7 +6,7 @@ import pytest
 import torch
 from skimage.feature import hessian_matrix
 
-from torch_ifd.hessian import eigen2x2, gaussian_kernels1d, hessian, structure_tensor
+from torch_ifd.derivatives import eigen2x2, gaussian_kernels1d, hessian, structure_tensor
 
 
 def _grid(H, W, dtype=torch.float64):
@@ -142,7 +142,7 @@ def _rel(a, b):
 
 @pytest.mark.parametrize("sigma", [2.0, 3.0])
 def test_ifd_hessian_agrees_with_kornia_estimator(sigma):
-    from torch_ifd.hessian import ifd_hessian
+    from torch_ifd.derivatives import ifd_hessian
 
     img = torch.from_numpy(_smooth_random(80, 88, seed=3))[None, None]
     ref = hessian(img, sigma)
@@ -154,7 +154,7 @@ def test_ifd_hessian_agrees_with_kornia_estimator(sigma):
 
 
 def test_ifd_hessian_scale_map_and_quadratic():
-    from torch_ifd.hessian import ifd_hessian
+    from torch_ifd.derivatives import ifd_hessian
 
     img = torch.from_numpy(_smooth_random(80, 80, seed=4))[None, None].expand(2, 2, 80, 80)
     sigma = torch.full((1, 1, 80, 80), 2.0, dtype=torch.float64)
@@ -172,7 +172,7 @@ def test_ifd_hessian_scale_map_and_quadratic():
 
 
 def test_ifd_hessian_errors():
-    from torch_ifd.hessian import ifd_hessian
+    from torch_ifd.derivatives import ifd_hessian
 
     with pytest.raises(ValueError, match="sigma"):
         ifd_hessian(torch.zeros(1, 1, 16, 16), -1.0)

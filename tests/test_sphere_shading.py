@@ -317,3 +317,25 @@ def test_negative_texels_are_clamped_and_mask_skips_background():
     bg_normal[~gb["mask"].expand_as(bg_normal)] = 0.0  # zero normals off the sphere are fine with mask=
     out = s(bg_normal, gb["view"], mask=gb["mask"])
     assert torch.all(out[~gb["mask"].expand_as(out)] == 0)
+
+
+class _ToyBRDF(ifd.sphere.BRDF):
+    """A BRDF written only here: ρ = (1 + ω_o,z) / (2π), defined in this one file (no fused kernel)."""
+
+    def _eval(self, wi, wo, param):
+        shape = torch.broadcast_shapes(wi.shape[:-1], wo.shape[:-1])
+        return ((1 + wo[..., 2]) / (2 * math.pi)).expand(shape)[..., None]
+
+
+def test_adding_a_brdf_touches_one_file():
+    # the BRDF evaluates itself (its lights go through eval, K << N^2 evaluations), so a new BRDF
+    # needs no edit in the shading module or the kernels, and every backend shades it
+    env = _rand_env(16)
+    n, v, _ = _rand_gbuffer(20)
+    toy = _ToyBRDF()
+    assert toy.fused_lights() is None
+    ref = shade_reference(env, n, v, toy)
+    fast = SphericalIFD(toy, 8, lights=8, view_samples=16, backend="numba").prefilter(env)(n, v)
+    slow = SphericalIFD(toy, 8, lights=8, view_samples=16, backend="torch").prefilter(env)(n, v)
+    assert float((fast - slow).abs().max() / slow.abs().max()) < 1e-12
+    assert _rel_rmse(fast, ref) < 2e-2

@@ -15,8 +15,11 @@ from .planar import __all__ as _planar_all
 
 from . import sphere
 from .sphere import SphericalIFD, read_envmap, spherical_ifd, write_envmap
-from .hessian import hessian, ifd_hessian
-from .smoothing import AnisotropicSmoothing, anisotropic_smooth
+from . import derivatives
+from .decomposition_cache import cached_decomposition
+from .derivatives import eigen2x2, gaussian_kernels1d, hessian, ifd_hessian, structure_tensor
+from .smoothing import AnisotropicSmoothing, anisotropic_smooth, estimate_noise_sigma
 
 __all__ = ["__version__", *_planar_all, "sphere", "SphericalIFD", "spherical_ifd", "read_envmap", "write_envmap",
-           "hessian", "ifd_hessian", "anisotropic_smooth", "AnisotropicSmoothing"]
+           "hessian", "ifd_hessian", "anisotropic_smooth", "AnisotropicSmoothing", "derivatives", "structure_tensor",
+           "eigen2x2", "gaussian_kernels1d", "estimate_noise_sigma", "cached_decomposition"]

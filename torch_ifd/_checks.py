@@ -12,6 +12,8 @@ from typing import Optional, Sequence, Union
 
 import torch
 
+from ._backends import is_compiling, needs_autograd
+
 __all__ = [
     "check_tensor",
     "check_image",
@@ -20,7 +22,6 @@ __all__ = [
     "check_int",
     "check_real",
     "check_scalar_or_map",
-    "check_same_device",
 ]
 
 
@@ -49,7 +50,9 @@ def check_floating(x: torch.Tensor, name: str) -> torch.Tensor:
 
 
 def check_finite(x: torch.Tensor, name: str) -> torch.Tensor:
-    """Raise ``ValueError`` if ``x`` holds NaN or infinite values."""
+    """Raise ``ValueError`` if ``x`` holds NaN or infinite values (skipped while ``torch.compile`` traces)."""
+    if is_compiling():  # a host sync, and a graph break
+        return x
     if not bool(torch.isfinite(x).all()):
         bad = int((~torch.isfinite(x)).sum())
         raise ValueError(f"{name} must be finite, but {bad} of its {x.numel()} values are NaN or Inf")
@@ -119,11 +122,18 @@ def check_scalar_or_map(
 
     ``B`` may be 1 (broadcast over the batch). ``spatial`` overrides the expected ``(H, W)``
     (the image's by default). Returns a Python float or a tensor on the image's device and dtype.
+    A 0-dim tensor becomes a float, unless it needs a derivative (an ``nn.Parameter``, a dual
+    tensor) or dynamo traces: then it becomes a ``(1, 1, H, W)`` map, so the gradient flows.
+    Data-dependent checks (finite, positive) are skipped while ``torch.compile`` traces.
     """
     B = image.shape[0]
     H, W = (image.shape[-2], image.shape[-1]) if spatial is None else tuple(spatial)
     if isinstance(value, torch.Tensor) and value.dim() == 0:
-        value = float(value)
+        if needs_autograd([value]) or is_compiling():
+            check_floating(value, name)
+            value = value.to(device=image.device).reshape(1, 1, 1, 1).expand(1, 1, H, W)
+        else:
+            value = float(value)
     if isinstance(value, torch.Tensor):
         check_floating(value, name)
         if value.dim() != 4 or value.shape[1] != 1 or value.shape[0] not in (1, B) or tuple(value.shape[-2:]) != (H, W):
@@ -134,14 +144,8 @@ def check_scalar_or_map(
         if value.device != image.device:
             raise ValueError(f"{name} is on device {value.device} but the input is on {image.device}")
         check_finite(value, name)
-        if positive and bool((value <= 0).any()):
+        if positive and not is_compiling() and bool((value <= 0).any()):
             raise ValueError(f"{name} must be > 0 everywhere, got minimum {float(value.min()):g}")
         return value.to(image.dtype)
     v = check_real(value, name, minimum=0.0 if positive else None, strict_minimum=positive)
     return v
-
-
-def check_same_device(a: torch.Tensor, name_a: str, b: torch.Tensor, name_b: str) -> None:
-    """Raise ``ValueError`` when two tensors live on different devices."""
-    if a.device != b.device:
-        raise ValueError(f"{name_a} is on device {a.device} but {name_b} is on device {b.device}; move them to one device")

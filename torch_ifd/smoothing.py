@@ -17,7 +17,6 @@ estimate is flat a twice wider round Gaussian (the family's first member, also b
 """
 from __future__ import annotations
 
-import hashlib
 import math
 from functools import lru_cache
 from typing import Optional, Tuple, Union
@@ -26,7 +25,8 @@ import torch
 from torch import nn
 
 from ._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor
-from .hessian import cached_decomposition, eigen2x2, gaussian_kernels1d, ifd_hessian, structure_tensor
+from .decomposition_cache import FITTER_VERSIONS, PACKAGED_DECOMPOSITIONS, cached_decomposition, decomposition_file_name
+from .derivatives import eigen2x2, gaussian_kernels1d, hessian_decomposition_specs, ifd_hessian, structure_tensor
 
 __all__ = [
     "anisotropic_smooth",
@@ -105,7 +105,7 @@ def _family_kernels():
 
 
 def _family_spec(terms: int) -> tuple:
-    return (FAMILY_SIGMA, ASPECTS, FAMILY_LEVELS, int(terms), "decompose2d_family/1")
+    return (FAMILY_SIGMA, ASPECTS, FAMILY_LEVELS, int(terms), FITTER_VERSIONS["decompose2d_family"])
 
 
 def _fit_family(terms: int):
@@ -433,9 +433,10 @@ class AnisotropicSmoothing(nn.Module):
         tile_size: Optional[int] = 1024,
     ) -> None:
         super().__init__()
-        if not isinstance(scale, torch.Tensor):
-            check_real(scale, "scale", minimum=0.0, strict_minimum=True)
-        self.scale = scale
+        if isinstance(scale, torch.Tensor):  # a map: a buffer, so that .to(device) moves it
+            self.register_buffer("scale", scale, persistent=False)
+        else:
+            self.scale = check_real(scale, "scale", minimum=0.0, strict_minimum=True)
         self.strength = check_real(strength, "strength", minimum=0.0)
         self.passes = check_int(passes, "passes", minimum=1)
         self.noise_sigma = noise_sigma
@@ -461,14 +462,12 @@ def build_packaged_decompositions(terms: int = 24, hessian_terms: int = 64) -> l
     Run ``python -m torch_ifd.smoothing`` after changing their definitions (the file names hash
     the definitions, so stale files are simply ignored).
     """
-    from .hessian import PACKAGED_DECOMPOSITIONS, hessian_decomposition_specs
-
     jobs = [(_family_spec(terms), lambda: _fit_family(terms), "smoothing_family")]
     jobs += [(spec, fit, "hessian") for spec, fit in hessian_decomposition_specs(hessian_terms)]
     PACKAGED_DECOMPOSITIONS.mkdir(parents=True, exist_ok=True)
     written = []
     for spec, fit, prefix in jobs:
-        path = PACKAGED_DECOMPOSITIONS / f"{prefix}_{hashlib.sha1(repr(spec).encode()).hexdigest()[:12]}.pt"
+        path = PACKAGED_DECOMPOSITIONS / decomposition_file_name(prefix, spec)
         if not path.is_file():
             fit().save(path)
         written.append(path)

@@ -29,6 +29,7 @@ the outermost pixel centres, for any reach (images smaller than the filter work)
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -38,8 +39,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from .._backends import check_backend, is_compiling, to_numpy, use_numba
 from .._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor
-from ._lookup_numba import HAVE_NUMBA, gather_points, shift_accumulate
+from .._state import StatefulModule, apply_to_container
+from ._lookup_numba import gather_points, shift_accumulate
 from .prefilter import gaussian_stack, reflect_pad, scale_space_sigmas
 
 __all__ = [
@@ -57,7 +60,12 @@ ScalarOrMap = Union[float, torch.Tensor]
 DEFAULT_CHUNK_BYTES = 256 * 2**20
 #: default number of scale-space slices per octave of scale (see :mod:`.prefilter`)
 DEFAULT_PER_OCTAVE = 3
-_BACKENDS = ("auto", "torch", "numba")
+#: dtypes the lookups compute in; half and bfloat16 inputs are computed in float32 and cast back
+_COMPUTE_DTYPES = (torch.float32, torch.float64)
+
+
+def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
+    return dtype if dtype in _COMPUTE_DTYPES else torch.float32
 
 
 # --------------------------------------------------------------------------------------------
@@ -94,6 +102,8 @@ class PrefilteredStack:
     level_offsets : Tensor, shape (b,), float64
     per_octave : float, ``Q``
     scale_ref, scale_min, scale_max : float, the scales the stack serves
+    output_dtype : torch.dtype or None, dtype of filtered outputs (the input image's; the stack
+        itself is float32 for half/bfloat16 images)
     """
 
     stack: torch.Tensor
@@ -104,6 +114,7 @@ class PrefilteredStack:
     scale_min: float
     scale_max: float
     _channels_last: Optional[np.ndarray] = None
+    output_dtype: Optional[torch.dtype] = None
 
     def channels_last_numpy(self) -> np.ndarray:
         """The stack as a contiguous ``(B, J, H, W, C)`` numpy array (cached), for the numba path."""
@@ -117,6 +128,7 @@ class PrefilteredStack:
 
 
 def _scale_range(scale: ScalarOrMap) -> Tuple[float, float]:
+    """(min, max) of a float or map: two host syncs (and, under ``torch.compile``, a graph break)."""
     if isinstance(scale, torch.Tensor):
         return float(scale.detach().min()), float(scale.detach().max())
     return float(scale), float(scale)
@@ -146,6 +158,8 @@ def prefilter_stack(
     PrefilteredStack
     """
     check_image(image, "image")
+    out_dtype = None if image.dtype in _COMPUTE_DTYPES else image.dtype  # cast outputs back to half/bfloat16
+    image = image.to(_compute_dtype(image.dtype))
     _, _, _, level_sigmas = _terms(decomposition)
     per_octave = check_int(per_octave, "per_octave", minimum=1)
     if isinstance(scale_range, (tuple, list)):
@@ -161,22 +175,20 @@ def prefilter_stack(
     if kmax <= kmin * (1 + 1e-9):
         sigmas = [s * kmin for s in ls]
         offsets = torch.arange(len(ls), dtype=torch.float64)
-        return PrefilteredStack(gaussian_stack(image, sigmas), sigmas, offsets, float(per_octave), kmin, kmin, kmax)
+        return PrefilteredStack(gaussian_stack(image, sigmas), sigmas, offsets, float(per_octave), kmin, kmin, kmax,
+                                output_dtype=out_dtype)
     sigmas, offs = scale_space_sigmas(ls, kmin, kmax, per_octave)
     stack = gaussian_stack(image, sigmas)
-    return PrefilteredStack(stack, sigmas, torch.tensor(offs, dtype=torch.float64), float(per_octave), 1.0, kmin, kmax)
+    return PrefilteredStack(stack, sigmas, torch.tensor(offs, dtype=torch.float64), float(per_octave), 1.0, kmin, kmax,
+                            output_dtype=out_dtype)
 
 
 # --------------------------------------------------------------------------------------------
 # argument handling
 # --------------------------------------------------------------------------------------------
-def _check_backend(backend: str) -> str:
-    if backend not in _BACKENDS:
-        raise ValueError(f"backend must be one of {_BACKENDS}, got {backend!r}")
-    return backend
-
-
 def _check_scale_in_range(scale: ScalarOrMap, pre: PrefilteredStack) -> None:
+    if is_compiling():  # data-dependent: skipped while dynamo traces (as kornia does)
+        return
     lo, hi = _scale_range(scale)
     tol = 1e-6
     if lo < pre.scale_min * (1 - tol) or hi > pre.scale_max * (1 + tol):
@@ -196,6 +208,8 @@ def _check_param(param, num_members: int, like: torch.Tensor) -> Optional[Scalar
             "build one with decompose2d_family([...]) or leave param=None"
         )
     p = check_scalar_or_map(param, "param", like)
+    if is_compiling():
+        return p
     lo, hi = _scale_range(p)
     if lo < -1e-9 or hi > num_members - 1 + 1e-9:
         raise ValueError(
@@ -212,22 +226,6 @@ def _member_weights(weights: torch.Tensor, p: float) -> torch.Tensor:
     p1 = min(p0 + 1, P - 1)
     t = min(max(p - p0, 0.0), 1.0)
     return weights[p0] if t == 0.0 else torch.lerp(weights[p0], weights[p1], t)
-
-
-def _want_numba(backend: str, pre: PrefilteredStack, *tensors) -> bool:
-    if backend == "torch":
-        return False
-    needs_grad = torch.is_grad_enabled() and any(isinstance(t, torch.Tensor) and t.requires_grad for t in tensors)
-    ok = HAVE_NUMBA and pre.stack.device.type == "cpu" and pre.stack.dtype in (torch.float32, torch.float64)
-    if backend == "numba":
-        if not HAVE_NUMBA:
-            raise ValueError("backend='numba' needs the numba package (pip install numba)")
-        if not ok:
-            raise ValueError(f"backend='numba' runs on CPU float32/float64 stacks, got {pre.stack.device} {pre.stack.dtype}")
-        if needs_grad:
-            raise ValueError("backend='numba' is forward-only; use backend='torch' (or 'auto') when gradients are needed")
-        return True
-    return ok and not needs_grad
 
 
 # --------------------------------------------------------------------------------------------
@@ -355,28 +353,15 @@ def _numba_gather(pre, cx, cy, ax, ay, zs, pmap, weights, offsets, term_z) -> to
     stack_np = pre.channels_last_numpy()
     npdt = stack_np.dtype
     B = stack_np.shape[0]
-
-    def arr(t):
-        return np.ascontiguousarray(t.detach().to(torch.float64 if npdt == np.float64 else torch.float32).expand(B, -1).cpu().numpy())
-
-    if pmap is None:
-        wmat = weights.reshape(1, -1)
-        pm = torch.zeros_like(cx)
-    else:
-        wmat, pm = weights, pmap
-    out = gather_points(
-        stack_np,
-        arr(cx), arr(cy), arr(ax), arr(ay), arr(zs), arr(pm),
-        np.ascontiguousarray(offsets[:, 0].detach().cpu().numpy().astype(npdt)),
-        np.ascontiguousarray(offsets[:, 1].detach().cpu().numpy().astype(npdt)),
-        np.ascontiguousarray(term_z.detach().cpu().numpy().astype(npdt)),
-        np.ascontiguousarray(wmat.detach().cpu().numpy().astype(npdt)),
-    )
+    pm = torch.zeros_like(cx) if pmap is None else pmap
+    coords = [to_numpy(t.expand(B, -1), npdt) for t in (cx, cy, ax, ay, zs, pm)]
+    tables = [to_numpy(t, npdt) for t in (offsets[:, 0], offsets[:, 1], term_z, weights.reshape(-1, weights.shape[-1]))]
+    out = gather_points(stack_np, *coords, *tables)
     return torch.from_numpy(out).permute(0, 2, 1).to(pre.stack.device)  # (B, C, N)
 
 
 # --------------------------------------------------------------------------------------------
-# public functional API
+# the lookup core shared by filter_prefiltered and sample_prefiltered
 # --------------------------------------------------------------------------------------------
 def _flat_map(v: ScalarOrMap, like: torch.Tensor) -> torch.Tensor:
     """A float or (B|1, 1, H, W) map as a (B|1, N) tensor."""
@@ -385,6 +370,89 @@ def _flat_map(v: ScalarOrMap, like: torch.Tensor) -> torch.Tensor:
     return torch.full((1, 1), float(v), dtype=like.dtype, device=like.device)
 
 
+def _check_weights(weights, decomposition_weights: torch.Tensor) -> torch.Tensor:
+    """Validate a ``weights=`` override against the decomposition's own (same shape, floating)."""
+    check_tensor(weights, "weights")
+    if not weights.is_floating_point():
+        raise TypeError(f"weights must have a floating dtype, got {weights.dtype}")
+    if tuple(weights.shape) != tuple(decomposition_weights.shape):
+        raise ValueError(
+            f"weights must have the shape of decomposition.weights {tuple(decomposition_weights.shape)} "
+            f"(one weight per term, per family member), got shape {tuple(weights.shape)}"
+        )
+    return weights
+
+
+def _lookup_terms(pre: PrefilteredStack, decomposition, weights) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(member weights (P, s), offsets (s, 2), slice coordinates of the terms (s,)), on the stack's device."""
+    w_all, offsets, levels, _ = _terms(decomposition)
+    if weights is not None:
+        w_all = _check_weights(weights, decomposition.weights)
+        w_all = w_all.reshape(1, -1) if w_all.dim() == 1 else w_all
+    dev = pre.stack.device
+    term_z = pre.level_offsets.to(dev)[levels.to(dev)]
+    return w_all.to(dev), offsets.to(dev), term_z
+
+
+def _lookup(pre: PrefilteredStack, cx, cy, angle, scale, param, terms, backend: str, max_chunk_bytes: int,
+            grad_inputs, tile_hw: Optional[Tuple[int, int]] = None) -> torch.Tensor:
+    """``s`` lookups per point: positions ``cx, cy`` (B|1, N), angle/scale/param flat (B|1, N) or floats -> (B, C, N).
+
+    ``tile_hw``: the points are the pixels of an (H, W) image in row-major order; the numba path
+    then visits them in 16 x 16 tiles.
+    """
+    stack = pre.stack
+    B, dt = stack.shape[0], stack.dtype
+    w_all, offsets, term_z = terms
+    ang, sc = _flat_map(angle, cx), _flat_map(scale, cx)
+    ax, ay = sc * torch.cos(ang), sc * torch.sin(ang)
+    zs = pre.per_octave * torch.log2(sc / pre.scale_ref)
+    N = max(cx.shape[1], ax.shape[1])
+    ax, ay, zs, cx, cy = (t.to(dt).expand(B, N) for t in (ax, ay, zs, cx, cy))
+    if isinstance(param, torch.Tensor):
+        pmap, wts = _flat_map(param, cx).to(dt).expand(B, N), w_all
+    else:
+        pmap, wts = None, _member_weights(w_all, 0.0 if param is None else float(param))
+    if not use_numba(backend, stack.device, stack.dtype, [stack, *grad_inputs, wts]):
+        return _torch_gather(pre, cx, cy, ax, ay, zs, pmap, wts, offsets, term_z, max_chunk_bytes)
+    if tile_hw is None:
+        return _numba_gather(pre, cx, cy, ax, ay, zs, pmap, wts, offsets, term_z)
+    # visit pixels in 16 x 16 tiles: the texels of a tile's lookups then stay in L2, where a
+    # row-major sweep streams every term's source rows again (measured 1.2x-1.4x faster, most
+    # for wide filters whose terms read rows far apart)
+    perm = _tile_order(*tile_hw, stack.device)
+    sel = [t[:, perm] for t in (cx, cy, ax, ay, zs)] + [None if pmap is None else pmap[:, perm]]
+    vals = _numba_gather(pre, *sel, wts, offsets, term_z)
+    out = torch.empty_like(vals)
+    out[:, :, perm] = vals
+    return out
+
+
+def _compute_stack(pre: PrefilteredStack) -> PrefilteredStack:
+    """``pre`` with a float32 stack when it holds half/bfloat16 values (cast per call)."""
+    if pre.stack.dtype in _COMPUTE_DTYPES:
+        return pre
+    return dataclasses.replace(pre, stack=pre.stack.float(), _channels_last=None)
+
+
+def _output(out: torch.Tensor, pre: PrefilteredStack) -> torch.Tensor:
+    return out if pre.output_dtype is None else out.to(pre.output_dtype)
+
+
+def _shift_terms(pre: PrefilteredStack, terms, angle: float, scale: float, param) -> Tuple[torch.Tensor, ...]:
+    """Weights, displacements (float64, CPU) and slice coordinates of a spatially constant transform."""
+    w_all, offsets, term_z = terms
+    w = _member_weights(w_all, 0.0 if param is None else float(param))
+    c, s_ = math.cos(angle) * scale, math.sin(angle) * scale
+    off64 = offsets.to(torch.float64).cpu()
+    d = torch.stack([c * off64[:, 0] - s_ * off64[:, 1], s_ * off64[:, 0] + c * off64[:, 1]], 1)
+    z = term_z.to(torch.float64).cpu() + pre.per_octave * math.log2(scale / pre.scale_ref)
+    return w, d, z
+
+
+# --------------------------------------------------------------------------------------------
+# public functional API
+# --------------------------------------------------------------------------------------------
 def filter_prefiltered(
     pre: PrefilteredStack,
     decomposition,
@@ -400,61 +468,46 @@ def filter_prefiltered(
 
     ``weights`` overrides ``decomposition.weights`` (same shape), e.g. a learnable parameter.
     """
-    backend = _check_backend(backend)
+    backend = check_backend(backend)
+    pre = _compute_stack(pre)
     stack = pre.stack
     B, C, J, H, W = stack.shape
     like = stack[:, :1, 0]  # (B, 1, H, W) view for validation of the maps
-    w_all, offsets, levels, _ = _terms(decomposition)
-    if weights is not None:
-        w_all = weights.reshape(1, -1) if weights.dim() == 1 else weights
-    offsets = offsets.to(device=stack.device)
+    terms = _lookup_terms(pre, decomposition, weights)
     angle = check_scalar_or_map(angle, "angle", like)
     scale = check_scalar_or_map(scale, "scale", like, positive=True)
-    param = _check_param(param, w_all.shape[0], like)
+    param = _check_param(param, terms[0].shape[0], like)
     _check_scale_in_range(scale, pre)
-    term_z = pre.level_offsets.to(stack.device)[levels.to(stack.device)]
-    Q = pre.per_octave
-    w_all = w_all.to(stack.device)
-
     if not any(isinstance(v, torch.Tensor) for v in (angle, scale, param)):
         # spatially constant transform: whole-image shifts
-        p = 0.0 if param is None else float(param)
-        w = _member_weights(w_all, p)
-        c, s_ = math.cos(angle) * scale, math.sin(angle) * scale
-        off64 = offsets.to(torch.float64).cpu()
-        d = torch.stack([c * off64[:, 0] - s_ * off64[:, 1], s_ * off64[:, 0] + c * off64[:, 1]], 1)
-        z = term_z.to(torch.float64).cpu() + Q * math.log2(scale / pre.scale_ref)
-        return _shift_filter(pre, w, d, z, _want_numba(backend, pre, stack, w))
-
-    dt = stack.dtype
-    ang = _flat_map(angle, like)
-    sc = _flat_map(scale, like)
-    ax, ay = sc * torch.cos(ang), sc * torch.sin(ang)
-    zs = Q * torch.log2(sc / pre.scale_ref)
-    ax, ay, zs = torch.broadcast_tensors(ax, ay, zs)
+        w, d, z = _shift_terms(pre, terms, angle, scale, param)
+        return _output(_shift_filter(pre, w, d, z, use_numba(backend, stack.device, stack.dtype, [stack, w])), pre)
     N = H * W
-    cx = torch.arange(W, dtype=dt, device=stack.device).repeat(H).view(1, N)
-    cy = torch.arange(H, dtype=dt, device=stack.device).repeat_interleave(W).view(1, N)
-    ax, ay, zs = (t.expand(B, N) for t in (ax, ay, zs))
-    cx, cy = cx.expand(B, N), cy.expand(B, N)
-    if param is None or not isinstance(param, torch.Tensor):
-        pmap = None
-        wts = _member_weights(w_all, 0.0 if param is None else float(param))
-    else:
-        pmap = _flat_map(param, like).expand(B, N)
-        wts = w_all
-    if _want_numba(backend, pre, stack, angle, scale, param, wts):
-        # visit pixels in 16 x 16 tiles: the texels of a tile's lookups then stay in L2, where a
-        # row-major sweep streams every term's source rows again (measured 1.2x-1.4x faster, most
-        # for wide filters whose terms read rows far apart)
-        perm = _tile_order(H, W, stack.device)
-        sel = [t[:, perm] for t in (cx, cy, ax, ay, zs)] + [None if pmap is None else pmap[:, perm]]
-        vals = _numba_gather(pre, *sel, wts, offsets, term_z)
-        out = torch.empty_like(vals)
-        out[:, :, perm] = vals
-    else:
-        out = _torch_gather(pre, cx, cy, ax, ay, zs, pmap, wts, offsets, term_z, max_chunk_bytes)
-    return out.reshape(B, C, H, W)
+    cx = torch.arange(W, dtype=stack.dtype, device=stack.device).repeat(H).view(1, N)
+    cy = torch.arange(H, dtype=stack.dtype, device=stack.device).repeat_interleave(W).view(1, N)
+    out = _lookup(pre, cx, cy, angle, scale, param, terms, backend, max_chunk_bytes, (angle, scale, param), tile_hw=(H, W))
+    return _output(out.reshape(B, C, H, W), pre)
+
+
+def _check_points(points, B: int, device) -> torch.Tensor:
+    check_tensor(points, "points")
+    if not points.is_floating_point():
+        raise TypeError(f"points must have a floating dtype, got {points.dtype}")
+    if points.dim() != 3 or points.shape[-1] != 2 or points.shape[0] not in (1, B):
+        raise ValueError(f"points must have shape ({B}, P, 2) holding (x, y) pixels, got {tuple(points.shape)}")
+    if points.device != device:
+        raise ValueError(f"points is on device {points.device} but the prefiltered image is on {device}")
+    return points
+
+
+def _point_values(v, name: str, like: torch.Tensor, positive: bool = False):
+    """A float or (B, P) per-point value, validated and returned as a (B|1, 1, P, 1) map (or a float)."""
+    B, Np = like.shape[0], like.shape[2]
+    if isinstance(v, torch.Tensor) and v.dim() == 2:
+        v = v.reshape(v.shape[0], 1, v.shape[1], 1)
+    elif isinstance(v, torch.Tensor) and v.dim() != 0:
+        raise ValueError(f"{name} must be a float or a tensor of shape ({B}, {Np}), got shape {tuple(v.shape)}")
+    return check_scalar_or_map(v, name, like, positive=positive)
 
 
 def sample_prefiltered(
@@ -482,52 +535,21 @@ def sample_prefiltered(
     -------
     Tensor, shape (B, C, P)
     """
-    backend = _check_backend(backend)
+    backend = check_backend(backend)
+    pre = _compute_stack(pre)
     stack = pre.stack
-    B, C, J, H, W = stack.shape
-    check_tensor(points, "points")
-    if not points.is_floating_point():
-        raise TypeError(f"points must have a floating dtype, got {points.dtype}")
-    if points.dim() != 3 or points.shape[-1] != 2 or points.shape[0] not in (1, B):
-        raise ValueError(f"points must have shape ({B}, P, 2) holding (x, y) pixels, got {tuple(points.shape)}")
-    if points.device != stack.device:
-        raise ValueError(f"points is on device {points.device} but the prefiltered image is on {stack.device}")
-    Np = points.shape[1]
-    Bo = B
+    points = _check_points(points, stack.shape[0], stack.device)
     # per-point values are validated as (B, 1, P, 1) maps, the layout check_scalar_or_map knows
-    like = points.new_empty(Bo, 1, Np, 1)
-
-    def as_map(v, name, positive=False):
-        if isinstance(v, torch.Tensor) and v.dim() == 2:
-            v = v.reshape(v.shape[0], 1, v.shape[1], 1)
-        elif isinstance(v, torch.Tensor) and v.dim() not in (0,):
-            raise ValueError(f"{name} must be a float or a tensor of shape ({Bo}, {Np}), got shape {tuple(v.shape)}")
-        return check_scalar_or_map(v, name, like, positive=positive)
-
-    angle = as_map(angle, "angle")
-    scale = as_map(scale, "scale", positive=True)
-    w_all, offsets, levels, _ = _terms(decomposition)
-    if weights is not None:
-        w_all = weights.reshape(1, -1) if weights.dim() == 1 else weights
-    w_all = w_all.to(stack.device)
+    like = points.new_empty(stack.shape[0], 1, points.shape[1], 1)
+    angle = _point_values(angle, "angle", like)
+    scale = _point_values(scale, "scale", like, positive=True)
+    terms = _lookup_terms(pre, decomposition, weights)
     if param is not None:
-        param = _check_param(as_map(param, "param"), w_all.shape[0], like)
+        param = _check_param(_point_values(param, "param", like), terms[0].shape[0], like)
     _check_scale_in_range(scale, pre)
-    dt = stack.dtype
-    offsets = offsets.to(stack.device)
-    term_z = pre.level_offsets.to(stack.device)[levels.to(stack.device)]
-    ang, sc = _flat_map(angle, points), _flat_map(scale, points)
-    ax, ay = sc * torch.cos(ang), sc * torch.sin(ang)
-    zs = pre.per_octave * torch.log2(sc / pre.scale_ref)
-    ax, ay, zs = (t.to(dt).expand(Bo, Np) for t in (ax, ay, zs))
-    cx, cy = points[..., 0].to(dt).expand(Bo, Np), points[..., 1].to(dt).expand(Bo, Np)
-    if isinstance(param, torch.Tensor):
-        pmap, wts = _flat_map(param, points).to(dt).expand(Bo, Np), w_all
-    else:
-        pmap, wts = None, _member_weights(w_all, 0.0 if param is None else float(param))
-    if _want_numba(backend, pre, stack, points, angle, scale, param, wts):
-        return _numba_gather(pre, cx, cy, ax, ay, zs, pmap, wts, offsets, term_z)
-    return _torch_gather(pre, cx, cy, ax, ay, zs, pmap, wts, offsets, term_z, max_chunk_bytes)
+    cx, cy = points[..., 0].to(stack.dtype), points[..., 1].to(stack.dtype)
+    out = _lookup(pre, cx, cy, angle, scale, param, terms, backend, max_chunk_bytes, (points, angle, scale, param))
+    return _output(out, pre)
 
 
 def ifd_filter2d(
@@ -574,6 +596,17 @@ def ifd_filter2d(
     ``B C J H W`` values, plus on the torch path at most ``max_chunk_bytes`` of temporaries
     (chunks of terms), plus the output; the numba path needs no temporaries beyond ``(B, H W)``
     coordinate maps and a channels-last copy of the stack.
+
+    Gradients: with respect to the image, ``angle``, ``scale``, ``param`` and ``weights`` (torch
+    path, taken automatically when one is needed). The scale space is anchored at ``min(scale)``
+    and spans up to ``max(scale)``; that anchor is a discretisation choice held fixed (no gradient
+    flows through it), so the gradient is that of the filter on a fixed stack,
+    ``filter_prefiltered(prefilter_stack(image, dec, (min, max)), ...)``. Finite differences that
+    move the extreme pixels of a scale map also move the anchor and differ by the interpolation
+    error of the scale space. Forward-mode AD works for constant transforms (the shift path);
+    per-pixel maps need ``grid_sample``, which has no forward derivative in PyTorch.
+
+    Half and bfloat16 images are computed in float32 and the result cast back.
     """
     check_image(image, "image")
     like = image[:, :1]
@@ -587,7 +620,7 @@ def ifd_filter2d(
 # --------------------------------------------------------------------------------------------
 # module
 # --------------------------------------------------------------------------------------------
-class IFDFilter2d(nn.Module):
+class IFDFilter2d(StatefulModule):
     r"""A decomposed 2D filter applied with per-pixel angle, scale and (for families) profile.
 
     Parameters
@@ -598,6 +631,14 @@ class IFDFilter2d(nn.Module):
     per_octave : int, scale-space slices per octave for per-pixel scale maps (default 3)
     backend : {"auto", "torch", "numba"}
     max_chunk_bytes : int, temporary-memory bound of the torch lookup path
+
+    Notes
+    -----
+    ``.to(device)`` moves everything, the prefiltered stack included; ``.half()`` / ``.double()``
+    keep the float64 tables of the decomposition (cast at use), and half/bfloat16 images are
+    computed in float32 and cast back. ``state_dict()`` holds the weights and the offsets, levels
+    and level sigmas that identify the decomposition; loading a state of another decomposition
+    raises.
 
     Examples
     --------
@@ -621,20 +662,48 @@ class IFDFilter2d(nn.Module):
         w, offsets, levels, sigmas = _terms(decomposition)
         self.decomposition = decomposition
         self.per_octave = check_int(per_octave, "per_octave", minimum=1)
-        self.backend = _check_backend(backend)
+        self.backend = check_backend(backend)
         self.max_chunk_bytes = check_int(max_chunk_bytes, "max_chunk_bytes", minimum=1)
         self.is_family = w.shape[0] > 1
-        self.register_buffer("offsets", offsets.detach().clone().to(torch.float64), persistent=False)
-        self.register_buffer("levels", levels.detach().clone(), persistent=False)
-        self.register_buffer("level_sigmas", sigmas.detach().clone().to(torch.float64), persistent=False)
+        # persistent: they identify the decomposition the weights belong to (checked on load)
+        self.register_buffer("offsets", offsets.detach().clone().to(torch.float64))
+        self.register_buffer("levels", levels.detach().clone())
+        self.register_buffer("level_sigmas", sigmas.detach().clone().to(torch.float64))
         w = w.detach().clone()
         if learnable_weights:
             self.weights = nn.Parameter(w.to(torch.get_default_dtype()))
         else:
             self.register_buffer("weights", w.to(torch.float64))
-        # the prefiltered stack is a (non-persistent) buffer so that .to(device) moves it along
+        # the prefiltered stack is a (non-persistent) buffer so that .to(device) moves it along;
+        # the rest of its container follows in _apply
         self.register_buffer("prefiltered_stack", None, persistent=False)
         self._pre: Optional[PrefilteredStack] = None
+
+    _float64_buffers = ("offsets", "level_sigmas", "weights")  # fixed weights too; learnable ones follow the dtype
+
+    def _apply(self, fn, recurse=True):
+        super()._apply(fn, recurse)
+        dec = self.decomposition  # the user's object, kept for reference: only its device follows
+        if hasattr(dec, "to"):
+            self.decomposition = dec.to(device=self.offsets.device)
+        elif dataclasses.is_dataclass(dec):
+            self.decomposition = apply_to_container(dec, fn, keep_dtype=True)
+        if self._pre is not None and self.prefiltered_stack is not None:
+            rest = apply_to_container(dataclasses.replace(self._pre, stack=self.prefiltered_stack[:0]), fn, keep_dtype=True)
+            out_dtype = None if self.prefiltered_stack.dtype in _COMPUTE_DTYPES else self.prefiltered_stack.dtype
+            self._pre = dataclasses.replace(rest, stack=self.prefiltered_stack, _channels_last=None, output_dtype=out_dtype)
+        return self
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
+        for name in ("offsets", "levels", "level_sigmas"):
+            theirs, ours = state_dict.get(prefix + name), getattr(self, name)
+            if theirs is not None and (theirs.shape != ours.shape or not torch.equal(theirs.to(ours), ours)):
+                raise ValueError(
+                    f"the state holds the {name} of another decomposition ({name} shape {tuple(theirs.shape)}, "
+                    f"this layer's {tuple(ours.shape)}, values differ): build the layer from the decomposition "
+                    f"the state was saved with"
+                )
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs)
 
     # the module's own view of the decomposition, so .to(device) moves everything
     def _dec(self):
@@ -673,9 +742,8 @@ class IFDFilter2d(nn.Module):
     def _need_pre(self) -> PrefilteredStack:
         if self._pre is None or self.prefiltered_stack is None:
             raise RuntimeError("call layer.prefilter(image) before layer.filter(...) or layer.sample(...)")
-        if self._pre.stack is not self.prefiltered_stack:  # the module was moved (.to / .cuda / .double)
-            self._pre = PrefilteredStack(self.prefiltered_stack, self._pre.sigmas, self._pre.level_offsets,
-                                         self._pre.per_octave, self._pre.scale_ref, self._pre.scale_min, self._pre.scale_max)
+        if self._pre.stack is not self.prefiltered_stack:  # the buffer was reassigned
+            self._pre = dataclasses.replace(self._pre, stack=self.prefiltered_stack, _channels_last=None)
         return self._pre
 
     def filter(self, angle: ScalarOrMap = 0.0, scale: ScalarOrMap = 1.0, param: Optional[ScalarOrMap] = None) -> torch.Tensor:

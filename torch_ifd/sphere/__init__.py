@@ -23,7 +23,17 @@ from .gbuffer import heightfield_gbuffer, sphere_gbuffer
 from .harmonics import real_sh
 from .lights import extract_lights
 from .merl import MERL, read_merl, write_merl
-from .shading import SphericalIFD, shade_reference, spherical_ifd
+from .shading import (
+    PrefilteredEnvironment,
+    ShadingTables,
+    SphericalIFD,
+    build_shading_tables,
+    environment_from_sh,
+    prefilter_environment,
+    shade_prefiltered,
+    shade_reference,
+    spherical_ifd,
+)
 
 __all__ = [
     "real_sh",
@@ -56,6 +66,12 @@ __all__ = [
     "SphericalIFD",
     "spherical_ifd",
     "shade_reference",
+    "PrefilteredEnvironment",
+    "prefilter_environment",
+    "environment_from_sh",
+    "ShadingTables",
+    "build_shading_tables",
+    "shade_prefiltered",
     "sphere_gbuffer",
     "heightfield_gbuffer",
 ]

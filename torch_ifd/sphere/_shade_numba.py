@@ -147,8 +147,9 @@ def _shade_pixel(p, n, v, t, aniso, pcoord, dirs, dir_of, sy, oy, sx, ox, atlas,
     out[p, 2] = acc2
 
 
-# BRDF codes of the fused light kernel (analytic BRDFs only; others use the torch path)
+# the closed forms of the fused light kernel, by the names BRDF.fused_lights() returns
 LAMBERT, PHONG, GGX_CODE, ANISO_GGX = 0, 1, 2, 3
+MODEL_CODES = {"lambert": LAMBERT, "phong": PHONG, "ggx": GGX_CODE, "aniso_ggx": ANISO_GGX}
 
 
 @numba.njit(parallel=True, cache=True, fastmath=False, error_model="numpy")

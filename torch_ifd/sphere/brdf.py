@@ -41,6 +41,10 @@ def _color(value: ColorLike, name: str, maximum: Optional[float] = None) -> Tupl
     return (check_real(value, name, minimum=0.0, maximum=maximum),)
 
 
+def _rgb3(c: Tuple[float, ...]) -> Tuple[float, float, float]:
+    return tuple(c) * 3 if len(c) == 1 else tuple(c)  # type: ignore[return-value]
+
+
 class BRDF:
     """Base class. Subclasses implement ``_eval(wi, wo, param)`` returning ``(..., channels)``.
 
@@ -87,6 +91,15 @@ class BRDF:
     def default_param(self) -> Optional[float]:
         return None
 
+    def fused_lights(self) -> Optional[Tuple[str, Tuple[float, float, float], float, float]]:
+        """How the fused CPU light kernel evaluates this BRDF, or None (the lights then go through :meth:`eval`).
+
+        Returns ``(model, rgb, a1, a2)``: ``model`` one of the closed forms the kernel implements
+        (``"lambert"``, ``"phong"``, ``"ggx"``, ``"aniso_ggx"``), its colour and two shape
+        parameters. A new BRDF needs nothing here: the default evaluates its lights with ``eval``.
+        """
+        return None
+
     def __add__(self, other: "BRDF") -> "SumBRDF":
         return SumBRDF(self, other)
 
@@ -101,6 +114,9 @@ class Lambert(BRDF):
     def __init__(self, albedo: ColorLike = 1.0):
         self.albedo = _color(albedo, "albedo")
         self.channels = len(self.albedo)
+
+    def fused_lights(self):
+        return "lambert", _rgb3(self.albedo), 0.0, 0.0
 
     def _eval(self, wi, wo, param):
         shape = torch.broadcast_shapes(wi.shape[:-1], wo.shape[:-1])
@@ -127,6 +143,9 @@ class Phong(BRDF):
 
     def default_param(self):
         return self.exponent
+
+    def fused_lights(self):
+        return "phong", _rgb3(self.albedo), self.exponent, 0.0
 
     def lobe_width(self, param=None):
         n = self.exponent if param is None else param
@@ -172,6 +191,9 @@ class GGX(BRDF):
     def default_param(self):
         return self.alpha
 
+    def fused_lights(self):
+        return "ggx", _rgb3(self.f0), self.alpha, 0.0
+
     def lobe_width(self, param=None):
         return self.alpha if param is None else float(param)
 
@@ -213,6 +235,9 @@ class AnisotropicGGX(BRDF):
 
     def default_param(self):
         return self.alpha_v
+
+    def fused_lights(self):
+        return "aniso_ggx", _rgb3(self.f0), self.alpha_u, self.alpha_v
 
     def lobe_width(self, param=None):
         av = self.alpha_v if param is None else float(param)

@@ -20,28 +20,45 @@ Pixels whose view is below their surface (``n·ω_o <= 0``) get 0, like the BRDF
 """
 from __future__ import annotations
 
+import dataclasses
 import math
-from typing import Dict, Optional, Union
+from dataclasses import dataclass
+from typing import Dict, List, Optional, Tuple, Union
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .._backends import check_backend, is_compiling, to_numpy, use_numba
 from .._checks import check_finite, check_image, check_int, check_real, check_scalar_or_map
+from .._state import StatefulModule, apply_to_container
 from .brdf import BRDF
 from .directions import MAX_IFD_ORDER, zh_directions
 from .envmap import check_envmap, clean_envmap, envmap_directions, envmap_solid_angles, sh_project
 from .harmonics import real_sh
 from .lights import extract_lights
-from .tables import band_scale, build_band_atlas, build_weight_table
+from .tables import WeightTable, band_scale, build_band_atlas, build_weight_table
 
-__all__ = ["SphericalIFD", "spherical_ifd", "shade_reference", "local_frames"]
+__all__ = [
+    "SphericalIFD",
+    "spherical_ifd",
+    "shade_reference",
+    "local_frames",
+    "PrefilteredEnvironment",
+    "prefilter_environment",
+    "environment_from_sh",
+    "ShadingTables",
+    "build_shading_tables",
+    "shade_prefiltered",
+]
 
 ParamsLike = Optional[Dict[str, Union[float, torch.Tensor]]]
 
 
 # ---------------------------------------------------------------------------------------------- validation
 def _check_unit(x: torch.Tensor, name: str, mask: Optional[torch.Tensor], tol: float = 1e-3) -> None:
+    if is_compiling():  # data-dependent checks are host syncs: skipped while dynamo traces
+        return
     # one pass: |x|^2 is NaN/Inf whenever a component is, so this also checks finiteness
     sq = (x.detach() * x.detach()).sum(1, keepdim=True)
     bad = ~((sq - 1).abs() <= 2 * tol)
@@ -82,7 +99,7 @@ def _check_gbuffer(normal, view, tangent, mask, need_tangent: bool):
         pn = perp.detach().norm(dim=1)
         if mask is not None:
             pn = pn[mask[:, 0]]
-        if pn.numel() and bool((pn < 1e-6).any()):
+        if pn.numel() and not is_compiling() and bool((pn < 1e-6).any()):
             raise ValueError("tangent must not be parallel to normal (or zero) at any shaded pixel")
 
 
@@ -121,8 +138,326 @@ def local_frames(n: torch.Tensor, v: torch.Tensor, t: Optional[torch.Tensor]):
     return x, y, wo
 
 
+# ---------------------------------------------------------------------------------------------- containers
+@dataclass
+class PrefilteredEnvironment:
+    """An environment map ready for shading (all float64; moves with ``SphericalIFD.to``).
+
+    Attributes
+    ----------
+    sh : Tensor, shape (3, N**2), SH coefficients of the residual map (lights removed)
+    light_dirs, light_power : Tensor, shape (K, 3), the extracted lights (unit directions, RGB power)
+    atlas : Tensor, shape (3, Ha, Wa), or None; the band tables of :func:`~.tables.build_band_atlas`
+    heights, row0 : list of int, rows of each band's table and its first atlas row
+    """
+
+    sh: torch.Tensor
+    light_dirs: torch.Tensor
+    light_power: torch.Tensor
+    atlas: Optional[torch.Tensor] = None
+    heights: Optional[List[int]] = None
+    row0: Optional[List[int]] = None
+    _numpy: Optional[np.ndarray] = None  # channels-last float64 copy of the atlas for the kernel
+
+    def texel_geometry(self, band_of: torch.Tensor) -> torch.Tensor:
+        """Per lookup ``(4, s)`` float64: atlas row = ``θ a_y + b_y``, column = ``φ a_x + b_x`` (texel units)."""
+        h = torch.tensor(self.heights, dtype=torch.float64, device=band_of.device)[band_of]
+        r0 = torch.tensor(self.row0, dtype=torch.float64, device=band_of.device)[band_of]
+        # texel row a <-> theta = pi (a - 0.5) / H_l, column b <-> phi = 2 pi (b - 0.5) / (2 H_l)
+        return torch.stack([h / math.pi, r0 + 0.5, h / math.pi, torch.full_like(h, 0.5)])
+
+    def grid_geometry(self, band_of: torch.Tensor) -> torch.Tensor:
+        """:meth:`texel_geometry` in ``grid_sample`` coordinates (``align_corners=True``)."""
+        ay, by, ax, bx = self.texel_geometry(band_of)
+        ha, wa = self.atlas.shape[1:]
+        return torch.stack([ay * 2 / (ha - 1), by * 2 / (ha - 1) - 1, ax * 2 / (wa - 1), bx * 2 / (wa - 1) - 1])
+
+    def atlas_numpy(self) -> np.ndarray:
+        if self._numpy is None:
+            self._numpy = to_numpy(self.atlas.permute(1, 2, 0), np.float64)
+        return self._numpy
+
+
+def prefilter_environment(env: torch.Tensor, order: int, lights: int = 0, light_block: int = 1,
+                          lookup: str = "table", table_scale: float = 16.0) -> PrefilteredEnvironment:
+    """Split ``lights`` bright lights off ``env`` ``(3, H, 2H)``, project the rest on ``order`` SH bands
+    and (``lookup="table"``) tabulate its prefiltered bands. Differentiable in ``env``."""
+    check_envmap(env)
+    e = clean_envmap(env.to(torch.float64))
+    h = e.shape[1]
+    k = min(lights, (h // light_block) * (e.shape[2] // light_block) - 1)
+    if light_block == 1:
+        residual, ldirs, lpow = extract_lights(e, k, 1)
+    else:
+        # half the lights on single texels (compact, intense sources stay exact), half on clusters
+        # of the residual (large bright areas)
+        k1 = k // 2
+        r1, d1, p1 = extract_lights(e, k1, 1)
+        residual, d2, p2 = extract_lights(r1, k - k1, light_block)
+        ldirs, lpow = torch.cat([d1, d2]), torch.cat([p1, p2])
+    return environment_from_sh(sh_project(residual, order), order, lookup, table_scale, ldirs, lpow)
+
+
+def environment_from_sh(sh: torch.Tensor, order: int, lookup: str = "table", table_scale: float = 16.0,
+                        light_dirs: Optional[torch.Tensor] = None, light_power: Optional[torch.Tensor] = None
+                        ) -> PrefilteredEnvironment:
+    """A :class:`PrefilteredEnvironment` of SH coefficients ``(3, >= order**2)`` (and optional lights)."""
+    sh = sh[:, : order**2].to(torch.float64)
+    ldirs = sh.new_zeros(0, 3) if light_dirs is None else light_dirs
+    lpow = sh.new_zeros(0, 3) if light_power is None else light_power
+    if lookup != "table":
+        return PrefilteredEnvironment(sh, ldirs, lpow)
+    atlas = build_band_atlas(sh, order, table_scale)
+    return PrefilteredEnvironment(sh, ldirs, lpow, atlas.atlas, list(atlas.heights), list(atlas.row0))
+
+
+@dataclass
+class ShadingTables:
+    """What a BRDF at an order contributes to shading: the lookup directions and the IFD weight tables.
+
+    ``views``: weights over the view (:class:`~.tables.WeightTable`); ``params``: over view and the
+    BRDF's parameter (None until a parameter map is shaded), tabulated over ``param_range``.
+    """
+
+    brdf: BRDF
+    order: int
+    directions: torch.Tensor  # (2N-1, 3) shared rotated-ZH directions
+    dir_index: torch.Tensor  # (N**2,) direction of each lookup
+    band_of: torch.Tensor  # (N**2,) band of each lookup
+    views: WeightTable
+    param_range: Tuple[float, float]
+    params: Optional[WeightTable] = None
+
+
+def build_shading_tables(brdf: BRDF, order: int, view_samples: int = 64, azimuth_samples: int = 16,
+                         param_samples: Optional[int] = None, param_range: Optional[tuple] = None,
+                         slice_nodes: Optional[int] = None) -> ShadingTables:
+    """Tabulate :class:`ShadingTables` (``param_samples``: also the parameter table)."""
+    N = order
+    wt = build_weight_table(brdf, N, view_samples, azimuth_samples, n_theta=slice_nodes)
+    tables = ShadingTables(
+        brdf, N, zh_directions(N), torch.tensor([j for l in range(N) for j in range(2 * l + 1)]),
+        torch.tensor([l for l in range(N) for _ in range(2 * l + 1)]), wt,
+        tuple(brdf.param_range if param_range is None else param_range),
+    )
+    if param_samples is not None:
+        tables.params = build_param_table(tables, param_samples, view_samples, azimuth_samples, slice_nodes)
+    return tables
+
+
+def build_param_table(tables: ShadingTables, param_samples: int, view_samples: int, azimuth_samples: int,
+                      slice_nodes: Optional[int] = None) -> WeightTable:
+    """The weight table over view and parameter, ``param_samples`` nodes over ``tables.param_range``."""
+    b, (lo, hi) = tables.brdf, tables.param_range
+    u = torch.linspace(0, 1, param_samples, dtype=torch.float64)
+    vals = lo * (hi / lo) ** u if b.param_log else lo + (hi - lo) * u
+    return build_weight_table(b, tables.order, view_samples, azimuth_samples, vals.tolist(), n_theta=slice_nodes)
+
+
+def _param_coord(p: torch.Tensor, tables: ShadingTables) -> torch.Tensor:
+    """Parameter values as fractions ``[0, 1]`` of the tabulated range (geometric for ``param_log``)."""
+    lo, hi = tables.param_range
+    return (torch.log(p / lo) / math.log(hi / lo)) if tables.brdf.param_log else (p - lo) / (hi - lo)
+
+
+# ---------------------------------------------------------------------------------------------- parameters
+def _check_params(params, b: BRDF, normal: torch.Tensor, param_range) -> Tuple[Optional[torch.Tensor], object]:
+    """(param map (B, 1, H, W) or None, albedo float / map or None) of ``forward(params=...)``."""
+    if params is None:
+        return None, None
+    if not isinstance(params, dict):
+        raise TypeError(f"params must be a dict of per-pixel maps, got {type(params).__name__}")
+    allowed = {"albedo"} | ({b.param_name} if b.param_name else set())
+    for key in params:
+        if key not in allowed:
+            raise ValueError(f"params keys must be among {sorted(allowed)} for {type(b).__name__}, got {key!r}")
+    B, _, H, W = normal.shape
+    param_map = None
+    if b.param_name in params:
+        param_map = check_scalar_or_map(params[b.param_name], f"params[{b.param_name!r}]", normal, positive=True)
+        _check_param_range(param_map, b.param_name, param_range)
+        if not isinstance(param_map, torch.Tensor):
+            param_map = torch.full((1, 1, H, W), param_map, dtype=normal.dtype, device=normal.device)
+        param_map = param_map.expand(B, 1, H, W)
+    return param_map, (_check_albedo(params["albedo"], normal) if "albedo" in params else None)
+
+
+def _check_param_range(param_map, name: str, param_range) -> None:
+    if is_compiling():  # data-dependent (a host sync)
+        return
+    lo, hi = param_range
+    pmin = float(param_map.detach().min()) if isinstance(param_map, torch.Tensor) else param_map
+    pmax = float(param_map.detach().max()) if isinstance(param_map, torch.Tensor) else param_map
+    slack = 1e-5 * hi  # float32 rounding of values on the boundary
+    if pmin < lo - slack or pmax > hi + slack:
+        raise ValueError(f"params[{name!r}] must lie in the tabulated range [{lo}, {hi}], got [{pmin:.4g}, {pmax:.4g}]")
+
+
+def _check_albedo(a, normal: torch.Tensor):
+    B, _, H, W = normal.shape
+    if isinstance(a, torch.Tensor) and a.dim() == 4 and a.shape[1] == 3:
+        check_finite(a, "params['albedo']")
+        if a.shape[0] not in (1, B) or tuple(a.shape[2:]) != (H, W):
+            raise ValueError(f"params['albedo'] must have shape ({B}, 1 or 3, {H}, {W}), got {tuple(a.shape)}")
+        return a.to(normal.dtype)
+    return check_scalar_or_map(a, "params['albedo']", normal)
+
+
+# ---------------------------------------------------------------------------------------------- evaluators
+def shade_prefiltered(
+    env: PrefilteredEnvironment,
+    tables: ShadingTables,
+    normal: torch.Tensor,
+    view: torch.Tensor,
+    tangent: Optional[torch.Tensor] = None,
+    params: ParamsLike = None,
+    mask: Optional[torch.Tensor] = None,
+    *,
+    lookup: str = "table",
+    backend: str = "auto",
+    chunk: int = 16384,
+) -> torch.Tensor:
+    """Outgoing radiance ``(B, 3, H, W)`` of a G-buffer lit by a prefiltered environment (see :class:`SphericalIFD`).
+
+    Half/bfloat16 G-buffers are shaded in float32 and the result cast back.
+    """
+    b = tables.brdf
+    _check_gbuffer(normal, view, tangent, mask, need_tangent=not b.isotropic)
+    out_dtype = normal.dtype
+    dtype = out_dtype if out_dtype in (torch.float32, torch.float64) else torch.float32
+    normal, view = normal.to(dtype), view.to(dtype)
+    param_map, albedo = _check_params(params, b, normal, tables.param_range)
+    if param_map is not None and tables.params is None:
+        raise ValueError(f"params[{b.param_name!r}] needs the parameter table: build the tables with param_samples")
+    B, _, H, W = normal.shape
+    n, v = _pixels(normal), _pixels(view)
+    # isotropic BRDFs use the view-aligned frame (their table has no azimuth): the tangent is not needed
+    t = None if (tangent is None or b.isotropic) else _pixels(tangent.to(dtype))
+    p = None if param_map is None else _pixels(param_map)[:, 0]
+    idx = torch.arange(n.shape[0], device=normal.device)
+    if mask is not None:
+        idx = idx[_pixels(mask)[:, 0]]
+    grads = (normal, view, tangent, param_map, env.atlas, env.light_power)
+    fused = use_numba(backend, normal.device, dtype, grads, None if lookup == "table" else f"lookup={lookup!r}")
+    sub = (n[idx], v[idx], None if t is None else t[idx], None if p is None else p[idx])
+    vals = _shade_numba(env, tables, *sub) if fused else _shade_chunks(env, tables, *sub, lookup, chunk)
+    img = n.new_zeros(n.shape[0], 3).index_put((idx,), vals.to(dtype)).reshape(B, H, W, 3).permute(0, 3, 1, 2)
+    return (img if albedo is None else img * albedo).to(out_dtype)
+
+
+def _shade_chunks(env, tables, n, v, t, p, lookup: str, chunk: int) -> torch.Tensor:
+    pieces = [_shade(env, tables, n[s0:s0 + chunk], v[s0:s0 + chunk], None if t is None else t[s0:s0 + chunk],
+                     None if p is None else p[s0:s0 + chunk], lookup) for s0 in range(0, n.shape[0], chunk)]
+    return torch.cat(pieces) if pieces else n.new_zeros(0, 3)
+
+
+def _weight_table_numpy(wt: WeightTable, order: int) -> np.ndarray:
+    """``(P, A, V, C, N**2)`` float64 copy of a weight table for the kernel (cached on the table)."""
+    if wt._numpy is None:
+        C, S = wt.channels, order**2
+        wt._numpy = to_numpy(wt.table.reshape(C, S, *wt.table.shape[1:]).permute(2, 3, 4, 0, 1), np.float64)
+    return wt._numpy
+
+
+def _shade_numba(env: PrefilteredEnvironment, tables: ShadingTables, n, v, t, p) -> torch.Tensor:
+    """The fused CPU kernels (one compiled float64 signature; the caller casts back)."""
+    from ._shade_numba import MODEL_CODES, lights_kernel, shade_kernel
+
+    f64 = np.float64
+    wt = tables.views if p is None else tables.params
+    weights = _weight_table_numpy(wt, tables.order)
+    nn_, vv = to_numpy(n, f64), to_numpy(v, f64)
+    tt = nn_ if t is None else to_numpy(t, f64)
+    pc = np.zeros(1, dtype=f64) if p is None else to_numpy(_param_coord(p, tables) * (weights.shape[0] - 1), f64)
+    geo = [to_numpy(g, f64) for g in env.texel_geometry(tables.band_of.cpu())]
+    out = np.empty((nn_.shape[0], 3), dtype=f64)
+    shade_kernel(nn_, vv, tt, t is not None, pc, to_numpy(tables.directions, f64), to_numpy(tables.band_of, np.int64),
+                 to_numpy(tables.dir_index, np.int64), *geo, env.atlas_numpy(), weights, wt.theta_max, out)
+    spec = tables.brdf.fused_lights()
+    if env.light_dirs.shape[0] and spec is not None:
+        model, color, a1, a2 = spec
+        pv = np.zeros(1, dtype=f64) if p is None else to_numpy(p, f64)
+        lights_kernel(nn_, vv, tt, t is not None, pv, p is not None, to_numpy(env.light_dirs, f64),
+                      to_numpy(env.light_power, f64), MODEL_CODES[model], np.asarray(color, dtype=f64),
+                      float(a1), float(a2), out)
+    res = torch.from_numpy(out)
+    if env.light_dirs.shape[0] and spec is None:  # a BRDF without a fused form: its lights through eval
+        res = res + _chunked_lights(env, tables, n, v, t, p).to(res.dtype)
+    return res
+
+
+def _chunked_lights(env, tables, n, v, t, p, chunk: int = 16384) -> torch.Tensor:
+    lit = []
+    for s0 in range(0, n.shape[0], chunk):
+        sl = slice(s0, s0 + chunk)
+        x, y, wo = local_frames(n[sl], v[sl], None if t is None else t[sl])
+        val = _shade_lights(env, tables.brdf, n[sl], x, y, wo, None if p is None else p[sl])
+        lit.append(torch.where((wo[:, 2] > 0)[:, None], val, torch.zeros((), dtype=n.dtype)))
+    return torch.cat(lit) if lit else n.new_zeros(0, 3)
+
+
+def _weights(tables: ShadingTables, wo: torch.Tensor, p: Optional[torch.Tensor]) -> torch.Tensor:
+    """Interpolated IFD weights ``(C, s, P)`` for local views ``(P, 3)``."""
+    wt = tables.views if p is None else tables.params
+    table = wt.table.to(device=wo.device, dtype=wo.dtype)
+    gx = torch.atan2(torch.hypot(wo[:, 0], wo[:, 1]), wo[:, 2]) * (2 / wt.theta_max) - 1
+    P = wo.shape[0]
+    has_az = not tables.brdf.isotropic
+    gaz = torch.atan2(wo[:, 1].abs(), wo[:, 0].abs()) * (4 / math.pi) - 1 if has_az else None
+    gp = None if p is None else _param_coord(p, tables) * 2 - 1
+    if p is not None and has_az:
+        grid = torch.stack([gx, gaz, gp], -1).reshape(1, 1, 1, P, 3)
+        w = F.grid_sample(table[None], grid, mode="bilinear", padding_mode="border", align_corners=True)
+    else:
+        gy = gaz if has_az else (gp if p is not None else torch.zeros_like(gx))
+        tab = table[:, 0] if p is None else table[:, :, 0]
+        grid = torch.stack([gx, gy], -1).reshape(1, 1, P, 2)
+        w = F.grid_sample(tab[None], grid, mode="bilinear", padding_mode="border", align_corners=True)
+    return w.reshape(wt.channels, tables.order**2, P)
+
+
+def _band_values(env: PrefilteredEnvironment, tables: ShadingTables, D: torch.Tensor, lookup: str) -> torch.Tensor:
+    """Prefiltered band values ``(3, s, P)`` at the rotated directions ``D`` ``(2N-1, P, 3)``."""
+    dtype = D.dtype
+    if lookup == "table":
+        theta = torch.atan2(torch.hypot(D[..., 0], D[..., 1]), D[..., 2])  # (J, P)
+        phi = torch.atan2(D[..., 1], D[..., 0])
+        phi = torch.where(phi < 0, phi + 2 * math.pi, phi)
+        th, ph = theta[tables.dir_index], phi[tables.dir_index]  # (s, P)
+        sy, oy, sx, ox = env.grid_geometry(tables.band_of).to(dtype)[..., None]
+        grid = torch.stack([ph * sx + ox, th * sy + oy], -1)[None]
+        return F.grid_sample(env.atlas.to(dtype)[None], grid, mode="bilinear", padding_mode="border", align_corners=True)[0]
+    N = tables.order
+    Y = real_sh(D, N)  # (J, P, N^2)
+    e = (env.sh * band_scale(N, env.sh.dtype, env.sh.device)).to(dtype)
+    parts = [torch.einsum("jpm,cm->cjp", Y[: 2 * l + 1, :, l * l:(l + 1) ** 2], e[:, l * l:(l + 1) ** 2]) for l in range(N)]
+    return torch.cat(parts, 1)  # (3, s, P)
+
+
+def _shade(env: PrefilteredEnvironment, tables: ShadingTables, n, v, t, p, lookup: str) -> torch.Tensor:
+    """Differentiable shading of pixels ``(P, 3)`` (torch, any device)."""
+    dtype = n.dtype
+    x, y, wo = local_frames(n, v, t)
+    # IFD part: rotate the 2N-1 shared directions into each pixel's frame
+    Z = tables.directions.to(device=n.device, dtype=dtype)
+    D = Z[:, 0, None, None] * x[None] + Z[:, 1, None, None] * y[None] + Z[:, 2, None, None] * n[None]  # (J, P, 3)
+    out = (_band_values(env, tables, D, lookup) * _weights(tables, wo, p)).sum(1).transpose(0, 1)  # (P, 3)
+    if env.light_dirs.shape[0]:
+        out = out + _shade_lights(env, tables.brdf, n, x, y, wo, p)
+    return torch.where((wo[:, 2] > 0)[:, None], out, torch.zeros((), dtype=dtype, device=n.device))
+
+
+def _shade_lights(env: PrefilteredEnvironment, brdf: BRDF, n, x, y, wo, p) -> torch.Tensor:
+    L = env.light_dirs.to(n.dtype)
+    Phi = env.light_power.to(n.dtype)
+    wi = torch.stack([x @ L.T, y @ L.T, n @ L.T], -1)  # (P, K, 3)
+    rho = brdf.eval(wi, wo[:, None, :], None if p is None else p[:, None])  # (P, K, C)
+    rc = rho * wi[..., 2:3].clamp_min(0)
+    return rc[..., 0] @ Phi if rc.shape[-1] == 1 else torch.einsum("pkc,kc->pc", rc, Phi)
+
+
 # ---------------------------------------------------------------------------------------------- module
-class SphericalIFD(torch.nn.Module):
+class SphericalIFD(StatefulModule):
     """Shade G-buffers lit by an environment map with a BRDF, by spherical IFD (paper §4.2, §5.2).
 
     Parameters
@@ -179,6 +514,11 @@ class SphericalIFD(torch.nn.Module):
     per-pixel parameters and albedo.
     """
 
+    # float64 tables stay float64 under .half() / .float() (cast at use); only their device follows
+    _float64_buffers = ("directions", "weights")
+    _containers = ("_env", "_param_wt")
+    _float64_containers = ("_env", "_param_wt")
+
     def __init__(
         self,
         brdf: BRDF,
@@ -197,49 +537,23 @@ class SphericalIFD(torch.nn.Module):
         light_block: Union[int, str] = "auto",
     ):
         super().__init__()
-        if not isinstance(brdf, BRDF):
-            raise TypeError(f"brdf must be a torch_ifd.sphere BRDF (Lambert, GGX, ...), got {type(brdf).__name__}")
-        self.brdf = brdf
-        self.order = check_int(order, "order", minimum=1, maximum=MAX_IFD_ORDER)
-        self.lights = check_int(lights, "lights", minimum=0)
-        self.view_samples = check_int(view_samples, "view_samples", minimum=2)
-        self.azimuth_samples = check_int(azimuth_samples, "azimuth_samples", minimum=2)
-        self.param_samples = check_int(param_samples, "param_samples", minimum=2)
-        self.table_scale = check_real(table_scale, "table_scale", minimum=1.0)
-        if lookup not in ("table", "sh"):
-            raise ValueError(f"lookup must be 'table' or 'sh', got {lookup!r}")
-        self.lookup = lookup
-        if backend not in ("auto", "torch", "numba"):
-            raise ValueError(f"backend must be 'auto', 'torch' or 'numba', got {backend!r}")
-        self.backend = backend
-        if param_range is None:
-            self.param_range = tuple(brdf.param_range)
-        else:
-            if len(param_range) != 2:
-                raise ValueError(f"param_range must be (low, high), got {param_range!r}")
-            lo = check_real(param_range[0], "param_range[0]", minimum=0.0, strict_minimum=brdf.param_log)
-            hi = check_real(param_range[1], "param_range[1]", minimum=lo, strict_minimum=True)
-            self.param_range = (lo, hi)
-        self._numba_cache = {}
-        self.chunk = check_int(chunk, "chunk", minimum=1)
-        N = self.order
-        dirs = zh_directions(N)
-        self.register_buffer("directions", dirs, persistent=False)
-        self.register_buffer("dir_index", torch.tensor([j for l in range(N) for j in range(2 * l + 1)]), persistent=False)
-        self.register_buffer("band_of", torch.tensor([l for l in range(N) for _ in range(2 * l + 1)]), persistent=False)
-        if light_block != "auto":
-            light_block = check_int(light_block, "light_block", minimum=1)
-        self.light_block = light_block
-        self.slice_nodes = None if slice_nodes is None else check_int(slice_nodes, "slice_nodes", minimum=4)
-        wt = build_weight_table(brdf, N, self.view_samples, self.azimuth_samples, n_theta=self.slice_nodes)
-        self.table_seconds = wt.seconds
-        self._wt = wt
-        self.register_buffer("weights", wt.table, persistent=False)
-        self._param_wt = None
-        self.prefilter_seconds = None
-        # filled by prefilter(); buffers so that .to(device) moves them (rebuildable: not persistent)
-        for name in ("env_sh", "atlas", "light_dirs", "light_power"):
-            self.register_buffer(name, None, persistent=False)
+        opts = _check_options(brdf, order, lights, view_samples=view_samples, azimuth_samples=azimuth_samples,
+                              param_samples=param_samples, table_scale=table_scale, lookup=lookup, chunk=chunk,
+                              backend=backend, param_range=param_range, slice_nodes=slice_nodes, light_block=light_block)
+        for name, value in opts.items():
+            setattr(self, name, value)
+        tables = build_shading_tables(brdf, self.order, self.view_samples, self.azimuth_samples,
+                                      param_range=self.param_range, slice_nodes=self.slice_nodes)
+        self.register_buffer("directions", tables.directions, persistent=False)
+        self.register_buffer("dir_index", tables.dir_index, persistent=False)
+        self.register_buffer("band_of", tables.band_of, persistent=False)
+        self.register_buffer("weights", tables.views.table, persistent=False)
+        self._wt = tables.views
+        self._param_wt: Optional[WeightTable] = None
+        self._env: Optional[PrefilteredEnvironment] = None
+
+    def _after_apply(self) -> None:
+        self._wt = dataclasses.replace(self._wt, table=self.weights, _numpy=None)
 
     # ------------------------------------------------------------------ prefilter
     def prefilter(self, env: torch.Tensor) -> "SphericalIFD":
@@ -247,83 +561,39 @@ class SphericalIFD(torch.nn.Module):
 
         Negative values (lossy-compression noise) are clamped to 0. Differentiable in ``env``.
         """
-        import time
-
-        t0 = time.perf_counter()
         check_envmap(env)
-        e = clean_envmap(env.to(torch.float64))
-        h = e.shape[1]
-        block = self._block_for(h)
-        k = min(self.lights, (h // block) * (e.shape[2] // block) - 1)
-        if block == 1:
-            residual, ldirs, lpow = extract_lights(e, k, 1)
-        else:
-            # half the lights on single texels (compact, intense sources stay exact), half on clusters
-            # of the residual (large bright areas)
-            k1 = k // 2
-            r1, d1, p1 = extract_lights(e, k1, 1)
-            residual, d2, p2 = extract_lights(r1, k - k1, block)
-            ldirs, lpow = torch.cat([d1, d2]), torch.cat([p1, p2])
-        sh = sh_project(residual, self.order)
-        self.env_sh = sh
-        self.light_dirs, self.light_power = ldirs, lpow
-        if self.lookup == "table":
-            atlas = build_band_atlas(sh, self.order, self.table_scale)
-            self.atlas = atlas.atlas
-            self._atlas_geometry(atlas)
-        self._numba_cache = {}
-        self.prefilter_seconds = time.perf_counter() - t0
+        block = _light_block_for(self.light_block, self.brdf, env.shape[1])
+        self._env = prefilter_environment(env, self.order, self.lights, block, self.lookup, self.table_scale)
         return self
-
-    def _block_for(self, height: int) -> int:
-        if self.light_block != "auto":
-            b = self.light_block
-            if height % b:
-                raise ValueError(f"light_block {b} must divide the map height {height}")
-            return b
-        width = float(self.brdf.lobe_width(self.brdf.default_param()))
-        b = 1
-        while height % (2 * b) == 0 and 2 * b * math.pi / height <= width / 3:
-            b *= 2
-        return b
 
     def prefilter_sh(self, coeffs: torch.Tensor) -> "SphericalIFD":
         """Use a band-limited environment given by SH coefficients ``(3, >= order**2)`` (no lights)."""
         if not isinstance(coeffs, torch.Tensor) or coeffs.dim() != 2 or coeffs.shape[0] != 3 or coeffs.shape[1] < self.order**2:
             raise ValueError(f"coeffs must have shape (3, >= {self.order ** 2}), got {getattr(coeffs, 'shape', None)}")
-        sh = coeffs[:, : self.order**2].to(torch.float64)
-        self.env_sh = sh
-        self.light_dirs = sh.new_zeros(0, 3)
-        self.light_power = sh.new_zeros(0, 3)
-        if self.lookup == "table":
-            atlas = build_band_atlas(sh, self.order, self.table_scale)
-            self.atlas = atlas.atlas
-            self._atlas_geometry(atlas)
-        self._numba_cache = {}
+        self._env = environment_from_sh(coeffs, self.order, self.lookup, self.table_scale)
         return self
 
-    def _atlas_geometry(self, atlas) -> None:
-        ha, wa = atlas.atlas.shape[1:]
-        h = torch.tensor(atlas.heights, dtype=torch.float64)[self.band_of]
-        r0 = torch.tensor(atlas.row0, dtype=torch.float64)[self.band_of]
-        # texel row a <-> theta = pi (a - 0.5) / H_l; atlas row = r0 + a; normalised for align_corners=True
-        self._sy = (h / math.pi) * 2 / (ha - 1)
-        self._oy = (r0 + 0.5) * 2 / (ha - 1) - 1
-        self._sx = (2 * h / (2 * math.pi)) * 2 / (wa - 1)
-        self._ox = torch.full_like(h, 0.5 * 2 / (wa - 1) - 1)
-        # the same map in texel units, for the fused kernel
-        self._texel_geometry = (h / math.pi, r0 + 0.5, h / math.pi, torch.full_like(h, 0.5))
+    @property
+    def environment(self) -> Optional[PrefilteredEnvironment]:
+        """The :class:`PrefilteredEnvironment` of the last :meth:`prefilter` (None before)."""
+        return self._env
 
-    # ------------------------------------------------------------------ parameter tables
-    def _param_table(self):
-        if self._param_wt is None:
-            b = self.brdf
-            lo, hi = self.param_range
-            u = torch.linspace(0, 1, self.param_samples, dtype=torch.float64)
-            vals = lo * (hi / lo) ** u if b.param_log else lo + (hi - lo) * u
-            self._param_wt = build_weight_table(b, self.order, self.view_samples, self.azimuth_samples, vals.tolist(), n_theta=self.slice_nodes)
-            self.param_table_seconds = self._param_wt.seconds
-        return self._param_wt
+    # read-only views kept for code written against the attributes of earlier versions
+    env_sh = property(lambda self: None if self._env is None else self._env.sh)
+    atlas = property(lambda self: None if self._env is None else self._env.atlas)
+    light_dirs = property(lambda self: None if self._env is None else self._env.light_dirs)
+    light_power = property(lambda self: None if self._env is None else self._env.light_power)
+
+    def tables(self, with_param: bool = False) -> ShadingTables:
+        """The module's :class:`ShadingTables` (``with_param``: the parameter table too, built on first use)."""
+        t = ShadingTables(self.brdf, self.order, self.directions, self.dir_index, self.band_of, self._wt, self.param_range)
+        if with_param:
+            if self._param_wt is None:
+                self._param_wt = build_param_table(t, self.param_samples, self.view_samples, self.azimuth_samples,
+                                                   self.slice_nodes)
+                self._param_wt = apply_to_container(self._param_wt, lambda x: x.to(self.weights.device), keep_dtype=True)
+            t.params = self._param_wt
+        return t
 
     # ------------------------------------------------------------------ forward
     def forward(
@@ -348,233 +618,66 @@ class SphericalIFD(torch.nn.Module):
         mask : bool Tensor, shape (B, 1, H, W), optional
             Pixels to shade; others are 0 and their normals are not checked.
         """
-        if self.env_sh is None:
+        if self._env is None:
             raise RuntimeError("call prefilter(env) before shading")
-        b = self.brdf
-        _check_gbuffer(normal, view, tangent, mask, need_tangent=not b.isotropic)
-        dtype, dev = normal.dtype, normal.device
-        B, _, H, W = normal.shape
-        param_map, albedo = None, None
-        if params is not None:
-            if not isinstance(params, dict):
-                raise TypeError(f"params must be a dict of per-pixel maps, got {type(params).__name__}")
-            allowed = {"albedo"} | ({b.param_name} if b.param_name else set())
-            for key in params:
-                if key not in allowed:
-                    raise ValueError(f"params keys must be among {sorted(allowed)} for {type(b).__name__}, got {key!r}")
-            if b.param_name in params:
-                param_map = check_scalar_or_map(params[b.param_name], f"params[{b.param_name!r}]", normal, positive=True)
-                lo, hi = self.param_range
-                pmin = float(param_map.detach().min()) if isinstance(param_map, torch.Tensor) else param_map
-                pmax = float(param_map.detach().max()) if isinstance(param_map, torch.Tensor) else param_map
-                slack = 1e-5 * hi  # float32 rounding of values on the boundary
-                if pmin < lo - slack or pmax > hi + slack:
-                    raise ValueError(
-                        f"params[{b.param_name!r}] must lie in the tabulated range [{lo}, {hi}], got [{pmin:.4g}, {pmax:.4g}]"
-                    )
-                if not isinstance(param_map, torch.Tensor):
-                    param_map = torch.full((1, 1, H, W), param_map, dtype=dtype, device=dev)
-                param_map = param_map.expand(B, 1, H, W)
-            if "albedo" in params:
-                a = params["albedo"]
-                if isinstance(a, torch.Tensor) and a.dim() == 4 and a.shape[1] == 3:
-                    check_finite(a, "params['albedo']")
-                    if a.shape[0] not in (1, B) or tuple(a.shape[2:]) != (H, W):
-                        raise ValueError(f"params['albedo'] must have shape ({B}, 1 or 3, {H}, {W}), got {tuple(a.shape)}")
-                    albedo = a.to(dtype)
-                else:
-                    albedo = check_scalar_or_map(a, "params['albedo']", normal)
-        n, v = _pixels(normal), _pixels(view)
-        # isotropic BRDFs use the view-aligned frame (their table has no azimuth): the tangent is not needed
-        t = None if (tangent is None or b.isotropic) else _pixels(tangent.to(dtype))
-        p = None if param_map is None else _pixels(param_map)[:, 0]
-        sel = None if mask is None else _pixels(mask)[:, 0]
-        out = normal.new_zeros(n.shape[0], 3)
-        idx_all = torch.arange(n.shape[0], device=dev)
-        if sel is not None:
-            idx_all = idx_all[sel]
-        pieces = []
-        if self._use_numba(normal, view, tangent, param_map):
-            if idx_all.numel():
-                pieces.append((idx_all, self._shade_numba(n[idx_all], v[idx_all], None if t is None else t[idx_all],
-                                                          None if p is None else p[idx_all])))
-            idx_all = idx_all[:0]
-        for s0 in range(0, idx_all.numel(), self.chunk):
-            idx = idx_all[s0 : s0 + self.chunk]
-            pieces.append((idx, self._shade(n[idx], v[idx], None if t is None else t[idx], None if p is None else p[idx])))
-        if pieces:
-            idx = torch.cat([q[0] for q in pieces])
-            out = out.index_put((idx,), torch.cat([q[1] for q in pieces]))
-        img = out.reshape(B, H, W, 3).permute(0, 3, 1, 2)
-        if albedo is not None:
-            img = img * albedo
-        return img
+        with_param = isinstance(params, dict) and self.brdf.param_name is not None and self.brdf.param_name in params
+        return shade_prefiltered(self._env, self.tables(with_param), normal, view, tangent, params, mask,
+                                 lookup=self.lookup, backend=self.backend, chunk=self.chunk)
 
-    def _use_numba(self, *tensors) -> bool:
-        if self.lookup != "table" or self.backend == "torch":
-            return False
-        on_cpu = all(x is None or not isinstance(x, torch.Tensor) or x.device.type == "cpu" for x in tensors)
-        needs_grad = torch.is_grad_enabled() and (
-            any(isinstance(x, torch.Tensor) and x.requires_grad for x in tensors)
-            or (self.atlas is not None and self.atlas.requires_grad) or self.light_power.requires_grad
-        )
-        if self.backend == "numba":
-            if not on_cpu or needs_grad:
-                raise ValueError("backend='numba' needs CPU tensors and no autograd; use backend='torch' or 'auto'")
-            return True
-        return on_cpu and not needs_grad and self.atlas is not None
 
-    def _numba_arrays(self, dtype, with_param: bool):
-        key = (torch.float64, with_param)
-        if key not in self._numba_cache:
-            wt = self._param_table() if with_param else self._wt
-            C, S = wt.channels, self.order**2
-            tab = wt.table.reshape(C, S, *wt.table.shape[1:]).permute(2, 3, 4, 0, 1).contiguous()
-            npd = np.float64  # one compiled signature per kernel; results are cast back to the input dtype
-            geo = [g.numpy().astype(npd) for g in self._texel_geometry]
-            self._numba_cache[key] = dict(
-                dirs=self.directions.numpy().astype(npd),
-                band_of=self.band_of.numpy().astype(np.int64),
-                dir_of=self.dir_index.numpy().astype(np.int64),
-                geo=geo,
-                atlas=np.ascontiguousarray(self.atlas.detach().permute(1, 2, 0).numpy().astype(npd)),
-                weights=tab.numpy().astype(npd),
-                theta_max=wt.theta_max,
-                np_=tab.shape[0],
-            )
-        return self._numba_cache[key]
+_DEFAULTS = dict(view_samples=64, azimuth_samples=16, param_samples=16, table_scale=16.0, lookup="table",
+                 chunk=16384, backend="auto", param_range=None, slice_nodes=None, light_block="auto")
 
-    def _shade_numba(self, n, v, t, p) -> torch.Tensor:
-        from ._shade_numba import shade_kernel
 
-        dtype = n.dtype
-        arr = self._numba_arrays(dtype, p is not None)
-        npd = np.float64  # one compiled signature per kernel; results are cast back to the input dtype
-        nn = np.ascontiguousarray(n.detach().numpy().astype(npd))
-        vv = np.ascontiguousarray(v.detach().numpy().astype(npd))
-        tt = nn if t is None else np.ascontiguousarray(t.detach().numpy().astype(npd))
-        if p is not None:
-            lo, hi = self.param_range
-            u = (torch.log(p / lo) / math.log(hi / lo)) if self.brdf.param_log else (p - lo) / (hi - lo)
-            pc = np.ascontiguousarray((u * (arr["np_"] - 1)).detach().numpy().astype(npd))
-        else:
-            pc = np.zeros(1, dtype=npd)
-        out = np.empty((nn.shape[0], 3), dtype=npd)
-        sy, oy, sx, ox = arr["geo"]
-        shade_kernel(nn, vv, tt, t is not None, pc, arr["dirs"], arr["band_of"], arr["dir_of"], sy, oy, sx, ox,
-                     arr["atlas"], arr["weights"], arr["theta_max"], out)
-        res = torch.from_numpy(out)
-        spec = self._light_kernel_spec()
-        if self.light_dirs.shape[0] and spec is not None:
-            from ._shade_numba import lights_kernel
+def _check_options(brdf: BRDF, order: int, lights: int, **opts) -> dict:
+    """The validated arguments of :class:`SphericalIFD` / :func:`spherical_ifd`, by attribute name."""
+    unknown = set(opts) - set(_DEFAULTS)
+    if unknown:
+        raise TypeError(f"unexpected keyword arguments {sorted(unknown)}; known: {sorted(_DEFAULTS)}")
+    o = {**_DEFAULTS, **opts}
+    if not isinstance(brdf, BRDF):
+        raise TypeError(f"brdf must be a torch_ifd.sphere BRDF (Lambert, GGX, ...), got {type(brdf).__name__}")
+    if o["lookup"] not in ("table", "sh"):
+        raise ValueError(f"lookup must be 'table' or 'sh', got {o['lookup']!r}")
+    block = o["light_block"] if o["light_block"] == "auto" else check_int(o["light_block"], "light_block", minimum=1)
+    return dict(
+        brdf=brdf,
+        order=check_int(order, "order", minimum=1, maximum=MAX_IFD_ORDER),
+        lights=check_int(lights, "lights", minimum=0),
+        view_samples=check_int(o["view_samples"], "view_samples", minimum=2),
+        azimuth_samples=check_int(o["azimuth_samples"], "azimuth_samples", minimum=2),
+        param_samples=check_int(o["param_samples"], "param_samples", minimum=2),
+        table_scale=check_real(o["table_scale"], "table_scale", minimum=1.0),
+        lookup=o["lookup"],
+        backend=check_backend(o["backend"]),
+        param_range=_check_param_range_arg(o["param_range"], brdf),
+        chunk=check_int(o["chunk"], "chunk", minimum=1),
+        light_block=block,
+        slice_nodes=None if o["slice_nodes"] is None else check_int(o["slice_nodes"], "slice_nodes", minimum=4),
+    )
 
-            code, color, a1, a2 = spec
-            if p is not None:
-                pv = np.ascontiguousarray(p.detach().numpy().astype(npd))
-            else:
-                pv = np.zeros(1, dtype=npd)
-            lights_kernel(nn, vv, tt, t is not None, pv, p is not None,
-                          np.ascontiguousarray(self.light_dirs.detach().numpy().astype(npd)),
-                          np.ascontiguousarray(self.light_power.detach().numpy().astype(npd)),
-                          code, np.asarray(color, dtype=npd), float(a1), float(a2), out)
-            return torch.from_numpy(out).to(dtype)
-        if self.light_dirs.shape[0]:
-            lit = []
-            for s0 in range(0, n.shape[0], self.chunk):
-                sl = slice(s0, s0 + self.chunk)
-                x, y, wo = local_frames(n[sl], v[sl], None if t is None else t[sl])
-                val = self._shade_lights(n[sl], x, y, wo, None if p is None else p[sl])
-                lit.append(torch.where((wo[:, 2] > 0)[:, None], val, torch.zeros((), dtype=dtype)))
-            res = res + torch.cat(lit).to(res.dtype)
-        return res.to(dtype)
 
-    def _light_kernel_spec(self):
-        """(code, RGB colour, a1, a2) of an analytic BRDF for the fused light kernel, else None."""
-        from . import brdf as B
-        from ._shade_numba import ANISO_GGX, GGX_CODE, LAMBERT, PHONG
+def _check_param_range_arg(param_range, brdf: BRDF) -> Tuple[float, float]:
+    if param_range is None:
+        return tuple(brdf.param_range)
+    if len(param_range) != 2:
+        raise ValueError(f"param_range must be (low, high), got {param_range!r}")
+    lo = check_real(param_range[0], "param_range[0]", minimum=0.0, strict_minimum=brdf.param_log)
+    hi = check_real(param_range[1], "param_range[1]", minimum=lo, strict_minimum=True)
+    return (lo, hi)
 
-        b = self.brdf
-        rgb = lambda c: tuple(c) * 3 if len(c) == 1 else tuple(c)  # noqa: E731
-        if type(b) is B.Lambert:
-            return LAMBERT, rgb(b.albedo), 0.0, 0.0
-        if type(b) is B.Phong:
-            return PHONG, rgb(b.albedo), b.exponent, 0.0
-        if type(b) is B.GGX:
-            return GGX_CODE, rgb(b.f0), b.alpha, 0.0
-        if type(b) is B.AnisotropicGGX:
-            return ANISO_GGX, rgb(b.f0), b.alpha_u, b.alpha_v
-        return None
 
-    def _weights(self, wo: torch.Tensor, p: Optional[torch.Tensor]) -> torch.Tensor:
-        """Interpolated IFD weights ``(C, s, P)`` for local views ``(P, 3)``."""
-        dtype = wo.dtype
-        wt = self._wt if p is None else self._param_table()
-        table = (self.weights if p is None else wt.table.to(wo.device)).to(dtype)
-        theta_o = torch.atan2(torch.hypot(wo[:, 0], wo[:, 1]), wo[:, 2])
-        gx = theta_o * (2 / wt.theta_max) - 1
-        P = wo.shape[0]
-        has_az = not self.brdf.isotropic
-        if has_az:
-            gaz = torch.atan2(wo[:, 1].abs(), wo[:, 0].abs()) * (4 / math.pi) - 1
-        if p is not None:
-            lo, hi = self.param_range
-            u = (torch.log(p / lo) / math.log(hi / lo)) if self.brdf.param_log else (p - lo) / (hi - lo)
-            gp = u * 2 - 1
-        if p is not None and has_az:
-            grid = torch.stack([gx, gaz, gp], -1).reshape(1, 1, 1, P, 3)
-            w = F.grid_sample(table[None], grid, mode="bilinear", padding_mode="border", align_corners=True)
-        else:
-            gy = gaz if has_az else (gp if p is not None else torch.zeros_like(gx))
-            tab = table[:, 0] if p is None or has_az else table[:, :, 0]
-            if p is None and has_az:
-                tab = table[:, 0]
-            grid = torch.stack([gx, gy], -1).reshape(1, 1, P, 2)
-            w = F.grid_sample(tab[None], grid, mode="bilinear", padding_mode="border", align_corners=True)
-        return w.reshape(wt.channels, self.order**2, P)
-
-    def _shade(self, n, v, t, p) -> torch.Tensor:
-        dtype = n.dtype
-        x, y, wo = local_frames(n, v, t)
-        front = wo[:, 2] > 0
-        out = n.new_zeros(n.shape[0], 3)
-        # IFD part: rotate the 2N-1 shared directions into each pixel's frame
-        Z = self.directions.to(dtype)
-        D = Z[:, 0, None, None] * x[None] + Z[:, 1, None, None] * y[None] + Z[:, 2, None, None] * n[None]  # (J, P, 3)
-        w = self._weights(wo, p)  # (C, s, P)
-        if self.lookup == "table":
-            theta = torch.atan2(torch.hypot(D[..., 0], D[..., 1]), D[..., 2])  # (J, P)
-            phi = torch.atan2(D[..., 1], D[..., 0])
-            phi = torch.where(phi < 0, phi + 2 * math.pi, phi)
-            th, ph = theta[self.dir_index], phi[self.dir_index]  # (s, P)
-            gy = th * self._sy.to(dtype)[:, None] + self._oy.to(dtype)[:, None]
-            gx = ph * self._sx.to(dtype)[:, None] + self._ox.to(dtype)[:, None]
-            grid = torch.stack([gx, gy], -1)[None]
-            f = F.grid_sample(self.atlas.to(dtype)[None], grid, mode="bilinear", padding_mode="border", align_corners=True)[0]
-        else:
-            N = self.order
-            Y = real_sh(D, N)  # (J, P, N^2)
-            e = (self.env_sh * band_scale(N, self.env_sh.dtype, self.env_sh.device)).to(dtype)
-            parts = []
-            for l in range(N):
-                sl = slice(l * l, (l + 1) ** 2)
-                parts.append(torch.einsum("jpm,cm->cjp", Y[: 2 * l + 1, :, sl], e[:, sl]))
-            f = torch.cat(parts, 1)  # (3, s, P)
-        out = (f * w).sum(1).transpose(0, 1)  # (P, 3)
-        if self.light_dirs.shape[0]:
-            out = out + self._shade_lights(n, x, y, wo, p)
-        return torch.where(front[:, None], out, torch.zeros((), dtype=dtype, device=n.device))
-
-    def _shade_lights(self, n, x, y, wo, p) -> torch.Tensor:
-        dtype = n.dtype
-        L = self.light_dirs.to(dtype)
-        Phi = self.light_power.to(dtype)
-        K = L.shape[0]
-        wi = torch.stack([x @ L.T, y @ L.T, n @ L.T], -1)  # (P, K, 3)
-        rho = self.brdf.eval(wi, wo[:, None, :], None if p is None else p[:, None])  # (P, K, C)
-        rc = rho * wi[..., 2:3].clamp_min(0)
-        if rc.shape[-1] == 1:
-            return rc[..., 0] @ Phi
-        return torch.einsum("pkc,kc->pc", rc, Phi)
+def _light_block_for(light_block, brdf: BRDF, height: int) -> int:
+    """Size of the light clusters (see ``SphericalIFD(light_block=...)``)."""
+    if light_block != "auto":
+        if height % light_block:
+            raise ValueError(f"light_block {light_block} must divide the map height {height}")
+        return light_block
+    width = float(brdf.lobe_width(brdf.default_param()))
+    b = 1
+    while height % (2 * b) == 0 and 2 * b * math.pi / height <= width / 3:
+        b *= 2
+    return b
 
 
 def spherical_ifd(
@@ -589,8 +692,21 @@ def spherical_ifd(
     mask: Optional[torch.Tensor] = None,
     **kwargs,
 ) -> torch.Tensor:
-    """Functional form: ``SphericalIFD(brdf, order, lights, **kwargs).prefilter(env)(normal, view, tangent, params, mask)``."""
-    return SphericalIFD(brdf, order, lights, **kwargs).prefilter(env)(normal, view, tangent, params, mask)
+    """Functional form of :class:`SphericalIFD` (same arguments): tabulates, prefilters and shades once.
+
+    Builds the tables (:func:`build_shading_tables`) and the environment
+    (:func:`prefilter_environment`) and calls :func:`shade_prefiltered`; keep a
+    :class:`SphericalIFD` to shade many G-buffers with one BRDF and map.
+    """
+    o = _check_options(brdf, order, lights, **kwargs)
+    with_param = isinstance(params, dict) and brdf.param_name is not None and brdf.param_name in params
+    tables = build_shading_tables(brdf, o["order"], o["view_samples"], o["azimuth_samples"],
+                                  o["param_samples"] if with_param else None, o["param_range"], o["slice_nodes"])
+    check_envmap(env)
+    block = _light_block_for(o["light_block"], brdf, env.shape[1])
+    pre = prefilter_environment(env, o["order"], o["lights"], block, o["lookup"], o["table_scale"])
+    return shade_prefiltered(pre, tables, normal, view, tangent, params, mask, lookup=o["lookup"],
+                             backend=o["backend"], chunk=o["chunk"])
 
 
 def shade_reference(

@@ -97,7 +97,7 @@ class WeightTable:
     theta_max: float
     param_values: Optional[torch.Tensor]
     param_log: bool
-    seconds: float = 0.0
+    _numpy: Optional[np.ndarray] = None  # the kernel's copy (see shading._weight_table_numpy)
 
 
 def build_weight_table(
@@ -109,9 +109,6 @@ def build_weight_table(
     n_theta: Optional[int] = None,
 ) -> WeightTable:
     """Tabulate the IFD weights of a BRDF (float64). See :class:`WeightTable` for the layout."""
-    import time
-
-    t0 = time.perf_counter()
     nv = int(view_samples)
     theta_max = math.pi / 2 * (1 - 1 / (2 * nv))  # last node half a cell before grazing
     th = torch.linspace(0, theta_max, nv, dtype=torch.float64)
@@ -134,7 +131,7 @@ def build_weight_table(
     tab = torch.stack(blocks, 0)  # (P, A, V, C, s)
     tab = tab.permute(3, 4, 0, 1, 2).reshape(brdf.channels * order * order, len(params), na, nv).contiguous()
     pv = None if param_values is None else torch.tensor(params, dtype=torch.float64)
-    return WeightTable(tab, brdf.channels, order, theta_max, pv, brdf.param_log, time.perf_counter() - t0)
+    return WeightTable(tab, brdf.channels, order, theta_max, pv, brdf.param_log)
 
 
 @dataclass

@@ -23,17 +23,15 @@ derivatives have wrong signs and uneven scaling (kornia PR #4683, issue #4710).
 """
 from __future__ import annotations
 
-import hashlib
 import math
-import os
 from functools import lru_cache
-from pathlib import Path
-from typing import Callable, Tuple, Union
+from typing import Tuple, Union
 
 import torch
 from kornia.filters import filter2d_separable
 
 from ._checks import check_image, check_real, check_scalar_or_map
+from .decomposition_cache import FITTER_VERSIONS, cached_decomposition
 
 __all__ = ["hessian", "ifd_hessian", "structure_tensor", "eigen2x2", "gaussian_kernels1d"]
 
@@ -221,49 +219,13 @@ def eigen2x2(tensor: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Te
 _BASE_SIGMA = 2.0
 
 
-#: decompositions shipped with the package (rebuilt with ``python -m torch_ifd.smoothing``)
-PACKAGED_DECOMPOSITIONS = Path(__file__).parent / "data" / "decompositions"
-
-
-def decomposition_cache_dir() -> Path:
-    """Where fitted decompositions are cached: ``$TORCH_IFD_CACHE`` or ``~/.cache/torch_ifd``."""
-    root = os.environ.get("TORCH_IFD_CACHE")
-    if root:
-        return Path(root)
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "torch_ifd"
-
-
-def cached_decomposition(spec: tuple, fit: Callable[[], object], prefix: str):
-    """Load a decomposition identified by ``spec`` (packaged, then user cache) or fit and cache it."""
-    from .planar import Decomposition2d
-
-    name = f"{prefix}_{hashlib.sha1(repr(spec).encode()).hexdigest()[:12]}.pt"
-    for folder in (PACKAGED_DECOMPOSITIONS, decomposition_cache_dir()):
-        path = folder / name
-        if path.is_file():
-            try:
-                return Decomposition2d.load(path)
-            except Exception:  # stale or corrupt entry: refit below
-                pass
-    dec = fit()
-    try:
-        path = decomposition_cache_dir() / name
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".tmp{os.getpid()}")
-        dec.save(tmp)
-        os.replace(tmp, path)
-    except OSError:  # read-only home: the in-memory cache still works
-        pass
-    return dec
-
-
 def hessian_decomposition_specs(terms: int):
     """The (spec, fit) pairs of the xx and xy filters used by :func:`ifd_hessian`."""
     from .planar import decompose2d, gaussian_derivative
 
     out = []
     for order in ("xx", "xy"):
-        spec = ("gaussian_derivative", _BASE_SIGMA, order, int(terms), "decompose2d/1")
+        spec = ("gaussian_derivative", _BASE_SIGMA, order, int(terms), FITTER_VERSIONS["decompose2d"])
         out.append((spec, (lambda o=order: decompose2d(gaussian_derivative(_BASE_SIGMA, order=o), terms=terms))))
     return out
 
