@@ -24,7 +24,6 @@ import argparse
 import math
 import time
 
-import numpy as np
 import torch
 import os as _os
 import sys as _sys
@@ -53,6 +52,7 @@ from torch_ifd.sphere import (
     sphere_gbuffer,
 )
 from torch_ifd.sphere.merl import merl_table_from_brdf
+from torch_ifd.sphere.quadrature import hemisphere_quadrature
 
 
 def rel_rmse(a, ref, mask):
@@ -140,13 +140,7 @@ def section_accuracy(heights=(64, 128), size=24, names=None):
 
 
 def _band_limited_oracle(coeffs, order, n, v, brdf, nq=160):
-    x, w = np.polynomial.legendre.leggauss(nq)
-    th = torch.tensor((x + 1) * math.pi / 4)
-    wt = torch.tensor(w * math.pi / 4) * torch.sin(th)
-    nph = 2 * nq
-    ph = 2 * math.pi * (torch.arange(nph, dtype=torch.float64) + 0.5) / nph
-    loc = torch.stack([torch.sin(th)[:, None] * torch.cos(ph), torch.sin(th)[:, None] * torch.sin(ph), torch.cos(th)[:, None].expand(-1, nph)], -1)
-    wq = wt[:, None] * (2 * math.pi / nph)
+    loc, wq = hemisphere_quadrature(nq)
     out = []
     for p in range(n.shape[0]):
         nn, vv = n[p], v[p]
@@ -226,12 +220,8 @@ def section_splitsum(size=512, acc_size=32, height=128):
     # directional albedo LUT over view elevation
     th = torch.linspace(0, math.pi / 2 * 0.999, 64, dtype=torch.float64)
     views = torch.stack([torch.sin(th), 0 * th, torch.cos(th)], -1)
-    x, w = np.polynomial.legendre.leggauss(200)
-    ti = torch.tensor((x + 1) * math.pi / 4)
-    wt = torch.tensor(w * math.pi / 4) * torch.sin(ti)
-    phi = 2 * math.pi * (torch.arange(400, dtype=torch.float64) + 0.5) / 400
-    di = torch.stack([torch.sin(ti)[:, None] * torch.cos(phi), torch.sin(ti)[:, None] * torch.sin(phi), torch.cos(ti)[:, None].expand(-1, 400)], -1)
-    lut = torch.stack([((brdf.eval(di, vv.expand_as(di))[..., 0] * di[..., 2]) * wt[:, None] * (2 * math.pi / 400)).sum() for vv in views])
+    di, wq = hemisphere_quadrature(200)
+    lut = torch.stack([((brdf.eval(di, vv.expand_as(di))[..., 0] * di[..., 2]) * wq).sum() for vv in views])
 
     t0 = time.perf_counter()
     pre = prefiltered_radiance(env_full.double()[:, ::4, ::4].contiguous()).float()  # 128x256 source for speed

@@ -44,15 +44,7 @@ def _psnr(fit, g, derivative=False):
     return 10 * np.log10(peak**2 / np.mean((a - b) ** 2))
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny products: intra-op threads only add overhead (a lot on a loaded machine); restored after."""
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(saved)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 # ------------------------------------------------------------------------- dictionary

@@ -11,8 +11,8 @@ from torch_ifd.smoothing import (
     ASPECTS,
     FAMILY_SIGMA,
     AnisotropicSmoothing,
-    _aspect_to_param,
-    _base_sigma,
+    aspect_to_param,
+    base_sigma,
     anisotropic_smooth,
     estimate_noise_sigma,
     smoothing_family,
@@ -65,13 +65,13 @@ def test_matches_brute_force_per_pixel_filter():
     noise = torch.tensor([0.08])
     angle, aspect, weight = smoothing_guidance(noisy, noise)
     # the exact reference at the family's interpolated aspect: snap params to members to compare kernels
-    p = _aspect_to_param(aspect).round()
+    p = aspect_to_param(aspect).round()
     aspect_snapped = torch.tensor(ASPECTS)[p.long()]
-    sigma_along = float(_base_sigma(noise)[0])
+    sigma_along = float(base_sigma(noise)[0])
     ref = _brute_force(noisy, angle, aspect_snapped, sigma_along, weight)
-    from torch_ifd.smoothing import _family_module
+    from torch_ifd.smoothing import family_filter
 
-    layer = _family_module(24, torch.float64, "cpu")
+    layer = family_filter(24, torch.float64, "cpu")
     ifd = layer(noisy.double(), angle=angle.double(), scale=sigma_along / FAMILY_SIGMA, param=p.double())
     ifd = noisy.double() + weight.double() * (ifd - noisy.double())
     change = (ref - noisy.double()).norm()
@@ -91,7 +91,7 @@ def test_constant_image_stays_constant():
 def test_strength_zero_is_isotropic_gaussian():
     _, noisy = _noisy_step(48, 48, seed=2, dtype=torch.float64)
     out = anisotropic_smooth(noisy, noise_sigma=0.05, strength=0.0)
-    ref = gaussian_filter(noisy[0, 0].numpy(), sigma=float(_base_sigma(torch.tensor(0.05))), mode="mirror", truncate=4)
+    ref = gaussian_filter(noisy[0, 0].numpy(), sigma=float(base_sigma(torch.tensor(0.05))), mode="mirror", truncate=4)
     inner = (slice(8, -8), slice(8, -8))
     err = np.abs(out[0, 0].numpy()[inner] - ref[inner]).max()
     assert err < 0.02, err  # vs noise of 0.08 and a smoothing change of ~0.07
@@ -224,3 +224,9 @@ def test_errors():
         estimate_noise_sigma(torch.rand(1, 1, 1, 8))
     with pytest.raises(ValueError, match="guidance"):
         AnisotropicSmoothing(guidance="x")
+
+
+def test_guidance_is_validated():
+    # before: smoothing_guidance(guidance="sobel") silently ran the Hessian branch
+    with pytest.raises(ValueError, match="guidance must be one of"):
+        smoothing_guidance(torch.rand(1, 1, 16, 16), torch.tensor([0.05]), guidance="sobel")

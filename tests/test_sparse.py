@@ -8,15 +8,7 @@ from sklearn.linear_model import Lasso, MultiTaskLasso
 from torch_ifd.sparse import debias, group_soft_threshold, operator_norm_squared, soft_threshold, sparsa
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny products: intra-op threads only add overhead (a lot on a loaded machine); restored after."""
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(saved)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tests/conftest.py
 
 
 def _problem(m=40, n=60, seed=0, P=None):

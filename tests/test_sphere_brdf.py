@@ -1,21 +1,15 @@
 """Analytic BRDFs: normalisation, reciprocity, symmetries, limits and errors (by quadrature)."""
 import math
 
-import numpy as np
 import pytest
 import torch
 
 from torch_ifd.sphere import GGX, AnisotropicGGX, Lambert, Phong
+from torch_ifd.sphere.quadrature import hemisphere_quadrature
 
 
 def _hemisphere(n=200):
-    x, w = np.polynomial.legendre.leggauss(n)
-    th = torch.tensor((x + 1) * math.pi / 4)
-    wt = torch.tensor(w * math.pi / 4) * torch.sin(th)
-    nph = 2 * n
-    ph = 2 * math.pi * (torch.arange(nph, dtype=torch.float64) + 0.5) / nph
-    d = torch.stack([torch.sin(th)[:, None] * torch.cos(ph), torch.sin(th)[:, None] * torch.sin(ph), torch.cos(th)[:, None].expand(-1, nph)], -1)
-    return d, (wt[:, None] * (2 * math.pi / nph)).expand(-1, nph)
+    return hemisphere_quadrature(n)
 
 
 def _albedo(brdf, wo, n=200):

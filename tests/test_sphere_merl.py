@@ -53,9 +53,9 @@ def test_genuine_size_file_and_lookup(tmp_path):
     th = ((i + 0.5) / 90) ** 2 * (math.pi / 2)
     td = (j + 0.5) / 90 * (math.pi / 2)
     pd = (k + 0.5) / 180 * math.pi
-    from torch_ifd.sphere.merl import _directions_from_half_diff
+    from torch_ifd.sphere.merl import directions_from_half_diff
 
-    wi, wo = _directions_from_half_diff(th.double(), td.double(), pd.double())
+    wi, wo = directions_from_half_diff(th.double(), td.double(), pd.double())
     up = (wi[:, 2] > 0) & (wo[:, 2] > 0)
     assert torch.allclose(m.eval(wi[up], wo[up]), brdf.eval(wi[up], wo[up]).expand(-1, 3) if brdf.channels == 1 else brdf.eval(wi[up], wo[up]), rtol=1e-9)
     # random directions: nearest-bin values are close to the analytic BRDF for this smooth lobe

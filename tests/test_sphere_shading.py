@@ -2,11 +2,11 @@
 brute-force quadrature, float32, backends, gradients, spatially varying parameters, bad input."""
 import math
 
-import numpy as np
 import pytest
 import torch
 
 import torch_ifd as ifd
+from torch_ifd.sphere.quadrature import hemisphere_quadrature
 from torch_ifd.sphere import (
     GGX,
     AnisotropicGGX,
@@ -101,13 +101,7 @@ def test_rotation_invariance_float64():
 def _band_limited_oracle(coeffs, order, n, v, brdf, nq=120):
     """∫ E(ω) ρ max(n·ω,0) dω for an order-N band-limited E: by orthogonality this *is* the order-N
     band-limited shading. Gauss–Legendre × uniform quadrature over each pixel's upper hemisphere."""
-    x, w = np.polynomial.legendre.leggauss(nq)
-    th = torch.tensor((x + 1) * math.pi / 4)
-    wt = torch.tensor(w * math.pi / 4) * torch.sin(th)
-    nph = 2 * nq
-    ph = 2 * math.pi * (torch.arange(nph, dtype=torch.float64) + 0.5) / nph
-    loc = torch.stack([torch.sin(th)[:, None] * torch.cos(ph), torch.sin(th)[:, None] * torch.sin(ph), torch.cos(th)[:, None].expand(-1, nph)], -1)
-    wq = wt[:, None] * (2 * math.pi / nph)
+    loc, wq = hemisphere_quadrature(nq)
     out = []
     for p in range(n.shape[0]):
         nn, vv = n[p], v[p]

@@ -85,3 +85,10 @@ def test_float64_tables_kept_under_half_and_moved_state_still_shades():
     assert got.dtype == torch.float16
     assert float((got.float() - want).abs().max()) < 2e-2 * float(want.abs().max())
     assert torch.allclose(shader.float()(gb["normal"].float(), gb["view"].float(), mask=gb["mask"]), want)
+
+
+def test_exact_filter2d_allocates_on_the_input_device():
+    # before: out and the window offsets were CPU tensors whatever the input's device
+    img = torch.rand(1, 2, 6, 7, device="meta")
+    out = ifd.exact_filter2d(img, ifd.anisotropic_gaussian_fn(1.5, 1.0), 3, angle=0.3)
+    assert out.device.type == "meta" and out.shape == (1, 2, 6, 7)

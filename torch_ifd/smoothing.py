@@ -34,6 +34,9 @@ __all__ = [
     "estimate_noise_sigma",
     "smoothing_family",
     "smoothing_guidance",
+    "family_filter",
+    "aspect_to_param",
+    "base_sigma",
 ]
 
 ScalarOrMap = Union[float, torch.Tensor]
@@ -58,6 +61,14 @@ FLAT_TAU = 0.5
 FLAT_RHO = 3.0
 #: exponent of the texture weight (1 + g (E2 - 1)_+) ** -TEXTURE_EXPONENT blending back to the input
 TEXTURE_EXPONENT = 0.5
+#: Gaussian scales (pixels) of the structure-tensor guidance: derivatives and their averaging
+GUIDE_DERIVATIVE_SIGMA = 1.0
+GUIDE_INTEGRATION_SIGMA = 1.5
+#: derivative scale of the flat-region structure tensor (averaged at FLAT_RHO)
+FLAT_DERIVATIVE_SIGMA = 1.0
+#: reach of a Gaussian kernel, in sigmas, as the tiling halo counts it
+DERIVATIVE_REACH = 4.0
+INTEGRATION_REACH = 6.0
 _GUIDANCE = ("structure", "hessian")
 
 
@@ -150,13 +161,14 @@ def _unit_sum(dec):
 
 
 @lru_cache(maxsize=8)
-def _family_module(terms: int, dtype: torch.dtype, device: str):
+def family_filter(terms: int, dtype: torch.dtype, device: str):
+    """The :class:`~torch_ifd.IFDFilter2d` of :func:`smoothing_family` (unit-sum members), built once per dtype/device."""
     from .planar import IFDFilter2d
 
     return IFDFilter2d(_unit_sum(smoothing_family(terms))).to(device=device, dtype=dtype)
 
 
-def _aspect_to_param(aspect: torch.Tensor) -> torch.Tensor:
+def aspect_to_param(aspect: torch.Tensor) -> torch.Tensor:
     """Fractional member index of an aspect ratio (members are geometric in aspect)."""
     step = math.log(ASPECTS[1])
     p = torch.log(aspect.clamp(1.0, ASPECTS[-1])) / step
@@ -171,8 +183,8 @@ def smoothing_guidance(
     noise_sigma: torch.Tensor,
     strength: float = 1.0,
     guidance: str = "structure",
-    derivative_sigma: float = 1.0,
-    integration_sigma: float = 1.5,
+    derivative_sigma: float = GUIDE_DERIVATIVE_SIGMA,
+    integration_sigma: float = GUIDE_INTEGRATION_SIGMA,
     hessian_sigma: ScalarOrMap = 2.0,
 ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     r"""Per-pixel filter orientation, aspect ratio and smoothing weight from local image structure.
@@ -206,35 +218,42 @@ def smoothing_guidance(
         eigenvalue over its noise expectation: corners and texture (structure in both directions)
         are smoothed less, the output there is blended back toward the input.
     """
-    C = image.shape[1]
+    guidance = _check_guidance(guidance)
     var = noise_sigma.to(image.dtype).clamp_min(1e-8).view(-1, 1, 1) ** 2
-    g0, g1, g2 = gaussian_kernels1d(derivative_sigma)
     if guidance == "structure":
-        J = structure_tensor(image, sigma=derivative_sigma, rho=integration_sigma,
-                             border_type=_border(image, 4 * max(derivative_sigma, integration_sigma)))[:, 0]
-        lam1, lam2, theta = eigen2x2(J)
-        # E[fx^2] of white noise after the derivative filter, summed over channels
-        nu = float((g1**2).sum() * (g0**2).sum()) * C
-        energy = (lam1 - lam2).clamp_min(0) / (nu * var) + 1.0
-        texture = lam2.clamp_min(0) / (nu * var)
-        along = theta + math.pi / 2  # lam1's eigenvector is the gradient: smooth orthogonally to it
+        along, energy, texture = _structure_guidance(image, var, derivative_sigma, integration_sigma)
     else:
-        Hs = ifd_hessian(image, sigma=hessian_sigma).sum(dim=1)  # IFD, shared over channels
-        lam1, lam2, theta = eigen2x2(Hs)
-        # the eigenvector of the eigenvalue of largest magnitude points across a ridge
-        big_is_lam1 = lam1.abs() >= lam2.abs()
-        across = torch.where(big_is_lam1, theta, theta + math.pi / 2)
-        # variance of d2/dx2 (G_s * white noise) per unit noise variance: 3 / (16 pi s^6)
-        s6 = hessian_sigma[:, 0] ** 6 if isinstance(hessian_sigma, torch.Tensor) else float(hessian_sigma) ** 6
-        nu = 3.0 / (16 * math.pi * s6) * C
-        big = torch.maximum(lam1.abs(), lam2.abs())
-        small = torch.minimum(lam1.abs(), lam2.abs())
-        energy = (big - small) ** 2 / (nu * var) + 1.0
-        texture = small**2 / (nu * var)
-        along = across + math.pi / 2
+        along, energy, texture = _hessian_guidance(image, var, hessian_sigma)
     aspect = torch.sqrt(1.0 + strength * (energy - 1.0).clamp_min(0))
     weight = (1.0 + strength * (texture - 1.0).clamp_min(0)) ** (-TEXTURE_EXPONENT)
     return along[:, None], aspect[:, None], weight[:, None]
+
+
+def _structure_guidance(image, var, derivative_sigma: float, integration_sigma: float):
+    """(direction along edges, edge energy E_1, texture E_2) from the structure tensor, ``(B, H, W)`` each."""
+    g0, g1, _ = gaussian_kernels1d(derivative_sigma)
+    J = structure_tensor(image, sigma=derivative_sigma, rho=integration_sigma,
+                         border_type=_border(image, 4 * max(derivative_sigma, integration_sigma)))[:, 0]
+    lam1, lam2, theta = eigen2x2(J)
+    # E[fx^2] of white noise after the derivative filter, summed over channels
+    nu = float((g1**2).sum() * (g0**2).sum()) * image.shape[1]
+    energy = (lam1 - lam2).clamp_min(0) / (nu * var) + 1.0
+    texture = lam2.clamp_min(0) / (nu * var)
+    return theta + math.pi / 2, energy, texture  # lam1's eigenvector is the gradient: smooth orthogonally to it
+
+
+def _hessian_guidance(image, var, hessian_sigma: ScalarOrMap):
+    """(direction along ridges, ridge energy E_1, texture E_2) from the IFD Hessian, ``(B, H, W)`` each."""
+    Hs = ifd_hessian(image, sigma=hessian_sigma).sum(dim=1)  # IFD, shared over channels
+    lam1, lam2, theta = eigen2x2(Hs)
+    # the eigenvector of the eigenvalue of largest magnitude points across a ridge
+    across = torch.where(lam1.abs() >= lam2.abs(), theta, theta + math.pi / 2)
+    # variance of d2/dx2 (G_s * white noise) per unit noise variance: 3 / (16 pi s^6)
+    s6 = hessian_sigma[:, 0] ** 6 if isinstance(hessian_sigma, torch.Tensor) else float(hessian_sigma) ** 6
+    nu = 3.0 / (16 * math.pi * s6) * image.shape[1]
+    big = torch.maximum(lam1.abs(), lam2.abs())
+    small = torch.minimum(lam1.abs(), lam2.abs())
+    return across + math.pi / 2, (big - small) ** 2 / (nu * var) + 1.0, small**2 / (nu * var)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -251,16 +270,17 @@ def _check_guidance(guidance: str) -> str:
     return guidance
 
 
-def _base_sigma(noise: torch.Tensor) -> torch.Tensor:
+def base_sigma(noise: torch.Tensor) -> torch.Tensor:
+    """Along-edge sigma (pixels) at scale 1 for a noise level: ``BASE_SIGMA (noise / 0.05) ** NOISE_EXPONENT``."""
     return BASE_SIGMA * (noise.clamp_min(1e-4) / 0.05) ** NOISE_EXPONENT
 
 
 def _smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale):
     hessian_sigma = 2.0 * scale if guidance == "hessian" else 2.0
     angle, aspect, weight = smoothing_guidance(image, noise, strength, guidance, hessian_sigma=hessian_sigma)
-    param = _aspect_to_param(aspect)
-    layer = _family_module(terms, image.dtype, str(image.device))
-    k = (_base_sigma(noise) / FAMILY_SIGMA).to(image.dtype)  # (B,)
+    param = aspect_to_param(aspect)
+    layer = family_filter(terms, image.dtype, str(image.device))
+    k = (base_sigma(noise) / FAMILY_SIGMA).to(image.dtype)  # (B,)
     if image.shape[0] == 1 and not per_pixel_scale:
         k_eff = float(k[0]) * float(scale)
     else:
@@ -272,8 +292,9 @@ def _smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale
         # flat regions take a wider isotropic filter (the family's round member at FLAT_SCALE times
         # the scale), weighted by how little structure the first estimate has left there
         wide = layer(image, angle=0.0, scale=k_eff * FLAT_SCALE, param=0.0)
-        J = structure_tensor(out, sigma=1.0, rho=FLAT_RHO, border_type=_border(image, 4 * FLAT_RHO))[:, 0]
-        g0, g1, _ = gaussian_kernels1d(1.0)
+        J = structure_tensor(out, sigma=FLAT_DERIVATIVE_SIGMA, rho=FLAT_RHO,
+                             border_type=_border(image, DERIVATIVE_REACH * FLAT_RHO))[:, 0]
+        g0, g1, _ = gaussian_kernels1d(FLAT_DERIVATIVE_SIGMA)
         nu = float((g1**2).sum() * (g0**2).sum()) * image.shape[1]
         energy = (J[:, 0] + J[:, 2])[:, None] / (nu * noise.view(-1, 1, 1, 1).to(image.dtype) ** 2)
         flat = torch.exp(-energy * strength / FLAT_TAU)
@@ -349,7 +370,6 @@ def anisotropic_smooth(
     torch.Size([1, 3, 64, 64])
     """
     check_image(image, "image", finite=True)
-    B, C, H, W = image.shape
     scale = check_scalar_or_map(scale, "scale", image[:, :1], positive=True)
     strength = check_real(strength, "strength", minimum=0.0)
     passes = check_int(passes, "passes", minimum=1)
@@ -358,25 +378,9 @@ def anisotropic_smooth(
     if tile_size is not None:
         tile_size = check_int(tile_size, "tile_size", minimum=32)
     if mask is not None:
-        check_tensor(mask, "mask")
-        mask = check_scalar_or_map(mask, "mask", image[:, :1])
-        if not isinstance(mask, torch.Tensor):
-            raise ValueError("mask must be a (B, 1, H, W) tensor, got a number")
-        if bool((mask < 0).any()) or bool((mask > 1).any()):
-            raise ValueError(f"mask values must lie in [0, 1], got range [{float(mask.min()):g}, {float(mask.max()):g}]")
+        mask = _check_mask(mask, image)
         scale = scale * (0.25 + 0.75 * mask)
-    if noise_sigma is None:
-        noise = estimate_noise_sigma(image)
-    elif isinstance(noise_sigma, torch.Tensor) and noise_sigma.dim() > 0:
-        if noise_sigma.shape not in ((B,), (1,)):
-            raise ValueError(f"noise_sigma must be a float or a ({B},) tensor, got shape {tuple(noise_sigma.shape)}")
-        if bool((noise_sigma <= 0).any()):
-            raise ValueError("noise_sigma must be > 0")
-        noise = noise_sigma.to(image).expand(B)
-    else:
-        noise = torch.full((B,), check_real(noise_sigma, "noise_sigma", minimum=0.0, strict_minimum=True),
-                           dtype=image.dtype, device=image.device)
-    noise = noise.to(device=image.device, dtype=image.dtype).clamp_min(1e-4)
+    noise = _noise_levels(noise_sigma, image)
     per_pixel_scale = isinstance(scale, torch.Tensor)
 
     out = image
@@ -389,14 +393,50 @@ def anisotropic_smooth(
     return out
 
 
+def _check_mask(mask, image: torch.Tensor) -> torch.Tensor:
+    check_tensor(mask, "mask")
+    mask = check_scalar_or_map(mask, "mask", image[:, :1])
+    if not isinstance(mask, torch.Tensor):
+        raise ValueError("mask must be a (B, 1, H, W) tensor, got a number")
+    if bool((mask < 0).any()) or bool((mask > 1).any()):
+        raise ValueError(f"mask values must lie in [0, 1], got range [{float(mask.min()):g}, {float(mask.max()):g}]")
+    return mask
+
+
+def _noise_levels(noise_sigma, image: torch.Tensor) -> torch.Tensor:
+    """``(B,)`` noise levels: given (float or (B,) tensor, > 0) or estimated; at least 1e-4."""
+    B = image.shape[0]
+    if noise_sigma is None:
+        noise = estimate_noise_sigma(image)
+    elif isinstance(noise_sigma, torch.Tensor) and noise_sigma.dim() > 0:
+        if noise_sigma.shape not in ((B,), (1,)):
+            raise ValueError(f"noise_sigma must be a float or a ({B},) tensor, got shape {tuple(noise_sigma.shape)}")
+        if bool((noise_sigma <= 0).any()):
+            raise ValueError("noise_sigma must be > 0")
+        noise = noise_sigma.to(image).expand(B)
+    else:
+        noise = torch.full((B,), check_real(noise_sigma, "noise_sigma", minimum=0.0, strict_minimum=True),
+                           dtype=image.dtype, device=image.device)
+    return noise.to(device=image.device, dtype=image.dtype).clamp_min(1e-4)
+
+
 def _smooth_tiled(image, noise, scale, strength, guidance, terms, per_pixel_scale, tile_size):
     B, C, H, W = image.shape
     if tile_size is None or (H <= tile_size and W <= tile_size):
         return _smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale)
-    kmax = float(_base_sigma(noise).max()) / FAMILY_SIGMA * (float(scale.max()) if per_pixel_scale else float(scale))
-    # reach of the widest lookups + the guidance's structure tensor + the flat-region tensor
-    halo = int(math.ceil(smoothing_family(terms).reach * kmax * FLAT_SCALE + 6 * 1.5 + 4 * 1.0
-                         + 4 * FLAT_RHO + 4 * 1.0)) + 2
+    kmax = float(base_sigma(noise).max()) / FAMILY_SIGMA * (float(scale.max()) if per_pixel_scale else float(scale))
+    return _smooth_tiles(image, noise, scale, strength, guidance, terms, per_pixel_scale, tile_size, _halo(terms, kmax))
+
+
+def _halo(terms: int, kmax: float) -> int:
+    """Overlap of the tiles: reach of the widest lookups + the guidance's structure tensor + the flat-region tensor."""
+    guide = INTEGRATION_REACH * GUIDE_INTEGRATION_SIGMA + DERIVATIVE_REACH * GUIDE_DERIVATIVE_SIGMA
+    flat = DERIVATIVE_REACH * FLAT_RHO + DERIVATIVE_REACH * FLAT_DERIVATIVE_SIGMA
+    return int(math.ceil(smoothing_family(terms).reach * kmax * FLAT_SCALE + guide + flat)) + 2
+
+
+def _smooth_tiles(image, noise, scale, strength, guidance, terms, per_pixel_scale, tile_size, halo):
+    B, C, H, W = image.shape
     out = torch.empty_like(image)
     for r0, r1, rr0, rr1 in _tiles(H, tile_size, halo):
         for c0, c1, cc0, cc1 in _tiles(W, tile_size, halo):

@@ -99,27 +99,28 @@ def exact_filter2d(
     like = image[:, :1]
     angle = check_scalar_or_map(angle, "angle", like)
     scale = check_scalar_or_map(scale, "scale", like, positive=True)
-    dt = image.dtype
+    dt, dev = image.dtype, image.device
     if pixels is None:
-        ys, xs = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+        ys, xs = torch.meshgrid(torch.arange(H, device=dev), torch.arange(W, device=dev), indexing="ij")
         pix = torch.stack([xs.reshape(-1), ys.reshape(-1)], 1)
     else:
-        pix = pixels.long()
+        pix = pixels.long().to(dev)
     R = radius
     padded = reflect_pad(image, R, R)  # (B, C, H + 2R, W + 2R)
-    ry, rx = torch.meshgrid(torch.arange(-R, R + 1, dtype=dt), torch.arange(-R, R + 1, dtype=dt), indexing="ij")
+    off = torch.arange(-R, R + 1, dtype=dt, device=dev)
+    ry, rx = torch.meshgrid(off, off, indexing="ij")
     rx, ry = rx.reshape(1, -1), ry.reshape(1, -1)
     win = (2 * R + 1) ** 2
     chunk = max(1, max_chunk_elements // win)
-    out = torch.empty(B, C, pix.shape[0], dtype=dt)
-    iy_off = torch.arange(2 * R + 1).view(-1, 1)
-    ix_off = torch.arange(2 * R + 1).view(1, -1)
+    out = torch.empty(B, C, pix.shape[0], dtype=dt, device=dev)
+    iy_off = torch.arange(2 * R + 1, device=dev).view(-1, 1)
+    ix_off = torch.arange(2 * R + 1, device=dev).view(1, -1)
 
     def per_pixel(v, b, sel):
         if isinstance(v, torch.Tensor):
             vb = v[b if v.shape[0] > 1 else 0, 0]
             return vb[sel[:, 1], sel[:, 0]].reshape(-1, 1).to(dt)
-        return torch.full((sel.shape[0], 1), float(v), dtype=dt)
+        return torch.full((sel.shape[0], 1), float(v), dtype=dt, device=dev)
 
     for b in range(B):
         for start in range(0, pix.shape[0], chunk):

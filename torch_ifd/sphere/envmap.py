@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from .._checks import check_finite, check_floating, check_int, check_tensor
+from .quadrature import row_nodes
 from .harmonics import sh_latitude_basis, sh_longitude_basis, sh_longitude_integrals, sh_project_grid, sh_synthesize_grid
 
 __all__ = [
@@ -203,13 +204,7 @@ def envmap_solid_angles(height: int, dtype: torch.dtype = torch.float64, device=
 
 def _row_latitude_integrals(height: int, order: int, nodes: int = 6) -> torch.Tensor:
     """∫ A_k(z) dz over each pixel row (Gauss–Legendre in z = cos θ), shape ``(H, order**2)``, float64."""
-    xg, wg = np.polynomial.legendre.leggauss(nodes)
-    edges = torch.cos(math.pi * torch.arange(height + 1, dtype=torch.float64) / height)
-    top, bot = edges[:-1], edges[1:]
-    half = (top - bot) / 2
-    mid = (top + bot) / 2
-    z = mid[:, None] + half[:, None] * torch.tensor(xg)[None]  # (H, nodes)
-    w = half[:, None] * torch.tensor(wg)[None]
+    z, w = row_nodes(height, nodes)  # (H, nodes)
     s = torch.sqrt((1 - z * z).clamp_min(0))
     a = sh_latitude_basis(z.reshape(-1), s.reshape(-1), order).reshape(height, nodes, -1)
     return (a * w[..., None]).sum(1)

@@ -32,7 +32,7 @@ import torch
 
 from .._checks import check_floating, check_int, check_tensor
 
-__all__ = ["real_sh", "sh_index", "legendre_q", "sh_zonal_from_azimuthal", "MAX_ORDER"]
+__all__ = ["real_sh", "sh_index", "legendre_q", "MAX_ORDER"]
 
 #: The largest order the tests certify (the recurrence itself has no hard limit).
 MAX_ORDER = 64
@@ -127,15 +127,6 @@ def real_sh(directions: torch.Tensor, order: int) -> torch.Tensor:
             out[sh_index(l, m)] = qlm * c[m]
             out[sh_index(l, -m)] = qlm * s[m]
     return torch.stack(out, dim=-1)
-
-
-def sh_zonal_from_azimuthal(order: int) -> torch.Tensor:
-    """Index map (order**2,) from flat SH index to ``|m|`` (used to build separable transforms)."""
-    idx = []
-    for l in range(order):
-        for m in range(-l, l + 1):
-            idx.append(abs(m))
-    return torch.tensor(idx, dtype=torch.long)
 
 
 # ----------------------------------------------------------------------------------------------

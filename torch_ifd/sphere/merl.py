@@ -27,7 +27,7 @@ import torch
 from .._checks import check_real
 from .brdf import BRDF
 
-__all__ = ["MERL", "read_merl", "write_merl", "merl_table_from_brdf", "half_diff_angles", "MERL_SCALES", "MERL_DIMS"]
+__all__ = ["MERL", "read_merl", "write_merl", "merl_table_from_brdf", "half_diff_angles", "directions_from_half_diff", "MERL_SCALES", "MERL_DIMS"]
 
 MERL_SCALES = (1.0 / 1500.0, 1.15 / 1500.0, 1.66 / 1500.0)
 MERL_DIMS = (90, 90, 180)
@@ -94,7 +94,7 @@ def half_diff_angles(wi: torch.Tensor, wo: torch.Tensor) -> Tuple[torch.Tensor, 
     return th, td, pd
 
 
-def _directions_from_half_diff(th, td, pd):
+def directions_from_half_diff(th, td, pd):
     """Inverse of :func:`half_diff_angles` with φh = 0: local ``wi, wo``."""
     d = torch.stack([torch.sin(td) * torch.cos(pd), torch.sin(td) * torch.sin(pd), torch.cos(td)], -1)
     ct, st = torch.cos(th), torch.sin(th)
@@ -115,7 +115,7 @@ def merl_table_from_brdf(brdf: BRDF, dims: Tuple[int, int, int] = MERL_DIMS):
     td = (torch.arange(b, dtype=torch.float64) + 0.5) / b * (math.pi / 2)
     pd = (torch.arange(c, dtype=torch.float64) + 0.5) / c * math.pi
     TH, TD, PD = torch.meshgrid(th, td, pd, indexing="ij")
-    wi, wo = _directions_from_half_diff(TH, TD, PD)
+    wi, wo = directions_from_half_diff(TH, TD, PD)
     rho = brdf.eval(wi, wo).expand(*TH.shape, 3) if brdf.channels == 1 else brdf.eval(wi, wo)
     missing = (wi[..., 2] <= 0) | (wo[..., 2] <= 0)
     return rho.permute(3, 0, 1, 2).contiguous(), missing

@@ -24,6 +24,7 @@ import torch
 
 from .brdf import BRDF
 from .directions import sh_to_ifd_weights
+from .quadrature import hemisphere_directions, hemisphere_nodes
 from .harmonics import sh_latitude_basis, sh_longitude_basis, sh_project_grid, sh_synthesize_grid
 
 __all__ = ["brdf_sh_slices", "WeightTable", "build_weight_table", "BandAtlas", "build_band_atlas", "band_scale"]
@@ -37,17 +38,10 @@ def band_scale(order: int, dtype=torch.float64, device=None) -> torch.Tensor:
 
 def _hemisphere_quadrature(n_theta: int, order: int) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Directions (nt, np, 3), latitude matrix (nt, N^2) with weights, longitude matrix (np, 2N-1) with weights."""
-    n_phi = 2 * n_theta
-    x, w = np.polynomial.legendre.leggauss(n_theta)
-    theta = torch.tensor((x + 1) * math.pi / 4)  # (0, pi/2)
-    wt = torch.tensor(w * math.pi / 4) * torch.sin(theta)
-    phi = 2 * math.pi * (torch.arange(n_phi, dtype=torch.float64) + 0.5) / n_phi
-    st, ct = torch.sin(theta), torch.cos(theta)
-    dirs = torch.stack(
-        [st[:, None] * torch.cos(phi)[None], st[:, None] * torch.sin(phi)[None], ct[:, None].expand(n_theta, n_phi)], -1
-    )
-    lat = sh_latitude_basis(ct, st, order) * wt[:, None]
-    lon = sh_longitude_basis(phi, order) * (2 * math.pi / n_phi)
+    theta, wt, phi, wp = hemisphere_nodes(n_theta)
+    lat = sh_latitude_basis(torch.cos(theta), torch.sin(theta), order) * wt[:, None]
+    lon = sh_longitude_basis(phi, order) * wp
+    dirs = hemisphere_directions(theta, phi)
     return dirs, lat, lon
 
 
