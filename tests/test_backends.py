@@ -48,19 +48,21 @@ def test_dataloader_two_workers_after_torch_openmp(parent_used_layer):
         torch.manual_seed(0)
         layer = ifd.IFDFilter2d(ifd.decompose2d(ifd.anisotropic_gaussian(6.0, 2.0), terms=16))
         smoother = ifd.AnisotropicSmoothing(strength=1.0)
+        shader = ifd.SphericalIFD(ifd.sphere.GGX(0.4), order=3, lights=2, view_samples=4).prefilter(torch.rand(3, 8, 16) + 0.1)
+        gb = ifd.sphere.sphere_gbuffer(8, dtype=torch.float32)
         class DS(torch.utils.data.Dataset):
             def __len__(s): return 4
             def __getitem__(s, i):
                 g = torch.Generator().manual_seed(i)
                 x = torch.rand(1, 3, 32, 32, generator=g)
                 a = torch.rand(1, 1, 32, 32, generator=g)
-                return layer(x, angle=a)[0], smoother(x)[0]
+                return layer(x, angle=a)[0], smoother(x)[0], shader(gb["normal"], gb["view"], mask=gb["mask"])[0] * (1 + i)
         torch.nn.functional.conv2d(torch.rand(1, 3, 64, 64), torch.rand(3, 3, 5, 5)).sum()  # torch's OpenMP pool
         if {parent_used_layer}:
             DS()[0]
         got = list(torch.utils.data.DataLoader(DS(), batch_size=2, num_workers=2, timeout=60))
         want = [DS()[i] for i in range(4)]
-        err = max(float((got[i // 2][k][i % 2] - want[i][k]).abs().max()) for i in range(4) for k in range(2))
+        err = max(float((got[i // 2][k][i % 2] - want[i][k]).abs().max()) for i in range(4) for k in range(3))
         print("ERR", err)
     """)
     assert float(out.split("ERR")[1]) < 1e-5
