@@ -1,4 +1,4 @@
-"""Tests for torch_ifd.hessian: quadratics (closed form), skimage reference, signs, errors, autograd."""
+"""Tests for torch_ifd.derivatives: quadratics (closed form), skimage reference, signs, errors, autograd."""
 import math
 
 import numpy as np
@@ -6,7 +6,7 @@ import pytest
 import torch
 from skimage.feature import hessian_matrix
 
-from torch_ifd.hessian import eigen2x2, gaussian_kernels1d, hessian, structure_tensor
+from torch_ifd.derivatives import eigen2x2, gaussian_kernels1d, hessian, structure_tensor
 
 
 def _grid(H, W, dtype=torch.float64):
@@ -142,7 +142,7 @@ def _rel(a, b):
 
 @pytest.mark.parametrize("sigma", [2.0, 3.0])
 def test_ifd_hessian_agrees_with_kornia_estimator(sigma):
-    from torch_ifd.hessian import ifd_hessian
+    from torch_ifd.derivatives import ifd_hessian
 
     img = torch.from_numpy(_smooth_random(80, 88, seed=3))[None, None]
     ref = hessian(img, sigma)
@@ -154,7 +154,7 @@ def test_ifd_hessian_agrees_with_kornia_estimator(sigma):
 
 
 def test_ifd_hessian_scale_map_and_quadratic():
-    from torch_ifd.hessian import ifd_hessian
+    from torch_ifd.derivatives import ifd_hessian
 
     img = torch.from_numpy(_smooth_random(80, 80, seed=4))[None, None].expand(2, 2, 80, 80)
     sigma = torch.full((1, 1, 80, 80), 2.0, dtype=torch.float64)
@@ -172,7 +172,7 @@ def test_ifd_hessian_scale_map_and_quadratic():
 
 
 def test_ifd_hessian_errors():
-    from torch_ifd.hessian import ifd_hessian
+    from torch_ifd.derivatives import ifd_hessian
 
     with pytest.raises(ValueError, match="sigma"):
         ifd_hessian(torch.zeros(1, 1, 16, 16), -1.0)
@@ -192,20 +192,17 @@ def _random_quadratic(H, W, seed):
     return f, a[:3]
 
 
-def _ifd_margin(sigma: float, terms: int = 64) -> int:
-    """Pixels from the border where ifd_hessian's lookups and prefilter taps stay inside the image."""
-    from torch_ifd.hessian import _BASE_SIGMA, _hessian_decompositions
-
-    k = sigma / _BASE_SIGMA
-    reach = max(float(d.offsets.norm(dim=1).max() + 5.0 * d.level_sigmas.max()) for d in _hessian_decompositions(terms))
-    return int(math.ceil(k * reach)) + 2
+def _ifd_margin(sigma: float) -> int:
+    """Pixels from the border where ifd_hessian's lookups and prefilter taps stay inside the image:
+    the packaged 64-term fits reach 19.5 px (max |offset| + 5 level sigmas) at sigma = 2."""
+    return int(math.ceil(sigma / 2.0 * 20.0)) + 2
 
 
 @pytest.mark.parametrize("sigma", [2.0, 1.5, 3.0])
 def test_ifd_hessian_exact_on_random_quadratics(sigma):
     # oracle: the closed-form Hessian of the quadratic. Before the moment-constrained fits the relative
     # error was 7.8e-2 (sigma 2), 9.3e-2 (1.5), 4.5e-2 (3) on 110 px images; the issue target is 1e-3.
-    from torch_ifd.hessian import ifd_hessian
+    from torch_ifd.derivatives import ifd_hessian
 
     r = _ifd_margin(sigma)
     n = 2 * r + 12
@@ -217,7 +214,7 @@ def test_ifd_hessian_exact_on_random_quadratics(sigma):
 
 
 def test_ifd_hessian_sigma_map_exact_where_sigma_is_the_fitted_scale():
-    from torch_ifd.hessian import ifd_hessian
+    from torch_ifd.derivatives import ifd_hessian
 
     r = _ifd_margin(3.0)
     f, A = _random_quadratic(2 * r + 40, 2 * r + 40, seed=7)

@@ -12,39 +12,26 @@ sphere   : spherical IFD with rotated zonal harmonics (``SphericalIFD``, BRDFs, 
 The public names are imported on first use (PEP 562 ``__getattr__``): ``import torch_ifd`` alone
 does not import torch or numba, so the ``torch-ifd`` command starts in a fraction of a second.
 """
-import sys as _sys
-import types as _types
-
 from ._version import __version__
-
-
-class _Package(_types.ModuleType):
-    """The package module: importing the submodule ``torch_ifd.hessian`` keeps the *function*
-    ``torch_ifd.hessian`` (as the former eager ``from .hessian import hessian`` did)."""
-
-    def __setattr__(self, name, value):
-        if name == "hessian" and isinstance(value, _types.ModuleType):
-            value = value.hessian
-        super().__setattr__(name, value)
-
-
-_sys.modules[__name__].__class__ = _Package
 
 
 def _public_names() -> dict:
     """Import the subpackages and return every public name of the package (the former eager imports)."""
-    from . import planar, sphere
+    from . import derivatives, planar, sphere
     from .planar import __all__ as planar_all
     from .sphere import SphericalIFD, read_envmap, spherical_ifd, write_envmap
-    from .hessian import hessian, ifd_hessian
-    from .smoothing import AnisotropicSmoothing, anisotropic_smooth
+    from .decomposition_cache import cached_decomposition
+    from .derivatives import eigen2x2, gaussian_kernels1d, hessian, ifd_hessian, structure_tensor
+    from .smoothing import AnisotropicSmoothing, anisotropic_smooth, estimate_noise_sigma
     from .denoising import Denoiser, denoise
 
     names = {n: getattr(planar, n) for n in planar_all}
     names.update(sphere=sphere, SphericalIFD=SphericalIFD, spherical_ifd=spherical_ifd, read_envmap=read_envmap,
                  write_envmap=write_envmap, hessian=hessian, ifd_hessian=ifd_hessian,
                  anisotropic_smooth=anisotropic_smooth, AnisotropicSmoothing=AnisotropicSmoothing,
-                 denoise=denoise, Denoiser=Denoiser)
+                 denoise=denoise, Denoiser=Denoiser, derivatives=derivatives, structure_tensor=structure_tensor,
+                 eigen2x2=eigen2x2, gaussian_kernels1d=gaussian_kernels1d, estimate_noise_sigma=estimate_noise_sigma,
+                 cached_decomposition=cached_decomposition)
     names["__all__"] = ["__version__", *names]
     return names
 

@@ -203,13 +203,13 @@ def steered_pilot(noisy: torch.Tensor, sigma: torch.Tensor, probe: torch.Tensor,
 def _steered_pilot_one_scale(both: torch.Tensor, sigma: torch.Tensor, terms: int) -> torch.Tensor:
     """:func:`steered_pilot` for ``(N, 2, H, W)`` (image, probe) planes of one noise level."""
     from . import smoothing as S
-    from .hessian import gaussian_kernels1d, structure_tensor
+    from .derivatives import gaussian_kernels1d, structure_tensor
 
     noisy = both[:, :1]
     angle, aspect, weight = S.smoothing_guidance(noisy, sigma)
-    layer = S._family_module(terms, noisy.dtype, str(noisy.device))
-    scale = float(S._base_sigma(sigma[:1])[0]) / S.FAMILY_SIGMA
-    smoothed = layer(both, angle=angle, scale=scale, param=S._aspect_to_param(aspect))
+    layer = S.family_filter(terms, noisy.dtype, str(noisy.device))
+    scale = float(S.base_sigma(sigma[:1])[0]) / S.FAMILY_SIGMA
+    smoothed = layer(both, angle=angle, scale=scale, param=S.aspect_to_param(aspect))
     out = both + weight * (smoothed - both)
     wide = layer(both, angle=0.0, scale=scale * S.FLAT_SCALE, param=0.0)
     J = structure_tensor(out[:, :1], sigma=1.0, rho=S.FLAT_RHO, border_type=S._border(noisy, 4 * S.FLAT_RHO))[:, 0]
