@@ -282,6 +282,8 @@ def main(argv=None):
                     help="reuse BM3D results (PSNR, SSIM, seconds) stored in this file by an earlier run on the same "
                          "seeded PNGs, and store new ones there (BM3D takes 1-2 min per image)")
     ap.add_argument("--bm3d-only", action="store_true", help="only compute BM3D into --bm3d-cache")
+    ap.add_argument("--timing-only", action="store_true",
+                    help="skip the per-image comparison; only the --folder / --threads / --clean measurements")
     ap.add_argument("--bm3d-wait", action="store_true",
                     help="take BM3D from --bm3d-cache after the other methods, waiting for a concurrent --bm3d-only run")
     args = ap.parse_args(argv)
@@ -294,6 +296,8 @@ def main(argv=None):
     cases = make_cases(names, levels, tmp)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} torch threads, {os.cpu_count()} CPUs; "
           f"{len(cases)} cases; noisy PNGs in {tmp}")
+    if args.timing_only:
+        return extra_measurements(tmp, cases, args)
     params = tune([c for c in cases if c["name"] in TUNING] or cases)
     print(f"baselines tuned on {', '.join(TUNING)}: gaussian sigma {params['gaussian_sigma']}, "
           f"TV weight {params['tv_factor']} * sigma_hat, bilateral (sigma_color/sigma_hat, sigma_spatial) {params['bilateral']}")
@@ -301,6 +305,12 @@ def main(argv=None):
         for c in cases:
             row_bm3d(c, params, args.bm3d_cache)
         return
+    compare(cases, params, levels, args)
+    extra_measurements(tmp, cases, args)
+
+
+def compare(cases, params, levels, args):
+    """The per-image table: every method on every case, side by side."""
     methods = {"ours": ours, "ours(σ)": ours_sigma, "nl_means(h=0.8)": nlm, "tv_chambolle": tv,
                "bilateral": bilateral, "gaussian": gaussian}
     if _bm3d is not None and not args.no_bm3d and not args.quick:
@@ -338,6 +348,10 @@ def main(argv=None):
         table([r for r in rows if r["name"] in TUNING], cols, "TUNING images")
 
     summary(rows, levels, "bm3d" in methods)
+
+
+def extra_measurements(tmp, cases, args):
+    """Command line on the folder, thread scaling, clean inputs."""
     if args.folder:
         t = folder_timing(tmp, max(1, args.repeats))
         print(f"\ncommand line on the folder of {len(cases)} PNGs (start-up included, min of {args.repeats}): "

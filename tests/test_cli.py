@@ -463,8 +463,9 @@ def test_help_and_version_do_not_import_torch():
 
 def test_package_names_still_resolve_after_lazy_import():
     res = subprocess.run([sys.executable, "-c", (
-        "import torch_ifd.hessian, torch_ifd as ifd\n"
+        "import torch_ifd.derivatives, torch_ifd as ifd\n"
         "assert callable(ifd.hessian) and ifd.IFDFilter2d and ifd.SphericalIFD and ifd.sphere.GGX\n"
-        "ns = {}; exec('from torch_ifd import *', ns); assert 'anisotropic_smooth' in ns and 'hessian' in ns\n")],
+        "assert callable(ifd.denoise) and ifd.derivatives.structure_tensor is ifd.structure_tensor\n"
+        "ns = {}; exec('from torch_ifd import *', ns); assert {'anisotropic_smooth', 'hessian', 'denoise'} <= set(ns)\n")],
         capture_output=True, text=True)
     assert res.returncode == 0, res.stderr

@@ -43,8 +43,8 @@ def __getattr__(name: str):
     if not namespace.get("_loaded"):
         namespace["_loaded"] = True
         namespace.update(_public_names())
-        if name in namespace:
-            return namespace[name]
+    if name in namespace:
+        return namespace[name]
     raise AttributeError(f"module 'torch_ifd' has no attribute {name!r}")
 
 
