@@ -13,7 +13,7 @@ import torch_ifd as ifd
 from torch_ifd.sphere import GGX, SphericalIFD
 
 NAMES = ["IFDFilter2d", "IFDFilter2d learnable", "IFDFilter2d prefiltered", "IFDFilter2d family", "SphericalIFD",
-         "SphericalIFD prefiltered", "AnisotropicSmoothing", "AnisotropicSmoothing scale map"]
+         "SphericalIFD prefiltered", "SphericalIFD MERL", "AnisotropicSmoothing", "AnisotropicSmoothing scale map"]
 DEVICES = ["meta"] + (["cuda"] if torch.cuda.is_available() else [])
 
 
@@ -56,6 +56,11 @@ def build(name, decs):
         if "prefiltered" in name:
             m.prefilter(torch.rand(1, 2, 16, 16), (1.0, 2.0))
         return m
+    if name == "SphericalIFD MERL":  # a BRDF that holds data (the measured table) moves too
+        from torch_ifd.sphere.merl import MERL, merl_table_from_brdf
+
+        return SphericalIFD(MERL(merl_table_from_brdf(GGX(0.5), (8, 8, 16))[0], lobe_width=0.5), order=3, lights=4,
+                            view_samples=4)
     if name.startswith("SphericalIFD"):
         m = SphericalIFD(GGX(0.4), order=3, lights=4, view_samples=4, param_samples=3)
         if "prefiltered" in name:

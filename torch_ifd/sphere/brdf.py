@@ -19,6 +19,7 @@ C. Schlick, "An Inexpensive BRDF Model for Physically-based Rendering", CGF 13(3
 """
 from __future__ import annotations
 
+import copy
 import math
 from typing import Optional, Sequence, Tuple, Union
 
@@ -65,6 +66,26 @@ class BRDF:
     param_name: Optional[str] = None
     param_range: Tuple[float, float] = (0.0, 0.0)
     param_log: bool = False
+
+    def to_device(self, device) -> "BRDF":
+        """A copy whose tensors (e.g. a measured table), and those of component BRDFs, live on ``device``.
+
+        Dtypes are kept: tables are float64 and cast at use. :class:`~torch_ifd.sphere.SphericalIFD`
+        calls it on ``.to()``, so a BRDF with data follows its module like the module's own tables.
+        """
+        def move(value):
+            if isinstance(value, torch.Tensor):
+                return value.to(device=device)
+            if isinstance(value, BRDF):
+                return value.to_device(device)
+            if isinstance(value, (list, tuple)):
+                return type(value)(move(v) for v in value)
+            return value
+
+        moved = copy.copy(self)
+        for name, value in vars(self).items():
+            setattr(moved, name, move(value))
+        return moved
 
     def eval(self, wi: torch.Tensor, wo: torch.Tensor, param: Optional[torch.Tensor] = None) -> torch.Tensor:
         """ρ(wi, wo) without the cosine, shape ``(..., channels)`` (broadcast of ``wi``/``wo`` batch shapes)."""

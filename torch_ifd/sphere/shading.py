@@ -554,6 +554,7 @@ class SphericalIFD(StatefulModule):
 
     def _after_apply(self) -> None:
         self._wt = dataclasses.replace(self._wt, table=self.weights, _numpy=None)
+        self.brdf = self.brdf.to_device(self.weights.device)  # e.g. a MERL table
 
     # ------------------------------------------------------------------ prefilter
     def prefilter(self, env: torch.Tensor) -> "SphericalIFD":
