@@ -46,7 +46,8 @@ from torch import nn
 
 from ._checks import check_image, check_int, check_real
 
-__all__ = ["denoise", "Denoiser"]
+__all__ = ["denoise", "Denoiser", "opponent_matrix", "to_opponent", "from_opponent", "wiener_dct", "steered_pilot",
+           "sure_blend"]
 
 #: side of the DCT patches of the Wiener step (pixels)
 PATCH = 8
@@ -81,13 +82,15 @@ def opponent_matrix(dtype: torch.dtype = torch.float64, device=None) -> torch.Te
     return (m / m.norm(dim=1, keepdim=True)).to(dtype=dtype, device=device)
 
 
-def _to_opponent(image: torch.Tensor) -> torch.Tensor:
+def to_opponent(image: torch.Tensor) -> torch.Tensor:
+    """``(B, 3, H, W)`` RGB → opponent (:func:`opponent_matrix`); other channel counts pass through."""
     if image.shape[1] != 3:
         return image
     return torch.einsum("ij,bjhw->bihw", opponent_matrix(image.dtype, image.device), image)
 
 
-def _from_opponent(image: torch.Tensor) -> torch.Tensor:
+def from_opponent(image: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`to_opponent` (the transpose of the orthonormal matrix)."""
     if image.shape[1] != 3:
         return image
     return torch.einsum("ji,bjhw->bihw", opponent_matrix(image.dtype, image.device), image)
@@ -401,11 +404,11 @@ def denoise(
     if strength == 0.0 or not bool((noise > 0).any()):
         return image.clone()
     B, C, H, W = image.shape
-    planes = _to_opponent(image).reshape(B * C, 1, H, W)
+    planes = to_opponent(image).reshape(B * C, 1, H, W)
     sigma_planes = noise.clamp_min(1e-6).repeat_interleave(C)
     chroma = torch.tensor([C == 3 and c > 0 for c in range(C)] * B, device=image.device)
     out = _denoise_tiled(planes, sigma_planes, chroma, tile_size, _probe(planes, C, seed))
-    return _from_opponent(out.reshape(B, C, H, W))
+    return from_opponent(out.reshape(B, C, H, W))
 
 
 class Denoiser(nn.Module):
