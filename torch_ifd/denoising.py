@@ -192,35 +192,16 @@ def steered_pilot(noisy: torch.Tensor, sigma: torch.Tensor, probe: torch.Tensor,
     pilot, filtered_probe : Tensor
         ``(N, 1, H, W)`` :math:`F y` and :math:`F b`.
     """
+    from .smoothing import _smooth_once
+
     sigma = sigma.to(noisy.dtype)
     pilot, filtered = torch.empty_like(noisy), torch.empty_like(noisy)
-    # planes of one noise level share one filter scale: a constant scale keeps every image's result
-    # independent of the rest of the batch (a per-pixel scale map would span all images' scales)
+    # planes of one noise level share one filter scale (the constant-scale path of the smoother)
     for level in torch.unique(sigma):
         sel = (sigma == level).nonzero().flatten()
-        out = _steered_pilot_one_scale(torch.cat([noisy[sel], probe[sel]], dim=1), sigma[sel], terms)
+        out = _smooth_once(noisy[sel], sigma[sel], 1.0, 1.0, "structure", terms, per_pixel_scale=False, extra=probe[sel])
         pilot[sel], filtered[sel] = out[:, :1], out[:, 1:]
     return pilot, filtered
-
-
-def _steered_pilot_one_scale(both: torch.Tensor, sigma: torch.Tensor, terms: int) -> torch.Tensor:
-    """:func:`steered_pilot` for ``(N, 2, H, W)`` (image, probe) planes of one noise level."""
-    from . import smoothing as S
-    from .derivatives import gaussian_kernels1d, structure_tensor
-
-    noisy = both[:, :1]
-    angle, aspect, weight = S.smoothing_guidance(noisy, sigma)
-    layer = S.family_filter(terms, noisy.dtype, str(noisy.device))
-    scale = float(S.base_sigma(sigma[:1])[0]) / S.FAMILY_SIGMA
-    smoothed = layer(both, angle=angle, scale=scale, param=S.aspect_to_param(aspect))
-    out = both + weight * (smoothed - both)
-    wide = layer(both, angle=0.0, scale=scale * S.FLAT_SCALE, param=0.0)
-    J = structure_tensor(out[:, :1], sigma=1.0, rho=S.FLAT_RHO, border_type=S._border(noisy, 4 * S.FLAT_RHO))[:, 0]
-    g0, g1, _ = gaussian_kernels1d(1.0)
-    nu = float((g1**2).sum() * (g0**2).sum())
-    energy = (J[:, 0] + J[:, 2])[:, None] / (nu * sigma.view(-1, 1, 1, 1) ** 2)
-    flat = torch.exp(-energy / S.FLAT_TAU)
-    return out + flat * (wide - out)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -305,12 +286,6 @@ def _denoise_planes(planes: torch.Tensor, sigma: torch.Tensor, chroma: torch.Ten
     return out
 
 
-def _tiles(n: int, tile: int, halo: int):
-    for a in range(0, n, tile):
-        b = min(a + tile, n)
-        yield a, b, max(0, a - halo), min(n, b + halo)
-
-
 def _probe(planes: torch.Tensor, planes_per_image: int, seed: int) -> torch.Tensor:
     """±1 probe of the planes: the same pattern for every image of a batch (results do not depend on
     the batch) and one pattern for a whole image (tiles see what an untiled pass sees)."""
@@ -320,35 +295,21 @@ def _probe(planes: torch.Tensor, planes_per_image: int, seed: int) -> torch.Tens
 
 
 def _denoise_tiled(planes, sigma, chroma, tile_size, probe):
+    from .smoothing import map_tiles
+
     H, W = planes.shape[-2:]
     if tile_size is None or (H <= tile_size and W <= tile_size):
         return _denoise_planes(planes, sigma, chroma, probe)
     tile_size = -(-tile_size // TILE_ALIGN) * TILE_ALIGN
-    out = torch.empty_like(planes)
-    for r0, r1, rr0, rr1 in _tiles(H, tile_size, TILE_HALO):
-        for c0, c1, cc0, cc1 in _tiles(W, tile_size, TILE_HALO):
-            window = (..., slice(rr0, rr1), slice(cc0, cc1))
-            res = _denoise_planes(planes[window], sigma, chroma, probe[window])
-            out[..., r0:r1, c0:c1] = res[..., r0 - rr0:r1 - rr0, c0 - cc0:c1 - cc0]
-    return out
+    return map_tiles(lambda tile, p: _denoise_planes(tile, sigma, chroma, p), planes, (probe,), tile_size, TILE_HALO)
 
 
 def _noise_level(image: torch.Tensor, sigma) -> torch.Tensor:
-    from .smoothing import estimate_noise_sigma
+    from .smoothing import _noise_levels
 
-    B = image.shape[0]
-    if sigma is None:
-        if min(image.shape[-2:]) < 2:
-            raise ValueError(f"image must be at least 2x2 to estimate its noise, got {tuple(image.shape[-2:])}")
-        return estimate_noise_sigma(image).to(image.dtype)
-    if isinstance(sigma, torch.Tensor) and sigma.dim() > 0:
-        if sigma.shape not in ((B,), (1,)):
-            raise ValueError(f"sigma must be a float or a ({B},) tensor, got shape {tuple(sigma.shape)}")
-        if not bool(torch.isfinite(sigma).all()) or bool((sigma < 0).any()):
-            raise ValueError(f"sigma must be finite and >= 0, got {sigma.tolist()}")
-        return sigma.to(device=image.device, dtype=image.dtype).expand(B)
-    value = check_real(sigma, "sigma", minimum=0.0)
-    return torch.full((B,), value, dtype=image.dtype, device=image.device)
+    if sigma is None and min(image.shape[-2:]) < 2:
+        raise ValueError(f"image must be at least 2x2 to estimate its noise, got {tuple(image.shape[-2:])}")
+    return _noise_levels(sigma, image, name="sigma", allow_zero=True)
 
 
 def denoise(

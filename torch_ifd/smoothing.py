@@ -277,13 +277,20 @@ def base_sigma(noise: torch.Tensor) -> torch.Tensor:
     return BASE_SIGMA * (noise.clamp_min(1e-4) / 0.05) ** NOISE_EXPONENT
 
 
-def _smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale):
+def _smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale, extra=None):
+    """One smoothing pass. ``extra`` ``(B, E, H, W)``, optional, is filtered by the same linear filter
+    (the guidance comes from ``image`` alone); the result then has ``C + E`` channels."""
     hessian_sigma = 2.0 * scale if guidance == "hessian" else 2.0
     angle, aspect, weight = smoothing_guidance(image, noise, strength, guidance, hessian_sigma=hessian_sigma)
     param = aspect_to_param(aspect)
     layer = family_filter(terms, image.dtype, str(image.device))
     k = (base_sigma(noise) / FAMILY_SIGMA).to(image.dtype)  # (B,)
-    if image.shape[0] == 1 and not per_pixel_scale:
+    C = image.shape[1]
+    if extra is not None:
+        image = torch.cat([image, extra], dim=1)
+    # one scale for the whole batch takes the constant-scale path, which keeps each image's result
+    # independent of the rest of the batch (a scale map's scale space spans all images' scales)
+    if not per_pixel_scale and bool((k == k[0]).all()):
         k_eff = float(k[0]) * float(scale)
     else:
         k_map = k.view(-1, 1, 1, 1) * (scale if isinstance(scale, torch.Tensor) else float(scale))
@@ -294,10 +301,10 @@ def _smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale
         # flat regions take a wider isotropic filter (the family's round member at FLAT_SCALE times
         # the scale), weighted by how little structure the first estimate has left there
         wide = layer(image, angle=0.0, scale=k_eff * FLAT_SCALE, param=0.0)
-        J = structure_tensor(out, sigma=FLAT_DERIVATIVE_SIGMA, rho=FLAT_RHO,
+        J = structure_tensor(out[:, :C], sigma=FLAT_DERIVATIVE_SIGMA, rho=FLAT_RHO,
                              border_type=_border(image, DERIVATIVE_REACH * FLAT_RHO))[:, 0]
         g0, g1, _ = gaussian_kernels1d(FLAT_DERIVATIVE_SIGMA)
-        nu = float((g1**2).sum() * (g0**2).sum()) * image.shape[1]
+        nu = float((g1**2).sum() * (g0**2).sum()) * C
         energy = (J[:, 0] + J[:, 2])[:, None] / (nu * noise.view(-1, 1, 1, 1).to(image.dtype) ** 2)
         flat = torch.exp(-energy * strength / FLAT_TAU)
         out = out + flat * (wide - out)
@@ -310,6 +317,24 @@ def _tiles(n: int, tile: int, halo: int):
     for a in range(0, n, tile):
         b = min(a + tile, n)
         out.append((a, b, max(0, a - halo), min(n, b + halo)))
+    return out
+
+
+def map_tiles(fn, image: torch.Tensor, maps: tuple, tile: int, halo: int) -> torch.Tensor:
+    """``fn(image_window, *map_windows)`` over overlapping tiles, cores assembled into one image.
+
+    ``maps`` are tensors with the image's ``(H, W)`` as their last dimensions (cut like the image) or
+    anything else (passed unchanged). ``fn`` must return the window's shape. With ``halo`` at least
+    the reach of ``fn``, the result equals ``fn(image, *maps)`` up to rounding.
+    """
+    H, W = image.shape[-2:]
+    out = torch.empty_like(image)
+    for r0, r1, rr0, rr1 in _tiles(H, tile, halo):
+        for c0, c1, cc0, cc1 in _tiles(W, tile, halo):
+            window = (..., slice(rr0, rr1), slice(cc0, cc1))
+            cut = [m[window] if isinstance(m, torch.Tensor) and m.shape[-2:] == (H, W) else m for m in maps]
+            res = fn(image[window], *cut)
+            out[..., r0:r1, c0:c1] = res[..., r0 - rr0:r1 - rr0, c0 - cc0:c1 - cc0]
     return out
 
 
@@ -382,7 +407,7 @@ def anisotropic_smooth(
     if mask is not None:
         mask = _check_mask(mask, image)
         scale = scale * (0.25 + 0.75 * mask)
-    noise = _noise_levels(noise_sigma, image)
+    noise = _noise_levels(noise_sigma, image).clamp_min(1e-4)
     per_pixel_scale = isinstance(scale, torch.Tensor)
 
     out = image
@@ -405,21 +430,22 @@ def _check_mask(mask, image: torch.Tensor) -> torch.Tensor:
     return mask
 
 
-def _noise_levels(noise_sigma, image: torch.Tensor) -> torch.Tensor:
-    """``(B,)`` noise levels: given (float or (B,) tensor, > 0) or estimated; at least 1e-4."""
+def _noise_levels(noise_sigma, image: torch.Tensor, name: str = "noise_sigma", allow_zero: bool = False) -> torch.Tensor:
+    """``(B,)`` noise levels: given (a float or a ``(B,)`` tensor, finite, > 0 or with ``allow_zero``
+    >= 0) or, when ``None``, estimated with :func:`estimate_noise_sigma`."""
     B = image.shape[0]
     if noise_sigma is None:
-        noise = estimate_noise_sigma(image)
-    elif isinstance(noise_sigma, torch.Tensor) and noise_sigma.dim() > 0:
+        return estimate_noise_sigma(image).to(image.dtype)
+    bound = ">= 0" if allow_zero else "> 0"
+    if isinstance(noise_sigma, torch.Tensor) and noise_sigma.dim() > 0:
         if noise_sigma.shape not in ((B,), (1,)):
-            raise ValueError(f"noise_sigma must be a float or a ({B},) tensor, got shape {tuple(noise_sigma.shape)}")
-        if bool((noise_sigma <= 0).any()):
-            raise ValueError("noise_sigma must be > 0")
-        noise = noise_sigma.to(image).expand(B)
-    else:
-        noise = torch.full((B,), check_real(noise_sigma, "noise_sigma", minimum=0.0, strict_minimum=True),
-                           dtype=image.dtype, device=image.device)
-    return noise.to(device=image.device, dtype=image.dtype).clamp_min(1e-4)
+            raise ValueError(f"{name} must be a float or a ({B},) tensor, got shape {tuple(noise_sigma.shape)}")
+        bad = (noise_sigma < 0) if allow_zero else (noise_sigma <= 0)
+        if not bool(torch.isfinite(noise_sigma).all()) or bool(bad.any()):
+            raise ValueError(f"{name} must be finite and {bound}, got {noise_sigma.tolist()}")
+        return noise_sigma.to(device=image.device, dtype=image.dtype).expand(B)
+    value = check_real(noise_sigma, name, minimum=0.0, strict_minimum=not allow_zero)
+    return torch.full((B,), value, dtype=image.dtype, device=image.device)
 
 
 def _smooth_tiled(image, noise, scale, strength, guidance, terms, per_pixel_scale, tile_size):
@@ -438,15 +464,10 @@ def _halo(terms: int, kmax: float) -> int:
 
 
 def _smooth_tiles(image, noise, scale, strength, guidance, terms, per_pixel_scale, tile_size, halo):
-    B, C, H, W = image.shape
-    out = torch.empty_like(image)
-    for r0, r1, rr0, rr1 in _tiles(H, tile_size, halo):
-        for c0, c1, cc0, cc1 in _tiles(W, tile_size, halo):
-            tile = image[..., rr0:rr1, cc0:cc1]
-            sc = scale[..., rr0:rr1, cc0:cc1] if per_pixel_scale else scale
-            res = _smooth_once(tile, noise, sc, strength, guidance, terms, per_pixel_scale)
-            out[..., r0:r1, c0:c1] = res[..., r0 - rr0 : r1 - rr0, c0 - cc0 : c1 - cc0]
-    return out
+    def once(tile, sc):
+        return _smooth_once(tile, noise, sc, strength, guidance, terms, per_pixel_scale)
+
+    return map_tiles(once, image, (scale,), tile_size, halo)
 
 
 class AnisotropicSmoothing(nn.Module):
