@@ -11,7 +11,8 @@ are provided, both returning ``(B, C, 3, H, W)`` tensors holding ``(xx, xy, yy)`
 convention (x along W, y along H pointing down, pixel centres at integer coordinates):
 
 * :func:`hessian` — exact separable Gaussian-derivative filters applied with
-  :func:`kornia.filters.filter2d_separable` at one global ``sigma``. Cost ``O(r)`` per pixel with
+  :func:`kornia.filters.filter2d_separable` (or, on the CPU without autograd, a fused numba kernel
+  computing the same correlation) at one global ``sigma``. Cost ``O(r)`` per pixel with
   ``r = ceil(truncate * sigma)``.
 * :func:`ifd_hessian` — the paper's estimator (Section 5.1): the ``xx`` and ``xy`` second-derivative
   filters are decomposed once by IFD, ``yy`` is ``xx`` rotated by 90 degrees, and ``sigma`` may be a
@@ -28,9 +29,9 @@ from functools import lru_cache
 from typing import Tuple, Union
 
 import torch
-from kornia.filters import filter2d_separable
 
 from ._checks import check_image, check_real, check_scalar_or_map
+from ._separable import separable_filter
 from .decomposition_cache import FITTER_VERSIONS, cached_decomposition
 
 __all__ = ["hessian", "ifd_hessian", "structure_tensor", "eigen2x2", "gaussian_kernels1d"]
@@ -121,7 +122,8 @@ def hessian(
     -----
     Separable: :math:`\partial_{xx} = g_2(x)\, g_0(y)`, :math:`\partial_{xy} = g_1(x)\, g_1(y)`,
     :math:`\partial_{yy} = g_0(x)\, g_2(y)` with the kernels of :func:`gaussian_kernels1d`, applied with
-    :func:`kornia.filters.filter2d_separable`. Exact (to rounding) on quadratics away from the border.
+    :func:`kornia.filters.filter2d_separable` (a numba kernel on the CPU when no gradient is needed).
+    Exact (to rounding) on quadratics away from the border.
     Matches ``skimage.feature.hessian_matrix(image, sigma, mode='mirror', order='xy',
     use_gaussian_derivatives=True)``.
 
@@ -135,9 +137,9 @@ def hessian(
     g0, g1, g2 = gaussian_kernels1d(sigma, truncate, dtype=image.dtype)
     _check_border(border_type, image, g0.numel() // 2)
     g0, g1, g2 = (k.to(image.device)[None] for k in (g0, g1, g2))
-    hxx = filter2d_separable(image, g2, g0, border_type=border_type)
-    hxy = filter2d_separable(image, g1, g1, border_type=border_type)
-    hyy = filter2d_separable(image, g0, g2, border_type=border_type)
+    hxx = separable_filter(image, g2, g0, border_type=border_type)
+    hxy = separable_filter(image, g1, g1, border_type=border_type)
+    hyy = separable_filter(image, g0, g2, border_type=border_type)
     return torch.stack((hxx, hxy, hyy), dim=2)
 
 
@@ -177,13 +179,13 @@ def structure_tensor(
     w0, _, _ = gaussian_kernels1d(rho, truncate, dtype=image.dtype)
     _check_border(border_type, image, max(g0.numel(), w0.numel()) // 2)
     g0, g1, w0 = (k.to(image.device)[None] for k in (g0, g1, w0))
-    fx = filter2d_separable(image, g1, g0, border_type=border_type)
-    fy = filter2d_separable(image, g0, g1, border_type=border_type)
+    fx = separable_filter(image, g1, g0, border_type=border_type)
+    fy = separable_filter(image, g0, g1, border_type=border_type)
     J = torch.stack((fx * fx, fx * fy, fy * fy), dim=2)  # (B, C, 3, H, W)
     if reduce_channels:
         J = J.sum(dim=1, keepdim=True)
     B, C = J.shape[:2]
-    J = filter2d_separable(J.flatten(1, 2), w0, w0, border_type=border_type)
+    J = separable_filter(J.flatten(1, 2), w0, w0, border_type=border_type)
     return J.view(B, C, 3, *image.shape[-2:])
 
 

@@ -103,6 +103,17 @@ if HAVE_NUMBA:
                 w11 = fy * fx
                 wz0 = w * (1.0 - fz)
                 wz1 = w * fz
+                if fz == 0.0:
+                    # the slice coordinate is an integer (a constant scale: the stack holds exactly
+                    # the levels), so the upper slice has weight 0: skip its four reads
+                    for c in range(C):
+                        out[b, n, c] += wz0 * (
+                            w00 * stack[b, iz, iy, ix, c]
+                            + w01 * stack[b, iz, iy, ix1, c]
+                            + w10 * stack[b, iz, iy1, ix, c]
+                            + w11 * stack[b, iz, iy1, ix1, c]
+                        )
+                    continue
                 for c in range(C):
                     v0 = (
                         w00 * stack[b, iz, iy, ix, c]

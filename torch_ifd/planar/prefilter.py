@@ -45,9 +45,10 @@ __all__ = [
 
 #: Gaussian kernels are truncated at ``TRUNCATE * sigma`` (tail mass per axis below 6e-7).
 TRUNCATE = 5.0
-#: Below this sigma (pixels) the separable spatial path is used, above it the FFT path. Torch's CPU
-#: conv2d with 1 x K kernels is slow (about 4x one FFT slice at 1024^2), so the FFT path starts early.
-FFT_MIN_SIGMA = 0.5
+#: Below this sigma (pixels) the separable spatial path is used, above it the FFT path. With the
+#: numba separable kernel (torch_ifd._separable) a 512^2 or 900^2 slice up to sigma 4 took 3-4x less
+#: time than one inverse FFT of the padded image (measured in one run, 1 thread).
+FFT_MIN_SIGMA = 4.0
 #: Slices wider than ``DECIMATE_MIN_SIGMA_EFF * f`` are blurred on a grid decimated by ``f`` (a power
 #: of two) and upsampled bilinearly; with at least 6 coarse samples per sigma the upsampling error is
 #: below -77 dB on natural images (measured on skimage's camera), far under the fitting error.
@@ -91,14 +92,15 @@ def reflect_pad(image: torch.Tensor, pad_h: int, pad_w: int) -> torch.Tensor:
 
 
 def _separable_blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
-    """Blur ``(N, H, W)`` by a sampled Gaussian with two 1D convolutions (reflect borders)."""
+    """Blur ``(N, H, W)`` by a sampled Gaussian with two 1D correlations (reflect borders)."""
+    from .._separable import separable_filter
+
     k = gaussian_kernel1d(sigma, image.dtype, image.device)
     r = k.numel() // 2
-    N, H, W = image.shape
-    x = reflect_pad(image, r, r).unsqueeze(1)  # (N, 1, H+2r, W+2r)
-    x = torch.nn.functional.conv2d(x, k.view(1, 1, 1, -1))
-    x = torch.nn.functional.conv2d(x, k.view(1, 1, -1, 1))
-    return x[:, 0]
+    if r >= min(image.shape[-2:]):  # torch's reflect padding needs the kernel inside the image
+        image = reflect_pad(image, r, r)
+        return separable_filter(image.unsqueeze(1), k, k)[:, 0, r:-r, r:-r]
+    return separable_filter(image.unsqueeze(1), k, k)[:, 0]
 
 
 def _fft_transfer(sigma: float, n: int, dtype, device) -> torch.Tensor:
@@ -222,7 +224,7 @@ def gaussian_blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
 def gaussian_stack(image: torch.Tensor, sigmas: Sequence[float], exact: bool = False) -> torch.Tensor:
     r"""Prefilter an image with several unit-sum Gaussians: :math:`f_j = f \circledast G_{\sigma_j}`.
 
-    Very narrow Gaussians (``sigma < 0.5`` px) use separable convolution, wider ones share one
+    Narrow Gaussians (``sigma < 4`` px) use separable convolution, wider ones share one
     forward FFT of the reflect-padded image; both apply exactly the same sampled, truncated kernel.
     Unless ``exact``, Gaussians with ``sigma >= 12`` px are computed on a decimated grid and
     upsampled (see :func:`_decimated_blurs`; error below -77 dB), which makes the cost of very wide
