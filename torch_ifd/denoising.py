@@ -8,8 +8,8 @@ a decorrelated colour space on its own:
    filter): at every pixel an oriented Gaussian, elongated along the local structure and narrowed
    across it, applied by IFD in ``s`` lookups whatever its shape. This is where per-pixel steering
    wins: smooth regions and long edges.
-2. **Refinement (empirical Wiener).** Every 8×8 patch of the noisy image (on a grid of stride 2, 3
-   for chroma) is transformed by the 2D DCT and each coefficient :math:`c` is shrunk by the Wiener
+2. **Refinement (empirical Wiener).** Every 8×8 patch of the noisy image (on a grid of stride 3)
+   is transformed by the 2D DCT and each coefficient :math:`c` is shrunk by the Wiener
    gain :math:`p^2 / (p^2 + \sigma^2)` computed from the pilot's coefficient :math:`p` at the same
    place and frequency. Patches are put back with the weights :math:`1 / \sum g^2` (the
    second step of BM3D without the block matching, Dabov et al. 2007). This recovers texture the
@@ -51,9 +51,9 @@ __all__ = ["denoise", "Denoiser", "opponent_matrix", "to_opponent", "from_oppone
 
 #: side of the DCT patches of the Wiener step (pixels)
 PATCH = 8
-#: patch-grid stride of the Wiener step for luminance (and gray) and for the chroma axes
-STRIDE_LUMA = 2
-STRIDE_CHROMA = 3
+#: patch-grid stride of the Wiener step (stride 2 for luminance measured 0.004 dB better over 12
+#: benchmark cases at 1.2x the time of the whole denoiser)
+PATCH_STRIDE = 3
 #: standard deviation (pixels) of the Gaussian window that averages the local risk estimates
 SURE_WINDOW = 4.0
 #: IFD terms of the pilot's filter family
@@ -63,8 +63,8 @@ MAX_STRENGTH = 4.0
 #: halo (pixels) of the tiles: the pilot's reach (lookups and structure tensors, about 40 px), plus a
 #: patch (7 px) and the risk window (3 * SURE_WINDOW) that read the pilot
 TILE_HALO = 66
-#: tile origins are multiples of this (both patch strides divide it), so tiles share the patch grids
-TILE_ALIGN = 6
+#: tile origins are multiples of this (the patch stride divides it), so tiles share the patch grid
+TILE_ALIGN = PATCH_STRIDE
 
 
 # ------------------------------------------------------------------------------------------------
@@ -119,7 +119,7 @@ def _patch_grid_pad(image: torch.Tensor, n: int, step: int) -> torch.Tensor:
     return F.pad(padded, (0, ew, 0, eh), mode="replicate") if eh or ew else padded
 
 
-def wiener_dct(noisy: torch.Tensor, pilot: torch.Tensor, sigma: torch.Tensor, step: int = STRIDE_LUMA,
+def wiener_dct(noisy: torch.Tensor, pilot: torch.Tensor, sigma: torch.Tensor, step: int = PATCH_STRIDE,
                patch: int = PATCH) -> Tuple[torch.Tensor, torch.Tensor]:
     r"""Sliding-window DCT empirical Wiener filter of ``noisy`` guided by ``pilot``.
 
@@ -270,20 +270,12 @@ def sure_blend(noisy: torch.Tensor, a: torch.Tensor, div_a: torch.Tensor, b: tor
 # ------------------------------------------------------------------------------------------------
 # the denoiser
 # ------------------------------------------------------------------------------------------------
-def _denoise_planes(planes: torch.Tensor, sigma: torch.Tensor, chroma: torch.Tensor,
-                    probe: torch.Tensor) -> torch.Tensor:
-    """Denoise ``(N, 1, H, W)`` planes; ``chroma`` ``(N,)`` bool selects the chroma stride; ``probe``
-    ``(N, 1, H, W)`` of ±1 estimates the pilot's divergence."""
+def _denoise_planes(planes: torch.Tensor, sigma: torch.Tensor, probe: torch.Tensor) -> torch.Tensor:
+    """Denoise ``(N, 1, H, W)`` planes; ``probe`` ``(N, 1, H, W)`` of ±1 estimates the pilot's divergence."""
     pilot, pilot_probe = steered_pilot(planes, sigma, probe)
     div_pilot = probe * pilot_probe
-    out = torch.empty_like(planes)
-    for is_chroma, step in ((False, STRIDE_LUMA), (True, STRIDE_CHROMA)):
-        sel = (chroma == is_chroma).nonzero().flatten()
-        if sel.numel() == 0:
-            continue
-        wiener, div_wiener = wiener_dct(planes[sel], pilot[sel], sigma[sel], step=step)
-        out[sel] = sure_blend(planes[sel], pilot[sel], div_pilot[sel], wiener, div_wiener, sigma[sel])
-    return out
+    wiener, div_wiener = wiener_dct(planes, pilot, sigma)
+    return sure_blend(planes, pilot, div_pilot, wiener, div_wiener, sigma)
 
 
 def _probe(planes: torch.Tensor, planes_per_image: int, seed: int) -> torch.Tensor:
@@ -294,14 +286,14 @@ def _probe(planes: torch.Tensor, planes_per_image: int, seed: int) -> torch.Tens
     return one.repeat(planes.shape[0] // planes_per_image, 1, 1, 1).to(planes)
 
 
-def _denoise_tiled(planes, sigma, chroma, tile_size, probe):
+def _denoise_tiled(planes, sigma, tile_size, probe):
     from .smoothing import map_tiles
 
     H, W = planes.shape[-2:]
     if tile_size is None or (H <= tile_size and W <= tile_size):
-        return _denoise_planes(planes, sigma, chroma, probe)
+        return _denoise_planes(planes, sigma, probe)
     tile_size = -(-tile_size // TILE_ALIGN) * TILE_ALIGN
-    return map_tiles(lambda tile, p: _denoise_planes(tile, sigma, chroma, p), planes, (probe,), tile_size, TILE_HALO)
+    return map_tiles(lambda tile, p: _denoise_planes(tile, sigma, p), planes, (probe,), tile_size, TILE_HALO)
 
 
 def _noise_level(image: torch.Tensor, sigma) -> torch.Tensor:
@@ -346,8 +338,8 @@ def denoise(
     Notes
     -----
     See the module docstring for the three steps. Cost per pixel and channel: the pilot's ``2 × 24``
-    IFD lookups on two planes (image and probe), three 64-point transforms per patch on a stride-2
-    grid (stride 3 for chroma), and a few separable blurs. Differentiable with respect to ``image``
+    IFD lookups on two planes (image and probe), three 64-point transforms per patch on a stride-3
+    grid, and a few separable blurs. Differentiable with respect to ``image``
     (the noise estimate and the guidance are treated as fixed).
 
     Examples
@@ -367,8 +359,7 @@ def denoise(
     B, C, H, W = image.shape
     planes = to_opponent(image).reshape(B * C, 1, H, W)
     sigma_planes = noise.clamp_min(1e-6).repeat_interleave(C)
-    chroma = torch.tensor([C == 3 and c > 0 for c in range(C)] * B, device=image.device)
-    out = _denoise_tiled(planes, sigma_planes, chroma, tile_size, _probe(planes, C, seed))
+    out = _denoise_tiled(planes, sigma_planes, tile_size, _probe(planes, C, seed))
     return from_opponent(out.reshape(B, C, H, W))
 
 

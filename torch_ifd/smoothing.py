@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from ._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor
+from ._separable import separable_filter
 from .decomposition_cache import FITTER_VERSIONS, PACKAGED_DECOMPOSITIONS, cached_decomposition, decomposition_file_name
 from .derivatives import eigen2x2, gaussian_kernels1d, hessian_decomposition_specs, ifd_hessian, structure_tensor
 
@@ -301,14 +302,28 @@ def _smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale
         # flat regions take a wider isotropic filter (the family's round member at FLAT_SCALE times
         # the scale), weighted by how little structure the first estimate has left there
         wide = layer(image, angle=0.0, scale=k_eff * FLAT_SCALE, param=0.0)
-        J = structure_tensor(out[:, :C], sigma=FLAT_DERIVATIVE_SIGMA, rho=FLAT_RHO,
-                             border_type=_border(image, DERIVATIVE_REACH * FLAT_RHO))[:, 0]
+        trace = _gradient_energy(out[:, :C], FLAT_DERIVATIVE_SIGMA, FLAT_RHO,
+                                 _border(image, DERIVATIVE_REACH * FLAT_RHO))
         g0, g1, _ = gaussian_kernels1d(FLAT_DERIVATIVE_SIGMA)
         nu = float((g1**2).sum() * (g0**2).sum()) * C
-        energy = (J[:, 0] + J[:, 2])[:, None] / (nu * noise.view(-1, 1, 1, 1).to(image.dtype) ** 2)
+        energy = trace / (nu * noise.view(-1, 1, 1, 1).to(image.dtype) ** 2)
         flat = torch.exp(-energy * strength / FLAT_TAU)
         out = out + flat * (wide - out)
     return out
+
+
+def _gradient_energy(image: torch.Tensor, sigma: float, rho: float, border_type: str) -> torch.Tensor:
+    r"""Trace of the structure tensor, :math:`G_\rho * \sum_c |\nabla (G_\sigma * f_c)|^2`, ``(B, 1, H, W)``.
+
+    Equals ``J_xx + J_yy`` of :func:`torch_ifd.structure_tensor` (same kernels, truncated at 4
+    sigmas) without forming the off-diagonal term: one averaged plane instead of three.
+    """
+    g0, g1, _ = gaussian_kernels1d(sigma, 4.0, dtype=image.dtype)
+    w0, _, _ = gaussian_kernels1d(rho, 4.0, dtype=image.dtype)
+    g0, g1, w0 = (k.to(image.device) for k in (g0, g1, w0))
+    fx = separable_filter(image, g1, g0, border_type=border_type)
+    fy = separable_filter(image, g0, g1, border_type=border_type)
+    return separable_filter((fx * fx + fy * fy).sum(dim=1, keepdim=True), w0, w0, border_type=border_type)
 
 
 def _tiles(n: int, tile: int, halo: int):
