@@ -16,6 +16,10 @@ are written atomically (temporary file + rename); an existing output is refused 
 reported and the batch goes on. Exit status 0 = success, 1 = some image failed to process,
 2 = bad command line or files.
 
+Under ``torchrun`` (``torchrun --nproc-per-node N -m torch_ifd denoise FOLDER -o OUT``), ``denoise``
+splits its images across the processes, balanced by pixel count; rank 0 checks the files first and
+prints the summary (see :mod:`torch_ifd.distributed`).
+
 Start-up is fast (``--help`` and ``--version`` import neither torch nor numba): the heavy
 modules are imported inside the commands.
 """
@@ -149,7 +153,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--demo-noise", type=_number(float, 0.0, 0.5, low_open=True), default=0.1, metavar="SIGMA",
                    help="noise in (0, 0.5] added to the bundled image when no INPUT is given (default 0.1)")
     # ---- end of denoiser options ----
-    d.add_argument("--device", type=_device, default=None, help="torch device (default cpu)")
+    d.add_argument("--device", type=_device, default=None,
+                   help="torch device (default cpu); under torchrun, 'cuda' is the GPU of each process's LOCAL_RANK")
+    d.add_argument("--threads", type=_number(int, 1, 4096), default=None, metavar="N",
+                   help="CPU threads per process in [1, 4096] (default: torch's, or under torchrun the machine's "
+                        "cores divided by its processes)")
     d.add_argument("--overwrite", action="store_true", help="replace existing output files (never an input)")
     d.add_argument("-q", "--quiet", action="store_true",
                    help="no progress bar or summary (the bar is shown only when stderr is a terminal)")
@@ -449,11 +457,12 @@ def _skipped_line(skipped: Dict[str, int]) -> str:
     return f"{PROG}: note: skipped {total} entr{'y' if total == 1 else 'ies'} in input folders: {reasons}"
 
 
-def _cmd_denoise(args) -> int:
-    if not args.inputs:
-        if args.mask:
-            raise CLIError("--mask needs INPUT images")
-        return _cmd_denoise_demo(args)
+def _plan_denoise(args) -> Tuple[List[Tuple[Path, Path]], bool]:
+    """The ``(input, output)`` pairs of ``denoise INPUT ...`` and whether OUT is a folder, every check done.
+
+    Creates the output folders (folder mode) and prints the note about skipped folder entries.
+    Raises :class:`CLIError` before any image is processed.
+    """
     inputs, skipped = _collect_inputs(args.inputs, args.recursive)
     folder_mode = len(inputs) > 1 or any(Path(i).is_dir() for i in args.inputs)
     if args.mask and not Path(args.mask).is_file():
@@ -463,18 +472,17 @@ def _cmd_denoise(args) -> int:
     _prepare_folders(pairs, create=folder_mode)
     if skipped:
         print(_skipped_line(skipped), file=sys.stderr)
+    return pairs, folder_mode
 
-    import torch
 
-    device = args.device or torch.device("cpu")
-    mask = _load_mask(args.mask, args, device) if args.mask else None
+def _denoise_pairs(pairs: List[Tuple[Path, Path]], args, mask, device, who: str = "") -> List[Path]:
+    """Denoise every pair, a failing file reported on one line (prefixed ``who``); returns the inputs that failed."""
     iterator = pairs
     if not args.quiet and len(pairs) > 1 and sys.stderr.isatty():  # no '\r' progress lines in logs
         from tqdm import tqdm
 
-        iterator = tqdm(pairs, desc="denoise", unit="image", file=sys.stderr)
+        iterator = tqdm(pairs, desc=f"denoise{' (' + who + ')' if who else ''}", unit="image", file=sys.stderr)
     failed: List[Path] = []
-    t0 = time.perf_counter()
     for src, dst in iterator:
         try:
             _denoise_one(src, dst, args, mask, device)
@@ -485,16 +493,141 @@ def _cmd_denoise(args) -> int:
             text = str(e)
             if str(src) not in text:
                 text = f"'{src}': {type(e).__name__}: {text}"
-            _print_error(f"{text}; nothing written for it")
-    done = len(pairs) - len(failed)
+            _print_error(f"{who + ': ' if who else ''}{text}; nothing written for it")
+    return failed
+
+
+def _summary_line(total: int, failed: int, seconds: float, where: Path) -> str:
+    done = total - failed
+    line = f"denoised {done} of {total} image(s) in {seconds:.2f} s"
+    line += f" -> {where}" if done else "; nothing was written"
+    if failed and done:
+        line += f"; {failed} failed (see above), nothing written for them"
+    return line
+
+
+def _set_threads(args, world=None) -> None:
+    """``--threads``, or under torchrun an even share of this machine's cores per process."""
+    import torch
+
+    from .distributed import threads_per_rank
+
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    elif world is not None:
+        torch.set_num_threads(threads_per_rank(world.local_size))
+
+
+def _cmd_denoise(args) -> int:
+    from .distributed import torchrun_world
+
+    try:
+        world = torchrun_world()
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+    if world is not None and world.size > 1:
+        return _cmd_denoise_ranks(args, world)
+    _set_threads(args)
+    if not args.inputs:
+        if args.mask:
+            raise CLIError("--mask needs INPUT images")
+        return _cmd_denoise_demo(args)
+    pairs, folder_mode = _plan_denoise(args)
+
+    import torch
+
+    device = args.device or torch.device("cpu")
+    mask = _load_mask(args.mask, args, device) if args.mask else None
+    t0 = time.perf_counter()
+    failed = _denoise_pairs(pairs, args, mask, device)
     if not args.quiet:
-        where = pairs[0][1].parent if folder_mode else pairs[0][1]
-        line = f"denoised {done} of {len(pairs)} image(s) in {time.perf_counter() - t0:.2f} s"
-        line += f" -> {where}" if done else "; nothing was written"
-        if failed and done:
-            line += f"; {len(failed)} failed (see above), nothing written for them"
-        print(line)
+        print(_summary_line(len(pairs), len(failed), time.perf_counter() - t0,
+                            pairs[0][1].parent if folder_mode else pairs[0][1]))
     return EXIT_FAILED if failed else EXIT_OK
+
+
+def _header_pixels(path: Path) -> int:
+    """Pixels that an image's header declares, read without decoding (the cost of denoising it); 1 if unreadable."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # e.g. Pillow's DecompressionBombWarning: read_image decides
+            if path.suffix.lower() in (".tif", ".tiff"):
+                import tifffile
+
+                with tifffile.TiffFile(path) as tif:
+                    page = tif.pages[0]
+                    return max(1, int(page.imagewidth) * int(page.imagelength))
+            from PIL import Image
+
+            with Image.open(path) as im:
+                return max(1, im.width * im.height)
+    except Exception:  # a file that cannot even be parsed fails fast on whichever rank reads it
+        return 1
+
+
+def _rank_device(device, world):
+    """``--device`` of one rank: ``cuda`` without an index means the GPU of the rank's ``LOCAL_RANK``."""
+    import torch
+
+    if device is None:
+        return torch.device("cpu")
+    if device.type == "cuda" and device.index is None:
+        return torch.device("cuda", world.local_rank)
+    return device
+
+
+def _cmd_denoise_ranks(args, world) -> int:
+    """``denoise`` under torchrun: rank 0 checks and plans, every rank denoises its share, rank 0 reports.
+
+    The share is balanced by pixel count (:func:`torch_ifd.distributed.split_by_cost` on the sizes the
+    headers declare). Each rank writes its own outputs atomically, so a file that fails, or a rank
+    that dies, loses nothing that others wrote. Rank 0 exits 1 when any file failed on any rank.
+    """
+    from . import distributed
+
+    if not args.inputs:
+        if world.rank != 0:
+            return EXIT_OK
+        _set_threads(args, world)
+        if args.mask:
+            raise CLIError("--mask needs INPUT images")
+        return _cmd_denoise_demo(args)  # one image: rank 0 alone
+    _set_threads(args, world)
+    device = _rank_device(args.device, world)
+    with distributed.process_group(world, device):
+        plan = (None, None, None, None)
+        mask = None
+        if world.rank == 0:  # one rank checks the file system, so ranks do not race each other's outputs
+            try:
+                pairs, folder_mode = _plan_denoise(args)
+                mask = _load_mask(args.mask, args, device) if args.mask else None
+                plan = (pairs, folder_mode, [_header_pixels(src) for src, _ in pairs], None)
+            except CLIError as e:
+                plan = (None, None, None, (str(e), e.code))
+            except (ValueError, OSError) as e:  # as main() reports them, but the other ranks must hear of it
+                plan = (None, None, None, (str(e), EXIT_FAILED))
+        pairs, folder_mode, costs, error = distributed.broadcast_object(plan)
+        if error is not None:
+            if world.rank == 0:
+                raise CLIError(*error)
+            return error[1]
+        if args.mask and world.rank != 0:
+            mask = _load_mask(args.mask, args, device)
+        t0 = time.perf_counter()
+        mine = [pairs[i] for i in distributed.split_by_cost(costs, world.size)[world.rank]]
+        failed = _denoise_pairs(mine, args, mask, device, who=f"rank {world.rank}")
+        report = (len(mine), len(failed), time.perf_counter() - t0)
+        reports = distributed.gather_objects(report)
+        seconds = time.perf_counter() - t0
+    if world.rank != 0:
+        return EXIT_OK
+    n_failed = sum(r[1] for r in reports)
+    if not args.quiet:
+        line = _summary_line(len(pairs), n_failed, seconds, pairs[0][1].parent if folder_mode else pairs[0][1])
+        shares = " + ".join(str(r[0]) for r in reports)
+        busy = " + ".join(f"{r[2]:.2f}" for r in reports)
+        print(f"{line} ({world.size} processes: {shares} images, busy {busy} s)")
+    return EXIT_FAILED if n_failed else EXIT_OK
 
 
 # ------------------------------------------------------------------------------------------------
