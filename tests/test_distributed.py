@@ -142,7 +142,8 @@ def test_torchrun_two_ranks_write_what_one_process_writes(tmp_path, capsys):
     summary = [line for line in res.stdout.splitlines() if line.startswith("denoised")]
     assert len(summary) == 1, res.stdout  # rank 0 alone reports, for all ranks
     assert summary[0].startswith("denoised 5 of 6 image(s)") and "1 failed" in summary[0]
-    assert "(2 processes: " in summary[0]
+    # shares balanced by work (pixels x colour planes: 20736 | 6720 + 4752 + 2700 + 2080 + 1), not by file count
+    assert "(2 processes: 1 + 5 images" in summary[0], summary
     errors = [line for line in res.stderr.splitlines() if line.startswith("torch-ifd: error:")]
     assert len(errors) == 1 and "broken.png" in errors[0] and "nothing written for it" in errors[0], res.stderr
     assert errors[0].startswith(("torch-ifd: error: rank 0: ", "torch-ifd: error: rank 1: "))

@@ -24,6 +24,8 @@ def _public_names() -> dict:
     from .derivatives import eigen2x2, gaussian_kernels1d, hessian, ifd_hessian, structure_tensor
     from .smoothing import AnisotropicSmoothing, anisotropic_smooth, estimate_noise_sigma
     from .denoising import Denoiser, denoise
+    from . import distributed, transforms
+    from .transforms import DenoiseTransform, IFDTransform, PrefilteredLookup
 
     names = {n: getattr(planar, n) for n in planar_all}
     names.update(sphere=sphere, SphericalIFD=SphericalIFD, spherical_ifd=spherical_ifd, read_envmap=read_envmap,
@@ -31,7 +33,8 @@ def _public_names() -> dict:
                  anisotropic_smooth=anisotropic_smooth, AnisotropicSmoothing=AnisotropicSmoothing,
                  denoise=denoise, Denoiser=Denoiser, derivatives=derivatives, structure_tensor=structure_tensor,
                  eigen2x2=eigen2x2, gaussian_kernels1d=gaussian_kernels1d, estimate_noise_sigma=estimate_noise_sigma,
-                 cached_decomposition=cached_decomposition)
+                 cached_decomposition=cached_decomposition, transforms=transforms, distributed=distributed,
+                 IFDTransform=IFDTransform, DenoiseTransform=DenoiseTransform, PrefilteredLookup=PrefilteredLookup)
     names["__all__"] = ["__version__", *names]
     return names
 

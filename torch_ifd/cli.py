@@ -17,8 +17,8 @@ reported and the batch goes on. Exit status 0 = success, 1 = some image failed t
 2 = bad command line or files.
 
 Under ``torchrun`` (``torchrun --nproc-per-node N -m torch_ifd denoise FOLDER -o OUT``), ``denoise``
-splits its images across the processes, balanced by pixel count; rank 0 checks the files first and
-prints the summary (see :mod:`torch_ifd.distributed`).
+splits its images across the processes, balanced by pixels x colour planes; rank 0 checks the files
+first and prints the summary (see :mod:`torch_ifd.distributed`).
 
 Start-up is fast (``--help`` and ``--version`` import neither torch nor numba): the heavy
 modules are imported inside the commands.
@@ -546,8 +546,11 @@ def _cmd_denoise(args) -> int:
     return EXIT_FAILED if failed else EXIT_OK
 
 
-def _header_pixels(path: Path) -> int:
-    """Pixels that an image's header declares, read without decoding (the cost of denoising it); 1 if unreadable."""
+def _header_cost(path: Path) -> int:
+    """The work of denoising an image, from its header (no decoding): pixels x colour planes; 1 if unreadable.
+
+    Colour images are denoised on 3 planes, gray on 1; alpha is copied, not denoised.
+    """
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # e.g. Pillow's DecompressionBombWarning: read_image decides
@@ -556,31 +559,36 @@ def _header_pixels(path: Path) -> int:
 
                 with tifffile.TiffFile(path) as tif:
                     page = tif.pages[0]
-                    return max(1, int(page.imagewidth) * int(page.imagelength))
-            from PIL import Image
+                    pixels, samples = int(page.imagewidth) * int(page.imagelength), int(page.samplesperpixel)
+            else:
+                from PIL import Image
 
-            with Image.open(path) as im:
-                return max(1, im.width * im.height)
+                with Image.open(path) as im:
+                    pixels, samples = im.width * im.height, len(im.getbands())
+        return max(1, pixels * (3 if samples >= 3 else 1))
     except Exception:  # a file that cannot even be parsed fails fast on whichever rank reads it
         return 1
 
 
 def _rank_device(device, world):
-    """``--device`` of one rank: ``cuda`` without an index means the GPU of the rank's ``LOCAL_RANK``."""
+    """``--device`` of one rank: ``cuda`` without an index is GPU ``LOCAL_RANK`` (modulo the GPUs there are).
+
+    Ranks may share a GPU: the command exchanges only Python objects, over gloo.
+    """
     import torch
 
     if device is None:
         return torch.device("cpu")
     if device.type == "cuda" and device.index is None:
-        return torch.device("cuda", world.local_rank)
+        return torch.device("cuda", world.local_rank % max(1, torch.cuda.device_count()))
     return device
 
 
 def _cmd_denoise_ranks(args, world) -> int:
     """``denoise`` under torchrun: rank 0 checks and plans, every rank denoises its share, rank 0 reports.
 
-    The share is balanced by pixel count (:func:`torch_ifd.distributed.split_by_cost` on the sizes the
-    headers declare). Each rank writes its own outputs atomically, so a file that fails, or a rank
+    The shares are balanced by work, pixels x colour planes as the headers declare them
+    (:func:`torch_ifd.distributed.split_by_cost`). Each rank writes its own outputs atomically, so a file that fails, or a rank
     that dies, loses nothing that others wrote. Rank 0 exits 1 when any file failed on any rank.
     """
     from . import distributed
@@ -601,7 +609,7 @@ def _cmd_denoise_ranks(args, world) -> int:
             try:
                 pairs, folder_mode = _plan_denoise(args)
                 mask = _load_mask(args.mask, args, device) if args.mask else None
-                plan = (pairs, folder_mode, [_header_pixels(src) for src, _ in pairs], None)
+                plan = (pairs, folder_mode, [_header_cost(src) for src, _ in pairs], None)
             except CLIError as e:
                 plan = (None, None, None, (str(e), e.code))
             except (ValueError, OSError) as e:  # as main() reports them, but the other ranks must hear of it

@@ -199,7 +199,8 @@ def split_by_cost(costs: Sequence[float], parts: int) -> List[List[int]]:
 def process_group(world: World, device=None) -> Iterator[None]:
     """Join the default process group for ``world`` (backend from :func:`backend_for`), and leave it at exit.
 
-    Rendezvous comes from torchrun's ``MASTER_ADDR`` / ``MASTER_PORT`` (``init_method="env://"``).
+    ``device``: where this rank computes; for CUDA it becomes the current GPU (without an index:
+    GPU ``local_rank``, modulo the GPUs present). Rendezvous comes from torchrun's ``MASTER_ADDR`` / ``MASTER_PORT`` (``init_method="env://"``).
     A group that is already initialised (the caller's own) is used as it is and left alone.
     """
     import torch.distributed as dist
@@ -211,7 +212,9 @@ def process_group(world: World, device=None) -> Iterator[None]:
     if "cuda" in backend:
         import torch
 
-        torch.cuda.set_device(world.local_rank)  # NCCL needs each rank's GPU chosen before the group
+        device = torch.device(device)
+        index = device.index if device.index is not None else world.local_rank % max(1, torch.cuda.device_count())
+        torch.cuda.set_device(index)  # NCCL binds each rank to the GPU that is current when it starts
     dist.init_process_group(backend=backend, init_method="env://", rank=world.rank, world_size=world.size,
                             timeout=COLLECTIVE_TIMEOUT)
     try:
