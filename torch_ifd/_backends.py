@@ -13,7 +13,9 @@ dual tensors), dynamo is not tracing (``torch.compile`` must not trace into numb
 numba's thread pool is usable in this process (see :func:`numba_usable`).
 
 Threads: before each launch the kernels' thread count is set to ``torch.get_num_threads()``, so
-``torch.set_num_threads`` governs both pools (DataLoader workers set it to 1).
+``torch.set_num_threads`` governs both pools (DataLoader workers set it to 1). The kernels' loops
+are scheduled dynamically in small chunks (:func:`balanced`), so a core shared with another process
+slows only its own share of the work.
 
 Fork safety: numba's default threading layer on Linux is GNU OpenMP, whose thread pool does not
 survive ``fork()``. A process forked before numba's pool started (a ``DataLoader`` worker, a
@@ -23,6 +25,7 @@ use the kernels at all, and ``"auto"`` then takes the torch path.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 from typing import Iterable, Optional, Tuple
 
@@ -47,6 +50,7 @@ __all__ = [
     "numba_usable",
     "use_numba",
     "to_numpy",
+    "balanced",
 ]
 
 BACKENDS = ("auto", "torch", "numba")
@@ -142,6 +146,28 @@ def use_numba(backend: str, device: torch.device, dtype: torch.dtype, tensors: I
         return False
     _set_threads()
     return True
+
+
+#: chunks per thread of a balanced parallel loop (see :func:`balanced`)
+CHUNKS_PER_THREAD = 16
+
+
+@contextlib.contextmanager
+def balanced(iterations: int):
+    """Run the ``prange`` loops inside dynamically scheduled, in chunks of about
+    ``iterations / (threads * CHUNKS_PER_THREAD)``.
+
+    numba splits a ``prange`` statically by default: one equal share per thread. When another
+    process takes part of one core, the thread on it finishes its share late and the whole loop waits
+    for it, so two threads were no faster than one beside a busy process. With small chunks handed
+    out as threads become free, the faster thread takes the larger part of the work.
+    """
+    if not HAVE_NUMBA:
+        yield
+        return
+    chunk = max(1, int(iterations) // (numba.get_num_threads() * CHUNKS_PER_THREAD))
+    with numba.parallel_chunksize(chunk):
+        yield
 
 
 def to_numpy(t: torch.Tensor, dtype: np.dtype) -> np.ndarray:

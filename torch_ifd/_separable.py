@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from kornia.filters import filter2d_separable
 
-from ._backends import HAVE_NUMBA, to_numpy, use_numba
+from ._backends import HAVE_NUMBA, balanced, to_numpy, use_numba
 
 __all__ = ["separable_filter"]
 
@@ -138,7 +138,8 @@ def separable_filter(x: torch.Tensor, kernel_x: torch.Tensor, kernel_y: torch.Te
     planes = to_numpy(x.reshape(B * C, H, W), dt)
     mode = _MODES[border_type]
     tmp = np.empty_like(planes)
-    _rows(planes, to_numpy(kx, dt), mode, tmp)
-    out = np.empty_like(planes)
-    _columns(tmp, to_numpy(ky, dt), mode, out)
+    with balanced(B * C * H):
+        _rows(planes, to_numpy(kx, dt), mode, tmp)
+        out = np.empty_like(planes)
+        _columns(tmp, to_numpy(ky, dt), mode, out)
     return torch.from_numpy(out).view(B, C, H, W)

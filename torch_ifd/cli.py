@@ -727,8 +727,21 @@ def _print_error(message: str) -> None:
     print(f"{PROG}: error: {' '.join(str(message).split())}", file=sys.stderr)
 
 
+def _sleeping_threads() -> None:
+    """Idle OpenMP threads (torch's and numba's) sleep instead of spinning, unless the user chose.
+
+    By default GNU OpenMP threads spin at every barrier. When the cores are shared with other
+    processes, a spinning thread takes the time slice a working one needs: beside other load two
+    threads took 6.2 s for a photo where one took 3.8 s, and with ``OMP_WAIT_POLICY=PASSIVE`` both
+    took 3.1 s. Only effective before torch is imported, which the command does lazily.
+    """
+    if "torch" not in sys.modules:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run the command line; returns the exit status (0 ok, 1 processing failed, 2 usage error)."""
+    _sleeping_threads()
     parser = build_parser()
     try:
         args = parser.parse_args(argv)

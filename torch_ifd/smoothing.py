@@ -301,7 +301,7 @@ def _smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale
     if strength > 0:
         # flat regions take a wider isotropic filter (the family's round member at FLAT_SCALE times
         # the scale), weighted by how little structure the first estimate has left there
-        wide = layer(image, angle=0.0, scale=k_eff * FLAT_SCALE, param=0.0)
+        wide = _wide_blur(image, layer, k_eff * FLAT_SCALE)
         trace = _gradient_energy(out[:, :C], FLAT_DERIVATIVE_SIGMA, FLAT_RHO,
                                  _border(image, DERIVATIVE_REACH * FLAT_RHO))
         g0, g1, _ = gaussian_kernels1d(FLAT_DERIVATIVE_SIGMA)
@@ -310,6 +310,20 @@ def _smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale
         flat = torch.exp(-energy * strength / FLAT_TAU)
         out = out + flat * (wide - out)
     return out
+
+
+def _wide_blur(image: torch.Tensor, layer, scale: ScalarOrMap) -> torch.Tensor:
+    """The family's round member at ``scale``: an isotropic Gaussian of ``FAMILY_SIGMA * scale`` pixels.
+
+    A constant scale takes the exact separable Gaussian (truncated at 4 sigmas like the member's
+    17 taps), which costs a third of the member's 24 IFD lookups and their prefilter; a scale map
+    takes the IFD lookups.
+    """
+    if isinstance(scale, torch.Tensor):
+        return layer(image, angle=0.0, scale=scale, param=0.0)
+    g, _, _ = gaussian_kernels1d(FAMILY_SIGMA * scale, 4.0, dtype=image.dtype)
+    g = g.to(image.device)
+    return separable_filter(image, g, g, border_type=_border(image, 4 * FAMILY_SIGMA * scale))
 
 
 def _gradient_energy(image: torch.Tensor, sigma: float, rho: float, border_type: str) -> torch.Tensor:

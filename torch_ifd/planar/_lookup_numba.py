@@ -18,6 +18,8 @@ import math
 
 import numpy as np
 
+from .._backends import balanced
+
 try:  # numba is a core dependency, but keep the library importable without it
     from numba import njit, prange
 
@@ -188,7 +190,8 @@ def shift_accumulate(stack, term_j, term_dy, term_dx, term_w):
     """
     B, C, J, H, W = stack.shape
     out = np.empty((B, C, H, W), dtype=stack.dtype)
-    _shift_kernel(stack, term_j, term_dy, term_dx, term_w, out)
+    with balanced(B * C * H):
+        _shift_kernel(stack, term_j, term_dy, term_dx, term_w, out)
     return out
 
 
@@ -196,5 +199,6 @@ def gather_points(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, we
     """Run the fused kernel on numpy arrays (see module docstring); returns ``(B, N, C)``."""
     B, J, H, W, C = stack.shape
     out = np.empty((B, cx.shape[1], C), dtype=stack.dtype)  # zeroed per point by the kernel
-    _gather_kernel(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, weights, out)
+    with balanced(B * cx.shape[1]):
+        _gather_kernel(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, weights, out)
     return out
