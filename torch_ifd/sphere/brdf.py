@@ -20,6 +20,7 @@ C. Schlick, "An Inexpensive BRDF Model for Physically-based Rendering", CGF 13(3
 from __future__ import annotations
 
 import copy
+import hashlib
 import math
 from typing import Optional, Sequence, Tuple, Union
 
@@ -86,6 +87,33 @@ class BRDF:
         for name, value in vars(self).items():
             setattr(moved, name, move(value))
         return moved
+
+    def cache_key(self) -> Optional[tuple]:
+        """Everything a tabulation of this BRDF depends on, for on-disk caches; None if unknown.
+
+        The class name and every attribute (tensors by shape, dtype and SHA-1 of their bytes, component
+        BRDFs recursively). Only BRDFs defined in ``torch_ifd`` have a key: the code of a user's class
+        may change without its attributes changing, so its tables are never cached on disk.
+
+        >>> GGX(0.3).cache_key() == GGX(0.3).cache_key() != GGX(0.31).cache_key()
+        True
+        """
+        cls = type(self)
+        if not cls.__module__.startswith("torch_ifd."):
+            return None
+        items = []
+        for name, value in sorted(vars(self).items()):
+            if isinstance(value, BRDF):
+                key = value.cache_key()
+                if key is None:
+                    return None
+            elif isinstance(value, torch.Tensor):
+                data = value.detach().to("cpu").contiguous()
+                key = ("tensor", tuple(data.shape), str(data.dtype), hashlib.sha1(data.reshape(-1).view(torch.uint8).numpy().tobytes()).hexdigest())
+            else:
+                key = repr(value)
+            items.append((name, key))
+        return (f"{cls.__module__}.{cls.__qualname__}", tuple(items))
 
     def eval(self, wi: torch.Tensor, wo: torch.Tensor, param: Optional[torch.Tensor] = None) -> torch.Tensor:
         """ρ(wi, wo) without the cosine, shape ``(..., channels)`` (broadcast of ``wi``/``wo`` batch shapes)."""

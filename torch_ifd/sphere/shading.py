@@ -37,7 +37,7 @@ from .directions import MAX_IFD_ORDER, zh_directions
 from .envmap import check_envmap, clean_envmap, envmap_directions, envmap_solid_angles, sh_project
 from .harmonics import real_sh
 from .lights import extract_lights
-from .tables import WeightTable, band_scale, build_band_atlas, build_weight_table
+from .tables import WeightTable, band_scale, build_band_atlas, build_weight_table, cached_weight_table
 
 __all__ = [
     "SphericalIFD",
@@ -231,27 +231,37 @@ class ShadingTables:
 
 def build_shading_tables(brdf: BRDF, order: int, view_samples: int = 64, azimuth_samples: int = 16,
                          param_samples: Optional[int] = None, param_range: Optional[tuple] = None,
-                         slice_nodes: Optional[int] = None) -> ShadingTables:
-    """Tabulate :class:`ShadingTables` (``param_samples``: also the parameter table)."""
+                         slice_nodes: Optional[int] = None, cache: bool = True) -> ShadingTables:
+    """Tabulate :class:`ShadingTables` (``param_samples``: also the parameter table).
+
+    ``cache``: read the weight tables from / write them to the disk cache
+    (:func:`~.tables.cached_weight_table`) instead of always building them.
+    """
     N = order
-    wt = build_weight_table(brdf, N, view_samples, azimuth_samples, n_theta=slice_nodes)
+    make = cached_weight_table if cache else build_weight_table
+    wt = make(brdf, N, view_samples, azimuth_samples, n_theta=slice_nodes)
     tables = ShadingTables(
         brdf, N, zh_directions(N), torch.tensor([j for l in range(N) for j in range(2 * l + 1)]),
         torch.tensor([l for l in range(N) for _ in range(2 * l + 1)]), wt,
         tuple(brdf.param_range if param_range is None else param_range),
     )
     if param_samples is not None:
-        tables.params = build_param_table(tables, param_samples, view_samples, azimuth_samples, slice_nodes)
+        tables.params = build_param_table(tables, param_samples, view_samples, azimuth_samples, slice_nodes, cache)
     return tables
 
 
 def build_param_table(tables: ShadingTables, param_samples: int, view_samples: int, azimuth_samples: int,
-                      slice_nodes: Optional[int] = None) -> WeightTable:
-    """The weight table over view and parameter, ``param_samples`` nodes over ``tables.param_range``."""
+                      slice_nodes: Optional[int] = None, cache: bool = True) -> WeightTable:
+    """The weight table over view and parameter, ``param_samples`` nodes over ``tables.param_range``.
+
+    All ``param_samples x views`` slices are projected in one batch (:func:`~.tables.build_weight_table`);
+    ``cache`` as in :func:`build_shading_tables`.
+    """
     b, (lo, hi) = tables.brdf, tables.param_range
     u = torch.linspace(0, 1, param_samples, dtype=torch.float64)
     vals = lo * (hi / lo) ** u if b.param_log else lo + (hi - lo) * u
-    return build_weight_table(b, tables.order, view_samples, azimuth_samples, vals.tolist(), n_theta=slice_nodes)
+    make = cached_weight_table if cache else build_weight_table
+    return make(b, tables.order, view_samples, azimuth_samples, vals.tolist(), n_theta=slice_nodes)
 
 
 def _param_coord(p: torch.Tensor, tables: ShadingTables) -> torch.Tensor:

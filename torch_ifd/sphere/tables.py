@@ -16,18 +16,31 @@ vertically into a single atlas so that all lookups of a pixel chunk are one ``gr
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import torch
 
 from .brdf import BRDF
 from .directions import sh_to_ifd_weights
-from .quadrature import hemisphere_directions, hemisphere_nodes
+from .quadrature import hemisphere_directions, hemisphere_nodes, lobe_phi_nodes, lobe_theta_nodes
+from .harmonics import _azimuthal as sh_azimuthal
 from .harmonics import sh_latitude_basis, sh_longitude_basis, sh_project_grid, sh_synthesize_grid
 
-__all__ = ["brdf_sh_slices", "WeightTable", "build_weight_table", "BandAtlas", "build_band_atlas", "band_scale"]
+__all__ = [
+    "brdf_sh_slices",
+    "quadrature_size",
+    "lobe_quadrature_size",
+    "WeightTable",
+    "build_weight_table",
+    "cached_weight_table",
+    "WEIGHT_TABLE_VERSION",
+    "BandAtlas",
+    "build_band_atlas",
+    "band_scale",
+]
 
 
 def band_scale(order: int, dtype=torch.float64, device=None) -> torch.Tensor:
@@ -46,7 +59,7 @@ def _hemisphere_quadrature(n_theta: int, order: int) -> Tuple[torch.Tensor, torc
 
 
 def quadrature_size(brdf: BRDF, order: int, param: Optional[float] = None) -> int:
-    """Gauss–Legendre nodes in θ used for a slice: ``36 / lobe width`` (at least 2N+16 and 48, at most 768).
+    """Gauss–Legendre nodes in θ of the ``"uniform"`` rule: ``36 / lobe width`` (at least 2N+16 and 48, at most 768).
 
     Measured on GGX α = 0.3 at order 12 (views up to 86°): 120 nodes give SH coefficients within
     4.5e-4 (relative to the largest) of a 480-node reference, 160 nodes within 6e-5; grazing views
@@ -56,13 +69,121 @@ def quadrature_size(brdf: BRDF, order: int, param: Optional[float] = None) -> in
     return int(min(768, max(2 * order + 16, 48, math.ceil(36.0 / width))))
 
 
+def lobe_quadrature_size(order: int) -> Tuple[int, int]:
+    """Nodes ``(θ, φ)`` per view of the ``"lobe"`` rule: ``(max(64, 4N + 16), 3/2 of that)``, whatever the lobe width.
+
+    Measured on GGX at order 12 against the ``"uniform"`` rule with four times its nodes, over 64
+    views up to 89.3°: for α = 0.1, 0.25 and 0.6 the SH coefficients agree to 1e-13 (relative to the
+    largest) up to 80° and the error stays below the ``"uniform"`` rule's own at every view.
+    """
+    nt = max(64, 4 * int(order) + 16)
+    return nt, (3 * nt) // 2
+
+
+#: views whose cosine is below this get the same φ grading as this cosine (the lobe stops shrinking
+#: in azimuth once the horizon cuts it)
+_GRAZING_COS = 0.1
+
+
+def _lobe_grid(views: torch.Tensor, widths: torch.Tensor, order: int, n_theta: int, n_phi: int):
+    """Per-view graded grids: directions (S, nt, np, 3), latitude (S, nt, N^2), longitude (S, np, 2N-1) matrices.
+
+    The grid's θ nodes cluster around the mirror direction's polar angle (= the view's), its φ nodes
+    around the mirror azimuth. A microfacet lobe of width α around the mirror direction spans about
+    ``α`` in θ and ``α cos θ_o / sin θ_o`` in φ (an out-of-plane tilt of the half vector moves the
+    reflected direction by ``2 cos θ_d`` times the tilt, and ``θ_d = θ_o`` at the peak).
+    """
+    # trigonometry in numpy (small arrays; see lobe_theta_nodes), the rest in torch
+    wo = views.detach().cpu().numpy().astype(np.float64)
+    w = widths.detach().cpu().numpy().astype(np.float64)
+    cos_o = np.clip(wo[:, 2], -1.0, 1.0)
+    theta_o = np.arccos(cos_o)
+    k = np.minimum(w * np.maximum(cos_o, _GRAZING_COS) / np.maximum(np.sin(theta_o), 1e-9), 1.0)
+    theta, wt = lobe_theta_nodes(n_theta, torch.from_numpy(theta_o), torch.from_numpy(w))
+    phi, wp = lobe_phi_nodes(n_phi, torch.from_numpy(np.arctan2(-wo[:, 1], -wo[:, 0])), torch.from_numpy(k))
+    ct, st = (torch.from_numpy(f(theta.numpy())) for f in (np.cos, np.sin))
+    cp, sp = (torch.from_numpy(f(phi.numpy())) for f in (np.cos, np.sin))
+    lat = sh_latitude_basis(ct, st, order) * wt[..., None]
+    cos_m, sin_m = sh_azimuthal(cp, sp, order)  # cos(m φ), sin(m φ) by recurrence
+    lon = torch.stack(sin_m[:0:-1] + cos_m, -1) * wp[..., None]  # columns m = -(N-1) .. N-1
+    dirs = torch.stack([st[:, :, None] * cp[:, None], st[:, :, None] * sp[:, None],
+                        ct[:, :, None].expand(-1, -1, n_phi)], -1)
+    return dirs, lat, lon
+
+
 def brdf_sh_slices(
-    brdf: BRDF, order: int, views: torch.Tensor, param: Optional[float] = None, n_theta: Optional[int] = None
+    brdf: BRDF,
+    order: int,
+    views: torch.Tensor,
+    param: Union[None, float, Sequence[float], torch.Tensor] = None,
+    n_theta: Optional[int] = None,
+    rule: Optional[str] = None,
 ) -> torch.Tensor:
     """SH coefficients of cosine-weighted BRDF slices ``ρ(·, wo) max(cos, 0)`` for views ``(S, 3)``.
 
-    Returns ``(S, channels, order**2)`` float64.
+    Parameters
+    ----------
+    brdf : BRDF
+    order : int
+        Number of SH bands ``N``.
+    views : Tensor, shape (S, 3)
+        Unit view directions in the local frame (``z >= 0``).
+    param : float or sequence or Tensor of shape (S,), optional
+        The BRDF's varying parameter, one value for all views or one per view (so that the slices
+        of many parameter values are projected in one batch).
+    n_theta : int, optional
+        Gauss–Legendre nodes in θ of the ``"uniform"`` rule (giving it selects that rule).
+    rule : {"lobe", "uniform"}, optional
+        ``"uniform"``: Gauss–Legendre in θ over ``(0, π/2)`` × ``2 n_theta`` uniform nodes in φ, the same
+        grid for all views, ``n_theta`` from :func:`quadrature_size` (grows like ``1/width``).
+        ``"lobe"`` (default unless ``n_theta`` is given): a grid per view graded toward the mirror
+        direction (:func:`~.quadrature.lobe_theta_nodes`, :func:`~.quadrature.lobe_phi_nodes`) with
+        :func:`lobe_quadrature_size` nodes, independent of the width: 10-40x fewer BRDF evaluations
+        for narrow lobes, at the same or better accuracy.
+
+    Returns
+    -------
+    Tensor, shape (S, channels, order**2), float64
     """
+    rule = ("uniform" if n_theta is not None else "lobe") if rule is None else rule
+    if rule not in ("lobe", "uniform"):
+        raise ValueError(f"rule must be 'lobe' or 'uniform', got {rule!r}")
+    S = views.shape[0]
+    per_view = param is not None and not isinstance(param, (int, float))
+    if per_view:
+        p_all = torch.as_tensor(param, dtype=torch.float64).reshape(-1)
+        if p_all.shape[0] != S:
+            raise ValueError(f"param must be a float or hold one value per view ({S}), got {p_all.shape[0]} values")
+    if rule == "uniform":
+        if not per_view:
+            return _uniform_slices(brdf, order, views, param, n_theta)
+        out = torch.empty(S, brdf.channels, order * order, dtype=torch.float64)
+        for value in torch.unique(p_all).tolist():  # one grid per value: its size depends on the lobe width
+            sel = p_all == value
+            out[sel] = _uniform_slices(brdf, order, views[sel], value, n_theta)
+        return out
+    if not per_view:
+        p_all = None if param is None else torch.full((S,), float(param), dtype=torch.float64)
+    if p_all is None:
+        widths = torch.full((S,), float(brdf.lobe_width(None)), dtype=torch.float64)
+    else:
+        values, inverse = torch.unique(p_all, return_inverse=True)
+        widths = torch.tensor([float(brdf.lobe_width(v)) for v in values.tolist()], dtype=torch.float64)[inverse]
+    widths = widths.clamp(1e-3, 1.0)
+    nt, nph = lobe_quadrature_size(order) if n_theta is None else (int(n_theta), (3 * int(n_theta)) // 2)
+    per = max(1, int(2**20 // (nt * nph * brdf.channels)))  # views per batch: temporaries of ~8 MB
+    out = []
+    for s0 in range(0, S, per):
+        sl = slice(s0, s0 + per)
+        dirs, lat, lon = _lobe_grid(views[sl], widths[sl], order, nt, nph)
+        wo = views[sl].to(torch.float64)[:, None, None, :]
+        p = None if p_all is None else p_all[sl, None, None]
+        g = brdf.eval(dirs, wo, p) * dirs[..., 2:3]  # (S, nt, np, C)
+        out.append(sh_project_grid(g.permute(0, 3, 1, 2), lat[:, None], lon[:, None], order))
+    return torch.cat(out, 0)
+
+
+def _uniform_slices(brdf: BRDF, order: int, views: torch.Tensor, param: Optional[float], n_theta: Optional[int]):
     nt = quadrature_size(brdf, order, param) if n_theta is None else int(n_theta)
     dirs, lat, lon = _hemisphere_quadrature(nt, order)
     cos_i = dirs[..., 2]
@@ -101,8 +222,13 @@ def build_weight_table(
     azimuth_samples: int = 16,
     param_values: Optional[Sequence[float]] = None,
     n_theta: Optional[int] = None,
+    rule: Optional[str] = None,
 ) -> WeightTable:
-    """Tabulate the IFD weights of a BRDF (float64). See :class:`WeightTable` for the layout."""
+    """Tabulate the IFD weights of a BRDF (float64). See :class:`WeightTable` for the layout.
+
+    The slices of all views and parameter values are projected in one batch
+    (:func:`brdf_sh_slices`; ``n_theta`` and ``rule`` choose its quadrature).
+    """
     nv = int(view_samples)
     theta_max = math.pi / 2 * (1 - 1 / (2 * nv))  # last node half a cell before grazing
     th = torch.linspace(0, theta_max, nv, dtype=torch.float64)
@@ -117,15 +243,81 @@ def build_weight_table(
         -1,
     ).reshape(-1, 3)
     params = [None] if param_values is None else [float(p) for p in param_values]
-    blocks = []
-    for p in params:
-        c = brdf_sh_slices(brdf, order, views, p, n_theta)  # (A*V, C, N^2)
-        lam = sh_to_ifd_weights(c, order)
-        blocks.append(lam.reshape(na, nv, brdf.channels, order * order))
-    tab = torch.stack(blocks, 0)  # (P, A, V, C, s)
-    tab = tab.permute(3, 4, 0, 1, 2).reshape(brdf.channels * order * order, len(params), na, nv).contiguous()
+    P = len(params)
+    if param_values is None:
+        c = brdf_sh_slices(brdf, order, views, None, n_theta, rule)  # (A*V, C, N^2)
+    else:
+        per_view = torch.tensor(params, dtype=torch.float64).repeat_interleave(views.shape[0])
+        c = brdf_sh_slices(brdf, order, views.repeat(P, 1), per_view, n_theta, rule)  # (P*A*V, C, N^2)
+    tab = sh_to_ifd_weights(c, order).reshape(P, na, nv, brdf.channels, order * order)
+    tab = tab.permute(3, 4, 0, 1, 2).reshape(brdf.channels * order * order, P, na, nv).contiguous()
     pv = None if param_values is None else torch.tensor(params, dtype=torch.float64)
     return WeightTable(tab, brdf.channels, order, theta_max, pv, brdf.param_log)
+
+
+#: version of the weight tables written to the disk cache; bump it whenever :func:`build_weight_table`
+#: (its quadrature rules, node counts, view layout) or the IFD directions change, so that stale files
+#: are missed instead of loaded
+WEIGHT_TABLE_VERSION = "weight_table/2"
+
+
+def _weight_table_spec(brdf: BRDF, order: int, view_samples: int, azimuth_samples: int,
+                       param_values: Optional[Sequence[float]], n_theta: Optional[int], rule: Optional[str]):
+    """The cache key of a weight table, or None if the BRDF has none (:meth:`~.brdf.BRDF.cache_key`)."""
+    key = brdf.cache_key()
+    if key is None:
+        return None
+    rule = ("uniform" if n_theta is not None else "lobe") if rule is None else rule
+    params = None if param_values is None else tuple(float(p).hex() for p in param_values)  # exact floats
+    na = 1 if brdf.isotropic else int(azimuth_samples)
+    return (WEIGHT_TABLE_VERSION, key, int(order), int(view_samples), na, params,
+            None if n_theta is None else int(n_theta), rule)
+
+
+def cached_weight_table(
+    brdf: BRDF,
+    order: int,
+    view_samples: int = 64,
+    azimuth_samples: int = 16,
+    param_values: Optional[Sequence[float]] = None,
+    n_theta: Optional[int] = None,
+    rule: Optional[str] = None,
+) -> WeightTable:
+    """:func:`build_weight_table`, read from / written to the disk cache of :mod:`torch_ifd.decomposition_cache`.
+
+    The folder is :func:`~torch_ifd.decomposition_cache.decomposition_cache_dir` (``$TORCH_IFD_CACHE``
+    or ``~/.cache/torch_ifd``); the file name hashes the BRDF's :meth:`~.brdf.BRDF.cache_key`, the order,
+    the table settings and :data:`WEIGHT_TABLE_VERSION`, and the file stores that key, checked on load.
+    Files are written atomically (a temporary file renamed into place), so concurrent processes and
+    interrupted runs never leave a partial table; an unreadable or mismatching file is rebuilt, an
+    unwritable folder only disables the cache. BRDFs without a key (user classes) are always built.
+    """
+    from ..decomposition_cache import decomposition_cache_dir, decomposition_file_name
+
+    spec = _weight_table_spec(brdf, order, view_samples, azimuth_samples, param_values, n_theta, rule)
+    if spec is None:
+        return build_weight_table(brdf, order, view_samples, azimuth_samples, param_values, n_theta, rule)
+    path = decomposition_cache_dir() / decomposition_file_name("sphere_weights", spec)
+    if path.is_file():
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+            if state["spec"] == repr(spec):
+                pv = state["param_values"]
+                return WeightTable(state["table"], int(state["channels"]), int(state["order"]),
+                                   float(state["theta_max"]), pv, bool(state["param_log"]))
+        except Exception:  # corrupt or foreign file: rebuilt and overwritten below
+            pass
+    wt = build_weight_table(brdf, order, view_samples, azimuth_samples, param_values, n_theta, rule)
+    state = dict(spec=repr(spec), table=wt.table, channels=wt.channels, order=wt.order, theta_max=wt.theta_max,
+                 param_values=wt.param_values, param_log=wt.param_log)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+    except OSError:  # read-only home: tables are still built, just not kept
+        pass
+    return wt
 
 
 @dataclass
