@@ -107,3 +107,22 @@ def test_errors():
         Lambert().eval(torch.zeros(3), torch.zeros(3), torch.zeros(()))
     with pytest.raises(TypeError):
         GGX().eval([0, 0, 1], torch.zeros(3))
+
+
+def test_cache_key_tells_brdfs_apart():
+    from torch_ifd.sphere import MERL
+
+    assert GGX(0.3).cache_key() == GGX(0.3).cache_key()
+    keys = [b.cache_key() for b in (GGX(0.3), GGX(0.3, 0.05), GGX(0.31), Phong(32.0), Lambert(0.5) + GGX(0.3),
+                                    AnisotropicGGX(0.2, 0.5), AnisotropicGGX(0.5, 0.2))]
+    assert len(set(keys)) == len(keys)
+    table = torch.rand(3, 4, 4, 8, dtype=torch.float64)
+    other = table.clone()
+    other[0, 1, 2, 3] += 1e-9  # measured data differing in one bin
+    assert MERL(table).cache_key() == MERL(table.clone()).cache_key() != MERL(other).cache_key()
+
+    class UserBRDF(Lambert):  # code outside the package may change without its attributes changing
+        pass
+
+    assert UserBRDF().cache_key() is None
+    assert (Lambert() + UserBRDF()).cache_key() is None

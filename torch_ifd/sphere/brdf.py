@@ -55,7 +55,8 @@ class BRDF:
     channels : int
         1 (grey, broadcast over RGB) or 3.
     isotropic : bool
-        Invariant under rotations about the normal (tables over view elevation only; no tangent).
+        Invariant under rotations about the normal (tables over view elevation only; no tangent) and
+        under the mirror ``y -> -y`` (ρ depends on ``|φi - φo|``; the tables integrate half the slice).
     param_name : str or None
         Name of the spatially varying parameter accepted in ``SphericalIFD.forward(params=...)``.
     param_range : (float, float)
@@ -211,7 +212,22 @@ class Phong(BRDF):
 
 
 def _schlick(f0: torch.Tensor, cos_d: torch.Tensor) -> torch.Tensor:
-    return f0 + (1.0 - f0) * (1.0 - cos_d.clamp(0.0, 1.0)).pow(5).unsqueeze(-1)
+    x = 1.0 - cos_d.clamp(0.0, 1.0)
+    x2 = x * x
+    return f0 + (1.0 - f0) * (x2 * x2 * x).unsqueeze(-1)  # products, not pow: this runs on every quadrature node
+
+
+def _half_vector_cosines(wi: torch.Tensor, wo: torch.Tensor):
+    """``(h_z, wi·h, 1/|wi + wo|)`` of the half vector ``h = (wi + wo)/|wi + wo|`` of unit directions.
+
+    Component products instead of forming ``h``: ``|wi + wo|² = 2 + 2 wi·wo``, ``wi·h = (1 + wi·wo)/|wi + wo|``
+    (no reductions over the last axis, which are slow on large batches).
+    """
+    ix, iy, iz = wi.unbind(-1)
+    ox, oy, oz = wo.unbind(-1)
+    dot = ix * ox + iy * oy + iz * oz
+    inv = torch.rsqrt((2.0 + 2.0 * dot).clamp_min(1e-60))
+    return (iz + oz) * inv, (1.0 + dot) * inv, inv
 
 
 class GGX(BRDF):
@@ -249,14 +265,14 @@ class GGX(BRDF):
     def _eval(self, wi, wo, param):
         a = self.alpha if param is None else param
         a2 = a * a
-        h = wi + wo
-        h = h / h.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-        ci, co, ch = wi[..., 2].clamp_min(1e-12), wo[..., 2].clamp_min(1e-12), h[..., 2]
-        d = a2 / (math.pi * (ch * ch * (a2 - 1.0) + 1.0) ** 2)
+        ch, cos_d, _ = _half_vector_cosines(wi, wo)
+        ci, co = wi[..., 2].clamp_min(1e-12), wo[..., 2].clamp_min(1e-12)
+        t = ch * ch * (a2 - 1.0) + 1.0
+        d = a2 / (math.pi * (t * t))
         lam_i = 0.5 * (torch.sqrt(1.0 + a2 * (1.0 - ci * ci) / (ci * ci)) - 1.0)
         lam_o = 0.5 * (torch.sqrt(1.0 + a2 * (1.0 - co * co) / (co * co)) - 1.0)
         g2 = 1.0 / (1.0 + lam_i + lam_o)
-        f = _schlick(self._rgb(self.f0, wi), (wi * h).sum(-1))
+        f = _schlick(self._rgb(self.f0, wi), cos_d)
         return f * (d * g2 / (4.0 * ci * co)).unsqueeze(-1)
 
 
@@ -295,10 +311,10 @@ class AnisotropicGGX(BRDF):
     def _eval(self, wi, wo, param):
         au = self.alpha_u
         av = self.alpha_v if param is None else param
-        h = wi + wo
-        h = h / h.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-        hx, hy, hz = h.unbind(-1)
-        d = 1.0 / (math.pi * au * av * ((hx / au) ** 2 + (hy / av) ** 2 + hz * hz) ** 2)
+        hz, cos_d, inv = _half_vector_cosines(wi, wo)
+        hx, hy = (wi[..., 0] + wo[..., 0]) * inv, (wi[..., 1] + wo[..., 1]) * inv
+        t = (hx / au) ** 2 + (hy / av) ** 2 + hz * hz
+        d = 1.0 / (math.pi * au * av * (t * t))
 
         def lam(w):
             z2 = w[..., 2].clamp_min(1e-12) ** 2
@@ -306,7 +322,7 @@ class AnisotropicGGX(BRDF):
 
         g2 = 1.0 / (1.0 + lam(wi) + lam(wo))
         ci, co = wi[..., 2].clamp_min(1e-12), wo[..., 2].clamp_min(1e-12)
-        f = _schlick(self._rgb(self.f0, wi), (wi * h).sum(-1))
+        f = _schlick(self._rgb(self.f0, wi), cos_d)
         return f * (d * g2 / (4.0 * ci * co)).unsqueeze(-1)
 
 

@@ -85,13 +85,17 @@ def lobe_quadrature_size(order: int) -> Tuple[int, int]:
 _GRAZING_COS = 0.1
 
 
-def _lobe_grid(views: torch.Tensor, widths: torch.Tensor, order: int, n_theta: int, n_phi: int):
+def _lobe_grid(views: torch.Tensor, widths: torch.Tensor, order: int, n_theta: int, n_phi: int, mirror: bool):
     """Per-view graded grids: directions (S, nt, np, 3), latitude (S, nt, N^2), longitude (S, np, 2N-1) matrices.
 
     The grid's θ nodes cluster around the mirror direction's polar angle (= the view's), its φ nodes
     around the mirror azimuth. A microfacet lobe of width α around the mirror direction spans about
     ``α`` in θ and ``α cos θ_o / sin θ_o`` in φ (an out-of-plane tilt of the half vector moves the
     reflected direction by ``2 cos θ_d`` times the tilt, and ``θ_d = θ_o`` at the peak).
+
+    ``mirror``: the slices are even in φ (views in the x-z plane, isotropic BRDF). The φ nodes are
+    symmetric about the mirror azimuth π, so only those in ``(0, π)`` are kept, with twice the weight,
+    and the ``sin(mφ)`` columns are 0 (their integrals vanish): half the BRDF evaluations.
     """
     # trigonometry in numpy (small arrays; see lobe_theta_nodes), the rest in torch
     wo = views.detach().cpu().numpy().astype(np.float64)
@@ -104,7 +108,13 @@ def _lobe_grid(views: torch.Tensor, widths: torch.Tensor, order: int, n_theta: i
     ct, st = (torch.from_numpy(f(theta.numpy())) for f in (np.cos, np.sin))
     cp, sp = (torch.from_numpy(f(phi.numpy())) for f in (np.cos, np.sin))
     lat = sh_latitude_basis(ct, st, order) * wt[..., None]
+    if mirror:  # nodes j and n-1-j are φ and 2π - φ (lobe_phi_nodes is symmetric about its centre)
+        half = n_phi // 2
+        phi, wp, cp, sp = phi[:, :half], 2 * wp[:, :half], cp[:, :half], sp[:, :half]
+        n_phi = half
     cos_m, sin_m = sh_azimuthal(cp, sp, order)  # cos(m φ), sin(m φ) by recurrence
+    if mirror:
+        sin_m = [torch.zeros_like(c) for c in sin_m]
     lon = torch.stack(sin_m[:0:-1] + cos_m, -1) * wp[..., None]  # columns m = -(N-1) .. N-1
     dirs = torch.stack([st[:, :, None] * cp[:, None], st[:, :, None] * sp[:, None],
                         ct[:, :, None].expand(-1, -1, n_phi)], -1)
@@ -171,11 +181,14 @@ def brdf_sh_slices(
         widths = torch.tensor([float(brdf.lobe_width(v)) for v in values.tolist()], dtype=torch.float64)[inverse]
     widths = widths.clamp(1e-3, 1.0)
     nt, nph = lobe_quadrature_size(order) if n_theta is None else (int(n_theta), (3 * int(n_theta)) // 2)
+    nph += nph % 2
+    # isotropic BRDFs here depend on |φi - φo| only, so slices of views in the x-z plane are even in φ
+    mirror = brdf.isotropic and bool((views[:, 1] == 0).all())
     per = max(1, int(2**20 // (nt * nph * brdf.channels)))  # views per batch: temporaries of ~8 MB
     out = []
     for s0 in range(0, S, per):
         sl = slice(s0, s0 + per)
-        dirs, lat, lon = _lobe_grid(views[sl], widths[sl], order, nt, nph)
+        dirs, lat, lon = _lobe_grid(views[sl], widths[sl], order, nt, nph, mirror)
         wo = views[sl].to(torch.float64)[:, None, None, :]
         p = None if p_all is None else p_all[sl, None, None]
         g = brdf.eval(dirs, wo, p) * dirs[..., 2:3]  # (S, nt, np, C)
