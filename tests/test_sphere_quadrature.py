@@ -1,7 +1,6 @@
 """Quadrature rules on the hemisphere: the graded (lobe) rules against closed forms and scipy's adaptive quadrature."""
 import math
 
-import numpy as np
 import pytest
 import torch
 from scipy import integrate
@@ -22,8 +21,9 @@ def test_lobe_theta_nodes_integrate_polynomials_in_cos(center, width):
 def test_lobe_theta_nodes_resolve_a_near_pole(center, eps):
     """A Lorentzian of width eps (poles at center ± i eps, like a GGX lobe) times sin θ: the graded rule
     with 64 nodes matches scipy's adaptive quadrature; plain Gauss–Legendre with 64 nodes does not."""
-    f = lambda t: eps / ((t - center) ** 2 + eps**2) * np.cos(3 * t)  # noqa: E731
-    ref, abserr = integrate.quad(lambda t: f(t) * math.sin(t), 0, math.pi / 2, points=[center], limit=400, epsabs=1e-14, epsrel=1e-13)
+    f = lambda t: eps / ((t - center) ** 2 + eps**2) * torch.cos(3 * t)  # noqa: E731
+    g = lambda t: eps / ((t - center) ** 2 + eps**2) * math.cos(3 * t) * math.sin(t)  # noqa: E731
+    ref, abserr = integrate.quad(g, 0, math.pi / 2, points=[center], limit=400, epsabs=1e-14, epsrel=1e-13)
     assert abserr < 1e-10
     th, w = lobe_theta_nodes(64, torch.tensor([center]), torch.tensor([eps]))
     graded = float((w * f(th)).sum())
@@ -34,17 +34,18 @@ def test_lobe_theta_nodes_resolve_a_near_pole(center, eps):
 
 
 def test_lobe_phi_nodes_integrate_trigonometric_polynomials_and_a_sharp_peak():
-    c = torch.tensor([0.3, 2.0, math.pi])
-    k = torch.tensor([1.0, 0.05, 0.01])
+    c = torch.tensor([0.3, 2.0, math.pi], dtype=torch.float64)
+    k = torch.tensor([1.0, 0.05, 0.01], dtype=torch.float64)
     phi, w = lobe_phi_nodes(96, c, k)
     assert phi.shape == (3, 96) and bool((w > 0).all()) and bool((phi >= 0).all() and (phi < 2 * math.pi).all())
     assert torch.allclose(w.sum(1), torch.full((3,), 2 * math.pi, dtype=torch.float64), rtol=0, atol=1e-12)
     for m in range(1, 12):  # ∫ cos(mφ) = ∫ sin(mφ) = 0, resolved although nodes cluster around c
         assert float((w * torch.cos(m * phi)).sum(1).abs().max()) < 1e-10
         assert float((w * torch.sin(m * phi)).sum(1).abs().max()) < 1e-10
-    # a wrapped Cauchy peak of half width 0.005 around c (integral 1): uniform nodes miss it
-    r = math.exp(-0.005)
-    peak = lambda p, cc: (1 - r * r) / (2 * math.pi * (1 + r * r - 2 * r * torch.cos(p - cc)))  # noqa: E731
-    assert float((w[1:] * peak(phi[1:], c[1:, None])).sum(1).sub(1).abs().max()) < 1e-9
+    # wrapped Cauchy peaks (integral 1) as sharp as each row's concentration, r = (1 - k)/(1 + k):
+    # uniform nodes miss the sharpest one (error r**n = 14%), the graded ones do not
+    r = (1 - k[1:, None]) / (1 + k[1:, None])
+    peak = lambda p, cc, r: (1 - r * r) / (2 * math.pi * (1 + r * r - 2 * r * torch.cos(p - cc)))  # noqa: E731
+    assert float((w[1:] * peak(phi[1:], c[1:, None], r)).sum(1).sub(1).abs().max()) < 1e-9
     uni = 2 * math.pi * (torch.arange(96, dtype=torch.float64) + 0.5) / 96
-    assert abs(float((2 * math.pi / 96 * peak(uni, 2.0)).sum()) - 1) > 1e-2
+    assert abs(float((2 * math.pi / 96 * peak(uni, math.pi, r[1])).sum()) - 1) > 1e-2
