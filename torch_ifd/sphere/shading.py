@@ -480,7 +480,10 @@ class SphericalIFD(StatefulModule):
         Number ``K`` of brightest texels shaded exactly as point lights (0: plain IFD as in the paper).
     view_samples, azimuth_samples, param_samples : int
         Resolution of the weight table over view elevation, view azimuth (anisotropic BRDFs only) and
-        the BRDF's varying parameter (built on the first ``forward`` that passes it).
+        the BRDF's varying parameter (built on the first ``forward`` that passes it). The weight
+        tables are cached on disk (``$TORCH_IFD_CACHE`` or ``~/.cache/torch_ifd``, see
+        :func:`~torch_ifd.sphere.tables.cached_weight_table`), so later modules with the same BRDF,
+        order and settings load them in milliseconds.
     table_scale : float
         Rows per band of the prefiltered tables: ``H_l = ceil(table_scale (l+1))``.
     lookup : {"table", "sh"}
@@ -498,8 +501,10 @@ class SphericalIFD(StatefulModule):
         ``block * π / H`` is at most a third of the BRDF's lobe width, so that ``K`` lights cover more
         of large bright areas (measured: GGX 0.3 order 12, courtyard 128x256, 2.9% -> 1.0%).
     slice_nodes : int, optional
-        Gauss–Legendre nodes in θ for projecting BRDF slices (default: from the lobe width, see
-        :func:`~torch_ifd.sphere.tables.quadrature_size`).
+        Gauss–Legendre nodes in θ of a uniform grid for projecting BRDF slices (see
+        :func:`~torch_ifd.sphere.tables.quadrature_size`). Default: per-view grids graded toward the
+        mirror direction, whose size does not grow with narrower lobes
+        (:func:`~torch_ifd.sphere.tables.brdf_sh_slices`).
     backend : {"auto", "torch", "numba"}
         ``"torch"``: differentiable ``grid_sample`` path (any device). ``"numba"``: fused CPU kernel
         (no autograd; table lookups only). ``"auto"`` takes the kernel on CPU when no gradient is needed.
