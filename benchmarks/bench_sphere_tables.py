@@ -11,7 +11,8 @@ Sections (printed side by side in one run):
   ``"uniform"`` slice quadrature (the rule used before: one Gauss–Legendre x uniform grid per alpha,
   ``36 / alpha`` nodes in θ) and with the ``"lobe"`` rule (one batch, per-view grids graded toward
   the mirror direction), min of interleaved repeats, without the disk cache; then the same table read
-  back from the disk cache (warm start).
+  back from the disk cache (warm start); and the process CPU time of both builds with one thread,
+  which other processes on the machine barely change.
 * ``accuracy``: both tables against a reference table (``"lobe"`` rule with 4x the nodes, and
   ``"uniform"`` rule with 2x the nodes, on a few alphas), and the shaded result of both against
   brute-force quadrature (``shade_reference``) with a roughness map.
@@ -86,6 +87,24 @@ def section_build(order, repeats):
     return tables
 
 
+def section_build_cpu(order):
+    """Process CPU time with one intra-op thread: what one quiet core spends (robust to other load)."""
+    vals = alpha_values()
+    brdf = GGX(0.3)
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        cpu = {}
+        for rule in ("uniform", "lobe"):
+            t = time.process_time()
+            build_weight_table(brdf, order, 64, 16, vals, rule=rule)
+            cpu[rule] = time.process_time() - t
+    finally:
+        torch.set_num_threads(saved)
+    print(f"one thread, process CPU time: uniform {cpu['uniform']:.2f} s, lobe {cpu['lobe']:.2f} s "
+          f"({cpu['uniform'] / cpu['lobe']:.1f}x)")
+
+
 def section_accuracy(order, tables, quick):
     vals = alpha_values()
     brdf = GGX(0.3)
@@ -124,13 +143,19 @@ def section_first_frame(order, size=512):
     n, v, m = gb["normal"], gb["view"], gb["mask"]
     x = torch.linspace(0, 1, size).reshape(1, 1, 1, size)
     alpha = (0.1 + 0.8 * x).expand(1, 1, size, size).contiguous()
-    albedo = torch.stack([0.2 + 0.8 * x[0, 0], 0.5 + 0 * x[0, 0], 1.0 - 0.8 * x[0, 0]], 1).expand(1, 3, size, size)
+    albedo = torch.cat([0.2 + 0.8 * x, 0.5 + 0 * x, 1.0 - 0.8 * x], 1).expand(1, 3, size, size)
 
     def frame():
         t = time.perf_counter()
         s = SphericalIFD(GGX(0.3), order, 256).prefilter(env)
         out = s(n, v, params={"alpha": alpha, "albedo": albedo}, mask=m)
         return time.perf_counter() - t, out
+
+    s = SphericalIFD(GGX(0.3), order, 256).prefilter(env)
+    s.tables(True)
+    t = time.perf_counter()
+    s(n, v, mask=m)
+    print(f"(shading alone with one constant alpha, tables built: {time.perf_counter() - t:.2f} s)")
 
     frame()  # numba compilation (cached by numba on disk after the first run of the package)
     saved = os.environ.get("TORCH_IFD_CACHE")
@@ -159,6 +184,7 @@ def main():
     args = ap.parse_args()
     print(f"load average: {os.getloadavg()}")
     tables = section_build(args.order, 1 if args.quick else 3)
+    section_build_cpu(args.order)
     section_accuracy(args.order, tables, args.quick)
     section_first_frame(args.order)
     print(f"load average: {os.getloadavg()}")

@@ -121,6 +121,14 @@ def _lobe_grid(views: torch.Tensor, widths: torch.Tensor, order: int, n_theta: i
     return dirs, lat, lon
 
 
+def _slice_rule(rule: Optional[str], n_theta: Optional[int]) -> str:
+    """The quadrature rule of :func:`brdf_sh_slices` (``n_theta`` given: ``"uniform"``)."""
+    rule = ("uniform" if n_theta is not None else "lobe") if rule is None else rule
+    if rule not in ("lobe", "uniform"):
+        raise ValueError(f"rule must be 'lobe' or 'uniform', got {rule!r}")
+    return rule
+
+
 def brdf_sh_slices(
     brdf: BRDF,
     order: int,
@@ -155,9 +163,7 @@ def brdf_sh_slices(
     -------
     Tensor, shape (S, channels, order**2), float64
     """
-    rule = ("uniform" if n_theta is not None else "lobe") if rule is None else rule
-    if rule not in ("lobe", "uniform"):
-        raise ValueError(f"rule must be 'lobe' or 'uniform', got {rule!r}")
+    rule = _slice_rule(rule, n_theta)
     S = views.shape[0]
     per_view = param is not None and not isinstance(param, (int, float))
     if per_view:
@@ -280,7 +286,7 @@ def _weight_table_spec(brdf: BRDF, order: int, view_samples: int, azimuth_sample
     key = brdf.cache_key()
     if key is None:
         return None
-    rule = ("uniform" if n_theta is not None else "lobe") if rule is None else rule
+    rule = _slice_rule(rule, n_theta)
     params = None if param_values is None else tuple(float(p).hex() for p in param_values)  # exact floats
     na = 1 if brdf.isotropic else int(azimuth_samples)
     return (WEIGHT_TABLE_VERSION, key, int(order), int(view_samples), na, params,
