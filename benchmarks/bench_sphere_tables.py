@@ -175,6 +175,23 @@ def section_first_frame(order, size=512):
             else:
                 os.environ["TORCH_IFD_CACHE"] = saved
     print(f"cold (empty disk cache): {cold:.2f} s    warm (tables on disk): {warm:.2f} s    of which shading: {shade:.2f} s")
+    saved_threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # also numba's pool (torch_ifd._backends)
+    try:
+        with tempfile.TemporaryDirectory() as folder:
+            os.environ["TORCH_IFD_CACHE"] = folder
+            cpu = []
+            for _ in range(2):  # cold, then warm
+                t = time.process_time()
+                frame()
+                cpu.append(time.process_time() - t)
+    finally:
+        torch.set_num_threads(saved_threads)
+        if saved is None:
+            del os.environ["TORCH_IFD_CACHE"]
+        else:
+            os.environ["TORCH_IFD_CACHE"] = saved
+    print(f"one thread, process CPU time: cold {cpu[0]:.2f} s, warm {cpu[1]:.2f} s")
 
 
 def main():
