@@ -163,3 +163,14 @@ def test_unwritable_cache_folder_still_builds(tmp_path, monkeypatch):
     blocker.write_text("x")
     monkeypatch.setenv("TORCH_IFD_CACHE", str(blocker / "sub"))  # a folder under a file cannot be made
     assert cached_weight_table(Lambert(), 3, 4).table.shape == (9, 1, 1, 4)
+
+
+def test_measured_brdfs_keep_the_uniform_rule():
+    """MERL's nearest-bin lookups jump between bins, which the graded grid resolves worse (measured on a
+    GGX-made table at order 8: 2.4e-3 vs 3.4e-4 of the largest coefficient at 75°): uniform by default."""
+    from torch_ifd.sphere import MERL
+
+    merl = MERL(torch.rand(3, 6, 6, 12, generator=torch.Generator().manual_seed(0), dtype=torch.float64), lobe_width=0.5)
+    assert not merl.smooth and not (Lambert() + merl).smooth and (Lambert() + GGX()).smooth
+    views = _views(0.3, 1.0)
+    assert torch.equal(brdf_sh_slices(merl, 3, views), brdf_sh_slices(merl, 3, views, rule="uniform"))

@@ -61,6 +61,10 @@ class BRDF:
         Name of the spatially varying parameter accepted in ``SphericalIFD.forward(params=...)``.
     param_range : (float, float)
         Range over which the parameter is tabulated; ``param_log`` says if sampled geometrically.
+    smooth : bool
+        ρ is smooth in ``wi`` away from its lobe (analytic models), so view slices are projected on
+        grids graded toward the lobe; False for tabulated data with jumps between bins (MERL's
+        nearest-bin lookups), projected on a uniform grid (see :func:`~torch_ifd.sphere.tables.brdf_sh_slices`).
     """
 
     channels: int = 1
@@ -68,6 +72,7 @@ class BRDF:
     param_name: Optional[str] = None
     param_range: Tuple[float, float] = (0.0, 0.0)
     param_log: bool = False
+    smooth: bool = True
 
     def to_device(self, device) -> "BRDF":
         """A copy whose tensors (e.g. a measured table), and those of component BRDFs, live on ``device``.
@@ -336,6 +341,7 @@ class SumBRDF(BRDF):
         self.first, self.second = first, second
         self.channels = max(first.channels, second.channels)
         self.isotropic = first.isotropic and second.isotropic
+        self.smooth = first.smooth and second.smooth
         owner = first if first.param_name else (second if second.param_name else None)
         self._owner = owner
         if owner is not None:

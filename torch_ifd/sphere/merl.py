@@ -133,6 +133,7 @@ class MERL(BRDF):
     """
 
     channels = 3
+    smooth = False  # nearest-bin lookups jump between bins: slices are projected on the uniform grid
 
     def __init__(self, source, lobe_width: float = 0.1):
         if isinstance(source, torch.Tensor):

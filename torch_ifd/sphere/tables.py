@@ -121,9 +121,10 @@ def _lobe_grid(views: torch.Tensor, widths: torch.Tensor, order: int, n_theta: i
     return dirs, lat, lon
 
 
-def _slice_rule(rule: Optional[str], n_theta: Optional[int]) -> str:
-    """The quadrature rule of :func:`brdf_sh_slices` (``n_theta`` given: ``"uniform"``)."""
-    rule = ("uniform" if n_theta is not None else "lobe") if rule is None else rule
+def _slice_rule(rule: Optional[str], n_theta: Optional[int], brdf: BRDF) -> str:
+    """The quadrature rule of :func:`brdf_sh_slices` (``n_theta`` given or a BRDF that is not smooth: ``"uniform"``)."""
+    if rule is None:
+        rule = "uniform" if (n_theta is not None or not brdf.smooth) else "lobe"
     if rule not in ("lobe", "uniform"):
         raise ValueError(f"rule must be 'lobe' or 'uniform', got {rule!r}")
     return rule
@@ -154,7 +155,8 @@ def brdf_sh_slices(
     rule : {"lobe", "uniform"}, optional
         ``"uniform"``: Gauss–Legendre in θ over ``(0, π/2)`` × ``2 n_theta`` uniform nodes in φ, the same
         grid for all views, ``n_theta`` from :func:`quadrature_size` (grows like ``1/width``).
-        ``"lobe"`` (default unless ``n_theta`` is given): a grid per view graded toward the mirror
+        ``"lobe"`` (default unless ``n_theta`` is given or ``brdf.smooth`` is False: measured data,
+        whose jumps between bins the graded grid resolves worse): a grid per view graded toward the mirror
         direction (:func:`~.quadrature.lobe_theta_nodes`, :func:`~.quadrature.lobe_phi_nodes`) with
         :func:`lobe_quadrature_size` nodes, independent of the width: 10-40x fewer BRDF evaluations
         for narrow lobes, at the same or better accuracy.
@@ -163,9 +165,9 @@ def brdf_sh_slices(
     -------
     Tensor, shape (S, channels, order**2), float64
     """
-    rule = _slice_rule(rule, n_theta)
+    rule = _slice_rule(rule, n_theta, brdf)
     S = views.shape[0]
-    per_view = param is not None and not isinstance(param, (int, float))
+    per_view = param is not None and not isinstance(param, (int, float)) and torch.as_tensor(param).dim() > 0
     if per_view:
         p_all = torch.as_tensor(param, dtype=torch.float64).reshape(-1)
         if p_all.shape[0] != S:
@@ -286,7 +288,7 @@ def _weight_table_spec(brdf: BRDF, order: int, view_samples: int, azimuth_sample
     key = brdf.cache_key()
     if key is None:
         return None
-    rule = _slice_rule(rule, n_theta)
+    rule = _slice_rule(rule, n_theta, brdf)
     params = None if param_values is None else tuple(float(p).hex() for p in param_values)  # exact floats
     na = 1 if brdf.isotropic else int(azimuth_samples)
     return (WEIGHT_TABLE_VERSION, key, int(order), int(view_samples), na, params,
