@@ -2,7 +2,7 @@
 
 Run from the repository root::
 
-    python benchmarks/bench_sphere_tables.py            # ~2-4 min on 2 cores
+    python benchmarks/bench_sphere_tables.py            # several minutes: the uniform-rule builds dominate
     python benchmarks/bench_sphere_tables.py --quick    # one repeat, smaller accuracy check
 
 Sections (printed side by side in one run):
