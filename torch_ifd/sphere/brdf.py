@@ -20,6 +20,7 @@ C. Schlick, "An Inexpensive BRDF Model for Physically-based Rendering", CGF 13(3
 from __future__ import annotations
 
 import copy
+import hashlib
 import math
 from typing import Optional, Sequence, Tuple, Union
 
@@ -54,11 +55,16 @@ class BRDF:
     channels : int
         1 (grey, broadcast over RGB) or 3.
     isotropic : bool
-        Invariant under rotations about the normal (tables over view elevation only; no tangent).
+        Invariant under rotations about the normal (tables over view elevation only; no tangent) and
+        under the mirror ``y -> -y`` (ρ depends on ``|φi - φo|``; the tables integrate half the slice).
     param_name : str or None
         Name of the spatially varying parameter accepted in ``SphericalIFD.forward(params=...)``.
     param_range : (float, float)
         Range over which the parameter is tabulated; ``param_log`` says if sampled geometrically.
+    smooth : bool
+        ρ is smooth in ``wi`` away from its lobe (analytic models), so view slices are projected on
+        grids graded toward the lobe; False for tabulated data with jumps between bins (MERL's
+        nearest-bin lookups), projected on a uniform grid (see :func:`~torch_ifd.sphere.tables.brdf_sh_slices`).
     """
 
     channels: int = 1
@@ -66,6 +72,7 @@ class BRDF:
     param_name: Optional[str] = None
     param_range: Tuple[float, float] = (0.0, 0.0)
     param_log: bool = False
+    smooth: bool = True
 
     def to_device(self, device) -> "BRDF":
         """A copy whose tensors (e.g. a measured table), and those of component BRDFs, live on ``device``.
@@ -86,6 +93,33 @@ class BRDF:
         for name, value in vars(self).items():
             setattr(moved, name, move(value))
         return moved
+
+    def cache_key(self) -> Optional[tuple]:
+        """Everything a tabulation of this BRDF depends on, for on-disk caches; None if unknown.
+
+        The class name and every attribute (tensors by shape, dtype and SHA-1 of their bytes, component
+        BRDFs recursively). Only BRDFs defined in ``torch_ifd`` have a key: the code of a user's class
+        may change without its attributes changing, so its tables are never cached on disk.
+
+        >>> GGX(0.3).cache_key() == GGX(0.3).cache_key() != GGX(0.31).cache_key()
+        True
+        """
+        cls = type(self)
+        if not cls.__module__.startswith("torch_ifd."):
+            return None
+        items = []
+        for name, value in sorted(vars(self).items()):
+            if isinstance(value, BRDF):
+                key = value.cache_key()
+                if key is None:
+                    return None
+            elif isinstance(value, torch.Tensor):
+                data = value.detach().to("cpu").contiguous()
+                key = ("tensor", tuple(data.shape), str(data.dtype), hashlib.sha1(data.reshape(-1).view(torch.uint8).numpy().tobytes()).hexdigest())
+            else:
+                key = repr(value)
+            items.append((name, key))
+        return (f"{cls.__module__}.{cls.__qualname__}", tuple(items))
 
     def eval(self, wi: torch.Tensor, wo: torch.Tensor, param: Optional[torch.Tensor] = None) -> torch.Tensor:
         """ρ(wi, wo) without the cosine, shape ``(..., channels)`` (broadcast of ``wi``/``wo`` batch shapes)."""
@@ -183,7 +217,22 @@ class Phong(BRDF):
 
 
 def _schlick(f0: torch.Tensor, cos_d: torch.Tensor) -> torch.Tensor:
-    return f0 + (1.0 - f0) * (1.0 - cos_d.clamp(0.0, 1.0)).pow(5).unsqueeze(-1)
+    x = 1.0 - cos_d.clamp(0.0, 1.0)
+    x2 = x * x
+    return f0 + (1.0 - f0) * (x2 * x2 * x).unsqueeze(-1)  # products, not pow: this runs on every quadrature node
+
+
+def _half_vector_cosines(wi: torch.Tensor, wo: torch.Tensor):
+    """``(h_z, wi·h, 1/|wi + wo|)`` of the half vector ``h = (wi + wo)/|wi + wo|`` of unit directions.
+
+    Component products instead of forming ``h``: ``|wi + wo|² = 2 + 2 wi·wo``, ``wi·h = (1 + wi·wo)/|wi + wo|``
+    (no reductions over the last axis, which are slow on large batches).
+    """
+    ix, iy, iz = wi.unbind(-1)
+    ox, oy, oz = wo.unbind(-1)
+    dot = ix * ox + iy * oy + iz * oz
+    inv = torch.rsqrt((2.0 + 2.0 * dot).clamp_min(1e-60))
+    return (iz + oz) * inv, (1.0 + dot) * inv, inv
 
 
 class GGX(BRDF):
@@ -221,14 +270,14 @@ class GGX(BRDF):
     def _eval(self, wi, wo, param):
         a = self.alpha if param is None else param
         a2 = a * a
-        h = wi + wo
-        h = h / h.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-        ci, co, ch = wi[..., 2].clamp_min(1e-12), wo[..., 2].clamp_min(1e-12), h[..., 2]
-        d = a2 / (math.pi * (ch * ch * (a2 - 1.0) + 1.0) ** 2)
+        ch, cos_d, _ = _half_vector_cosines(wi, wo)
+        ci, co = wi[..., 2].clamp_min(1e-12), wo[..., 2].clamp_min(1e-12)
+        t = ch * ch * (a2 - 1.0) + 1.0
+        d = a2 / (math.pi * (t * t))
         lam_i = 0.5 * (torch.sqrt(1.0 + a2 * (1.0 - ci * ci) / (ci * ci)) - 1.0)
         lam_o = 0.5 * (torch.sqrt(1.0 + a2 * (1.0 - co * co) / (co * co)) - 1.0)
         g2 = 1.0 / (1.0 + lam_i + lam_o)
-        f = _schlick(self._rgb(self.f0, wi), (wi * h).sum(-1))
+        f = _schlick(self._rgb(self.f0, wi), cos_d)
         return f * (d * g2 / (4.0 * ci * co)).unsqueeze(-1)
 
 
@@ -267,10 +316,10 @@ class AnisotropicGGX(BRDF):
     def _eval(self, wi, wo, param):
         au = self.alpha_u
         av = self.alpha_v if param is None else param
-        h = wi + wo
-        h = h / h.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-        hx, hy, hz = h.unbind(-1)
-        d = 1.0 / (math.pi * au * av * ((hx / au) ** 2 + (hy / av) ** 2 + hz * hz) ** 2)
+        hz, cos_d, inv = _half_vector_cosines(wi, wo)
+        hx, hy = (wi[..., 0] + wo[..., 0]) * inv, (wi[..., 1] + wo[..., 1]) * inv
+        t = (hx / au) ** 2 + (hy / av) ** 2 + hz * hz
+        d = 1.0 / (math.pi * au * av * (t * t))
 
         def lam(w):
             z2 = w[..., 2].clamp_min(1e-12) ** 2
@@ -278,7 +327,7 @@ class AnisotropicGGX(BRDF):
 
         g2 = 1.0 / (1.0 + lam(wi) + lam(wo))
         ci, co = wi[..., 2].clamp_min(1e-12), wo[..., 2].clamp_min(1e-12)
-        f = _schlick(self._rgb(self.f0, wi), (wi * h).sum(-1))
+        f = _schlick(self._rgb(self.f0, wi), cos_d)
         return f * (d * g2 / (4.0 * ci * co)).unsqueeze(-1)
 
 
@@ -292,6 +341,7 @@ class SumBRDF(BRDF):
         self.first, self.second = first, second
         self.channels = max(first.channels, second.channels)
         self.isotropic = first.isotropic and second.isotropic
+        self.smooth = first.smooth and second.smooth
         owner = first if first.param_name else (second if second.param_name else None)
         self._owner = owner
         if owner is not None:
