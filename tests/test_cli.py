@@ -469,3 +469,16 @@ def test_package_names_still_resolve_after_lazy_import():
         "ns = {}; exec('from torch_ifd import *', ns); assert {'anisotropic_smooth', 'hessian', 'denoise'} <= set(ns)\n")],
         capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
+
+
+@pytest.mark.parametrize("preset", [None, "ACTIVE"])
+def test_openmp_threads_sleep_unless_the_user_chose(preset):
+    # the command sets OMP_WAIT_POLICY before torch loads (spinning threads starve each other on a
+    # shared machine); a value the user set is kept
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    if preset:
+        env["OMP_WAIT_POLICY"] = preset
+    code = ("import os, sys; from torch_ifd.cli import _sleeping_threads; _sleeping_threads(); "
+            "print(os.environ.get('OMP_WAIT_POLICY'), 'torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout.split()
+    assert out == [preset or "PASSIVE", "False"]
