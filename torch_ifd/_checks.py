@@ -7,7 +7,7 @@ Bare ``assert`` is never used for user input: it disappears under ``python -O``.
 from __future__ import annotations
 
 import math
-from numbers import Real
+from numbers import Integral, Real
 from typing import Optional, Sequence, Union
 
 import torch
@@ -22,6 +22,7 @@ __all__ = [
     "check_int",
     "check_real",
     "check_scalar_or_map",
+    "check_dtype",
 ]
 
 
@@ -77,12 +78,20 @@ def check_image(x: object, name: str = "input", finite: bool = False) -> torch.T
 
 
 def check_int(x: object, name: str, minimum: Optional[int] = None, maximum: Optional[int] = None) -> int:
-    """Validate a Python integer (bools are rejected) within ``[minimum, maximum]``."""
-    if isinstance(x, bool) or not isinstance(x, int):
-        if isinstance(x, torch.Tensor) and x.numel() == 1 and not x.is_floating_point():
+    """Validate an integer within ``[minimum, maximum]``, returned as a Python ``int``.
+
+    Python ints, numpy integers (``np.int64``...) and one-element integer tensors are accepted;
+    bools (Python, numpy or tensor) are rejected.
+    """
+    if isinstance(x, torch.Tensor):
+        if x.numel() == 1 and not (x.is_floating_point() or x.is_complex() or x.dtype == torch.bool):
             x = int(x)
         else:
             raise TypeError(f"{name} must be an int, got {_describe(x)}")
+    elif isinstance(x, Integral) and not isinstance(x, bool) and type(x).__name__ != "bool_":
+        x = int(x)  # numpy integers register as numbers.Integral
+    else:
+        raise TypeError(f"{name} must be an int, got {_describe(x)}")
     if minimum is not None and x < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {x}")
     if maximum is not None and x > maximum:
@@ -98,8 +107,8 @@ def check_real(
     strict_minimum: bool = False,
 ) -> float:
     """Validate a finite real number within a range (``strict_minimum`` makes the bound exclusive)."""
-    if isinstance(x, bool) or not isinstance(x, Real):
-        if isinstance(x, torch.Tensor) and x.numel() == 1:
+    if isinstance(x, bool) or type(x).__name__ == "bool_" or not isinstance(x, Real):
+        if isinstance(x, torch.Tensor) and x.numel() == 1 and not (x.is_complex() or x.dtype == torch.bool):
             x = float(x)
         else:
             raise TypeError(f"{name} must be a real number, got {_describe(x)}")
@@ -154,3 +163,21 @@ def check_scalar_or_map(
         return value.to(image.dtype)
     v = check_real(value, name, minimum=0.0 if positive else None, strict_minimum=positive)
     return v
+
+
+#: floating dtypes a result may be asked for
+_FLOATING_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+
+
+def check_dtype(dtype: object, name: str = "dtype") -> torch.dtype:
+    """Validate a floating ``torch.dtype`` (float16, bfloat16, float32, float64).
+
+    Strings (``'float32'``) and integer dtypes are refused with a ``TypeError``: an integer
+    result would round the values of a kernel or an image to 0 and 1.
+    """
+    if not isinstance(dtype, torch.dtype):
+        hint = f" (did you mean torch.{dtype}?)" if isinstance(dtype, str) and isinstance(getattr(torch, dtype, None), torch.dtype) else ""
+        raise TypeError(f"{name} must be a floating torch.dtype such as torch.float32, got {_describe(dtype)}{hint}")
+    if dtype not in _FLOATING_DTYPES:
+        raise TypeError(f"{name} must be a floating dtype (float16, bfloat16, float32 or float64), got {dtype}")
+    return dtype

@@ -30,12 +30,14 @@ from typing import Tuple, Union
 import torch
 from kornia.filters import filter2d_separable
 
-from ._checks import check_image, check_real, check_scalar_or_map
+from ._checks import check_dtype, check_image, check_real, check_scalar_or_map
 from .decomposition_cache import FITTER_VERSIONS, cached_decomposition
 
 __all__ = ["hessian", "ifd_hessian", "structure_tensor", "eigen2x2", "gaussian_kernels1d"]
 
 _BORDERS = ("reflect", "replicate", "circular", "constant")
+#: largest 1D kernel radius (taps = 2 r + 1) of :func:`gaussian_kernels1d`
+_MAX_RADIUS = 2**20
 
 
 def gaussian_kernels1d(
@@ -69,16 +71,33 @@ def gaussian_kernels1d(
     """
     sigma = check_real(sigma, "sigma", minimum=0.0, strict_minimum=True)
     truncate = check_real(truncate, "truncate", minimum=0.0, strict_minimum=True)
+    dtype = check_dtype(dtype)
     radius = max(1, int(math.ceil(truncate * sigma)))
+    if radius > _MAX_RADIUS:
+        raise ValueError(
+            f"sigma={sigma:g} with truncate={truncate:g} needs a kernel of {2 * radius + 1} taps, over the "
+            f"largest supported {2 * _MAX_RADIUS + 1}"
+        )
     t = torch.arange(-radius, radius + 1, dtype=torch.float64)
     g = torch.exp(-0.5 * (t / sigma) ** 2)
     g0 = g / g.sum()
-    # correlation kernel for the first derivative: k(t) = -G'(t) = t G(t) / sigma^2
-    g1 = t * g0
+    # The derivative kernels are built from the off-centre samples relative to the samples at
+    # t = +-1, so that a tiny sigma, whose tails underflow, still gives their limits (central
+    # differences [-1/2, 0, 1/2] and [1, -2, 1]) instead of 0 / 0. The forms are those of the moment
+    # conditions: g1 = t G / sum t^2 G (sum t g1 = 1), and g2 = G (t^2 - m2) with m2 = sum t^2 G / sum G
+    # (the zero-mean projection of G'' = (t^2 - sigma^2) G / sigma^4, which has no sigma left to
+    # cancel), scaled so that sum t^2 g2 = 2; its centre tap is minus the sum of the others.
+    rel = torch.exp(-0.5 * ((t.abs() - 1.0) / sigma) * ((t.abs() + 1.0) / sigma))  # G(t) / G(1)
+    rel[radius] = 0.0  # the centre enters g1 with a factor t = 0 and g2 through its zero sum only
+    rel[radius - 1] = rel[radius + 1] = 1.0  # exactly, also where (t - 1) / sigma is 0 / 0
+    g1 = t * rel
     g1 = g1 / (t * g1).sum()
-    g2 = (t**2 / sigma**4 - 1.0 / sigma**2) * g0
-    g2 = g2 - g0 * g2.sum()  # zero mean, keeps symmetry
-    g2 = g2 * (2.0 / (t**2 * g2).sum())
+    t2 = t * t
+    m2 = float((t2 * rel).sum()) / (float(torch.exp(torch.tensor(0.5 / sigma / sigma, dtype=torch.float64)))
+                                    + float(rel.sum()))  # sum t^2 G / sum G, with G(0) / G(1) = exp(1 / 2 sigma^2)
+    g2 = rel * (t2 - m2)
+    g2[radius] = -g2.sum()
+    g2 = g2 * (2.0 / (t2 * g2).sum())
     return g0.to(dtype), g1.to(dtype), g2.to(dtype)
 
 

@@ -70,6 +70,9 @@ FLAT_DERIVATIVE_SIGMA = 1.0
 DERIVATIVE_REACH = 4.0
 INTEGRATION_REACH = 6.0
 _GUIDANCE = ("structure", "hessian")
+#: widest along-edge sigma (pixels) anisotropic_smooth accepts: noise levels in the units of an
+#: image scaled far beyond [0, 1] would otherwise ask for filters of millions of pixels
+MAX_SIGMA_ALONG = 1e4
 
 
 # ------------------------------------------------------------------------------------------------
@@ -354,7 +357,8 @@ def anisotropic_smooth(
     Parameters
     ----------
     image : Tensor
-        ``(B, C, H, W)`` floating image (values in any range; the noise level is in its units).
+        ``(B, C, H, W)`` floating image (the noise level is in its units; values at most
+        ``finfo(dtype).max ** 0.25 / 10``, 4.3e8 in float32, where the guidance would overflow).
         Colour channels share one guidance (orientation and eccentricity).
     scale : float or Tensor
         Multiplier of the filter size, a float or a ``(B, 1, H, W)`` map (``> 0``). The along-edge
@@ -369,7 +373,9 @@ def anisotropic_smooth(
         ``scale * (0.25 + 0.75 * mask)``.
     noise_sigma : float or Tensor, optional
         Noise standard deviation (a float or a ``(B,)`` tensor); estimated with
-        :func:`estimate_noise_sigma` when omitted.
+        :func:`estimate_noise_sigma` when omitted. Together with ``scale`` it sets the filter
+        width, which must stay at most ``MAX_SIGMA_ALONG`` = 10 000 px along edges (a
+        ``ValueError`` says so otherwise, e.g. for an image in units of 1e30).
     guidance : {'structure', 'hessian'}
         Source of orientation and eccentricity, see :func:`smoothing_guidance`.
     terms : int
@@ -407,7 +413,9 @@ def anisotropic_smooth(
     if mask is not None:
         mask = _check_mask(mask, image)
         scale = scale * (0.25 + 0.75 * mask)
+    _check_magnitude(image)
     noise = _noise_levels(noise_sigma, image).clamp_min(1e-4)
+    _check_filter_width(noise, scale, noise_sigma is None)
     per_pixel_scale = isinstance(scale, torch.Tensor)
 
     out = image
@@ -418,6 +426,31 @@ def anisotropic_smooth(
     if mask is not None:
         out = image + mask * (out - image)
     return out
+
+
+def _check_magnitude(image: torch.Tensor) -> None:
+    """Refuse values whose fourth powers (the eigen-analysis squares the structure tensor, itself
+    squared gradients) would overflow the dtype: the guidance would be Inf/NaN."""
+    limit = torch.finfo(image.dtype).max ** 0.25 * 0.1  # headroom for the derivative and channel sums
+    peak = float(image.detach().abs().max())
+    if peak > limit:
+        raise ValueError(
+            f"image values reach {peak:.3g}, over {limit:.3g}, where the guidance (fourth powers of the "
+            f"gradients) overflows {image.dtype}; rescale the image (it is expected in about [0, 1]) or use float64"
+        )
+
+
+def _check_filter_width(noise: torch.Tensor, scale: ScalarOrMap, estimated: bool) -> None:
+    """Refuse along-edge widths over :data:`MAX_SIGMA_ALONG` (the noise level is in the image's units)."""
+    widest = float(base_sigma(noise).max()) * (float(scale.max()) if isinstance(scale, torch.Tensor) else float(scale))
+    if widest > MAX_SIGMA_ALONG:
+        source = "estimated from the image" if estimated else "given"
+        raise ValueError(
+            f"the smoothing filter would be {widest:.3g} px wide along edges (scale * {BASE_SIGMA:g} * "
+            f"(noise_sigma / 0.05) ** {NOISE_EXPONENT:g}, noise_sigma {source}: up to {float(noise.max()):.3g}), over "
+            f"the limit of {MAX_SIGMA_ALONG:g} px; noise_sigma is in the image's units, which are expected "
+            f"to be about [0, 1]: rescale the image, or pass noise_sigma and scale"
+        )
 
 
 def _check_mask(mask, image: torch.Tensor) -> torch.Tensor:

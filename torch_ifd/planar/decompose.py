@@ -48,6 +48,7 @@ members form one group), so all members share **one** support and weights interp
 from __future__ import annotations
 
 import math
+from numbers import Integral
 from pathlib import Path
 from typing import Optional, Sequence, Union
 
@@ -264,14 +265,21 @@ class Decomposition2d:
 
 
 # ====================================================================== fitting
-def _check_common(terms, tol, spacing, min_sigma, prune):
+#: most dictionary levels (sigmas double per level: 20 levels span a factor of 5e5)
+_MAX_LEVELS = 20
+
+
+def _check_common(terms, tol, spacing, min_sigma, prune, ridge):
     terms = check_int(terms, "terms", minimum=1)
     if tol is not None:
         tol = check_real(tol, "tol", minimum=0.0, strict_minimum=True)
     spacing = check_real(spacing, "spacing", minimum=0.0, strict_minimum=True)
     min_sigma = check_real(min_sigma, "min_sigma", minimum=0.0, strict_minimum=True)
-    prune = check_real(prune, "prune", minimum=0.0, maximum=1.0)
-    return terms, tol, spacing, min_sigma, prune
+    prune = check_real(prune, "prune", minimum=0.0)
+    if prune >= 1.0:  # atoms are kept when their correlation exceeds prune * max: 1 keeps none
+        raise ValueError(f"prune must be in [0, 1) (a fraction of the best atom's correlation), got {prune}")
+    ridge = check_real(ridge, "ridge", minimum=0.0)
+    return terms, tol, spacing, min_sigma, prune, ridge
 
 
 def _check_moments(preserve_sum, moments, transforms):
@@ -288,12 +296,14 @@ def _check_moments(preserve_sum, moments, transforms):
 def _check_levels(levels):
     if levels is None:
         return None
-    if isinstance(levels, int) and not isinstance(levels, bool):
-        return check_int(levels, "levels", minimum=1)
+    if isinstance(levels, Integral) and not isinstance(levels, bool):
+        return check_int(levels, "levels", minimum=1, maximum=_MAX_LEVELS)
     if isinstance(levels, (list, tuple)) or isinstance(levels, torch.Tensor):
         vals = [check_real(v, "levels", minimum=0.0, strict_minimum=True) for v in list(levels)]
         if not vals:
             raise ValueError("levels must not be empty")
+        if len(vals) > _MAX_LEVELS:
+            raise ValueError(f"levels must hold at most {_MAX_LEVELS} sigmas, got {len(vals)}")
         return vals
     raise TypeError(f"levels must be None, an int (number of levels) or a sequence of sigmas, got {type(levels).__name__}")
 
@@ -481,9 +491,20 @@ class _FewThreads:
         return False
 
 
-def _build(*args, **kwargs):
+def _build(targets: torch.Tensor, *args, **kwargs):
+    # The fit is linear in the kernel: it runs on the kernel scaled by a power of two (exact) to a
+    # maximum in [1, 2), so kernels of 1e-200 or 1e200 neither underflow nor overflow the products
+    # (the steps' thresholds are all relative, so nothing else changes), and the weights get the
+    # scale back.
+    exponent = math.frexp(float(targets.abs().max()))[1] - 1
     with _FewThreads():
-        return _build_impl(*args, **kwargs)
+        W, *rest = _build_impl(torch.ldexp(targets, torch.tensor(-exponent, dtype=torch.float64)), *args, **kwargs)
+    W = torch.ldexp(W, torch.tensor(exponent, dtype=torch.float64))
+    if not bool(torch.isfinite(W).all()):
+        raise ValueError(
+            f"kernel values up to {float(targets.abs().max()):g} give weights beyond float64 range; scale the kernel down"
+        )
+    return (W, *rest)
 
 
 def _build_impl(targets: torch.Tensor, terms, tol, levels, spacing, min_sigma, prune, moments, group, ridge,
@@ -586,7 +607,8 @@ def decompose2d(
     min_sigma : float
         Smallest level sigma (pixels); 0.8 keeps point-sampled atoms within 4e-6 of the prefilter's.
     prune : float
-        Drop atoms whose (unit-norm) correlation with ``|g|`` is below ``prune`` times the maximum.
+        Drop atoms whose (unit-norm) correlation with ``|g|`` is below ``prune`` times the maximum
+        (in ``[0, 1)``).
     preserve_sum : bool
         ``False`` turns every constraint of the final debias off (plain least squares on the support).
     moments : {2, 1, 0, None}
@@ -597,7 +619,7 @@ def decompose2d(
         Where order 2 holds *with* the bilinear lookups' share (and at their quarter turns); default
         the canonical frame. ``None``: without that share. Orders 0, 1 hold at every transform.
     ridge : float
-        Relative Tikhonov term in debiasing (conditioning of nearly collinear supports).
+        Relative Tikhonov term in debiasing (conditioning of nearly collinear supports), ``>= 0``.
 
     Returns
     -------
@@ -611,7 +633,7 @@ def decompose2d(
     (32, torch.Size([32, 2]))
     """
     g = check_kernel(kernel, "kernel").cpu()
-    terms, tol, spacing, min_sigma, prune = _check_common(terms, tol, spacing, min_sigma, prune)
+    terms, tol, spacing, min_sigma, prune, ridge = _check_common(terms, tol, spacing, min_sigma, prune, ridge)
     levels = _check_levels(levels)
     constraint = _check_moments(preserve_sum, moments, moment_transforms)
     W, offsets, lev, sig, err = _build(g[None], terms, tol, levels, spacing, min_sigma, prune, constraint,
@@ -667,7 +689,7 @@ def decompose2d_family(
     Ky = max(k.shape[0] for k in ks)
     Kx = max(k.shape[1] for k in ks)
     targets = torch.stack([_pad_to(k, (Ky, Kx)) for k in ks])
-    terms, tol, spacing, min_sigma, prune = _check_common(terms, tol, spacing, min_sigma, prune)
+    terms, tol, spacing, min_sigma, prune, ridge = _check_common(terms, tol, spacing, min_sigma, prune, ridge)
     levels = _check_levels(levels)
     constraint = _check_moments(preserve_sum, moments, moment_transforms)
     W, offsets, lev, sig, err = _build(targets, terms, tol, levels, spacing, min_sigma, prune, constraint,

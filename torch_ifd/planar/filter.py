@@ -60,6 +60,9 @@ ScalarOrMap = Union[float, torch.Tensor]
 DEFAULT_CHUNK_BYTES = 256 * 2**20
 #: default number of scale-space slices per octave of scale (see :mod:`.prefilter`)
 DEFAULT_PER_OCTAVE = 3
+#: largest ``per_octave``: the interpolation error is far below any fit's beyond 8 (75 dB at 4),
+#: while the stack grows linearly with it
+MAX_PER_OCTAVE = 64
 #: dtypes the lookups compute in; half and bfloat16 inputs are computed in float32 and cast back
 _COMPUTE_DTYPES = (torch.float32, torch.float64)
 
@@ -151,7 +154,7 @@ def prefilter_stack(
     image : Tensor, shape (B, C, H, W), floating
     decomposition : Decomposition2d
     scale_range : float or (float, float), filter scales to serve (> 0)
-    per_octave : int >= 1, scale-space density ``Q``
+    per_octave : int in [1, MAX_PER_OCTAVE = 64], scale-space density ``Q``
 
     Returns
     -------
@@ -161,7 +164,7 @@ def prefilter_stack(
     out_dtype = None if image.dtype in _COMPUTE_DTYPES else image.dtype  # cast outputs back to half/bfloat16
     image = image.to(_compute_dtype(image.dtype))
     _, _, _, level_sigmas = _terms(decomposition)
-    per_octave = check_int(per_octave, "per_octave", minimum=1)
+    per_octave = check_int(per_octave, "per_octave", minimum=1, maximum=MAX_PER_OCTAVE)
     if isinstance(scale_range, (tuple, list)):
         if len(scale_range) != 2:
             raise ValueError(f"scale_range must be a float or a (min, max) pair, got {scale_range!r}")
@@ -208,7 +211,7 @@ def _check_param(param, num_members: int, like: torch.Tensor) -> Optional[Scalar
             "build one with decompose2d_family([...]) or leave param=None"
         )
     p = check_scalar_or_map(param, "param", like)
-    if is_compiling():
+    if is_compiling() or (isinstance(p, torch.Tensor) and p.numel() == 0):
         return p
     lo, hi = _scale_range(p)
     if lo < -1e-9 or hi > num_members - 1 + 1e-9:
@@ -546,6 +549,8 @@ def sample_prefiltered(
     terms = _lookup_terms(pre, decomposition, weights)
     if param is not None:
         param = _check_param(_point_values(param, "param", like), terms[0].shape[0], like)
+    if points.shape[1] == 0:  # nothing to sample (the lookups and range checks need points)
+        return _output(stack.new_zeros(stack.shape[0], stack.shape[1], 0), pre)
     _check_scale_in_range(scale, pre)
     cx, cy = points[..., 0].to(stack.dtype), points[..., 1].to(stack.dtype)
     out = _lookup(pre, cx, cy, angle, scale, param, terms, backend, max_chunk_bytes, (points, angle, scale, param))
@@ -579,7 +584,7 @@ def ifd_filter2d(
     param : float or Tensor of shape (B, 1, H, W), optional; fractional index into a family's
         members (weights interpolated linearly), in ``[0, P - 1]``
     weights : Tensor, optional; replaces ``decomposition.weights`` (same shape), e.g. learnable
-    per_octave : int, scale-space slices per octave when ``scale`` is a map (default 3)
+    per_octave : int, scale-space slices per octave when ``scale`` is a map (default 3, at most 64)
     backend : {"auto", "torch", "numba"}; ``auto`` uses the fused numba kernel on the CPU when no
         gradient is needed and the differentiable torch path otherwise
     max_chunk_bytes : int, bound on the temporary memory of one chunk of lookups (torch path)
@@ -609,6 +614,7 @@ def ifd_filter2d(
     Half and bfloat16 images are computed in float32 and the result cast back.
     """
     check_image(image, "image")
+    per_octave = check_int(per_octave, "per_octave", minimum=1, maximum=MAX_PER_OCTAVE)
     like = image[:, :1]
     scale_v = check_scalar_or_map(scale, "scale", like, positive=True)  # its range picks the slices
     pre = prefilter_stack(image, decomposition, _scale_range(scale_v), per_octave)
@@ -628,7 +634,7 @@ class IFDFilter2d(StatefulModule):
     decomposition : Decomposition2d
     learnable_weights : bool, default False; make the weights an ``nn.Parameter`` so the layer
         can learn a large anisotropic kernel at O(s) cost per pixel
-    per_octave : int, scale-space slices per octave for per-pixel scale maps (default 3)
+    per_octave : int, scale-space slices per octave for per-pixel scale maps (default 3, at most 64)
     backend : {"auto", "torch", "numba"}
     max_chunk_bytes : int, temporary-memory bound of the torch lookup path
 
@@ -670,7 +676,7 @@ class IFDFilter2d(StatefulModule):
         super().__init__()
         w, offsets, levels, sigmas = _terms(decomposition)
         self.decomposition = decomposition
-        self.per_octave = check_int(per_octave, "per_octave", minimum=1)
+        self.per_octave = check_int(per_octave, "per_octave", minimum=1, maximum=MAX_PER_OCTAVE)
         self.backend = check_backend(backend)
         self.max_chunk_bytes = check_int(max_chunk_bytes, "max_chunk_bytes", minimum=1)
         self.is_family = w.shape[0] > 1

@@ -24,7 +24,7 @@ from typing import Optional
 
 import torch
 
-from .._checks import check_finite, check_floating, check_int, check_real, check_tensor
+from .._checks import check_dtype, check_finite, check_floating, check_int, check_real, check_tensor
 
 __all__ = [
     "anisotropic_gaussian",
@@ -37,13 +37,22 @@ __all__ = [
 
 _DERIVATIVE_ORDERS = ("x", "y", "xx", "xy", "yy")
 _SUPERSAMPLE = 32
+#: largest kernel side: a 16383 x 16383 float64 kernel already takes 2 GiB
+MAX_KERNEL_SIZE = 16383
+#: pixels supersampled at once by the area-averaged kernels (bounds their temporaries to ~64 MiB)
+_COVERAGE_CHUNK = 2048
 
 
-def _size(size: Optional[int], radius: float, name: str = "size") -> int:
-    """Odd kernel size: the given one (validated) or ``2 * ceil(radius) + 1``."""
+def _size(size: Optional[int], radius: float, name: str = "size", what: str = "the kernel's extent") -> int:
+    """Odd kernel size: the given one (validated) or ``2 * ceil(radius) + 1``, at most :data:`MAX_KERNEL_SIZE`."""
     if size is None:
+        if not radius <= (MAX_KERNEL_SIZE - 1) // 2:
+            raise ValueError(
+                f"{what} needs a {2 * math.ceil(radius) + 1:.0f}-pixel kernel, over the largest supported size "
+                f"{MAX_KERNEL_SIZE}; pass a smaller value or an explicit size"
+            )
         return 2 * int(math.ceil(radius - 1e-9)) + 1
-    size = check_int(size, name, minimum=1)
+    size = check_int(size, name, minimum=1, maximum=MAX_KERNEL_SIZE)
     if size % 2 == 0:
         raise ValueError(f"{name} must be odd so the kernel has a centre pixel, got {size}")
     return size
@@ -113,7 +122,8 @@ def anisotropic_gaussian(
     """
     sigma_u, sigma_v = _sigmas(sigma_u, sigma_v)
     angle = check_real(angle, "angle")
-    K = _size(size, _rotated_radius(4.0 * sigma_u, 4.0 * sigma_v, angle))
+    dtype = check_dtype(dtype)
+    K = _size(size, _rotated_radius(4.0 * sigma_u, 4.0 * sigma_v, angle), what=f"sigma {max(sigma_u, sigma_v):g}")
     u, v = _canonical(*_grid(K, torch.float64), angle)
     g = torch.exp(-0.5 * ((u / sigma_u) ** 2 + (v / sigma_v) ** 2))
     return (g / g.sum()).to(dtype)
@@ -159,6 +169,12 @@ def gaussian_derivative(
         Gaussian-smoothed image (for ``order="x"``: ``d/dx (f * G)`` up to sign convention of
         correlation, i.e. ``sum_y f(y) g(y - x) = -d/dx (f * G)(x)``).
 
+    Raises
+    ------
+    ValueError
+        When a sigma is so small that the sampled derivative (``~ 1 / sigma**2``) overflows the
+        requested dtype.
+
     Examples
     --------
     >>> gaussian_derivative(3.0, order="xy").shape
@@ -168,30 +184,53 @@ def gaussian_derivative(
     if not isinstance(order, str) or order not in _DERIVATIVE_ORDERS:
         raise ValueError(f"order must be one of {_DERIVATIVE_ORDERS}, got {order!r}")
     angle = check_real(angle, "angle")
-    K = _size(size, _rotated_radius(5.0 * sigma_u, 5.0 * sigma_v, angle))
+    dtype = check_dtype(dtype)
+    K = _size(size, _rotated_radius(5.0 * sigma_u, 5.0 * sigma_v, angle), what=f"sigma {max(sigma_u, sigma_v):g}")
     u, v = _canonical(*_grid(K, torch.float64), angle)
-    g = torch.exp(-0.5 * ((u / sigma_u) ** 2 + (v / sigma_v) ** 2))
+    # normalised coordinates first: sigma**4 underflows to 0 for sigma < 1e-81 (NaN from 0 / 0)
+    un, vn = u / sigma_u, v / sigma_v
+    g = torch.exp(-0.5 * (un**2 + vn**2))
     g = g / g.sum()
-    su2, sv2 = sigma_u**2, sigma_v**2
     factor = {
-        "x": -u / su2,
-        "y": -v / sv2,
-        "xx": u**2 / su2**2 - 1.0 / su2,
-        "yy": v**2 / sv2**2 - 1.0 / sv2,
-        "xy": u * v / (su2 * sv2),
+        "x": -un / sigma_u,
+        "y": -vn / sigma_v,
+        "xx": (un**2 - 1.0) / sigma_u / sigma_u,
+        "yy": (vn**2 - 1.0) / sigma_v / sigma_v,
+        "xy": (un / sigma_u) * (vn / sigma_v),
     }[order]
-    return (factor * g).to(dtype)
+    # 0 * inf where the Gaussian underflows far from a tiny sigma's centre: the product is 0
+    out = torch.where(g == 0, torch.zeros_like(g), factor * g).to(dtype)
+    if not bool(torch.isfinite(out).all()):
+        raise ValueError(
+            f"sigma_u={sigma_u:g}, sigma_v={sigma_v:g} is too small for a sampled derivative in {dtype}: "
+            f"its values (~1 / sigma**2) overflow; use sigma >= {math.sqrt(1.0 / torch.finfo(dtype).max):.3g}"
+        )
+    return out
 
 
 def _coverage(size: int, inside, angle: float = 0.0) -> torch.Tensor:
-    """Fraction of each pixel's unit square where ``inside(u, v)`` holds (supersampled)."""
+    """Fraction of each pixel's unit square where ``inside(u, v, 0)`` holds (supersampled).
+
+    ``inside(u, v, pad)`` tests the shape grown by ``pad`` (shrunk for ``pad < 0``). A pixel whose
+    centre lies in the shape shrunk by the half diagonal is covered entirely, one outside the shape
+    grown by it not at all; only the pixels on the outline are supersampled, ``_COVERAGE_CHUNK`` at
+    a time, so the temporaries stay bounded whatever the kernel size.
+    """
     n = _SUPERSAMPLE
     sub = (torch.arange(n, dtype=torch.float64) + 0.5) / n - 0.5
     x, y = _grid(size, torch.float64)
-    xs = (x[..., None, None] + sub[None, None, None, :]).expand(size, size, n, n)
-    ys = (y[..., None, None] + sub[None, None, :, None]).expand(size, size, n, n)
-    u, v = _canonical(xs, ys, angle)
-    return inside(u, v).to(torch.float64).mean(dim=(-1, -2))
+    uc, vc = _canonical(x, y, angle)
+    half_diagonal = math.sqrt(0.5) + 1e-9
+    out = inside(uc, vc, -half_diagonal).to(torch.float64)
+    edge = torch.nonzero((~inside(uc, vc, -half_diagonal) & inside(uc, vc, half_diagonal)).flatten(), as_tuple=True)[0]
+    flat = out.view(-1)
+    for start in range(0, edge.numel(), _COVERAGE_CHUNK):
+        idx = edge[start:start + _COVERAGE_CHUNK]
+        xs = x.reshape(-1)[idx][:, None, None] + sub[None, None, :]
+        ys = y.reshape(-1)[idx][:, None, None] + sub[None, :, None]
+        u, v = _canonical(xs.expand(-1, n, n), ys.expand(-1, n, n), angle)
+        flat[idx] = inside(u, v, 0.0).to(torch.float64).mean(dim=(-1, -2))
+    return out
 
 
 def _unit_sum(k: torch.Tensor, what: str, dtype: torch.dtype) -> torch.Tensor:
@@ -217,8 +256,14 @@ def disk(radius: float, size: Optional[int] = None, dtype: torch.dtype = torch.f
     torch.Size([11, 11])
     """
     radius = check_real(radius, "radius", minimum=0.0, strict_minimum=True)
-    K = _size(size, radius + 1.0)
-    return _unit_sum(_coverage(K, lambda u, v: u * u + v * v <= radius * radius), "disk", dtype)
+    dtype = check_dtype(dtype)
+    K = _size(size, radius + 1.0, what=f"radius {radius:g}")
+
+    def inside(u, v, pad):
+        r = max(radius + pad, 0.0)
+        return u * u + v * v <= r * r if radius + pad >= 0 else torch.zeros_like(u, dtype=torch.bool)
+
+    return _unit_sum(_coverage(K, inside), "disk", dtype)
 
 
 def box(
@@ -241,7 +286,8 @@ def box(
     """
     width = check_real(width, "width", minimum=0.0, strict_minimum=True)
     height = width if height is None else check_real(height, "height", minimum=0.0, strict_minimum=True)
-    K = _size(size, max(max(width, height) / 2.0 - 0.5, 0.0))
+    dtype = check_dtype(dtype)
+    K = _size(size, max(max(width, height) / 2.0 - 0.5, 0.0), what=f"a {width:g} x {height:g} box")
     c = torch.arange(K, dtype=torch.float64) - K // 2
 
     def overlap(half: float) -> torch.Tensor:
@@ -278,9 +324,14 @@ def motion_line(
     length = check_real(length, "length", minimum=0.0, strict_minimum=True)
     angle = check_real(angle, "angle")
     thickness = check_real(thickness, "thickness", minimum=0.0, strict_minimum=True)
-    K = _size(size, _rotated_radius(length / 2.0, thickness / 2.0, angle) + 1.0)
+    dtype = check_dtype(dtype)
+    K = _size(size, _rotated_radius(length / 2.0, thickness / 2.0, angle) + 1.0, what=f"length {length:g}")
     hl, ht = length / 2.0, thickness / 2.0
-    return _unit_sum(_coverage(K, lambda u, v: (u.abs() <= hl) & (v.abs() <= ht), angle), "motion_line", dtype)
+
+    def inside(u, v, pad):  # the rectangle grown or shrunk by pad along both of its axes
+        return (u.abs() <= hl + pad) & (v.abs() <= ht + pad)
+
+    return _unit_sum(_coverage(K, inside, angle), "motion_line", dtype)
 
 
 def check_kernel(kernel: object, name: str = "kernel") -> torch.Tensor:

@@ -31,6 +31,7 @@ from typing import List, Sequence, Tuple
 
 import torch
 
+from .._backends import is_compiling
 from .._checks import check_image, check_real
 
 __all__ = [
@@ -141,6 +142,9 @@ def _fft_blurs(image: torch.Tensor, sigmas: Sequence[float]) -> List[torch.Tenso
     # zeros beyond the reflected border: the kept region is more than a kernel radius away from
     # them and from the wrap-around, so the circular convolution equals the linear one there
     x = torch.nn.functional.pad(x, (0, Wp - x.shape[-1], 0, Hp - x.shape[-2]))
+    headroom = _fft_headroom(x, Hp * Wp)
+    if headroom != 1.0:
+        x = x * (1.0 / headroom)
     spec = torch.fft.rfft2(x)
     real = image.dtype
     outs = []
@@ -148,8 +152,26 @@ def _fft_blurs(image: torch.Tensor, sigmas: Sequence[float]) -> List[torch.Tenso
         ty = _fft_transfer(s, Hp, real, image.device)
         tx = _fft_transfer(s, Wp, real, image.device)[: Wp // 2 + 1]
         y = torch.fft.irfft2(spec * (ty[:, None] * tx[None, :]), s=(Hp, Wp))
-        outs.append(y[:, rmax:rmax + H, rmax:rmax + W])
+        y = y[:, rmax:rmax + H, rmax:rmax + W]
+        outs.append(y if headroom == 1.0 else y * headroom)
     return outs
+
+
+def _fft_headroom(x: torch.Tensor, n: int) -> float:
+    """A power of two to divide ``x`` by before an ``n``-point FFT so that no sum overflows, else 1.
+
+    A DFT coefficient sums up to ``n`` values (the unnormalised inverse as many again), so values
+    near the top of the dtype's range (1e38 in float32) overflow to Inf and the result turns NaN.
+    Dividing by a power of two is exact; the blurs, unit-sum averages, are bounded by ``max |x|``
+    and are multiplied back without overflow.
+    """
+    if is_compiling() or x.numel() == 0:
+        return 1.0
+    peak = float(x.detach().abs().max())
+    limit = torch.finfo(x.dtype).max / 16.0
+    if not peak * n * n > limit:  # also for NaN (checked by the caller)
+        return 1.0
+    return 2.0 ** math.ceil(math.log2(peak * n * n / limit))
 
 
 def _decimation(sigma: float) -> int:
@@ -237,8 +259,16 @@ def gaussian_stack(image: torch.Tensor, sigmas: Sequence[float], exact: bool = F
     Returns
     -------
     Tensor, shape (B, C, J, H, W) with ``J = len(sigmas)``; differentiable w.r.t. ``image``.
+
+    Raises
+    ------
+    ValueError
+        When ``image`` holds NaN or Inf: a Fourier-domain blur would turn its whole channel into
+        NaN, not just the neighbourhood of the bad pixel, so non-finite images are refused (the
+        filters built on this stack, :func:`torch_ifd.ifd_filter2d` and the modules, refuse them too).
+        Finite values up to the dtype's maximum are fine (the FFT works on a rescaled copy).
     """
-    check_image(image, "image")
+    check_image(image, "image", finite=True)  # the FFT would spread one NaN or Inf over its whole channel
     sigmas = [check_real(s, "sigmas", minimum=0.0) for s in sigmas]
     if not sigmas:
         raise ValueError("sigmas must hold at least one value, got an empty sequence")

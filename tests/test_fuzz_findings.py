@@ -1,0 +1,327 @@
+"""Inputs found by fuzzing the public API that crashed, hung, blew up memory or returned garbage.
+
+Each test reproduces one finding (issue 10, "Found by a first fuzzing trial", and the failures of
+the property-based tests in tests/test_fuzz.py) and checks the fixed behaviour against an
+independent oracle (closed forms, finite differences, brute-force supersampling) or a clear error
+naming the argument.
+"""
+import math
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import torch_ifd as ifd
+from torch_ifd.derivatives import gaussian_kernels1d
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def gauss_dec():
+    return ifd.decompose2d(ifd.anisotropic_gaussian(1.5), terms=8)
+
+
+def _rand(*shape, dtype=torch.float64, seed=0):
+    return torch.rand(*shape, dtype=dtype, generator=torch.Generator().manual_seed(seed))
+
+
+# ------------------------------------------------------------------------------------------------
+# memory blow-ups on small inputs
+# ------------------------------------------------------------------------------------------------
+_PEAK_SCRIPT = textwrap.dedent(
+    """
+    import resource, sys, time
+    import torch, torch_ifd as ifd
+    ifd.box(3.0)  # imports done
+    def peak():
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # MiB
+    base = peak()
+    t = time.perf_counter()
+    for make in (lambda: ifd.disk(200.0), lambda: ifd.disk(300.0), lambda: ifd.motion_line(400.0, angle=0.3)):
+        k = make()
+        assert abs(float(k.sum()) - 1.0) < 1e-12, float(k.sum())
+    print(peak() - base, time.perf_counter() - t)
+    """
+)
+
+
+def test_area_kernels_allocate_what_their_output_needs():
+    """disk(200) peaked at 4.3 GB and disk(300) at 9.2 GB (K x K x 1024 float64 samples); a 603 x 603
+    kernel is 2.9 MB. Now only the outline is supersampled, in bounded chunks."""
+    out = subprocess.run([sys.executable, "-c", _PEAK_SCRIPT], capture_output=True, text=True, timeout=600,
+                         cwd=ROOT, env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
+    assert out.returncode == 0, out.stderr
+    grown_mib, seconds = map(float, out.stdout.split())
+    assert grown_mib < 300, f"peak RSS grew by {grown_mib:.0f} MiB"
+
+
+def _brute_coverage(K, inside, n=32):
+    """Fraction of each pixel's square inside the shape, by plain supersampling in numpy (the oracle)."""
+    r = np.arange(K) - K // 2
+    sub = (np.arange(n) + 0.5) / n - 0.5
+    x = r[None, :, None, None] + sub[None, None, None, :]
+    y = r[:, None, None, None] + sub[None, None, :, None]
+    x, y = np.broadcast_arrays(x, y)
+    cov = inside(x, y).mean(axis=(-1, -2))
+    return cov / cov.sum()
+
+
+@pytest.mark.parametrize("radius", [0.3, 2.0, 7.3])
+def test_disk_equals_brute_force_supersampling(radius):
+    K = 2 * math.ceil(radius + 1.0) + 1
+    ref = _brute_coverage(K, lambda x, y: x * x + y * y <= radius * radius)
+    assert np.abs(ifd.disk(radius).numpy() - ref).max() < 1e-15
+
+
+@pytest.mark.parametrize("length,angle,thickness", [(9.0, 0.3, 1.0), (14.0, 2.2, 3.5), (0.5, -1.0, 0.2)])
+def test_motion_line_equals_brute_force_supersampling(length, angle, thickness):
+    k = ifd.motion_line(length, angle=angle, thickness=thickness)
+    c, s = math.cos(angle), math.sin(angle)
+
+    def inside(x, y):
+        u, v = c * x + s * y, -s * x + c * y
+        return (np.abs(u) <= length / 2) & (np.abs(v) <= thickness / 2)
+
+    assert np.abs(k.numpy() - _brute_coverage(k.shape[0], inside)).max() < 1e-15
+
+
+@pytest.mark.parametrize("make", [lambda: ifd.disk(1e6), lambda: ifd.anisotropic_gaussian(1e9), lambda: ifd.box(1e300),
+                                  lambda: ifd.motion_line(1e7), lambda: ifd.gaussian_derivative(1e5, order="x"),
+                                  lambda: ifd.anisotropic_gaussian(1.0, size=10**9 + 1)])
+def test_kernels_too_large_to_allocate_are_refused_at_once(make):
+    t = time.perf_counter()
+    with pytest.raises(ValueError, match="largest supported size|size must be <="):
+        make()
+    assert time.perf_counter() - t < 1.0
+
+
+def test_per_octave_has_a_sane_upper_bound(gauss_dec):
+    """per_octave=10**6 built a scale space of millions of slices (> 60 s); now a ValueError at once."""
+    x = _rand(1, 1, 16, 16)
+    scale = 0.5 + _rand(1, 1, 16, 16, seed=1)
+    t = time.perf_counter()
+    for call in (lambda: ifd.ifd_filter2d(x, gauss_dec, scale=scale, per_octave=10**6),
+                 lambda: ifd.prefilter_stack(x, gauss_dec, (0.5, 1.5), per_octave=10**6),
+                 lambda: ifd.IFDFilter2d(gauss_dec, per_octave=10**6)):
+        with pytest.raises(ValueError, match="per_octave must be <= 64"):
+            call()
+    assert time.perf_counter() - t < 1.0
+    # the bound itself works, and numpy integers are ints
+    a = ifd.ifd_filter2d(x, gauss_dec, scale=scale, per_octave=np.int64(64))
+    b = ifd.ifd_filter2d(x, gauss_dec, scale=scale, per_octave=64)
+    assert torch.equal(a, b)
+
+
+def test_smoothing_an_image_in_huge_units_is_a_clear_error():
+    """An image scaled by 1e30 has a noise level of ~1e29 in its units: the noise-adaptive filter
+    asked for 1e8-px Gaussians and 17.6 TB. Now a ValueError names the noise level and the way out."""
+    x = _rand(1, 1, 32, 32, dtype=torch.float32)
+    t = time.perf_counter()
+    with pytest.raises(ValueError, match="noise_sigma is in the image's units"):
+        ifd.anisotropic_smooth(x.double() * 1e30, tile_size=None)
+    with pytest.raises(ValueError, match="would be .* px wide"):
+        ifd.anisotropic_smooth(x.double() * 1e30, noise_sigma=5e28)
+    # float32 values whose guidance (fourth powers) overflows: named, instead of an internal
+    # "angle must be finite"
+    with pytest.raises(ValueError, match="image values reach 1e\\+15"):
+        ifd.anisotropic_smooth(x * 1e15, noise_sigma=0.05e15, scale=1e-15 ** 0.25)
+    assert time.perf_counter() - t < 5.0
+    # the way out the message gives: with noise_sigma and scale the smoother is scale-equivariant
+    c = 2.0**80
+    x64 = x.double()
+    ref = ifd.anisotropic_smooth(x64, noise_sigma=0.05)
+    out = ifd.anisotropic_smooth(x64 * c, noise_sigma=0.05 * c, scale=c ** -0.25)
+    assert (out / c - ref).abs().max() < 1e-12
+
+
+# ------------------------------------------------------------------------------------------------
+# numbers at the edges
+# ------------------------------------------------------------------------------------------------
+def test_gaussian_derivative_of_a_tiny_sigma_is_its_point_sample():
+    """gaussian_derivative(1e-100, 'xx') was [[nan]] (sigma**4 underflowed); sigma=5e-324 raised
+    ZeroDivisionError. The 1 x 1 kernel is the centre sample, d2G/du2(0) / G(0) = -1/sigma^2."""
+    assert ifd.gaussian_derivative(1e-100, order="xx").item() == pytest.approx(-1e200, rel=1e-12)
+    assert ifd.gaussian_derivative(1e-100, order="x").item() == 0.0
+    assert ifd.gaussian_derivative(1e-100, order="xy").item() == 0.0
+    k = ifd.gaussian_derivative(1e-3, order="yy", size=5)  # tails far below float64: exactly 0, not NaN
+    assert torch.isfinite(k).all() and k[2, 2].item() == pytest.approx(-1e6, rel=1e-12) and k.abs().sum() == -k[2, 2]
+    for sigma, dtype in ((5e-324, torch.float64), (1e-160, torch.float64), (1e-30, torch.float32)):
+        with pytest.raises(ValueError, match="too small for a sampled derivative"):
+            ifd.gaussian_derivative(sigma, order="xx", dtype=dtype)
+
+
+def _finite_difference_hessian(x):
+    """(xx, xy, yy) by [1, -2, 1] and central differences with mirror borders (numpy, the oracle)."""
+    p = np.pad(x, [(0, 0), (0, 0), (1, 1), (1, 1)], mode="reflect")
+    c = p[..., 1:-1, 1:-1]
+    xx = p[..., 1:-1, 2:] - 2 * c + p[..., 1:-1, :-2]
+    yy = p[..., 2:, 1:-1] - 2 * c + p[..., :-2, 1:-1]
+    xy = (p[..., 2:, 2:] - p[..., 2:, :-2] - p[..., :-2, 2:] + p[..., :-2, :-2]) / 4
+    return np.stack([xx, xy, yy], axis=2)
+
+
+@pytest.mark.parametrize("sigma", [5e-324, 1e-100, 0.02, 0.05, 0.1])
+def test_hessian_at_a_tiny_sigma_is_the_finite_difference_hessian(sigma):
+    """hessian(x, sigma=0.02) was all NaN (0 / 0 in the derivative kernels), sigma=5e-324 raised
+    ZeroDivisionError, and sigma=0.1 silently gave [1, 0, 1] for d2/dx2 (cancellation). As sigma -> 0
+    the Gaussian-derivative Hessian tends to the finite-difference one."""
+    x = _rand(2, 1, 9, 11)
+    h = ifd.hessian(x, sigma=sigma)
+    ref = _finite_difference_hessian(x.numpy())
+    tol = 1e-12 + 10 * math.exp(-0.5 / sigma / sigma)  # the Gaussian's weight at +-1 px
+    assert np.abs(h.numpy() - ref).max() < tol
+
+
+@pytest.mark.parametrize("sigma", [1e-300, 0.02, 0.1, 0.15, 0.2, 0.35, 0.7, 1.0, 2.5, 9.0])
+def test_gaussian_kernels1d_keep_their_moment_conditions_at_every_sigma(sigma):
+    g0, g1, g2 = gaussian_kernels1d(sigma)
+    t = torch.arange(g0.numel(), dtype=torch.float64) - g0.numel() // 2
+    assert float(g0.sum()) == pytest.approx(1.0, abs=1e-14)
+    assert float((t * g1).sum()) == pytest.approx(1.0, abs=1e-14)
+    assert abs(float(g2.sum())) < 1e-14 and float((t * t * g2).sum()) == pytest.approx(2.0, abs=1e-13)
+    assert torch.equal(g0, g0.flip(0)) and torch.equal(g1, -g1.flip(0)) and torch.equal(g2, g2.flip(0))
+
+
+def test_float32_values_near_the_top_of_the_range_do_not_overflow_the_fft(gauss_dec):
+    """A float32 image of 1e38 came out all NaN: the FFT's sums overflowed. The blur of a constant
+    is that constant, and filtering is linear."""
+    x = torch.full((1, 1, 16, 16), 1e38)
+    out = ifd.ifd_filter2d(x, gauss_dec)
+    assert torch.isfinite(out).all() and ((out - 1e38).abs() / 1e38).max() < 1e-5
+    y = _rand(1, 2, 20, 24, dtype=torch.float32)
+    angle = _rand(1, 1, 20, 24, seed=3, dtype=torch.float32) * 6
+    big = ifd.ifd_filter2d(y * 3e37, gauss_dec, angle=angle)
+    ref = ifd.ifd_filter2d(y, gauss_dec, angle=angle)
+    assert (big / 3e37 - ref).abs().max() < 1e-6
+    blur = ifd.gaussian_blur(torch.full((1, 1, 8, 8), 3.0e38), 3.0)
+    assert ((blur - 3.0e38).abs() / 3.0e38).max() < 1e-5
+
+
+@pytest.mark.parametrize("bad", [float("inf"), float("-inf"), float("nan")])
+def test_a_non_finite_pixel_is_refused_by_the_fft_filters(gauss_dec, bad):
+    """One Inf pixel turned its whole channel NaN (the FFT prefilter spreads it everywhere). The
+    Fourier-domain filters refuse non-finite images with a ValueError naming the image."""
+    x = _rand(1, 2, 16, 16)
+    x[0, 1, 3, 4] = bad
+    layer = ifd.IFDFilter2d(gauss_dec)
+    for call in (lambda: ifd.ifd_filter2d(x, gauss_dec), lambda: layer(x), lambda: layer.prefilter(x),
+                 lambda: ifd.gaussian_blur(x, 2.0), lambda: ifd.prefilter_stack(x, gauss_dec)):
+        with pytest.raises(ValueError, match="image must be finite, but 1 of its 512 values"):
+            call()
+
+
+def test_a_non_finite_pixel_stays_local_in_the_spatial_hessian():
+    """hessian() filters in the spatial domain: an Inf pixel reaches only the kernel's radius."""
+    x = _rand(1, 1, 40, 40)
+    x[0, 0, 20, 20] = float("inf")
+    h = ifd.hessian(x, sigma=1.0)  # radius ceil(6 sigma) = 6
+    bad = ~torch.isfinite(h[0, 0])
+    ys, xs = torch.nonzero(bad.any(0), as_tuple=True)
+    assert bad.any() and int((ys - 20).abs().max()) <= 6 and int((xs - 20).abs().max()) <= 6
+
+
+@pytest.mark.parametrize("factor", [1e200, 1e-200, 2.0**-1000])
+def test_decomposing_a_scaled_kernel_scales_the_weights(factor):
+    """Kernels scaled by 1e200 or 1e-200 gave kernel_error = nan (and 1e-200 took 268 s). The fit is
+    linear in the kernel."""
+    k = ifd.anisotropic_gaussian(2.0, 1.0)
+    ref = ifd.decompose2d(k, terms=12)
+    t = time.perf_counter()
+    dec = ifd.decompose2d(k * factor, terms=12)
+    assert time.perf_counter() - t < 30
+    assert dec.kernel_error == pytest.approx(ref.kernel_error, rel=1e-9)
+    assert torch.allclose(dec.weights / factor, ref.weights, rtol=1e-9, atol=0)
+    assert torch.equal(dec.offsets, ref.offsets)
+    fam = ifd.decompose2d_family([k * factor, ifd.anisotropic_gaussian(2.0) * factor], terms=8)
+    assert torch.isfinite(fam.weights).all() and float(fam.kernel_error.max()) < 0.05
+
+
+def test_kernels_whose_weights_exceed_float64_are_a_clear_error():
+    with pytest.raises(ValueError, match="beyond float64 range"):
+        ifd.decompose2d(ifd.anisotropic_gaussian(2.0) / ifd.anisotropic_gaussian(2.0).max() * 1.7e308, terms=4)
+
+
+# ------------------------------------------------------------------------------------------------
+# unvalidated or misreported arguments
+# ------------------------------------------------------------------------------------------------
+_KERNELS = [
+    lambda dtype: ifd.anisotropic_gaussian(2.0, dtype=dtype),
+    lambda dtype: ifd.gaussian_derivative(2.0, order="x", dtype=dtype),
+    lambda dtype: ifd.disk(2.0, dtype=dtype),
+    lambda dtype: ifd.box(3.0, dtype=dtype),
+    lambda dtype: ifd.motion_line(5.0, dtype=dtype),
+    lambda dtype: gaussian_kernels1d(2.0, dtype=dtype)[0],
+]
+
+
+@pytest.mark.parametrize("make", _KERNELS)
+def test_kernel_dtype_must_be_a_floating_torch_dtype(make):
+    """anisotropic_gaussian(2., dtype=torch.int64) returned all zeros, dtype='float32' raised
+    "Invalid device string"."""
+    with pytest.raises(TypeError, match="dtype must be a floating dtype .* got torch.int64"):
+        make(torch.int64)
+    with pytest.raises(TypeError, match="dtype must be a floating torch.dtype .*did you mean torch.float32"):
+        make("float32")
+    with pytest.raises(TypeError, match="dtype must be a floating"):
+        make(torch.bool)
+    assert make(torch.float32).dtype == torch.float32
+    assert torch.equal(make(torch.float32), make(torch.float64).float())
+
+
+def test_decompose2d_validates_ridge_and_prune():
+    """ridge=nan gave NaN weights; prune=1.0 raised torch.cat's "expected a non-empty list"."""
+    k = ifd.anisotropic_gaussian(2.0)
+    for bad in (float("nan"), float("inf"), -1.0):
+        with pytest.raises(ValueError, match="ridge must be"):
+            ifd.decompose2d(k, terms=4, ridge=bad)
+        with pytest.raises(ValueError, match="ridge must be"):
+            ifd.decompose2d_family([k], terms=4, ridge=bad)
+    for bad in (1.0, 1.5, -0.1, float("nan")):
+        with pytest.raises(ValueError, match="prune must be"):
+            ifd.decompose2d(k, terms=4, prune=bad)
+    dec = ifd.decompose2d(k, terms=4, prune=0.999)  # only the best atoms survive, but the fit works
+    assert dec.num_terms >= 1 and torch.isfinite(dec.weights).all()
+    with pytest.raises(ValueError, match="levels must be <= 20"):
+        ifd.decompose2d(k, terms=4, levels=10**6)
+
+
+def test_numpy_integers_are_ints(gauss_dec):
+    """np.int64 was refused for terms and per_octave; numpy bools are still not ints."""
+    k = ifd.anisotropic_gaussian(2.0)
+    assert torch.equal(ifd.decompose2d(k, terms=np.int64(6)).weights, ifd.decompose2d(k, terms=6).weights)
+    assert torch.equal(ifd.decompose2d(k, terms=6, levels=np.int32(2)).weights, ifd.decompose2d(k, terms=6, levels=2).weights)
+    assert ifd.IFDFilter2d(gauss_dec, per_octave=np.int16(2)).per_octave == 2
+    assert ifd.anisotropic_gaussian(1.0, size=np.int64(5)).shape == (5, 5)
+    with pytest.raises(TypeError, match="terms must be an int, got numpy.bool"):
+        ifd.decompose2d(k, terms=np.bool_(True))
+    with pytest.raises(TypeError, match="per_octave must be an int"):
+        ifd.IFDFilter2d(gauss_dec, per_octave=3.0)
+
+
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_sampling_no_points_with_per_point_maps(backend):
+    """sample() with 0 points and per-point maps raised min()'s "Expected reduction dim"."""
+    fam = ifd.decompose2d_family([ifd.anisotropic_gaussian(2.0, 2.0 / a, size=13) for a in (1, 2)], terms=6)
+    layer = ifd.IFDFilter2d(fam, backend=backend)
+    layer.prefilter(_rand(2, 3, 12, 12), (0.5, 2.0))
+    none = torch.zeros(2, 0, dtype=torch.float64)
+    out = layer.sample(torch.zeros(2, 0, 2, dtype=torch.float64), angle=none, scale=none, param=none)
+    assert out.shape == (2, 3, 0) and out.dtype == torch.float64
+    assert layer.sample(torch.zeros(1, 0, 2, dtype=torch.float64), scale=1.0, param=0.5).shape == (2, 3, 0)
+
+
+@pytest.mark.parametrize("bad", [torch.tensor([float("nan")]), torch.tensor(float("nan")), float("nan"),
+                                 torch.tensor([float("inf")]), torch.tensor([-1.0])])
+def test_noise_sigma_errors_name_noise_sigma(bad):
+    """noise_sigma=torch.tensor([nan]) reported "scale must be finite"."""
+    x = _rand(1, 1, 16, 16, dtype=torch.float32)
+    with pytest.raises(ValueError, match="^noise_sigma must be"):
+        ifd.anisotropic_smooth(x, noise_sigma=bad)
+    with pytest.raises(ValueError, match="^sigma must be"):  # denoise calls it sigma
+        ifd.denoise(x, sigma=bad)
