@@ -110,6 +110,12 @@ def _check_border(border_type: str, image: torch.Tensor, radius: int) -> str:
             f"sigma is too large for a {H}x{W} image with border_type='reflect': the kernel radius {radius} "
             f"must be < min(H, W) = {min(H, W)}; use a smaller sigma or border_type='replicate'"
         )
+    if radius > 4 * max(H, W) + 64:  # the padded image, (H + 2r) x (W + 2r), would dwarf the image
+        raise ValueError(
+            f"sigma is too large for a {H}x{W} image: the kernel radius {radius} is over 4 * max(H, W) + 64 = "
+            f"{4 * max(H, W) + 64}, and padding the image by it would allocate {(H + 2 * radius) * (W + 2 * radius):,} "
+            f"values per channel; use a smaller sigma"
+        )
     return border_type
 
 

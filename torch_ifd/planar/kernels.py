@@ -37,8 +37,8 @@ __all__ = [
 
 _DERIVATIVE_ORDERS = ("x", "y", "xx", "xy", "yy")
 _SUPERSAMPLE = 32
-#: largest kernel side: a 16383 x 16383 float64 kernel already takes 2 GiB
-MAX_KERNEL_SIZE = 16383
+#: largest kernel side: a 4095 x 4095 float64 kernel takes 128 MiB, its construction a few times that
+MAX_KERNEL_SIZE = 4095
 #: pixels supersampled at once by the area-averaged kernels (bounds their temporaries to ~64 MiB)
 _COVERAGE_CHUNK = 2048
 

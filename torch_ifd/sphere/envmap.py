@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import warnings
 from pathlib import Path
 from typing import List, Optional, Tuple, Union
@@ -24,7 +25,7 @@ from typing import List, Optional, Tuple, Union
 import numpy as np
 import torch
 
-from .._checks import check_finite, check_floating, check_int, check_tensor
+from .._checks import check_dtype, check_finite, check_floating, check_int, check_tensor
 from .quadrature import row_nodes
 from .harmonics import sh_latitude_basis, sh_longitude_basis, sh_longitude_integrals, sh_project_grid, sh_synthesize_grid
 
@@ -66,7 +67,12 @@ def clean_envmap(env: torch.Tensor) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------------------------- I/O
-def read_envmap(path: PathLike, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+#: largest map (width x height) that :func:`read_envmap` decodes unless told otherwise (as for photos)
+DEFAULT_MAX_PIXELS = 2**28
+
+
+def read_envmap(path: PathLike, dtype: torch.dtype = torch.float32,
+                max_pixels: Optional[int] = DEFAULT_MAX_PIXELS) -> torch.Tensor:
     """Read an HDR lat-long environment map (``.exr`` with OpenEXR, ``.hdr`` Radiance RGBE with imagecodecs).
 
     Parameters
@@ -77,6 +83,10 @@ def read_envmap(path: PathLike, dtype: torch.dtype = torch.float32) -> torch.Ten
         as RGB (alpha ignored, with an :class:`torch_ifd.io.ImageNotice`).
     dtype : torch.dtype
         Floating dtype of the result.
+    max_pixels : int or None
+        Refuse files whose header declares more than this many pixels (width x height), or more
+        than the file's size can hold, before any pixel memory is allocated (a forged 100 000 x
+        200 000 header costs nothing); ``None`` removes the limit.
 
     Returns
     -------
@@ -86,8 +96,12 @@ def read_envmap(path: PathLike, dtype: torch.dtype = torch.float32) -> torch.Ten
     Raises
     ------
     FileNotFoundError, ValueError
-        Missing file, unknown extension, truncated or malformed file, wrong aspect ratio, NaN/Inf.
+        Missing file, unknown extension, truncated or malformed file, a header over
+        ``max_pixels``, wrong aspect ratio, NaN/Inf.
     """
+    dtype = check_dtype(dtype)
+    if max_pixels is not None:
+        max_pixels = check_int(max_pixels, "max_pixels", minimum=1)
     p = Path(path)
     if not p.is_file() and isinstance(path, str) and path in bundled_envmap_names():
         p = bundled_envmap_path(path)  # a bundled map's name, as the command line accepts it
@@ -97,18 +111,63 @@ def read_envmap(path: PathLike, dtype: torch.dtype = torch.float32) -> torch.Ten
         )
     ext = p.suffix.lower()
     if ext == ".exr":
-        arr = _read_exr(p)
+        arr = _read_exr(p, max_pixels)
     elif ext == ".hdr":
-        arr = _read_hdr(p)
+        arr = _read_hdr(p, max_pixels)
     else:
         raise ValueError(f"path must end in .exr or .hdr, got {p.suffix!r} ({str(p)!r})")
     env = torch.from_numpy(np.ascontiguousarray(arr.transpose(2, 0, 1))).to(dtype)
     return check_envmap(env, f"environment map read from {str(p)!r}")
 
 
-def _read_exr(p: Path) -> np.ndarray:
+def _check_declared_size(p: Path, width: int, height: int, max_pixels: Optional[int], min_bytes: int) -> None:
+    """Refuse a header's size before decoding: over the pixel limit, or more than the file can hold."""
+    if width < 1 or height < 1:
+        raise ValueError(f"{str(p)!r} declares an empty image ({width}x{height})")
+    if max_pixels is not None and width * height > max_pixels:
+        raise ValueError(
+            f"{str(p)!r} declares {width}x{height} = {width * height:,} pixels, over the limit of {max_pixels:,} "
+            f"(a forged or huge file; raise max_pixels to read it)"
+        )
+    size = p.stat().st_size
+    if size < min_bytes:
+        raise ValueError(
+            f"{str(p)!r} is truncated or malformed: its header declares {width}x{height} pixels, which need at "
+            f"least {min_bytes:,} bytes, but the file has {size:,}"
+        )
+
+
+#: scanlines per chunk of each EXR compression (the offset table holds one 8-byte entry per chunk)
+_EXR_LINES_PER_CHUNK = {"NO": 1, "RLE": 1, "ZIPS": 1, "ZIP": 16, "PIZ": 32, "PXR24": 16, "B44": 32, "B44A": 32,
+                        "DWAA": 32, "DWAB": 256}
+
+
+def _exr_header_check(p: Path, max_pixels: Optional[int]) -> None:
     import OpenEXR
 
+    with OpenEXR.File(str(p), header_only=True) as f:
+        header = f.header()  # valid while the file is open
+        (x0, y0), (x1, y1) = (np.asarray(v).tolist() for v in header["dataWindow"])
+        name = str(header.get("compression", "")).split(".")[-1].replace("_COMPRESSION", "")
+        tiled = "tile" in str(header.get("type", "")).lower()
+    width, height = int(x1) - int(x0) + 1, int(y1) - int(y0) + 1
+    lines = _EXR_LINES_PER_CHUNK.get(name, 256)
+    # each chunk costs an offset (8 bytes) and its own header (y, size: 8 bytes); tiles are at least 1 x 1 px
+    chunks = 1 if tiled else -(-height // lines)
+    _check_declared_size(p, width, height, max_pixels, 16 * chunks)
+
+
+def _read_exr(p: Path, max_pixels: Optional[int] = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    import OpenEXR
+
+    try:
+        _exr_header_check(p, max_pixels)
+    except ValueError as e:
+        if "declares" in str(e):
+            raise
+        raise ValueError(f"could not read EXR file {str(p)!r} (truncated or malformed?): {e}") from e
+    except Exception as e:  # OpenEXR's header reader raises RuntimeError/OSError flavours
+        raise ValueError(f"could not read EXR file {str(p)!r} (truncated or malformed?): {e}") from e
     try:
         with OpenEXR.File(str(p)) as f:
             ch = f.channels()
@@ -134,12 +193,26 @@ def _read_exr(p: Path) -> np.ndarray:
     return arr[..., :3]
 
 
-def _read_hdr(p: Path) -> np.ndarray:
+_HDR_RESOLUTION = re.compile(rb"\n([-+][XY]) +(\d+) +([-+][XY]) +(\d+)[ \t\r]*\n")
+
+
+def _read_hdr(p: Path, max_pixels: Optional[int] = DEFAULT_MAX_PIXELS) -> np.ndarray:
     import imagecodecs
 
-    data = p.read_bytes()
-    if not data.startswith(b"#?"):
+    with open(p, "rb") as f:
+        head = f.read(65536)
+    if not head.startswith(b"#?"):
         raise ValueError(f"{str(p)!r} is not a Radiance .hdr file (missing '#?' signature)")
+    # the resolution line follows the blank line that ends the header; check it before decoding
+    end = head.find(b"\n\n")
+    match = _HDR_RESOLUTION.match(head, end + 1) if end >= 0 else None
+    if match is None:
+        raise ValueError(f"could not read Radiance HDR file {str(p)!r} (truncated or malformed?): no resolution line")
+    a, n1, b, n2 = match.groups()
+    height, width = (int(n1), int(n2)) if a[1:] == b"Y" else (int(n2), int(n1))
+    # every scanline takes at least 4 bytes (one RGBE pixel or an RLE scanline header)
+    _check_declared_size(p, width, height, max_pixels, match.end() + 4 * (int(n1)))
+    data = p.read_bytes()
     try:
         arr = imagecodecs.rgbe_decode(data)
     except Exception as e:

@@ -42,19 +42,25 @@ def read_merl(path: Union[str, os.PathLike]) -> torch.Tensor:
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"path: no such MERL file: {str(p)!r}")
-    raw = p.read_bytes()
-    if len(raw) < 12:
-        raise ValueError(f"MERL file {str(p)!r} is truncated: {len(raw)} bytes, the header alone needs 12")
-    dims = np.frombuffer(raw[:12], dtype="<i4")
+    size = p.stat().st_size
+    with open(p, "rb") as f:
+        head = f.read(12)
+    if len(head) < 12:
+        raise ValueError(f"MERL file {str(p)!r} is truncated: {size} bytes, the header alone needs 12")
+    dims = np.frombuffer(head, dtype="<i4")
     if (dims <= 0).any() or (dims > _MAX_DIM).any():
         raise ValueError(f"MERL file {str(p)!r} has invalid dimensions {dims.tolist()} (each must be in 1..{_MAX_DIM})")
     n = int(np.prod(dims.astype(np.int64)))
     expected = 12 + 3 * n * 8
-    if len(raw) != expected:
+    # the declared size is checked against the file's before anything is read or allocated
+    if size != expected:
         raise ValueError(
-            f"MERL file {str(p)!r} is malformed: dimensions {dims.tolist()} need {expected} bytes, the file has {len(raw)}"
-            + (" (truncated)" if len(raw) < expected else " (trailing data)")
+            f"MERL file {str(p)!r} is malformed: dimensions {dims.tolist()} need {expected} bytes, the file has {size}"
+            + (" (truncated)" if size < expected else " (trailing data)")
         )
+    raw = p.read_bytes()
+    if len(raw) != expected:  # changed while being read
+        raise ValueError(f"MERL file {str(p)!r} changed size while being read ({len(raw)} bytes, {expected} expected)")
     data = np.frombuffer(raw[12:], dtype="<f8").reshape(3, *dims.tolist()).copy()
     if not np.isfinite(data).all():
         raise ValueError(f"MERL file {str(p)!r} holds NaN or Inf values")
