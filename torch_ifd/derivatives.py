@@ -30,6 +30,7 @@ from typing import Tuple, Union
 import torch
 from kornia.filters import filter2d_separable
 
+from ._backends import is_compiling
 from ._checks import check_dtype, check_image, check_real, check_scalar_or_map
 from .decomposition_cache import FITTER_VERSIONS, cached_decomposition
 
@@ -242,6 +243,9 @@ def eigen2x2(tensor: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Te
 #: sigma (pixels) at which the second-derivative filters are decomposed; per-pixel scales are
 #: reached through IFD's ``scale`` (the decomposition is scale invariant).
 _BASE_SIGMA = 2.0
+#: smallest sigma of :func:`ifd_hessian`: the result divides lookup differences by (sigma / 2)**2,
+#: so its rounding error grows like eps / sigma**2 (4e-14 at 0.1 px in float64, 2e-4 at 0.05 in float32)
+IFD_HESSIAN_MIN_SIGMA = 0.05
 
 
 def _hessian_kernel(order: str) -> "torch.Tensor":
@@ -301,7 +305,8 @@ def ifd_hessian(image: torch.Tensor, sigma: Union[float, torch.Tensor] = 2.0, te
     image : Tensor
         ``(B, C, H, W)`` floating image.
     sigma : float or Tensor
-        Gaussian scale in pixels, a float or a ``(B, 1, H, W)`` map (batch 1 broadcasts), ``> 0``.
+        Gaussian scale in pixels, a float or a ``(B, 1, H, W)`` map (batch 1 broadcasts),
+        ``>= IFD_HESSIAN_MIN_SIGMA`` = 0.05.
     terms : int
         Number of IFD terms per filter (accuracy vs cost).
 
@@ -329,6 +334,13 @@ def ifd_hessian(image: torch.Tensor, sigma: Union[float, torch.Tensor] = 2.0, te
     """
     check_image(image, "image")
     sigma = check_scalar_or_map(sigma, "sigma", image, positive=True)
+    smallest = float(sigma.detach().min()) if isinstance(sigma, torch.Tensor) and not is_compiling() else sigma
+    if isinstance(smallest, float) and smallest < IFD_HESSIAN_MIN_SIGMA:
+        raise ValueError(
+            f"sigma must be >= {IFD_HESSIAN_MIN_SIGMA} px for ifd_hessian, got {smallest:g}: the lookups then sit "
+            f"{smallest / _BASE_SIGMA:.2g} x their offsets from the pixel and their differences, divided by "
+            f"(sigma / 2)**2, are rounding error; use hessian() for tiny scales"
+        )
     from ._checks import check_int
 
     terms = check_int(terms, "terms", minimum=1)
