@@ -92,7 +92,7 @@ def images(draw, max_side=12, dtypes=DTYPES, allow_empty=True):
     """(B, C, H, W) tensors: 60% valid (floating, finite, non-empty; contiguous, strided view or
     channels-last; values ordinary, tiny or huge), 40% hostile (an empty dimension, an integer,
     bool or complex dtype, a NaN/Inf pixel, a list or a numpy array)."""
-    hostile = draw(st.sampled_from([None, None, None, "empty", "dtype", "nonfinite", "list", "numpy"][: 8 if allow_empty else 7]))
+    hostile = draw(st.sampled_from([None, None, None, "empty", "dtype", "nonfinite", "list", "numpy", "meta"]))
     hostile = hostile if hostile != "empty" or allow_empty else None
     B, C = draw(st.integers(1, 2)), draw(st.sampled_from([1, 3]))
     H, W = draw(st.integers(1, max_side)), draw(st.integers(1, max_side))
@@ -119,13 +119,19 @@ def images(draw, max_side=12, dtypes=DTYPES, allow_empty=True):
         return x.tolist()
     if hostile == "numpy" and dtype != torch.bfloat16:
         return x.numpy()
+    if hostile == "meta":  # a tensor without data (shape inference)
+        return x.to("meta")
     return x
 
 
 def valid(x) -> bool:
-    """Whether an input of ``images()`` is a finite, non-empty floating tensor (float32 range)."""
+    """Whether an input of ``images()`` is a finite, non-empty floating tensor with data."""
     return (isinstance(x, torch.Tensor) and x.is_floating_point() and x.dim() == 4 and x.numel() > 0
-            and bool(torch.isfinite(x).all()))
+            and x.device.type != "meta" and bool(torch.isfinite(x).all()))
+
+
+def on_meta(x) -> bool:
+    return isinstance(x, torch.Tensor) and x.device.type == "meta"
 
 
 angles = st.one_of(st.floats(-10.0, 10.0), st.floats(-1e6, 1e6), st.sampled_from([math.nan, math.inf, 1e300, -7.5]))
@@ -277,7 +283,7 @@ def test_hessian_and_structure_tensor_contract(data):
         "ifd": lambda: ifd.ifd_hessian(x, sigma=maybe_map(data.draw, sigma, x, positive=True)),
     }[which]
     out = contract(call, "image", "sigma", "border_type", "truncate")
-    if out is None:
+    if out is None or on_meta(x):
         return
     assert isinstance(x, torch.Tensor) and out.shape[-2:] == x.shape[-2:] and out.shape[2] == 3
     if valid(x) and x.dtype == torch.float64 and float(x.abs().max()) < 1e100:

@@ -325,3 +325,31 @@ def test_noise_sigma_errors_name_noise_sigma(bad):
         ifd.anisotropic_smooth(x, noise_sigma=bad)
     with pytest.raises(ValueError, match="^sigma must be"):  # denoise calls it sigma
         ifd.denoise(x, sigma=bad)
+
+
+def test_envmap_reader_checks_the_declared_size_before_decoding(tmp_path):
+    from torch_ifd.sphere import read_envmap, write_envmap
+
+    env = _rand(3, 4, 8, dtype=torch.float32)
+    for ext in (".exr", ".hdr"):
+        path = tmp_path / f"m{ext}"
+        write_envmap(path, env)
+        with pytest.raises(ValueError, match="declares 8x4 = 32 pixels, over the limit of 31"):
+            read_envmap(path, max_pixels=31)
+        assert read_envmap(path, max_pixels=None).shape == (3, 4, 8)
+        with pytest.raises(TypeError, match="max_pixels must be an int"):
+            read_envmap(path, max_pixels=1.5)
+    with pytest.raises(TypeError, match="dtype must be a floating"):
+        read_envmap(tmp_path / "m.exr", dtype=torch.int32)
+
+
+def test_meta_tensors_are_named_not_an_internal_item_error(gauss_dec):
+    """A meta-device image raised "Tensor.item() cannot be called on meta tensors" (found by tests/test_fuzz.py)."""
+    x = torch.rand(1, 1, 8, 8, device="meta")
+    for call in (lambda: ifd.ifd_filter2d(x, gauss_dec), lambda: ifd.anisotropic_smooth(x),
+                 lambda: ifd.gaussian_blur(x, 1.0)):
+        with pytest.raises(ValueError, match="image is on the meta device"):
+            call()
+    with pytest.raises(ValueError, match="kernel is on the meta device"):
+        ifd.decompose2d(ifd.anisotropic_gaussian(2.0).to("meta"))
+    assert ifd.hessian(x).device.type == "meta"  # shape inference only: works

@@ -59,6 +59,8 @@ def check_finite(x: torch.Tensor, name: str) -> torch.Tensor:
     """Raise ``ValueError`` if ``x`` holds NaN or infinite values (skipped while ``torch.compile`` traces)."""
     if is_compiling():  # a host sync, and a graph break
         return x
+    if x.device.type == "meta":
+        raise ValueError(f"{name} is on the meta device: it holds no values to check or compute with")
     if not bool(torch.isfinite(x).all()):
         bad = int((~torch.isfinite(x)).sum())
         raise ValueError(f"{name} must be finite, but {bad} of its {x.numel()} values are NaN or Inf")

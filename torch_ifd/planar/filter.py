@@ -611,7 +611,9 @@ def ifd_filter2d(
     error of the scale space. Forward-mode AD works for constant transforms (the shift path);
     per-pixel maps need ``grid_sample``, which has no forward derivative in PyTorch.
 
-    Half and bfloat16 images are computed in float32 and the result cast back.
+    Half and bfloat16 images are computed in float32 and the result cast back. Images holding
+    NaN or Inf raise ``ValueError``: the Fourier-domain prefilter would spread one bad pixel over
+    its whole channel (:func:`torch_ifd.planar.gaussian_stack`).
     """
     check_image(image, "image")
     per_octave = check_int(per_octave, "per_octave", minimum=1, maximum=MAX_PER_OCTAVE)
