@@ -353,3 +353,33 @@ def test_meta_tensors_are_named_not_an_internal_item_error(gauss_dec):
     with pytest.raises(ValueError, match="kernel is on the meta device"):
         ifd.decompose2d(ifd.anisotropic_gaussian(2.0).to("meta"))
     assert ifd.hessian(x).device.type == "meta"  # shape inference only: works
+
+
+# ------------------------------------------------------------------------------------------------
+# found by the hypothesis campaign (tests/test_fuzz.py, IFD_FUZZ_EXAMPLES=1000)
+# ------------------------------------------------------------------------------------------------
+def test_a_huge_float_angle_on_a_float32_stack(gauss_dec):
+    """sample(angle=1e300) on a float16/float32 image raised "value cannot be converted to type float
+    without overflow". A float angle far outside [-pi, pi] is reduced exactly first."""
+    x = _rand(1, 1, 8, 8, dtype=torch.float32)
+    layer = ifd.IFDFilter2d(gauss_dec)
+    layer.prefilter(x.half())
+    pts = torch.rand(1, 5, 2) * 7
+    a = math.atan2(math.sin(1e300), math.cos(1e300))  # libm's exact reduction: the oracle's angle
+    assert torch.equal(layer.sample(pts, angle=1e300), layer.sample(pts, angle=a))
+    out = ifd.ifd_filter2d(x, gauss_dec, angle=1e300)
+    assert torch.allclose(out, ifd.ifd_filter2d(x, gauss_dec, angle=a), atol=1e-6)
+    y = x.double()  # float64: the reduction changes nothing but rounding
+    ref = ifd.ifd_filter2d(y, gauss_dec, angle=torch.full((1, 1, 8, 8), 12345.678, dtype=torch.float64))
+    assert (ifd.ifd_filter2d(y, gauss_dec, angle=12345.678) - ref).abs().max() < 1e-12
+
+
+@pytest.mark.parametrize("sigma", [1e300, 1e9, 5e-324, 0.01])
+def test_ifd_hessian_sigma_range(sigma):
+    """ifd_hessian(sigma=1e300) raised OverflowError, 1e9 tried to allocate 80 GB, 5e-324 raised
+    ZeroDivisionError (then "scale must be > 0", naming an argument the caller never passed)."""
+    x = _rand(1, 1, 12, 12)
+    with pytest.raises(ValueError, match="^sigma must be"):
+        ifd.ifd_hessian(x, sigma=sigma)
+    with pytest.raises(ValueError, match="^sigma must be"):
+        ifd.ifd_hessian(x, sigma=torch.full((1, 1, 12, 12), sigma, dtype=torch.float64))

@@ -246,6 +246,8 @@ _BASE_SIGMA = 2.0
 #: smallest sigma of :func:`ifd_hessian`: the result divides lookup differences by (sigma / 2)**2,
 #: so its rounding error grows like eps / sigma**2 (4e-14 at 0.1 px in float64, 2e-4 at 0.05 in float32)
 IFD_HESSIAN_MIN_SIGMA = 0.05
+#: largest sigma of :func:`ifd_hessian` (a 10 000 px Gaussian; its second moments overflow long before 1e300)
+IFD_HESSIAN_MAX_SIGMA = 1e4
 
 
 def _hessian_kernel(order: str) -> "torch.Tensor":
@@ -306,7 +308,7 @@ def ifd_hessian(image: torch.Tensor, sigma: Union[float, torch.Tensor] = 2.0, te
         ``(B, C, H, W)`` floating image.
     sigma : float or Tensor
         Gaussian scale in pixels, a float or a ``(B, 1, H, W)`` map (batch 1 broadcasts),
-        ``>= IFD_HESSIAN_MIN_SIGMA`` = 0.05.
+        in ``[IFD_HESSIAN_MIN_SIGMA, IFD_HESSIAN_MAX_SIGMA]`` = ``[0.05, 1e4]``.
     terms : int
         Number of IFD terms per filter (accuracy vs cost).
 
@@ -335,6 +337,9 @@ def ifd_hessian(image: torch.Tensor, sigma: Union[float, torch.Tensor] = 2.0, te
     check_image(image, "image")
     sigma = check_scalar_or_map(sigma, "sigma", image, positive=True)
     smallest = float(sigma.detach().min()) if isinstance(sigma, torch.Tensor) and not is_compiling() else sigma
+    largest = float(sigma.detach().max()) if isinstance(sigma, torch.Tensor) and not is_compiling() else sigma
+    if isinstance(largest, float) and largest > IFD_HESSIAN_MAX_SIGMA:
+        raise ValueError(f"sigma must be <= {IFD_HESSIAN_MAX_SIGMA:g} px for ifd_hessian, got {largest:g}")
     if isinstance(smallest, float) and smallest < IFD_HESSIAN_MIN_SIGMA:
         raise ValueError(
             f"sigma must be >= {IFD_HESSIAN_MIN_SIGMA} px for ifd_hessian, got {smallest:g}: the lookups then sit "

@@ -202,6 +202,14 @@ def _check_scale_in_range(scale: ScalarOrMap, pre: PrefilteredStack) -> None:
         )
 
 
+def _reduced_angle(angle: ScalarOrMap) -> ScalarOrMap:
+    """A float angle far outside [-pi, pi] reduced to it (the same rotation): a float32 stack's
+    lookups could not even hold 1e300, and libm reduces huge arguments exactly."""
+    if isinstance(angle, float) and abs(angle) > 1e4:
+        return math.atan2(math.sin(angle), math.cos(angle))
+    return angle
+
+
 def _check_param(param, num_members: int, like: torch.Tensor) -> Optional[ScalarOrMap]:
     if param is None:
         return None
@@ -477,7 +485,7 @@ def filter_prefiltered(
     B, C, J, H, W = stack.shape
     like = stack[:, :1, 0]  # (B, 1, H, W) view for validation of the maps
     terms = _lookup_terms(pre, decomposition, weights)
-    angle = check_scalar_or_map(angle, "angle", like)
+    angle = _reduced_angle(check_scalar_or_map(angle, "angle", like))
     scale = check_scalar_or_map(scale, "scale", like, positive=True)
     param = _check_param(param, terms[0].shape[0], like)
     _check_scale_in_range(scale, pre)
@@ -544,7 +552,7 @@ def sample_prefiltered(
     points = _check_points(points, stack.shape[0], stack.device)
     # per-point values are validated as (B, 1, P, 1) maps, the layout check_scalar_or_map knows
     like = points.new_empty(stack.shape[0], 1, points.shape[1], 1)
-    angle = _point_values(angle, "angle", like)
+    angle = _reduced_angle(_point_values(angle, "angle", like))
     scale = _point_values(scale, "scale", like, positive=True)
     terms = _lookup_terms(pre, decomposition, weights)
     if param is not None:
