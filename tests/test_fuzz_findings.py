@@ -347,7 +347,7 @@ def test_meta_tensors_are_named_not_an_internal_item_error(gauss_dec):
     """A meta-device image raised "Tensor.item() cannot be called on meta tensors" (found by tests/test_fuzz.py)."""
     x = torch.rand(1, 1, 8, 8, device="meta")
     for call in (lambda: ifd.ifd_filter2d(x, gauss_dec), lambda: ifd.anisotropic_smooth(x),
-                 lambda: ifd.gaussian_blur(x, 1.0)):
+                 lambda: ifd.gaussian_blur(x, 1.0), lambda: ifd.ifd_hessian(x)):  # ifd_hessian: campaign 2
         with pytest.raises(ValueError, match="image is on the meta device"):
             call()
     with pytest.raises(ValueError, match="kernel is on the meta device"):

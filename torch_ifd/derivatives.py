@@ -334,7 +334,7 @@ def ifd_hessian(image: torch.Tensor, sigma: Union[float, torch.Tensor] = 2.0, te
     second moment depends on the scale, and the 3 x 3 correction is only applied for a float.
     Cost: the Gaussian stack of the image plus ``3 * terms`` lookups per pixel, whatever ``sigma``.
     """
-    check_image(image, "image")
+    check_image(image, "image", finite=True)  # NaN/Inf (the FFT prefilter refuses them) and meta tensors
     sigma = check_scalar_or_map(sigma, "sigma", image, positive=True)
     smallest = float(sigma.detach().min()) if isinstance(sigma, torch.Tensor) and not is_compiling() else sigma
     largest = float(sigma.detach().max()) if isinstance(sigma, torch.Tensor) and not is_compiling() else sigma
