@@ -30,13 +30,16 @@ from typing import Tuple, Union
 
 import torch
 
-from ._checks import check_image, check_real, check_scalar_or_map
+from ._backends import is_compiling
+from ._checks import check_dtype, check_image, check_real, check_scalar_or_map
 from ._separable import separable_filter
 from .decomposition_cache import FITTER_VERSIONS, cached_decomposition
 
 __all__ = ["hessian", "ifd_hessian", "structure_tensor", "eigen2x2", "gaussian_kernels1d"]
 
 _BORDERS = ("reflect", "replicate", "circular", "constant")
+#: largest 1D kernel radius (taps = 2 r + 1) of :func:`gaussian_kernels1d`
+_MAX_RADIUS = 2**20
 
 
 def gaussian_kernels1d(
@@ -70,16 +73,33 @@ def gaussian_kernels1d(
     """
     sigma = check_real(sigma, "sigma", minimum=0.0, strict_minimum=True)
     truncate = check_real(truncate, "truncate", minimum=0.0, strict_minimum=True)
+    dtype = check_dtype(dtype)
     radius = max(1, int(math.ceil(truncate * sigma)))
+    if radius > _MAX_RADIUS:
+        raise ValueError(
+            f"sigma={sigma:g} with truncate={truncate:g} needs a kernel of {2 * radius + 1} taps, over the "
+            f"largest supported {2 * _MAX_RADIUS + 1}"
+        )
     t = torch.arange(-radius, radius + 1, dtype=torch.float64)
     g = torch.exp(-0.5 * (t / sigma) ** 2)
     g0 = g / g.sum()
-    # correlation kernel for the first derivative: k(t) = -G'(t) = t G(t) / sigma^2
-    g1 = t * g0
+    # The derivative kernels are built from the off-centre samples relative to the samples at
+    # t = +-1, so that a tiny sigma, whose tails underflow, still gives their limits (central
+    # differences [-1/2, 0, 1/2] and [1, -2, 1]) instead of 0 / 0. The forms are those of the moment
+    # conditions: g1 = t G / sum t^2 G (sum t g1 = 1), and g2 = G (t^2 - m2) with m2 = sum t^2 G / sum G
+    # (the zero-mean projection of G'' = (t^2 - sigma^2) G / sigma^4, which has no sigma left to
+    # cancel), scaled so that sum t^2 g2 = 2; its centre tap is minus the sum of the others.
+    rel = torch.exp(-0.5 * ((t.abs() - 1.0) / sigma) * ((t.abs() + 1.0) / sigma))  # G(t) / G(1)
+    rel[radius] = 0.0  # the centre enters g1 with a factor t = 0 and g2 through its zero sum only
+    rel[radius - 1] = rel[radius + 1] = 1.0  # exactly, also where (t - 1) / sigma is 0 / 0
+    g1 = t * rel
     g1 = g1 / (t * g1).sum()
-    g2 = (t**2 / sigma**4 - 1.0 / sigma**2) * g0
-    g2 = g2 - g0 * g2.sum()  # zero mean, keeps symmetry
-    g2 = g2 * (2.0 / (t**2 * g2).sum())
+    t2 = t * t
+    m2 = float((t2 * rel).sum()) / (float(torch.exp(torch.tensor(0.5 / sigma / sigma, dtype=torch.float64)))
+                                    + float(rel.sum()))  # sum t^2 G / sum G, with G(0) / G(1) = exp(1 / 2 sigma^2)
+    g2 = rel * (t2 - m2)
+    g2[radius] = -g2.sum()
+    g2 = g2 * (2.0 / (t2 * g2).sum())
     return g0.to(dtype), g1.to(dtype), g2.to(dtype)
 
 
@@ -91,6 +111,12 @@ def _check_border(border_type: str, image: torch.Tensor, radius: int) -> str:
         raise ValueError(
             f"sigma is too large for a {H}x{W} image with border_type='reflect': the kernel radius {radius} "
             f"must be < min(H, W) = {min(H, W)}; use a smaller sigma or border_type='replicate'"
+        )
+    if radius > 4 * max(H, W) + 64:  # the padded image, (H + 2r) x (W + 2r), would dwarf the image
+        raise ValueError(
+            f"sigma is too large for a {H}x{W} image: the kernel radius {radius} is over 4 * max(H, W) + 64 = "
+            f"{4 * max(H, W) + 64}, and padding the image by it would allocate {(H + 2 * radius) * (W + 2 * radius):,} "
+            f"values per channel; use a smaller sigma"
         )
     return border_type
 
@@ -219,6 +245,11 @@ def eigen2x2(tensor: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Te
 #: sigma (pixels) at which the second-derivative filters are decomposed; per-pixel scales are
 #: reached through IFD's ``scale`` (the decomposition is scale invariant).
 _BASE_SIGMA = 2.0
+#: smallest sigma of :func:`ifd_hessian`: the result divides lookup differences by (sigma / 2)**2,
+#: so its rounding error grows like eps / sigma**2 (4e-14 at 0.1 px in float64, 2e-4 at 0.05 in float32)
+IFD_HESSIAN_MIN_SIGMA = 0.05
+#: largest sigma of :func:`ifd_hessian` (a 10 000 px Gaussian; its second moments overflow long before 1e300)
+IFD_HESSIAN_MAX_SIGMA = 1e4
 
 
 def _hessian_kernel(order: str) -> "torch.Tensor":
@@ -278,7 +309,8 @@ def ifd_hessian(image: torch.Tensor, sigma: Union[float, torch.Tensor] = 2.0, te
     image : Tensor
         ``(B, C, H, W)`` floating image.
     sigma : float or Tensor
-        Gaussian scale in pixels, a float or a ``(B, 1, H, W)`` map (batch 1 broadcasts), ``> 0``.
+        Gaussian scale in pixels, a float or a ``(B, 1, H, W)`` map (batch 1 broadcasts),
+        in ``[IFD_HESSIAN_MIN_SIGMA, IFD_HESSIAN_MAX_SIGMA]`` = ``[0.05, 1e4]``.
     terms : int
         Number of IFD terms per filter (accuracy vs cost).
 
@@ -304,8 +336,18 @@ def ifd_hessian(image: torch.Tensor, sigma: Union[float, torch.Tensor] = 2.0, te
     second moment depends on the scale, and the 3 x 3 correction is only applied for a float.
     Cost: the Gaussian stack of the image plus ``3 * terms`` lookups per pixel, whatever ``sigma``.
     """
-    check_image(image, "image")
+    check_image(image, "image", finite=True)  # NaN/Inf (the FFT prefilter refuses them) and meta tensors
     sigma = check_scalar_or_map(sigma, "sigma", image, positive=True)
+    smallest = float(sigma.detach().min()) if isinstance(sigma, torch.Tensor) and not is_compiling() else sigma
+    largest = float(sigma.detach().max()) if isinstance(sigma, torch.Tensor) and not is_compiling() else sigma
+    if isinstance(largest, float) and largest > IFD_HESSIAN_MAX_SIGMA:
+        raise ValueError(f"sigma must be <= {IFD_HESSIAN_MAX_SIGMA:g} px for ifd_hessian, got {largest:g}")
+    if isinstance(smallest, float) and smallest < IFD_HESSIAN_MIN_SIGMA:
+        raise ValueError(
+            f"sigma must be >= {IFD_HESSIAN_MIN_SIGMA} px for ifd_hessian, got {smallest:g}: the lookups then sit "
+            f"{smallest / _BASE_SIGMA:.2g} x their offsets from the pixel and their differences, divided by "
+            f"(sigma / 2)**2, are rounding error; use hessian() for tiny scales"
+        )
     from ._checks import check_int
 
     terms = check_int(terms, "terms", minimum=1)
