@@ -27,7 +27,7 @@ wider than the image, which ``torch.nn.functional.pad`` refuses.
 from __future__ import annotations
 
 import math
-from typing import List, Sequence, Tuple
+from typing import Iterator, List, Sequence, Tuple
 
 import torch
 
@@ -37,10 +37,13 @@ __all__ = [
     "TRUNCATE",
     "gaussian_kernel1d",
     "reflect_indices",
+    "reflect_range",
     "reflect_pad",
     "gaussian_blur",
     "gaussian_stack",
     "scale_space_sigmas",
+    "stack_alignment",
+    "stack_reach",
 ]
 
 #: Gaussian kernels are truncated at ``TRUNCATE * sigma`` (tail mass per axis below 6e-7).
@@ -73,7 +76,12 @@ def reflect_indices(n: int, pad: int, device=None) -> torch.Tensor:
 
     Works for any ``pad`` (period ``2 (n - 1)``); ``n = 1`` repeats the single sample.
     """
-    idx = torch.arange(-pad, n + pad, device=device)
+    return reflect_range(n, -pad, n + 2 * pad, device)
+
+
+def reflect_range(n: int, start: int, count: int, device=None) -> torch.Tensor:
+    """Indices ``start .. start + count - 1`` into an axis of ``n`` samples, reflected about the edge centres."""
+    idx = torch.arange(start, start + count, device=device)
     if n == 1:
         return torch.zeros_like(idx)
     period = 2 * (n - 1)
@@ -129,7 +137,13 @@ def _smooth_size(n: int) -> int:
 
 
 def _fft_blurs(image: torch.Tensor, sigmas: Sequence[float]) -> List[torch.Tensor]:
-    """Blur ``(N, H, W)`` by several wide Gaussians with one forward FFT of the padded image.
+    """Blur ``(N, H, W)`` by several wide Gaussians with one forward FFT of the padded image."""
+    return list(_iter_fft_blurs(image, sigmas))
+
+
+def _iter_fft_blurs(image: torch.Tensor, sigmas: Sequence[float]) -> Iterator[torch.Tensor]:
+    """The blurs of :func:`_fft_blurs` one at a time (a consumer that copies each away keeps one
+    padded plane alive, not ``len(sigmas)``).
 
     The image is reflect-padded by at least the widest kernel radius, up to FFT-friendly sizes, so
     the circular convolution equals the linear one on the kept region.
@@ -142,14 +156,13 @@ def _fft_blurs(image: torch.Tensor, sigmas: Sequence[float]) -> List[torch.Tenso
     # them and from the wrap-around, so the circular convolution equals the linear one there
     x = torch.nn.functional.pad(x, (0, Wp - x.shape[-1], 0, Hp - x.shape[-2]))
     spec = torch.fft.rfft2(x)
+    del x
     real = image.dtype
-    outs = []
     for s in sigmas:
         ty = _fft_transfer(s, Hp, real, image.device)
         tx = _fft_transfer(s, Wp, real, image.device)[: Wp // 2 + 1]
         y = torch.fft.irfft2(spec * (ty[:, None] * tx[None, :]), s=(Hp, Wp))
-        outs.append(y[:, rmax:rmax + H, rmax:rmax + W])
-    return outs
+        yield y[:, rmax:rmax + H, rmax:rmax + W]
 
 
 def _decimation(sigma: float) -> int:
@@ -169,12 +182,27 @@ def _decimate2(x: torch.Tensor) -> torch.Tensor:
     return x.index_select(-2, iy).index_select(-1, ix)
 
 
+def _linear_taps(n: int, f: int, size: int, device) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Indices ``i0, i1`` into a coarse axis of ``size`` samples and weights ``t`` of pixels ``0..n-1``
+    (coarse sample ``i`` on pixel ``f i``): pixel ``p`` is ``(1 - t) c[i0] + t c[i1]``."""
+    p = torch.arange(n, device=device)
+    i0 = torch.div(p, f, rounding_mode="floor").clamp(max=size - 1)
+    t = (p - i0 * f).to(torch.float64) / f
+    return i0, (i0 + 1).clamp(max=size - 1), t
+
+
 def _upsample(coarse: torch.Tensor, f: int, H: int, W: int) -> torch.Tensor:
-    """Bilinear interpolation of a grid whose sample ``i`` sits on pixel ``f i``, cropped to ``(H, W)``."""
+    """Bilinear interpolation of a grid whose sample ``i`` sits on pixel ``f i``, on pixels ``(H, W)``.
+
+    Only the ``H x W`` output is formed (interpolating to the whole ``((hc - 1) f + 1)`` grid and
+    cropping would allocate ``f^2`` times the coarse grid: gigabytes for a small image and a huge sigma).
+    """
     hc, wc = coarse.shape[-2:]
-    up = torch.nn.functional.interpolate(coarse.unsqueeze(1), size=((hc - 1) * f + 1, (wc - 1) * f + 1),
-                                         mode="bilinear", align_corners=True)
-    return up[:, 0, :H, :W]
+    y0, y1, ty = _linear_taps(H, f, hc, coarse.device)
+    x0, x1, tx = _linear_taps(W, f, wc, coarse.device)
+    ty, tx = ty.to(coarse.dtype)[:, None], tx.to(coarse.dtype)
+    rows = torch.lerp(coarse.index_select(-2, y0), coarse.index_select(-2, y1), ty)  # (N, H, wc)
+    return torch.lerp(rows.index_select(-1, x0), rows.index_select(-1, x1), tx)
 
 
 def _decimated_blurs(base: torch.Tensor, groups, H: int, W: int):
@@ -216,7 +244,7 @@ def gaussian_blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
     -------
     Tensor, shape (B, C, H, W)
     """
-    return gaussian_stack(image, [sigma], exact=True)[:, :, 0]
+    return gaussian_stack(image, [sigma], exact=True)[:, :, 0].contiguous()
 
 
 def gaussian_stack(image: torch.Tensor, sigmas: Sequence[float], exact: bool = False) -> torch.Tensor:
@@ -236,19 +264,30 @@ def gaussian_stack(image: torch.Tensor, sigmas: Sequence[float], exact: bool = F
 
     Returns
     -------
-    Tensor, shape (B, C, J, H, W) with ``J = len(sigmas)``; differentiable w.r.t. ``image``.
+    Tensor, shape (B, C, J, H, W) with ``J = len(sigmas)``, held in channels-last memory
+    ``(B, J, H, W, C)``; differentiable w.r.t. ``image``. Peak memory: the stack plus about three
+    reflect-padded planes per channel (the FFT input, its spectrum, one blurred plane).
     """
     check_image(image, "image")
     sigmas = [check_real(s, "sigmas", minimum=0.0) for s in sigmas]
     if not sigmas:
         raise ValueError("sigmas must hold at least one value, got an empty sequence")
     B, C, H, W = image.shape
+    J = len(sigmas)
     flat = image.reshape(B * C, H, W)
-    out: List[torch.Tensor] = [None] * len(sigmas)  # type: ignore[list-item]
+    # the stack is (B, C, J, H, W) over channels-last memory (B, J, H, W, C): the numba lookups read
+    # all channels of a texel at once without a second copy, and grid_sample reads it as fast;
+    # slices are written in as they are made, so no list of J full-size temporaries piles up
+    store = torch.empty(B, J, H, W, C, dtype=image.dtype, device=image.device)
+    stack = store.permute(0, 4, 1, 2, 3)
+
+    def put(i: int, y: torch.Tensor) -> None:
+        stack[:, :, i] = y.reshape(B, C, H, W)
+
     wide = [i for i, s in enumerate(sigmas) if s >= FFT_MIN_SIGMA]
     for i, s in enumerate(sigmas):
         if s < FFT_MIN_SIGMA:
-            out[i] = flat if s == 0 else _separable_blur(flat, s)
+            put(i, flat if s == 0 else _separable_blur(flat, s))
     groups = {}
     for i in wide:
         groups.setdefault(1 if exact else _decimation(sigmas[i]), []).append(i)
@@ -256,16 +295,18 @@ def gaussian_stack(image: torch.Tensor, sigmas: Sequence[float], exact: bool = F
     # one forward FFT at full resolution serves the full-resolution slices and, when some slices
     # are decimated, the sigma-4 base of the decimated grids
     full_sigmas = [sigmas[i] for i in full] + ([4.0] if groups else [])
-    if full_sigmas:
-        blurs = _fft_blurs(flat, full_sigmas)
-        for i, y in zip(full, blurs):
-            out[i] = y
+    base = None
+    for k, y in enumerate(_iter_fft_blurs(flat, full_sigmas) if full_sigmas else ()):
+        if k < len(full):
+            put(full[k], y)
+        else:
+            base = y
     if groups:
-        coarse = _decimated_blurs(blurs[-1], {f: [sigmas[i] for i in idx] for f, idx in groups.items()}, H, W)
+        coarse = _decimated_blurs(base, {f: [sigmas[i] for i in idx] for f, idx in groups.items()}, H, W)
         for f, idx in groups.items():
             for i, y in zip(idx, coarse[f]):
-                out[i] = y
-    return torch.stack(out, dim=1).reshape(B, C, len(sigmas), H, W)
+                put(i, y)
+    return stack
 
 
 def scale_space_sigmas(
@@ -290,3 +331,34 @@ def scale_space_sigmas(
     sigmas = [smin * 2.0 ** (j / Q) for j in range(count)]
     offsets = [Q * math.log2(s / smin) for s in level_sigmas]
     return sigmas, offsets
+
+
+def stack_reach(sigmas: Sequence[float], exact: bool = False) -> int:
+    """How far (pixels) the slices of :func:`gaussian_stack` reach: a slice value at a pixel depends
+    on no image pixel farther away (per axis), so a crop with this margin gives the same values inside.
+
+    Full-resolution slices reach their kernel radius; decimated ones (``exact=False``) add up the
+    radii of their cascade (the sigma-4 base, one sigma-``sqrt(12)`` blur per halving, the rest blur)
+    plus the bilinear upsampling and a sample of reflection per halving.
+    """
+    reach = 0
+    for s in sigmas:
+        s = float(s)
+        f = 1 if exact or s < FFT_MIN_SIGMA else _decimation(s)
+        if f == 1:
+            r = 0 if s == 0 else max(1, int(math.ceil(TRUNCATE * s)))
+        else:
+            stages = int(math.ceil(TRUNCATE * math.sqrt(12.0)))  # coarse radius of the 2f -> 4f blurs
+            rest = math.sqrt(max(s * s - (2.0 * f) ** 2, 0.0)) / f
+            r = (int(math.ceil(TRUNCATE * 4.0)) + stages * (f - 2) + f * max(1, int(math.ceil(TRUNCATE * rest)))
+                 + f + 2 * f)
+        reach = max(reach, r)
+    return reach
+
+
+def stack_alignment(sigmas: Sequence[float], exact: bool = False) -> int:
+    """The coarsest decimation factor of the slices: crops whose origin is a multiple of it sample
+    the same coarse grids as the whole image (1 when no slice is decimated)."""
+    if exact:
+        return 1
+    return max([_decimation(float(s)) for s in sigmas if s >= FFT_MIN_SIGMA] or [1])
