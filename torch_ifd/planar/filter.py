@@ -43,7 +43,7 @@ from .._backends import check_backend, is_compiling, to_numpy, use_numba
 from .._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor
 from .._state import StatefulModule, apply_to_container
 from ._lookup_numba import gather_points, shift_accumulate
-from .prefilter import gaussian_stack, reflect_pad, scale_space_sigmas
+from .prefilter import gaussian_stack, reflect_pad, reflect_range, scale_space_sigmas, stack_alignment, stack_reach
 
 __all__ = [
     "PrefilteredStack",
@@ -60,6 +60,11 @@ ScalarOrMap = Union[float, torch.Tensor]
 DEFAULT_CHUNK_BYTES = 256 * 2**20
 #: default number of scale-space slices per octave of scale (see :mod:`.prefilter`)
 DEFAULT_PER_OCTAVE = 3
+#: pixels per band of lookups: bounds their per-pixel coordinates (about 26 values a pixel)
+LOOKUP_BAND_PIXELS = 2**20
+#: default bound on the working memory of one pass of :func:`ifd_filter2d` (prefiltered stack, its
+#: FFT temporaries, lookup coordinates), bytes; larger images are filtered in tiles
+DEFAULT_MAX_MEMORY = 512 * 2**20
 #: dtypes the lookups compute in; half and bfloat16 inputs are computed in float32 and cast back
 _COMPUTE_DTYPES = (torch.float32, torch.float64)
 
@@ -171,16 +176,19 @@ def prefilter_stack(
             raise ValueError(f"scale_range must be (min, max) with min <= max, got {scale_range!r}")
     else:
         kmin = kmax = check_real(scale_range, "scale_range", minimum=0.0, strict_minimum=True)
+    sigmas, offsets, scale_ref = _stack_sigmas(level_sigmas, kmin, kmax, per_octave)
+    return PrefilteredStack(gaussian_stack(image, sigmas), sigmas, offsets, float(per_octave), scale_ref, kmin, kmax,
+                            output_dtype=out_dtype)
+
+
+def _stack_sigmas(level_sigmas: torch.Tensor, kmin: float, kmax: float, per_octave: int):
+    """(slice sigmas, level offsets (b,) float64, scale_ref) of the stack for scales in ``[kmin, kmax]``:
+    the ``b`` exact blurs for one scale, else the scale space."""
     ls = [float(s) for s in level_sigmas.detach().cpu()]
     if kmax <= kmin * (1 + 1e-9):
-        sigmas = [s * kmin for s in ls]
-        offsets = torch.arange(len(ls), dtype=torch.float64)
-        return PrefilteredStack(gaussian_stack(image, sigmas), sigmas, offsets, float(per_octave), kmin, kmin, kmax,
-                                output_dtype=out_dtype)
+        return [s * kmin for s in ls], torch.arange(len(ls), dtype=torch.float64), kmin
     sigmas, offs = scale_space_sigmas(ls, kmin, kmax, per_octave)
-    stack = gaussian_stack(image, sigmas)
-    return PrefilteredStack(stack, sigmas, torch.tensor(offs, dtype=torch.float64), float(per_octave), 1.0, kmin, kmax,
-                            output_dtype=out_dtype)
+    return sigmas, torch.tensor(offs, dtype=torch.float64), 1.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -264,13 +272,21 @@ def _shift_filter(pre: PrefilteredStack, w: torch.Tensor, d: torch.Tensor, z: to
     rx = int(max(dx.abs().max(), (dx + 1).abs().max())) if dx.numel() else 0
     used = torch.unique(j).tolist()
     slot = {jj: i for i, jj in enumerate(used)}
-    padded = reflect_pad(stack[:, :, used], ry, rx)  # (B, C, J', H + 2 ry, W + 2 rx)
+    # pad the used slices once when that costs at most twice their size; a long reach (a large scale:
+    # at scale 1e3 the pad of a 16 x 16 image is gigabytes) instead gathers each term's reflected
+    # (H + 1) x (W + 1) window, so memory stays bounded by the output
+    padded = None
+    if (H + 2 * ry) * (W + 2 * rx) <= 2 * H * W:
+        padded = reflect_pad(stack[:, :, used], ry, rx)  # (B, C, J', H + 2 ry, W + 2 rx)
     out = torch.zeros(B, C, H, W, dtype=stack.dtype, device=stack.device)
     for t, (jj, yy, xx) in enumerate(zip(j.tolist(), dy.tolist(), dx.tolist())):
-        sl = padded[:, :, slot[jj]]
+        if padded is not None:
+            win = padded[:, :, slot[jj], ry + yy: ry + yy + H + 1, rx + xx: rx + xx + W + 1]
+        else:
+            win = stack[:, :, jj].index_select(-2, reflect_range(H, yy, H + 1, stack.device))
+            win = win.index_select(-1, reflect_range(W, xx, W + 1, stack.device))
         for k, (oy, ox) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
-            view = sl[:, :, ry + yy + oy: ry + yy + oy + H, rx + xx + ox: rx + xx + ox + W]
-            out = out + tw[t, k].to(stack.dtype) * view
+            out = out + tw[t, k].to(stack.dtype) * win[:, :, oy: oy + H, ox: ox + W]
     return out
 
 
@@ -468,11 +484,18 @@ def filter_prefiltered(
 
     ``weights`` overrides ``decomposition.weights`` (same shape), e.g. a learnable parameter.
     """
-    backend = check_backend(backend)
+    return _filter_region(pre, decomposition, angle, scale, param, weights, check_backend(backend), max_chunk_bytes)
+
+
+def _filter_region(pre: PrefilteredStack, decomposition, angle, scale, param, weights, backend: str,
+                   max_chunk_bytes: int, region: Optional[Tuple[int, int, int, int]] = None) -> torch.Tensor:
+    """:func:`filter_prefiltered` on the pixels ``region = (y0, x0, h, w)`` of the stack only (all by
+    default); the maps then cover the region, ``(B|1, 1, h, w)``. Returns ``(B, C, h, w)``."""
     pre = _compute_stack(pre)
     stack = pre.stack
     B, C, J, H, W = stack.shape
-    like = stack[:, :1, 0]  # (B, 1, H, W) view for validation of the maps
+    y0, x0, h, w = (0, 0, H, W) if region is None else region
+    like = stack[:, :1, 0, y0:y0 + h, x0:x0 + w]  # (B, 1, h, w) view for validation of the maps
     terms = _lookup_terms(pre, decomposition, weights)
     angle = check_scalar_or_map(angle, "angle", like)
     scale = check_scalar_or_map(scale, "scale", like, positive=True)
@@ -480,13 +503,25 @@ def filter_prefiltered(
     _check_scale_in_range(scale, pre)
     if not any(isinstance(v, torch.Tensor) for v in (angle, scale, param)):
         # spatially constant transform: whole-image shifts
-        w, d, z = _shift_terms(pre, terms, angle, scale, param)
-        return _output(_shift_filter(pre, w, d, z, use_numba(backend, stack.device, stack.dtype, [stack, w])), pre)
-    N = H * W
-    cx = torch.arange(W, dtype=stack.dtype, device=stack.device).repeat(H).view(1, N)
-    cy = torch.arange(H, dtype=stack.dtype, device=stack.device).repeat_interleave(W).view(1, N)
-    out = _lookup(pre, cx, cy, angle, scale, param, terms, backend, max_chunk_bytes, (angle, scale, param), tile_hw=(H, W))
-    return _output(out.reshape(B, C, H, W), pre)
+        wt, d, z = _shift_terms(pre, terms, angle, scale, param)
+        out = _shift_filter(pre, wt, d, z, use_numba(backend, stack.device, stack.dtype, [stack, wt]))
+        return _output(out[:, :, y0:y0 + h, x0:x0 + w], pre)
+    # rows in bands of about LOOKUP_BAND_PIXELS: the per-pixel coordinates of the lookups (some 26
+    # values a pixel) then stay bounded whatever the image size
+    rows = max(16, LOOKUP_BAND_PIXELS // max(w, 1) // 16 * 16)
+    out = None
+    for r0 in range(0, h, rows):
+        r = min(rows, h - r0)
+        cx = torch.arange(x0, x0 + w, dtype=stack.dtype, device=stack.device).repeat(r).view(1, r * w)
+        cy = torch.arange(y0 + r0, y0 + r0 + r, dtype=stack.dtype, device=stack.device).repeat_interleave(w).view(1, r * w)
+        band = [_crop(v, r0, 0, r, w) for v in (angle, scale, param)]
+        part = _lookup(pre, cx, cy, *band, terms, backend, max_chunk_bytes, band, tile_hw=(r, w)).reshape(B, C, r, w)
+        if r == h:
+            return _output(part, pre)
+        if out is None:
+            out = part.new_empty(B, C, h, w)
+        out[:, :, r0:r0 + r] = part
+    return _output(out, pre)
 
 
 def _check_points(points, B: int, device) -> torch.Tensor:
@@ -563,6 +598,7 @@ def ifd_filter2d(
     per_octave: int = DEFAULT_PER_OCTAVE,
     backend: str = "auto",
     max_chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+    max_memory: Optional[int] = None,
 ) -> torch.Tensor:
     r"""Filter an image with a decomposed filter, transformed differently at every pixel.
 
@@ -583,6 +619,8 @@ def ifd_filter2d(
     backend : {"auto", "torch", "numba"}; ``auto`` uses the fused numba kernel on the CPU when no
         gradient is needed and the differentiable torch path otherwise
     max_chunk_bytes : int, bound on the temporary memory of one chunk of lookups (torch path)
+    max_memory : int, optional; bound (bytes) on the working memory of one pass (default
+        :data:`DEFAULT_MAX_MEMORY`, 512 MiB); an image that needs more is filtered in tiles
 
     Returns
     -------
@@ -590,6 +628,16 @@ def ifd_filter2d(
 
     Notes
     -----
+    Tiling: when the prefiltered stack, its FFT temporaries and the lookup coordinates of one pass
+    would exceed ``max_memory``, the image is cut into square tiles, each prefiltered from a crop
+    with a margin of the filter's reach (``k_max max|d_i|`` plus the blur reach of the widest
+    slice) over the same scale range as the whole image, and looked up on its own pixels. The
+    result equals one pass up to float rounding of the FFTs (about 1e-7 relative in float32);
+    only the inputs, the output and one tile's working memory are held at once.
+
+    Batches: samples whose scale maps span different ranges are filtered one by one, each on a
+    scale space for its own range, so a sample's result does not depend on the rest of the batch.
+
     Cost: prefiltering ``b`` FFT/separable blurs (a constant scale) or
     ``Q (log2(sigma_max k_max / (sigma_min k_min))) + 1`` (a scale map), then ``s`` lookups per output
     value of 4 texels (constant scale on a slice) or 8 texels. Peak memory: the stack,
@@ -609,12 +657,113 @@ def ifd_filter2d(
     Half and bfloat16 images are computed in float32 and the result cast back.
     """
     check_image(image, "image")
-    like = image[:, :1]
-    scale_v = check_scalar_or_map(scale, "scale", like, positive=True)  # its range picks the slices
-    pre = prefilter_stack(image, decomposition, _scale_range(scale_v), per_octave)
-    return filter_prefiltered(
-        pre, decomposition, angle, scale, param, weights=weights, backend=backend, max_chunk_bytes=max_chunk_bytes
-    )
+    backend = check_backend(backend)
+    per_octave = check_int(per_octave, "per_octave", minimum=1)
+    max_memory = DEFAULT_MAX_MEMORY if max_memory is None else check_int(max_memory, "max_memory", minimum=1)
+    scale_v = check_scalar_or_map(scale, "scale", _like(image, scale), positive=True)  # its range picks the slices
+    if isinstance(scale_v, torch.Tensor) and scale_v.shape[0] > 1 and not is_compiling():
+        lo, hi = scale_v.detach().amin((1, 2, 3)), scale_v.detach().amax((1, 2, 3))
+        if bool((lo != lo[0]).any() or (hi != hi[0]).any()):
+            # samples with different scale ranges get their own scale space, so that a sample's
+            # result does not depend on the rest of the batch
+            return torch.cat([
+                ifd_filter2d(image[b:b + 1], decomposition, _sample(angle, b), scale_v[b:b + 1], _sample(param, b),
+                             weights=weights, per_octave=per_octave, backend=backend, max_chunk_bytes=max_chunk_bytes,
+                             max_memory=max_memory)
+                for b in range(image.shape[0])
+            ])
+    scale_range = _scale_range(scale_v)
+    plan = None if is_compiling() else _tile_plan(image, decomposition, scale_range, per_octave, max_memory)
+    if plan is None:
+        pre = prefilter_stack(image, decomposition, scale_range, per_octave)
+        return _filter_region(pre, decomposition, angle, scale, param, weights, backend, max_chunk_bytes)
+    return _filter_tiled(image, decomposition, angle, scale, param, weights, backend, max_chunk_bytes,
+                         scale_range, per_octave, *plan)
+
+
+def _like(image: torch.Tensor, value) -> torch.Tensor:
+    """A (B, 1, H, W) stand-in for ``image`` in the dtype of the map ``value`` (no memory): the map
+    is validated without a full-size cast, which a tiled pass does per tile."""
+    B, _, H, W = image.shape
+    dtype = value.dtype if isinstance(value, torch.Tensor) and value.is_floating_point() else image.dtype
+    return torch.empty((), dtype=dtype, device=image.device).expand(B, 1, H, W)
+
+
+def _sample(value, b: int):
+    """Sample ``b`` of a per-pixel map (a batch-1 map or a float serves every sample)."""
+    if isinstance(value, torch.Tensor) and value.dim() == 4 and value.shape[0] > 1:
+        return value[b:b + 1]
+    return value
+
+
+def _crop(value, y0: int, x0: int, h: int, w: int):
+    """The ``(h, w)`` window of a per-pixel map at ``(y0, x0)`` (floats and 0-dim tensors pass through)."""
+    if isinstance(value, torch.Tensor) and value.dim() == 4:
+        return value[:, :, y0:y0 + h, x0:x0 + w]
+    return value
+
+
+def _pass_bytes(h: int, w: int, channels: int, slices: int, fft_pad: int, element_size: int) -> int:
+    """Working memory of one untiled pass over an ``h x w`` region: the stack, the FFT temporaries of
+    prefiltering (about three padded planes per channel) and the lookups' per-pixel coordinates."""
+    padded = (h + 2 * fft_pad) * (w + 2 * fft_pad)
+    lookups = min(h * w, LOOKUP_BAND_PIXELS + 16 * w)
+    return element_size * (channels * slices * h * w + 3 * channels * padded + (26 + 2 * channels) * lookups)
+
+
+def _tile_plan(image: torch.Tensor, decomposition, scale_range: Tuple[float, float], per_octave: int,
+               max_memory: int) -> Optional[Tuple[int, int]]:
+    """``(tile, halo)`` in pixels when one pass over ``image`` would need more than ``max_memory``
+    bytes of working memory, else None.
+
+    The halo is the filter's reach: lookups move at most ``k_max max|d_i|`` pixels (+1 for the
+    bilinear taps) and each stack value depends on the image within the stack's blur reach, so tiles
+    cropped with that margin see exactly the values one pass sees. Tile and halo are multiples of
+    the coarsest decimation factor of the stack, so crops sample the same coarse grids.
+    """
+    B, C, H, W = image.shape
+    _, offsets, _, level_sigmas = _terms(decomposition)
+    kmin, kmax = scale_range
+    sigmas, _, _ = _stack_sigmas(level_sigmas, kmin, kmax, per_octave)
+    esize = torch.empty((), dtype=_compute_dtype(image.dtype)).element_size()
+    fft_pad = int(math.ceil(5.0 * max(sigmas)))
+    J = len(sigmas)
+    if _pass_bytes(H, W, B * C, J, fft_pad, esize) <= max_memory:
+        return None
+    align = stack_alignment(sigmas)
+    reach = int(math.ceil(kmax * float(offsets.detach().double().norm(dim=1).max()) if offsets.numel() else 0)) + 2
+    halo = -(-(reach + stack_reach(sigmas)) // align) * align
+    tile = max(align, 32 // align * align)
+    # the largest tile (a multiple of align) whose crop fits; the halo's share shrinks as tiles grow
+    while _pass_bytes(2 * tile + 2 * halo, 2 * tile + 2 * halo, B * C, J, fft_pad, esize) <= max_memory:
+        tile *= 2
+    step = align
+    while _pass_bytes(tile + step + 2 * halo, tile + step + 2 * halo, B * C, J, fft_pad, esize) <= max_memory:
+        tile += step
+        step *= 2
+    return tile, halo
+
+
+def _filter_tiled(image, decomposition, angle, scale, param, weights, backend: str, max_chunk_bytes: int,
+                  scale_range, per_octave: int, tile: int, halo: int) -> torch.Tensor:
+    """:func:`ifd_filter2d` tile by tile: each tile is prefiltered from a crop with ``halo`` margin over
+    the same scale range as the whole image and looked up on its own pixels only."""
+    B, C, H, W = image.shape
+    out = None
+    for y0 in range(0, H, tile):
+        for x0 in range(0, W, tile):
+            h, w = min(tile, H - y0), min(tile, W - x0)
+            cy, cx = max(0, y0 - halo), max(0, x0 - halo)
+            crop = image[:, :, cy:min(H, y0 + h + halo), cx:min(W, x0 + w + halo)]
+            pre = prefilter_stack(crop, decomposition, scale_range, per_octave)
+            part = _filter_region(pre, decomposition, _crop(angle, y0, x0, h, w), _crop(scale, y0, x0, h, w),
+                                  _crop(param, y0, x0, h, w), weights, backend, max_chunk_bytes,
+                                  region=(y0 - cy, x0 - cx, h, w))
+            del pre
+            if out is None:
+                out = part.new_empty(B, C, H, W)
+            out[:, :, y0:y0 + h, x0:x0 + w] = part
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -631,6 +780,8 @@ class IFDFilter2d(StatefulModule):
     per_octave : int, scale-space slices per octave for per-pixel scale maps (default 3)
     backend : {"auto", "torch", "numba"}
     max_chunk_bytes : int, temporary-memory bound of the torch lookup path
+    max_memory : int, optional; working-memory bound (bytes) of one pass of the layer, above which
+        it filters in tiles (default :data:`DEFAULT_MAX_MEMORY`; see :func:`ifd_filter2d`)
 
     Notes
     -----
@@ -665,6 +816,7 @@ class IFDFilter2d(StatefulModule):
         per_octave: int = DEFAULT_PER_OCTAVE,
         backend: str = "auto",
         max_chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+        max_memory: Optional[int] = None,
     ) -> None:
         """Build the layer from a decomposition; the parameters are described in the class docstring."""
         super().__init__()
@@ -673,6 +825,7 @@ class IFDFilter2d(StatefulModule):
         self.per_octave = check_int(per_octave, "per_octave", minimum=1)
         self.backend = check_backend(backend)
         self.max_chunk_bytes = check_int(max_chunk_bytes, "max_chunk_bytes", minimum=1)
+        self.max_memory = None if max_memory is None else check_int(max_memory, "max_memory", minimum=1)
         self.is_family = w.shape[0] > 1
         # persistent: they identify the decomposition the weights belong to (checked on load)
         self.register_buffer("offsets", offsets.detach().clone().to(torch.float64))
@@ -732,6 +885,7 @@ class IFDFilter2d(StatefulModule):
         return ifd_filter2d(
             image, self._dec(), angle, scale, param, weights=self.weights,
             per_octave=self.per_octave, backend=self.backend, max_chunk_bytes=self.max_chunk_bytes,
+            max_memory=self.max_memory,
         )
 
     def prefilter(self, image: torch.Tensor, scale_range: Union[float, Tuple[float, float]] = 1.0) -> PrefilteredStack:
