@@ -733,7 +733,10 @@ def _tile_plan(image: torch.Tensor, decomposition, scale_range: Tuple[float, flo
     align = stack_alignment(sigmas)
     reach = int(math.ceil(kmax * float(offsets.detach().double().norm(dim=1).max()) if offsets.numel() else 0)) + 2
     halo = -(-(reach + stack_reach(sigmas)) // align) * align
-    tile = max(align, 32 // align * align)
+    # tiles narrower than the halo would prefilter most pixels many times over: they are the floor
+    tile = -(-max(64, halo) // align) * align
+    if tile >= H and tile >= W:
+        return None
     # the largest tile (a multiple of align) whose crop fits; the halo's share shrinks as tiles grow
     while _pass_bytes(2 * tile + 2 * halo, 2 * tile + 2 * halo, B * C, J, fft_pad, esize) <= max_memory:
         tile *= 2
