@@ -744,6 +744,9 @@ def _tile_plan(image: torch.Tensor, decomposition, scale_range: Tuple[float, flo
     while _pass_bytes(tile + step + 2 * halo, tile + step + 2 * halo, B * C, J, fft_pad, esize) <= max_memory:
         tile += step
         step *= 2
+    # as many tiles as that size needs, evened out (no thin last row or column of tiles)
+    n = -(-max(H, W) // tile)
+    tile = max(-(-max(H, W) // n // align) * align, align)
     return tile, halo
 
 
