@@ -48,6 +48,7 @@ members form one group), so all members share **one** support and weights interp
 from __future__ import annotations
 
 import math
+import pickle
 from pathlib import Path
 from typing import Optional, Sequence, Union
 
@@ -66,6 +67,12 @@ __all__ = ["Decomposition2d", "decompose2d", "decompose2d_family", "FITTER_VERSI
 FITTER_VERSION = 2
 
 _FOOTPRINT = 4.0  # a Gaussian atom is treated as reaching 4 sigma
+
+#: ``format`` tag of saved decompositions, and the version of the layout written (read: 1 and 2)
+SAVE_FORMAT = "torch_ifd.Decomposition2d"
+SAVE_VERSION = 2
+_SAVE_FORMAT_V1 = "torch_ifd.Decomposition2d/1"  # version 1 carried its version in the tag
+_SAVED_FIELDS = ("weights", "offsets", "levels", "level_sigmas", "kernel_error", "target", "is_family")
 
 
 def _gauss_grid(size, offsets, sigmas, weights, angle: float, scale: float) -> torch.Tensor:
@@ -237,9 +244,16 @@ class Decomposition2d:
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict:
+        """The decomposition as plain tensors and numbers, tagged with :data:`SAVE_FORMAT` and
+        :data:`SAVE_VERSION` (what :meth:`save` writes)."""
+        from .._version import __version__
+
         err = self.kernel_error
         return {
-            "format": "torch_ifd.Decomposition2d/1",
+            "format": SAVE_FORMAT,
+            "version": SAVE_VERSION,
+            "torch_ifd_version": __version__,
+            "fitter_version": FITTER_VERSION,
             "weights": self.weights.cpu(),
             "offsets": self.offsets.cpu(),
             "levels": self.levels.cpu(),
@@ -255,10 +269,42 @@ class Decomposition2d:
 
     @classmethod
     def load(cls, path: Union[str, Path], map_location=None) -> "Decomposition2d":
-        """Read a decomposition written by :meth:`save` (``weights_only`` loading: no code runs)."""
-        state = torch.load(str(path), map_location=map_location, weights_only=True)
-        if not isinstance(state, dict) or state.get("format") != "torch_ifd.Decomposition2d/1":
-            raise ValueError(f"{path} does not hold a saved Decomposition2d")
+        """Read a decomposition written by :meth:`save` of this or an earlier version.
+
+        ``weights_only`` loading: no code runs. Versions: 1 (``format`` ``"torch_ifd.Decomposition2d/1"``,
+        the tensors only) and 2 (``format`` :data:`SAVE_FORMAT` with ``version``, the library and
+        fitter versions). A truncated or foreign file, or one written by a newer version, raises
+        ``ValueError`` naming the file.
+        """
+        try:
+            state = torch.load(str(path), map_location=map_location, weights_only=True)
+        except (RuntimeError, EOFError, ValueError, OSError, pickle.UnpicklingError) as err:
+            if isinstance(err, FileNotFoundError):
+                raise
+            raise ValueError(f"{path} is not a readable saved Decomposition2d (truncated or not a torch.save file): "
+                             f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}") from err
+        return cls.from_state_dict(state, source=str(path))
+
+    @classmethod
+    def from_state_dict(cls, state, source: str = "the state") -> "Decomposition2d":
+        """Rebuild a decomposition from :meth:`state_dict` output of this or an earlier version (see :meth:`load`)."""
+        if not isinstance(state, dict):
+            raise ValueError(f"{source} does not hold a saved Decomposition2d (got a {type(state).__name__})")
+        fmt = state.get("format")
+        if fmt == _SAVE_FORMAT_V1:
+            version = 1
+        elif fmt == SAVE_FORMAT:
+            version = state.get("version")
+            if not isinstance(version, int) or isinstance(version, bool):
+                raise ValueError(f"{source} holds a Decomposition2d without a valid version (got {version!r})")
+            if version > SAVE_VERSION:
+                raise ValueError(f"{source} holds a Decomposition2d of format version {version}, newer than this "
+                                 f"torch_ifd reads ({SAVE_VERSION}); upgrade torch_ifd")
+        else:
+            raise ValueError(f"{source} does not hold a saved Decomposition2d (format {fmt!r})")
+        missing = [k for k in _SAVED_FIELDS if k not in state]
+        if missing:
+            raise ValueError(f"{source} holds a Decomposition2d of version {version} without the fields {missing}")
         return cls(state["weights"], state["offsets"], state["levels"], state["level_sigmas"],
                    state["kernel_error"], state["target"], state["is_family"])
 

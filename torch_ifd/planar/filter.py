@@ -131,6 +131,13 @@ class PrefilteredStack:
     def nbytes(self) -> int:
         return self.stack.numel() * self.stack.element_size()
 
+    def __getstate__(self):
+        # the numpy view of the stack is a cache: pickling it (torch.save, deepcopy, DataLoader
+        # workers started by spawn) would write a second copy of the stack
+        state = dict(self.__dict__)
+        state["_channels_last"] = None
+        return state
+
 
 def _scale_range(scale: ScalarOrMap) -> Tuple[float, float]:
     """(min, max) of a float or map: two host syncs (and, under ``torch.compile``, a graph break)."""
