@@ -10,7 +10,11 @@ decomposition of an 8 x 2 anisotropic Gaussian through :func:`torch_ifd.ifd_filt
   ``--rss-size`` image, next to the memory its inputs and output take by themselves. The maps are
   float16 by default (``--maps-dtype``): at 16384^2 each float32 map is 1 GiB.
 
-Run:  python benchmarks/bench_tiling.py [--size 4096] [--repeats 2] [--rss-size 16384] [--skip-ratio] [--skip-rss]
+At 4096^2 and above the default bound gives the tiles of a 16384^2 image (2048 px, halo 236);
+``--max-memory`` picks smaller tiles for a quicker, more pessimistic run (more halo per pixel).
+
+Run:  python benchmarks/bench_tiling.py [--size 4096] [--repeats 2] [--max-memory BYTES] [--rss-size 16384]
+      [--skip-ratio] [--skip-rss]
 """
 from __future__ import annotations
 
@@ -67,10 +71,10 @@ def child_rss(n: int, maps_dtype: str) -> None:
                       "finite": bool(torch.isfinite(out).all())}))
 
 
-def ratio(n: int, repeats: int) -> None:
+def ratio(n: int, repeats: int, max_memory: int) -> None:
     dec = decomposition()
     image, angle, scale = make_inputs(n, torch.float32)
-    runs = {"one pass": dict(max_memory=2**62), "tiled": dict()}
+    runs = {"one pass": dict(max_memory=2**62), "tiled": dict(max_memory=max_memory)}
     ifd.ifd_filter2d(image[..., :64, :64], dec, angle[..., :64, :64], scale[..., :64, :64])  # compile
     best = {k: (float("inf"), float("inf")) for k in runs}
     outs = {}
@@ -80,8 +84,7 @@ def ratio(n: int, repeats: int) -> None:
             outs[name] = ifd.ifd_filter2d(image, dec, angle, scale, **kw)
             w, c = time.perf_counter() - w, time.process_time() - c
             best[name] = (min(best[name][0], w), min(best[name][1], c))
-    plan = ifd.planar.filter._tile_plan(image, dec, (float(scale.min()), float(scale.max())), 3,
-                                        ifd.planar.filter.DEFAULT_MAX_MEMORY)
+    plan = ifd.planar.filter._tile_plan(image, dec, (float(scale.min()), float(scale.max())), 3, max_memory)
     mpx = n * n / 1e6
     print(f"{n} x {n} grayscale, 64 terms, per-pixel angle and scale 1..4; tile, halo = {plan}; "
           f"load average {os.getloadavg()[0]:.1f}")
@@ -97,6 +100,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=4096)
     ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--max-memory", type=int, default=None,
+                    help="max_memory (bytes) of the tiled run (default: the library's default bound)")
     ap.add_argument("--rss-size", type=int, default=16384)
     ap.add_argument("--maps-dtype", default="float16", choices=["float16", "bfloat16", "float32"])
     ap.add_argument("--skip-ratio", action="store_true")
@@ -106,7 +111,7 @@ def main() -> None:
     if args.child_rss:
         return child_rss(args.child_rss, args.maps_dtype)
     if not args.skip_ratio:
-        ratio(args.size, args.repeats)
+        ratio(args.size, args.repeats, args.max_memory or ifd.planar.filter.DEFAULT_MAX_MEMORY)
     if not args.skip_rss:
         proc = subprocess.run([sys.executable, __file__, "--child-rss", str(args.rss_size), "--maps-dtype", args.maps_dtype],
                               capture_output=True, text=True, check=True)
