@@ -80,7 +80,7 @@ def reflect_indices(n: int, pad: int, device=None) -> torch.Tensor:
 
 
 def reflect_range(n: int, start: int, count: int, device=None) -> torch.Tensor:
-    """Indices ``start .. start + count - 1`` into an axis of ``n`` samples, reflected about the edge centres."""
+    """The ``count`` indices from ``start`` on, into an axis of ``n`` samples, reflected about the edge centres."""
     idx = torch.arange(start, start + count, device=device)
     if n == 1:
         return torch.zeros_like(idx)
