@@ -19,7 +19,8 @@ from .envmap import (
     sh_synthesize,
     write_envmap,
 )
-from .gbuffer import heightfield_gbuffer, sphere_gbuffer
+from .gbuffer import decode_normal_map, heightfield_gbuffer, normal_map_gbuffer, sphere_gbuffer
+from .inverse import FixedGeometryShader, LightingFit, envmap_peaks, fit_lighting, splat_lights
 from .harmonics import real_sh
 from .lights import extract_lights
 from .merl import MERL, read_merl, write_merl
@@ -74,4 +75,11 @@ __all__ = [
     "shade_prefiltered",
     "sphere_gbuffer",
     "heightfield_gbuffer",
+    "decode_normal_map",
+    "normal_map_gbuffer",
+    "FixedGeometryShader",
+    "LightingFit",
+    "fit_lighting",
+    "envmap_peaks",
+    "splat_lights",
 ]

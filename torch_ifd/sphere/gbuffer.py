@@ -6,13 +6,13 @@ Both return world-space unit ``normal``, ``view`` (toward the eye) and ``tangent
 """
 from __future__ import annotations
 
-from typing import Dict, Sequence
+from typing import Dict, Optional, Sequence
 
 import torch
 
 from .._checks import check_image, check_int, check_real
 
-__all__ = ["sphere_gbuffer", "heightfield_gbuffer", "camera_basis"]
+__all__ = ["sphere_gbuffer", "heightfield_gbuffer", "camera_basis", "decode_normal_map", "normal_map_gbuffer"]
 
 
 def camera_basis(eye: Sequence[float], dtype=torch.float64):
@@ -97,3 +97,86 @@ def heightfield_gbuffer(
     e = (e / e.norm()).reshape(1, 3, 1, 1).expand_as(n).contiguous()
     mask = (n * e).sum(1, keepdim=True) > 0
     return {"normal": n, "view": e, "tangent": t, "mask": mask}
+
+
+def decode_normal_map(image: torch.Tensor, convention: str = "opengl", encoded: Optional[bool] = None,
+                      tolerance: float = 0.25, name: str = "normal map") -> torch.Tensor:
+    """Unit tangent-space normals ``(B, 3, H, W)`` of a normal-map image.
+
+    Parameters
+    ----------
+    image : Tensor, shape (B, C, H, W), C >= 3
+        RGB(A) normal map as read by :func:`torch_ifd.io.read_image` (alpha ignored). Channels are
+        x (right), y and z (out of the surface).
+    convention : {"opengl", "directx"}
+        Green channel direction: ``"opengl"`` (+y up: Blender, glTF, Substance "OpenGL") or
+        ``"directx"`` (+y down: Unreal, 3ds Max); ``"directx"`` flips y.
+    encoded : bool, optional
+        True: the values are ``(n + 1) / 2`` in ``[0, 1]`` (8/16-bit files), decoded as ``2 v - 1``.
+        False: the values are ``n`` itself (float files in ``[-1, 1]``). Default: False when the
+        image has a negative value, True otherwise.
+    tolerance : float
+        Decoded vectors must have length ``1 +- tolerance`` (quantisation and resampling leave
+        them a little off); they are then normalised.
+
+    Raises
+    ------
+    ValueError
+        Fewer than 3 channels, NaN/Inf, an unknown ``convention``, or a pixel whose decoded length
+        is off by more than ``tolerance`` (not a normal map, or float values in the wrong range).
+
+    Examples
+    --------
+    >>> flat = torch.tensor([0.5, 0.5, 1.0]).reshape(1, 3, 1, 1)
+    >>> decode_normal_map(flat).flatten().tolist()
+    [0.0, 0.0, 1.0]
+    """
+    check_image(image, name, finite=True)
+    if image.shape[1] < 3:
+        raise ValueError(f"{name} must have RGB channels (x, y, z), got {image.shape[1]} channel(s)")
+    if convention not in ("opengl", "directx"):
+        raise ValueError(f"convention must be 'opengl' or 'directx', got {convention!r}")
+    tolerance = check_real(tolerance, "tolerance", minimum=0.0)
+    rgb = image[:, :3]
+    if encoded is None:
+        encoded = not bool((rgb < 0).any())
+    n = 2 * rgb - 1 if encoded else rgb
+    if convention == "directx":
+        n = n * torch.tensor([1.0, -1.0, 1.0], dtype=n.dtype, device=n.device).reshape(1, 3, 1, 1)
+    length = n.norm(dim=1, keepdim=True)
+    bad = (length - 1).abs() > tolerance
+    if bool(bad.any()):
+        count = int(bad.sum())
+        raise ValueError(
+            f"{name}: {count} of {bad.numel()} pixels do not decode to unit vectors (lengths in "
+            f"[{float(length[bad].min()):.3g}, {float(length[bad].max()):.3g}], allowed 1 +- {tolerance:g}; decoded as "
+            f"{'2 v - 1' if encoded else 'stored values'}): is it a normal map (not a height, bump or colour map)?"
+        )
+    return n / length
+
+
+def normal_map_gbuffer(normals: torch.Tensor, eye: Sequence[float] = (0.0, -1.0, 0.0)) -> Dict[str, torch.Tensor]:
+    """G-buffer of a flat surface with tangent-space ``normals`` ``(B, 3, H, W)`` seen straight on.
+
+    The surface faces the orthographic eye in direction ``eye``; image columns run along the
+    camera's ``right`` and rows down its ``up`` (:func:`camera_basis`), so tangent x is right, y is
+    up and z toward the eye: the world normal is ``x right + y up + z eye``. With the default eye
+    this is the camera of :func:`sphere_gbuffer`, so a flat map shades like the sphere's centre
+    and the normal map of a sphere like the sphere.
+
+    Returns
+    -------
+    dict with ``normal``, ``view`` (``eye``), ``tangent`` (``right``), each ``(B, 3, H, W)``, and
+    ``mask`` (pixels whose normal faces the eye).
+    """
+    check_image(normals, "normals", finite=True)
+    if normals.shape[1] != 3:
+        raise ValueError(f"normals must have shape (B, 3, H, W), got shape {tuple(normals.shape)}")
+    e, right, up = camera_basis(eye, normals.dtype)
+    basis = torch.stack([right, up, e], 1).to(normals.device)  # columns: world images of tangent x, y, z
+    n = torch.einsum("ij,bjhw->bihw", basis, normals)
+    n = n / n.norm(dim=1, keepdim=True).clamp_min(1e-30)
+    view = e.to(normals.device).reshape(1, 3, 1, 1).expand_as(n).contiguous()
+    tangent = right.to(normals.device).reshape(1, 3, 1, 1).expand_as(n).contiguous()
+    mask = (n * view).sum(1, keepdim=True) > 0
+    return {"normal": n, "view": view, "tangent": tangent, "mask": mask}
