@@ -31,6 +31,7 @@ import torch
 from .._checks import check_image, check_int, check_real
 from .brdf import BRDF, SumBRDF
 from .envmap import envmap_directions, envmap_solid_angles, sh_synthesize
+from .harmonics import real_sh
 from .shading import SphericalIFD, _check_gbuffer, local_frames
 
 __all__ = ["FixedGeometryShader", "LightingFit", "fit_lighting", "envmap_peaks", "splat_lights"]
@@ -264,6 +265,12 @@ class LightingFit:
         return splat_lights(self.sh, self.light_dirs, self.light_power, height)
 
 
+def sh_synthesize_at(sh: torch.Tensor, directions: torch.Tensor) -> torch.Tensor:
+    """Values ``(K, C)`` of an SH expansion ``(C, N**2)`` at unit ``directions`` ``(K, 3)``."""
+    order = int(round(math.sqrt(sh.shape[-1])))
+    return real_sh(directions.to(sh.dtype), order) @ sh.T
+
+
 def envmap_peaks(env: torch.Tensor, count: int) -> torch.Tensor:
     """Directions ``(count, 3)`` of the ``count`` brightest local maxima of a lat-long map's luminance.
 
@@ -301,9 +308,10 @@ def fit_lighting(
     the masked pixels with Adam (step size decaying geometrically to a tenth over the run):
 
     1. ``warmup`` steps fit the SH coefficients and the parameter alone;
-    2. then ``lights`` dim point lights are placed at the brightest local maxima of the SH map fitted
-       so far (:func:`envmap_peaks`; a band-limited map shows a bright source as a blurred peak)
-       and everything is fitted jointly: the lights take over the sharp part of the lighting,
+    2. then ``lights`` point lights are placed at the brightest local maxima of the SH map fitted
+       so far (:func:`envmap_peaks`; a band-limited map shows a bright source as a blurred peak),
+       each with half the excess of its peak over the map's median times :math:`4\\pi/N^2`, and
+       everything is fitted jointly: the lights take over the sharp part of the lighting,
        their directions refined by the gradient.
 
     Light powers are kept positive (``exp`` of the variable) and directions unit (normalised); the
@@ -326,7 +334,7 @@ def fit_lighting(
         Steps before the lights are placed (default ``steps // 5``).
     lr : float
         Step size of the SH coefficients (in units of the grey level); the light directions
-        (radians) and the parameter (table coordinate) take ``0.4 lr``, the log light powers ``2 lr``.
+        (radians) and the parameter (table coordinate) take ``0.4 lr``, the log light powers ``4 lr``.
     mask : bool Tensor, shape (B, 1, H, W), optional
         Pixels that count in the loss (default: every pixel; those outside the shader's mask are
         0 in the rendering).
@@ -387,12 +395,17 @@ def fit_lighting(
                       param=p0 if fit_param else None)
     for step in range(steps):
         if step == warmup and K:
-            # lights at the peaks of the SH map so far, each starting at a thousandth of the grey map's power
-            dir_var = envmap_peaks(sh_synthesize(sh_var.detach(), 32), K).to(dtype).requires_grad_(True)
-            log_power = torch.full((K, 3), math.log(1e-3 * 4 * math.pi), dtype=dtype, requires_grad=True)
+            # lights at the peaks of the SH map so far, each taking half of its peak's excess over the
+            # median, spread over the solid angle 4 pi / N^2 that N bands resolve (the SH keeps the rest)
+            sh_map = sh_synthesize(sh_var.detach(), 32)
+            peaks = envmap_peaks(sh_map, K).to(dtype)
+            dir_var = peaks.clone().requires_grad_(True)
+            values = sh_synthesize_at(sh_var.detach(), peaks)  # (K, 3)
+            excess = (values - sh_map.reshape(3, -1).median(1).values).clamp_min(1e-3) * (2 * math.pi / N2)
+            log_power = excess.log().requires_grad_(True)
             scale = gamma**step
             opt.add_param_group({"params": [dir_var], "lr": 0.4 * lr * scale, "initial_lr": 0.4 * lr})
-            opt.add_param_group({"params": [log_power], "lr": 2 * lr * scale, "initial_lr": 2 * lr})
+            opt.add_param_group({"params": [log_power], "lr": 4 * lr * scale, "initial_lr": 4 * lr})
         opt.zero_grad()
         sh, d, power, p = current()
         loss = (w * (shader(sh, d, power, p) - y) ** 2).sum() / norm2
