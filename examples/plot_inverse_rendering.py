@@ -20,7 +20,6 @@ Run::
     python examples/plot_inverse_rendering.py --out out
 """
 import argparse
-import math
 import os
 import sys
 import time
@@ -39,6 +38,7 @@ except ImportError:  # pragma: no cover
 from torch_ifd.sphere import (  # noqa: E402
     GGX,
     FixedGeometryShader,
+    eye_direction,
     fit_lighting,
     load_bundled_envmap,
     shade_reference,
@@ -46,13 +46,9 @@ from torch_ifd.sphere import (  # noqa: E402
 )
 
 
-def eye(azimuth, elevation):
-    a, e = math.radians(azimuth), math.radians(elevation)
-    return (math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e))
-
-
 def views(size, eyes):
-    gbs = [sphere_gbuffer(size, e) for e in eyes]
+    """The sphere seen from each (azimuth, elevation), stacked along the batch."""
+    gbs = [sphere_gbuffer(size, eye_direction(*e)) for e in eyes]
     return {k: torch.cat([g[k] for g in gbs]) for k in ("normal", "view", "mask")}
 
 
@@ -73,7 +69,7 @@ def main():
     alpha_true, f0, order = 0.3, 0.9, 8
     t0 = time.perf_counter()
     env = load_bundled_envmap(args.map, 32, torch.float64)
-    eyes = [eye(0, 10), eye(90, -10), eye(180, 10), eye(270, -10), eye(45, 35)]
+    eyes = [(0, 10), (90, -10), (180, 10), (270, -10), (45, 35)]
     train, held = views(args.size, eyes[:4]), views(args.size, eyes[4:])
     images = shade_reference(env, train["normal"], train["view"], GGX(alpha_true, f0), mask=train["mask"])
     truth = shade_reference(env, held["normal"], held["view"], GGX(alpha_true, f0), mask=held["mask"])

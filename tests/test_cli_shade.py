@@ -4,23 +4,12 @@ import math
 import pytest
 import torch
 
-from torch_ifd.cli import main
+from test_cli import _one_line_error, _run  # the helpers of the main CLI tests
 from torch_ifd.io import read_image, write_image
 from torch_ifd.sphere import GGX, Lambert, decode_normal_map, envmap_directions, shade_reference, sphere_gbuffer, write_envmap
 from torch_ifd.sphere.gbuffer import camera_basis
 
 
-def _run(capsys, *argv):
-    code = main(list(map(str, argv)))
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def _one_line_error(err, *needles):
-    lines = [l for l in err.splitlines() if l.strip()]
-    assert len(lines) == 1 and lines[0].startswith("torch-ifd: error: "), err
-    for n in needles:
-        assert n in lines[0], (n, err)
 
 
 def _sphere_normal_map(size, convention="opengl"):

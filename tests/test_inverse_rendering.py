@@ -12,6 +12,7 @@ from torch_ifd.sphere import (
     SphericalIFD,
     envmap_directions,
     envmap_peaks,
+    eye_direction,
     fit_lighting,
     shade_reference,
     sphere_gbuffer,
@@ -20,12 +21,17 @@ from torch_ifd.sphere import (
 
 
 def _eye(azimuth, elevation):
-    a, e = math.radians(azimuth), math.radians(elevation)
+    a, e = math.radians(azimuth), math.radians(elevation)  # an independent spelling of eye_direction
     return (math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e))
 
 
+def test_eye_direction():
+    for a, e in ((0, 10), (135, -40), (300, 90)):
+        assert torch.allclose(torch.tensor(eye_direction(a, e)), torch.tensor(_eye(a, e)), atol=1e-15)
+
+
 def _views(size, eyes):
-    gbs = [sphere_gbuffer(size, e) for e in eyes]
+    gbs = [sphere_gbuffer(size, eye_direction(*e)) for e in eyes]
     return {k: torch.cat([g[k] for g in gbs]) for k in ("normal", "view", "mask")}
 
 
@@ -41,7 +47,7 @@ def _sky_with_sun(height=16):
 @pytest.fixture(scope="module")
 def scene():
     env = _sky_with_sun()
-    g = _views(6, [_eye(20, 15), _eye(200, -10)])
+    g = _views(6, [(20, 15), (200, -10)])
     return env, g
 
 
@@ -127,7 +133,7 @@ def test_gradient_descent_recovers_lighting_and_roughness():
     """Four views of a GGX sphere under a sky with a sun, from a grey map and alpha 0.5; a fifth view held back."""
     alpha_true, f0 = 0.35, 0.9
     env = _sky_with_sun()
-    eyes = [_eye(0, 10), _eye(90, -10), _eye(180, 10), _eye(270, -10), _eye(45, 35)]
+    eyes = [(0, 10), (90, -10), (180, 10), (270, -10), (45, 35)]
     train, held = _views(14, eyes[:4]), _views(14, eyes[4:])
     images = shade_reference(env, train["normal"], train["view"], GGX(alpha_true, f0), mask=train["mask"])
     truth = shade_reference(env, held["normal"], held["view"], GGX(alpha_true, f0), mask=held["mask"])

@@ -19,7 +19,7 @@ from .envmap import (
     sh_synthesize,
     write_envmap,
 )
-from .gbuffer import decode_normal_map, heightfield_gbuffer, normal_map_gbuffer, sphere_gbuffer
+from .gbuffer import decode_normal_map, eye_direction, heightfield_gbuffer, normal_map_gbuffer, sphere_gbuffer
 from .inverse import FixedGeometryShader, LightingFit, envmap_peaks, fit_lighting, splat_lights
 from .harmonics import real_sh
 from .lights import extract_lights
@@ -75,6 +75,7 @@ __all__ = [
     "shade_prefiltered",
     "sphere_gbuffer",
     "heightfield_gbuffer",
+    "eye_direction",
     "decode_normal_map",
     "normal_map_gbuffer",
     "FixedGeometryShader",

@@ -6,13 +6,14 @@ Both return world-space unit ``normal``, ``view`` (toward the eye) and ``tangent
 """
 from __future__ import annotations
 
+import math
 from typing import Dict, Optional, Sequence
 
 import torch
 
 from .._checks import check_image, check_int, check_real
 
-__all__ = ["sphere_gbuffer", "heightfield_gbuffer", "camera_basis", "decode_normal_map", "normal_map_gbuffer"]
+__all__ = ["sphere_gbuffer", "heightfield_gbuffer", "camera_basis", "eye_direction", "decode_normal_map", "normal_map_gbuffer"]
 
 
 def camera_basis(eye: Sequence[float], dtype=torch.float64):
@@ -33,6 +34,16 @@ def camera_basis(eye: Sequence[float], dtype=torch.float64):
     up = up / up.norm()
     right = torch.linalg.cross(up, e)
     return e, right, up
+
+
+def eye_direction(azimuth: float, elevation: float) -> tuple:
+    """Unit direction toward an eye at ``azimuth`` (degrees about +z from +x) and ``elevation`` (degrees above the horizon).
+
+    >>> [round(c, 6) for c in eye_direction(90, 0)]
+    [0.0, 1.0, 0.0]
+    """
+    a, e = math.radians(check_real(azimuth, "azimuth")), math.radians(check_real(elevation, "elevation", -90.0, 90.0))
+    return (math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e))
 
 
 def sphere_gbuffer(size: int, eye: Sequence[float] = (0.0, -1.0, 0.0), dtype: torch.dtype = torch.float64) -> Dict[str, torch.Tensor]:
