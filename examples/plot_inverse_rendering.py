@@ -102,7 +102,7 @@ def main():
         ax.set_title(label, fontsize=8)
         ax.axis("off")
     env_exposure = 1.0 / float(env.mean())
-    for r, (m, label) in enumerate(((env, f"true map ({args.map}, 32x64)"), (fit.envmap(32), "recovered: SH order 8 + lights"))):
+    for r, (m, label) in enumerate(((env, f"true map ({args.map})"), (fit.envmap(32), "recovered (SH 8 + lights)"))):
         ax = fig.add_subplot(grid[r, 5])
         ax.imshow(tonemap(m.float(), env_exposure))
         ax.set_title(label, fontsize=8)
