@@ -1,7 +1,8 @@
 """Fused CPU kernel for spherical IFD shading (inference fast path, no autograd).
 
 One pass per pixel: local frame, view-table coordinates, the ``2N-1`` rotated lobe directions and
-their lat-long coordinates, ``N**2`` bilinear atlas lookups (3 channels) and the weighted sum, with
+their lat-long coordinates, ``N**2`` atlas lookups (3 channels; bicubic Hermite when the atlas
+holds the derivatives of the band functions, else bilinear) and the weighted sum, with
 the IFD weights interpolated (trilinearly over parameter, view azimuth, view elevation) on the fly.
 Nothing of size ``pixels x lookups`` is ever stored, which is what makes it fast on a CPU.
 The torch path in ``shading.py`` computes the same thing differentiably; tests check they agree.
@@ -16,6 +17,9 @@ import numpy as np
 
 @numba.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
 def shade_kernel(n, v, t, aniso, pcoord, dirs, band_of, dir_of, sy, oy, sx, ox, atlas, weights, theta_max, out):
+    """``atlas`` is ``(Ha, Wa, 3 + 3D)``: the values of the band tables, then the ``D`` derivatives
+    of ``tables.BandAtlas`` (RGB each), which select the interpolation: ``D = 0`` bilinear,
+    ``D = 2`` bilinear with the curvature correction, ``D = 3`` bicubic Hermite."""
     P = n.shape[0]
     J = dirs.shape[0]
     S = band_of.shape[0]
@@ -117,17 +121,31 @@ def _shade_pixel(p, n, v, t, aniso, pcoord, dirs, dir_of, sy, oy, sx, ox, atlas,
                     + fp * ((1 - fa) * ((1 - fv) * weights[ip1, ia, iv, ch, k] + fv * weights[ip1, ia, iv1, ch, k])
                             + fa * ((1 - fv) * weights[ip1, ia1, iv, ch, k] + fv * weights[ip1, ia1, iv1, ch, k]))
                 )
+    c1 = 1 if C == 3 else 0
+    c2 = 2 if C == 3 else 0
+    # one loop per interpolation, so that the lookup loop holds no branch
+    if atlas.shape[2] == 9:
+        acc0, acc1, acc2 = _sum_quadratic(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2)
+    elif atlas.shape[2] == 12:
+        acc0, acc1, acc2 = _sum_cubic(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2)
+    else:
+        acc0, acc1, acc2 = _sum_linear(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2)
+    out[p, 0] = acc0
+    out[p, 1] = acc1
+    out[p, 2] = acc2
+
+
+# The lookup loops: r >= 0.5 and c >= 0.5 by construction of the padded atlas, and both stay one
+# texel inside its far edges, so truncation is floor and no clamping is needed.
+@numba.njit(inline="always", fastmath=True, error_model="numpy")
+def _sum_linear(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2):
     acc0 = 0.0
     acc1 = 0.0
     acc2 = 0.0
-    c1 = 1 if C == 3 else 0
-    c2 = 2 if C == 3 else 0
-    for k in range(S):
+    for k in range(dir_of.shape[0]):
         j = dir_of[k]
         r = th[j] * sy[k] + oy[k]
         c = ph[j] * sx[k] + ox[k]
-        # r >= 0.5 and c >= 0.5 by construction of the padded atlas, and both stay one texel
-        # inside its far edges, so truncation is floor and no clamping is needed
         r0 = int(r)
         c0 = int(c)
         fr = r - r0
@@ -136,15 +154,93 @@ def _shade_pixel(p, n, v, t, aniso, pcoord, dirs, dir_of, sy, oy, sx, ox, atlas,
         w01 = (1 - fr) * fc
         w10 = fr * (1 - fc)
         w11 = fr * fc
-        s0 = w00 * atlas[r0, c0, 0] + w01 * atlas[r0, c0 + 1, 0] + w10 * atlas[r0 + 1, c0, 0] + w11 * atlas[r0 + 1, c0 + 1, 0]
-        s1 = w00 * atlas[r0, c0, 1] + w01 * atlas[r0, c0 + 1, 1] + w10 * atlas[r0 + 1, c0, 1] + w11 * atlas[r0 + 1, c0 + 1, 1]
-        s2 = w00 * atlas[r0, c0, 2] + w01 * atlas[r0, c0 + 1, 2] + w10 * atlas[r0 + 1, c0, 2] + w11 * atlas[r0 + 1, c0 + 1, 2]
+        acc0 += g[0, k] * (w00 * atlas[r0, c0, 0] + w01 * atlas[r0, c0 + 1, 0] + w10 * atlas[r0 + 1, c0, 0] + w11 * atlas[r0 + 1, c0 + 1, 0])
+        acc1 += g[c1, k] * (w00 * atlas[r0, c0, 1] + w01 * atlas[r0, c0 + 1, 1] + w10 * atlas[r0 + 1, c0, 1] + w11 * atlas[r0 + 1, c0 + 1, 1])
+        acc2 += g[c2, k] * (w00 * atlas[r0, c0, 2] + w01 * atlas[r0, c0 + 1, 2] + w10 * atlas[r0 + 1, c0, 2] + w11 * atlas[r0 + 1, c0 + 1, 2])
+    return acc0, acc1, acc2
+
+
+@numba.njit(inline="always", fastmath=True, error_model="numpy")
+def _sum_quadratic(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2):
+    """Bilinear minus ``t(1-t) f_aa/2 + u(1-u) f_bb/2`` at the cell centre (exact for quadratics)."""
+    acc0 = 0.0
+    acc1 = 0.0
+    acc2 = 0.0
+    for k in range(dir_of.shape[0]):
+        j = dir_of[k]
+        r = th[j] * sy[k] + oy[k]
+        c = ph[j] * sx[k] + ox[k]
+        r0 = int(r)
+        c0 = int(c)
+        fr = r - r0
+        fc = c - c0
+        # bilinear in lerp form (fewer operations than the four corner weights)
+        qr = fr * (1 - fr)
+        qc = fc * (1 - fc)
+        acc0 += g[0, k] * _lerp2_corrected(atlas, r0, c0, fr, fc, qr, qc, 0)
+        acc1 += g[c1, k] * _lerp2_corrected(atlas, r0, c0, fr, fc, qr, qc, 1)
+        acc2 += g[c2, k] * _lerp2_corrected(atlas, r0, c0, fr, fc, qr, qc, 2)
+    return acc0, acc1, acc2
+
+
+@numba.njit(inline="always", fastmath=True, error_model="numpy")
+def _lerp2_corrected(atlas, r0, c0, fr, fc, qr, qc, ch):
+    a = atlas[r0, c0, ch]
+    b = atlas[r0 + 1, c0, ch]
+    a += fc * (atlas[r0, c0 + 1, ch] - a)
+    b += fc * (atlas[r0 + 1, c0 + 1, ch] - b)
+    return a + fr * (b - a) - qr * atlas[r0, c0, 3 + ch] - qc * atlas[r0, c0, 6 + ch]
+
+
+@numba.njit(inline="always", fastmath=True, error_model="numpy")
+def _sum_cubic(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2):
+    acc0 = 0.0
+    acc1 = 0.0
+    acc2 = 0.0
+    for k in range(dir_of.shape[0]):
+        j = dir_of[k]
+        r = th[j] * sy[k] + oy[k]
+        c = ph[j] * sx[k] + ox[k]
+        r0 = int(r)
+        c0 = int(c)
+        s0, s1, s2 = _hermite_lookup(atlas, r0, c0, r - r0, c - c0)
         acc0 += g[0, k] * s0
         acc1 += g[c1, k] * s1
         acc2 += g[c2, k] * s2
-    out[p, 0] = acc0
-    out[p, 1] = acc1
-    out[p, 2] = acc2
+    return acc0, acc1, acc2
+
+
+@numba.njit(inline="always", fastmath=True, error_model="numpy")
+def _hermite_lookup(atlas, r0, c0, fr, fc):
+    """Bicubic Hermite interpolation in the cell ``[r0, r0+1] x [c0, c0+1]`` from the values and the
+    derivatives stored at its corners (exact for bicubic polynomials); returns the 3 channels."""
+    fr2 = fr * fr
+    fc2 = fc * fc
+    # 1D Hermite basis: value at 0 / at 1, slope at 0 / at 1
+    ha0 = (2.0 * fr - 3.0) * fr2 + 1.0
+    ha1 = 1.0 - ha0
+    hb0 = (fr - 2.0) * fr2 + fr
+    hb1 = (fr - 1.0) * fr2
+    va0 = (2.0 * fc - 3.0) * fc2 + 1.0
+    va1 = 1.0 - va0
+    vb0 = (fc - 2.0) * fc2 + fc
+    vb1 = (fc - 1.0) * fc2
+    return (_hermite_channel(atlas, r0, c0, 0, ha0, ha1, hb0, hb1, va0, va1, vb0, vb1),
+            _hermite_channel(atlas, r0, c0, 1, ha0, ha1, hb0, hb1, va0, va1, vb0, vb1),
+            _hermite_channel(atlas, r0, c0, 2, ha0, ha1, hb0, hb1, va0, va1, vb0, vb1))
+
+
+@numba.njit(inline="always", fastmath=True, error_model="numpy")
+def _hermite_channel(atlas, r0, c0, ch, ha0, ha1, hb0, hb1, va0, va1, vb0, vb1):
+    r1 = r0 + 1
+    c1 = c0 + 1
+    # along the columns first: the value and the row-derivative on rows r0 and r1 ...
+    f0 = va0 * atlas[r0, c0, ch] + va1 * atlas[r0, c1, ch] + vb0 * atlas[r0, c0, 6 + ch] + vb1 * atlas[r0, c1, 6 + ch]
+    f1 = va0 * atlas[r1, c0, ch] + va1 * atlas[r1, c1, ch] + vb0 * atlas[r1, c0, 6 + ch] + vb1 * atlas[r1, c1, 6 + ch]
+    d0 = va0 * atlas[r0, c0, 3 + ch] + va1 * atlas[r0, c1, 3 + ch] + vb0 * atlas[r0, c0, 9 + ch] + vb1 * atlas[r0, c1, 9 + ch]
+    d1 = va0 * atlas[r1, c0, 3 + ch] + va1 * atlas[r1, c1, 3 + ch] + vb0 * atlas[r1, c0, 9 + ch] + vb1 * atlas[r1, c1, 9 + ch]
+    # ... then along the rows
+    return ha0 * f0 + ha1 * f1 + hb0 * d0 + hb1 * d1
 
 
 # the closed forms of the fused light kernel, by the names BRDF.fused_lights() returns

@@ -37,7 +37,7 @@ from .directions import MAX_IFD_ORDER, zh_directions
 from .envmap import check_envmap, clean_envmap, envmap_directions, envmap_solid_angles, sh_project
 from .harmonics import real_sh
 from .lights import extract_lights
-from .tables import WeightTable, band_scale, build_band_atlas, build_weight_table
+from .tables import DEFAULT_TABLE_SCALE, INTERPOLATIONS, WeightTable, band_scale, build_band_atlas, build_weight_table
 
 __all__ = [
     "SphericalIFD",
@@ -149,6 +149,9 @@ class PrefilteredEnvironment:
     light_dirs, light_power : Tensor, shape (K, 3), the extracted lights (unit directions, RGB power)
     atlas : Tensor, shape (3, Ha, Wa), or None; the band tables of :func:`~.tables.build_band_atlas`
     heights, row0 : list of int, rows of each band's table and its first atlas row
+    interpolation : str, how lookups interpolate the band tables (:func:`~.tables.build_band_atlas`)
+    derivatives : Tensor, shape (D, 3, Ha, Wa), or None; the derivatives of the band tables that
+        ``interpolation`` uses (:class:`~.tables.BandAtlas`)
     """
 
     sh: torch.Tensor
@@ -157,7 +160,9 @@ class PrefilteredEnvironment:
     atlas: Optional[torch.Tensor] = None
     heights: Optional[List[int]] = None
     row0: Optional[List[int]] = None
-    _numpy: Optional[np.ndarray] = None  # channels-last float64 copy of the atlas for the kernel
+    interpolation: str = "linear"
+    derivatives: Optional[torch.Tensor] = None
+    _numpy: Optional[np.ndarray] = None  # channels-last float64 copy of atlas and derivatives for the kernel
 
     def texel_geometry(self, band_of: torch.Tensor) -> torch.Tensor:
         """Per lookup ``(4, s)`` float64: atlas row = ``θ a_y + b_y``, column = ``φ a_x + b_x`` (texel units)."""
@@ -173,15 +178,21 @@ class PrefilteredEnvironment:
         return torch.stack([ay * 2 / (ha - 1), by * 2 / (ha - 1) - 1, ax * 2 / (wa - 1), bx * 2 / (wa - 1) - 1])
 
     def atlas_numpy(self) -> np.ndarray:
+        """``(Ha, Wa, 3 + 3D)``: the values, then the ``D`` derivatives (the kernel's layout)."""
         if self._numpy is None:
-            self._numpy = to_numpy(self.atlas.permute(1, 2, 0), np.float64)
+            d = self.derivatives
+            planes = self.atlas if d is None else torch.cat([self.atlas, d.flatten(0, 1)])
+            self._numpy = to_numpy(planes.permute(1, 2, 0), np.float64)
         return self._numpy
 
 
 def prefilter_environment(env: torch.Tensor, order: int, lights: int = 0, light_block: int = 1,
-                          lookup: str = "table", table_scale: float = 16.0) -> PrefilteredEnvironment:
+                          lookup: str = "table", table_scale: Optional[float] = None,
+                          interpolation: str = "cubic") -> PrefilteredEnvironment:
     """Split ``lights`` bright lights off ``env`` ``(3, H, 2H)``, project the rest on ``order`` SH bands
-    and (``lookup="table"``) tabulate its prefiltered bands. Differentiable in ``env``."""
+    and (``lookup="table"``) tabulate its prefiltered bands. Differentiable in ``env``.
+
+    ``table_scale`` None: the default of the ``interpolation`` (``tables.DEFAULT_TABLE_SCALE``)."""
     check_envmap(env)
     e = clean_envmap(env.to(torch.float64))
     h = e.shape[1]
@@ -195,20 +206,21 @@ def prefilter_environment(env: torch.Tensor, order: int, lights: int = 0, light_
         r1, d1, p1 = extract_lights(e, k1, 1)
         residual, d2, p2 = extract_lights(r1, k - k1, light_block)
         ldirs, lpow = torch.cat([d1, d2]), torch.cat([p1, p2])
-    return environment_from_sh(sh_project(residual, order), order, lookup, table_scale, ldirs, lpow)
+    return environment_from_sh(sh_project(residual, order), order, lookup, table_scale, ldirs, lpow, interpolation)
 
 
-def environment_from_sh(sh: torch.Tensor, order: int, lookup: str = "table", table_scale: float = 16.0,
-                        light_dirs: Optional[torch.Tensor] = None, light_power: Optional[torch.Tensor] = None
-                        ) -> PrefilteredEnvironment:
+def environment_from_sh(sh: torch.Tensor, order: int, lookup: str = "table", table_scale: Optional[float] = None,
+                        light_dirs: Optional[torch.Tensor] = None, light_power: Optional[torch.Tensor] = None,
+                        interpolation: str = "cubic") -> PrefilteredEnvironment:
     """A :class:`PrefilteredEnvironment` of SH coefficients ``(3, >= order**2)`` (and optional lights)."""
     sh = sh[:, : order**2].to(torch.float64)
     ldirs = sh.new_zeros(0, 3) if light_dirs is None else light_dirs
     lpow = sh.new_zeros(0, 3) if light_power is None else light_power
     if lookup != "table":
         return PrefilteredEnvironment(sh, ldirs, lpow)
-    atlas = build_band_atlas(sh, order, table_scale)
-    return PrefilteredEnvironment(sh, ldirs, lpow, atlas.atlas, list(atlas.heights), list(atlas.row0))
+    atlas = build_band_atlas(sh, order, table_scale, interpolation)
+    return PrefilteredEnvironment(sh, ldirs, lpow, atlas.atlas, list(atlas.heights), list(atlas.row0),
+                                  atlas.interpolation, atlas.derivatives)
 
 
 @dataclass
@@ -337,7 +349,7 @@ def shade_prefiltered(
     idx = torch.arange(n.shape[0], device=normal.device)
     if mask is not None:
         idx = idx[_pixels(mask)[:, 0]]
-    grads = (normal, view, tangent, param_map, env.atlas, env.light_power)
+    grads = (normal, view, tangent, param_map, env.atlas, env.derivatives, env.light_power)
     fused = use_numba(backend, normal.device, dtype, grads, None if lookup == "table" else f"lookup={lookup!r}")
     sub = (n[idx], v[idx], None if t is None else t[idx], None if p is None else p[idx])
     vals = _shade_numba(env, tables, *sub) if fused else _shade_chunks(env, tables, *sub, lookup, chunk)
@@ -424,14 +436,68 @@ def _band_values(env: PrefilteredEnvironment, tables: ShadingTables, D: torch.Te
         phi = torch.atan2(D[..., 1], D[..., 0])
         phi = torch.where(phi < 0, phi + 2 * math.pi, phi)
         th, ph = theta[tables.dir_index], phi[tables.dir_index]  # (s, P)
+        if env.interpolation == "cubic":
+            return _hermite_values(env, tables.band_of, th, ph)
         sy, oy, sx, ox = env.grid_geometry(tables.band_of).to(dtype)[..., None]
         grid = torch.stack([ph * sx + ox, th * sy + oy], -1)[None]
-        return F.grid_sample(env.atlas.to(dtype)[None], grid, mode="bilinear", padding_mode="border", align_corners=True)[0]
+        out = F.grid_sample(env.atlas.to(dtype)[None], grid, mode="bilinear", padding_mode="border", align_corners=True)[0]
+        if env.interpolation == "quadratic":
+            out = out - _curvature_correction(env, tables.band_of, th, ph)
+        return out
     N = tables.order
     Y = real_sh(D, N)  # (J, P, N^2)
     e = (env.sh * band_scale(N, env.sh.dtype, env.sh.device)).to(dtype)
     parts = [torch.einsum("jpm,cm->cjp", Y[: 2 * l + 1, :, l * l:(l + 1) ** 2], e[:, l * l:(l + 1) ** 2]) for l in range(N)]
     return torch.cat(parts, 1)  # (3, s, P)
+
+
+def _cells(env: PrefilteredEnvironment, band_of: torch.Tensor, th: torch.Tensor, ph: torch.Tensor):
+    """Flat atlas index of the first corner of each lookup's cell ``(s, P)`` and the fractions
+    ``(fr, fc)`` inside it (differentiable in ``θ, φ``), as the numba kernel computes them."""
+    sy, oy, sx, ox = env.texel_geometry(band_of.to(th.device)).to(th.dtype)[..., None]
+    r, c = th * sy + oy, ph * sx + ox
+    ha, wa = env.atlas.shape[1:]
+    r0 = r.detach().floor().clamp(0, ha - 2)
+    c0 = c.detach().floor().clamp(0, wa - 2)
+    return r0.long() * wa + c0.long(), r - r0, c - c0
+
+
+def _gather(plane: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``plane`` ``(3, Ha, Wa)`` at flat indices ``idx`` ``(s, P)``: ``(3, s, P)``."""
+    return plane.reshape(3, -1).index_select(1, idx.reshape(-1)).reshape(3, *idx.shape)
+
+
+def _curvature_correction(env: PrefilteredEnvironment, band_of, th, ph) -> torch.Tensor:
+    """``t(1-t) ½f_aa + u(1-u) ½f_bb`` at the cell centres: bilinear minus this is exact for quadratics."""
+    idx, fr, fc = _cells(env, band_of, th, ph)
+    d = env.derivatives.to(th.dtype)
+    return fr * (1 - fr) * _gather(d[0], idx) + fc * (1 - fc) * _gather(d[1], idx)
+
+
+def _hermite_values(env: PrefilteredEnvironment, band_of, th, ph) -> torch.Tensor:
+    """Bicubic Hermite lookups ``(3, s, P)`` of the atlas at ``(θ, φ)`` ``(s, P)`` (as the numba kernel).
+
+    Four gathers per corner (value, the two slopes, the mixed slope), each ``(3, s, P)``, so that
+    peak memory stays that of a few lookup results; differentiable in the atlas and in ``(θ, φ)``.
+    """
+    idx, fr, fc = _cells(env, band_of, th, ph)
+    wa = env.atlas.shape[2]
+
+    def basis(t):  # 1D Hermite basis: (value weights at 0, 1), (slope weights at 0, 1)
+        t2 = t * t
+        h0 = (2 * t - 3) * t2 + 1
+        return (h0, 1 - h0), ((t - 2) * t2 + t, (t - 1) * t2)
+
+    (hr, gr), (hc, gc) = basis(fr), basis(fc)
+    d = env.derivatives.to(th.dtype)
+    planes = (env.atlas.to(th.dtype), d[0], d[1], d[2])  # value, d/drow, d/dcol, mixed
+    out = None
+    for i in (0, 1):
+        for j in (0, 1):
+            val, d_row, d_col, mixed = (_gather(pl, idx + (i * wa + j)) for pl in planes)
+            term = hr[i] * (hc[j] * val + gc[j] * d_col) + gr[i] * (hc[j] * d_row + gc[j] * mixed)
+            out = term if out is None else out + term
+    return out
 
 
 def _shade(env: PrefilteredEnvironment, tables: ShadingTables, n, v, t, p, lookup: str) -> torch.Tensor:
@@ -528,18 +594,20 @@ class SphericalIFD(StatefulModule):
         view_samples: int = 64,
         azimuth_samples: int = 16,
         param_samples: int = 16,
-        table_scale: float = 16.0,
+        table_scale: Optional[float] = None,
         lookup: str = "table",
         chunk: int = 16384,
         backend: str = "auto",
         param_range: Optional[tuple] = None,
         slice_nodes: Optional[int] = None,
         light_block: Union[int, str] = "auto",
+        interpolation: str = "cubic",
     ):
         super().__init__()
         opts = _check_options(brdf, order, lights, view_samples=view_samples, azimuth_samples=azimuth_samples,
                               param_samples=param_samples, table_scale=table_scale, lookup=lookup, chunk=chunk,
-                              backend=backend, param_range=param_range, slice_nodes=slice_nodes, light_block=light_block)
+                              backend=backend, param_range=param_range, slice_nodes=slice_nodes, light_block=light_block,
+                              interpolation=interpolation)
         for name, value in opts.items():
             setattr(self, name, value)
         tables = build_shading_tables(brdf, self.order, self.view_samples, self.azimuth_samples,
@@ -564,14 +632,16 @@ class SphericalIFD(StatefulModule):
         """
         check_envmap(env)
         block = _light_block_for(self.light_block, self.brdf, env.shape[1])
-        self._env = prefilter_environment(env, self.order, self.lights, block, self.lookup, self.table_scale)
+        self._env = prefilter_environment(env, self.order, self.lights, block, self.lookup, self.table_scale,
+                                          self.interpolation)
         return self
 
     def prefilter_sh(self, coeffs: torch.Tensor) -> "SphericalIFD":
         """Use a band-limited environment given by SH coefficients ``(3, >= order**2)`` (no lights)."""
         if not isinstance(coeffs, torch.Tensor) or coeffs.dim() != 2 or coeffs.shape[0] != 3 or coeffs.shape[1] < self.order**2:
             raise ValueError(f"coeffs must have shape (3, >= {self.order ** 2}), got {getattr(coeffs, 'shape', None)}")
-        self._env = environment_from_sh(coeffs, self.order, self.lookup, self.table_scale)
+        self._env = environment_from_sh(coeffs, self.order, self.lookup, self.table_scale,
+                                        interpolation=self.interpolation)
         return self
 
     @property
@@ -626,7 +696,8 @@ class SphericalIFD(StatefulModule):
                                  lookup=self.lookup, backend=self.backend, chunk=self.chunk)
 
 
-_DEFAULTS = dict(view_samples=64, azimuth_samples=16, param_samples=16, table_scale=16.0, lookup="table",
+_DEFAULTS = dict(view_samples=64, azimuth_samples=16, param_samples=16, table_scale=None, lookup="table",
+                 interpolation="cubic",
                  chunk=16384, backend="auto", param_range=None, slice_nodes=None, light_block="auto")
 
 
@@ -640,6 +711,8 @@ def _check_options(brdf: BRDF, order: int, lights: int, **opts) -> dict:
         raise TypeError(f"brdf must be a torch_ifd.sphere BRDF (Lambert, GGX, ...), got {type(brdf).__name__}")
     if o["lookup"] not in ("table", "sh"):
         raise ValueError(f"lookup must be 'table' or 'sh', got {o['lookup']!r}")
+    if o["interpolation"] not in INTERPOLATIONS:
+        raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, got {o['interpolation']!r}")
     block = o["light_block"] if o["light_block"] == "auto" else check_int(o["light_block"], "light_block", minimum=1)
     return dict(
         brdf=brdf,
@@ -648,7 +721,9 @@ def _check_options(brdf: BRDF, order: int, lights: int, **opts) -> dict:
         view_samples=check_int(o["view_samples"], "view_samples", minimum=2),
         azimuth_samples=check_int(o["azimuth_samples"], "azimuth_samples", minimum=2),
         param_samples=check_int(o["param_samples"], "param_samples", minimum=2),
-        table_scale=check_real(o["table_scale"], "table_scale", minimum=1.0),
+        interpolation=o["interpolation"],
+        table_scale=float(DEFAULT_TABLE_SCALE[o["interpolation"]] if o["table_scale"] is None
+                          else check_real(o["table_scale"], "table_scale", minimum=1.0)),
         lookup=o["lookup"],
         backend=check_backend(o["backend"]),
         param_range=_check_param_range_arg(o["param_range"], brdf),
@@ -705,7 +780,7 @@ def spherical_ifd(
                                   o["param_samples"] if with_param else None, o["param_range"], o["slice_nodes"])
     check_envmap(env)
     block = _light_block_for(o["light_block"], brdf, env.shape[1])
-    pre = prefilter_environment(env, o["order"], o["lights"], block, o["lookup"], o["table_scale"])
+    pre = prefilter_environment(env, o["order"], o["lights"], block, o["lookup"], o["table_scale"], o["interpolation"])
     return shade_prefiltered(pre, tables, normal, view, tangent, params, mask, lookup=o["lookup"],
                              backend=o["backend"], chunk=o["chunk"])
 

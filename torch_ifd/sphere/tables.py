@@ -27,7 +27,9 @@ from .directions import sh_to_ifd_weights
 from .quadrature import hemisphere_directions, hemisphere_nodes
 from .harmonics import sh_latitude_basis, sh_longitude_basis, sh_project_grid, sh_synthesize_grid
 
-__all__ = ["brdf_sh_slices", "WeightTable", "build_weight_table", "BandAtlas", "build_band_atlas", "band_scale"]
+__all__ = [
+    "brdf_sh_slices", "WeightTable", "build_weight_table", "BandAtlas", "build_band_atlas", "band_heights", "band_scale",
+]
 
 
 def band_scale(order: int, dtype=torch.float64, device=None) -> torch.Tensor:
@@ -134,34 +136,98 @@ class BandAtlas:
 
     Band ``l`` occupies rows ``row0[l] .. row0[l] + H_l + 1`` and columns ``0 .. W_l + 1`` (``W_l = 2H_l``);
     its texel ``(a, b)`` holds ``f_l`` at ``θ = π (a - 0.5)/H_l``, ``φ = 2π (b - 0.5)/W_l``.
+
+    ``derivatives`` (None for ``interpolation="linear"``), shape ``(D, 3, Ha, Wa)`` (derivative, RGB),
+    in texel units (``∂/∂a``, ``∂/∂b``):
+
+    * ``"quadratic"``: ``D = 2``, ``½∂²f/∂a²`` and ``½∂²f/∂b²`` at the centre of the cell whose
+      first corner is texel ``(a, b)``;
+    * ``"cubic"``: ``D = 3``, ``∂f/∂a``, ``∂f/∂b`` and ``∂²f/∂a∂b`` at texel ``(a, b)``.
     """
 
     atlas: torch.Tensor
     heights: List[int]
     row0: List[int]
+    interpolation: str = "linear"
+    derivatives: Optional[torch.Tensor] = None
+
+
+#: Interpolations of the band tables (see :func:`build_band_atlas`) and the default ``table_scale`` of each.
+INTERPOLATIONS = ("quadratic", "linear", "cubic")
+DEFAULT_TABLE_SCALE = {"quadratic": 16.0, "linear": 16.0, "cubic": 8.0}
 
 
 def band_heights(order: int, table_scale: float) -> List[int]:
+    """Rows ``H_l = max(4, ceil(table_scale (l+1)))`` of each band's table (resolution ∝ the band's frequency)."""
     return [max(4, int(math.ceil(table_scale * (l + 1)))) for l in range(order)]
 
 
-def build_band_atlas(env_sh: torch.Tensor, order: int, table_scale: float = 16.0) -> BandAtlas:
-    """Tabulate the prefiltered band functions ``f_l`` of SH coefficients ``(3, >= order**2)``."""
-    heights = band_heights(order, table_scale)
+def _latitude_derivatives(theta: torch.Tensor, order: int, count: int) -> List[torch.Tensor]:
+    """The latitude factors of :func:`~.harmonics.sh_latitude_basis` and their first ``count``
+    derivatives in θ (forward-mode AD: exact, rows past the poles included)."""
+    def lat(t):
+        return sh_latitude_basis(torch.cos(t), torch.sin(t), order)
+
+    def d1(t):
+        return torch.func.jvp(lat, (t,), (torch.ones_like(t),))[1]
+
+    funcs = [lat, d1, lambda t: torch.func.jvp(d1, (t,), (torch.ones_like(t),))[1]]
+    return [f(theta) for f in funcs[: count + 1]]
+
+
+def _longitude_derivatives(phi: torch.Tensor, order: int, count: int) -> List[torch.Tensor]:
+    """The longitude factors ``T_m(φ)`` and their first ``count`` derivatives in φ (closed form)."""
+    m = torch.arange(-(order - 1), order, dtype=phi.dtype, device=phi.device)
+    k, kp = m.abs(), m.abs() * phi[:, None]
+    t = sh_longitude_basis(phi, order)
+    d1 = torch.where(m < 0, k * torch.cos(kp), -k * torch.sin(kp))  # sin(kφ)' = k cos, cos(kφ)' = -k sin
+    return [t, d1, -(m * m) * t][: count + 1]
+
+
+def build_band_atlas(env_sh: torch.Tensor, order: int, table_scale: Optional[float] = 16.0,
+                     interpolation: str = "linear") -> BandAtlas:
+    """Tabulate the prefiltered band functions ``f_l`` of SH coefficients ``(3, >= order**2)``.
+
+    ``interpolation`` says what else is tabulated for the lookups (:class:`BandAtlas`): ``"linear"``,
+    nothing (bilinear lookups, error ``O(h²)`` in the texel size ``h``); ``"quadratic"``, the halved
+    second derivatives at the cell centres, which the lookup subtracts times ``t(1-t)`` along each
+    axis (exact for quadratics, error ``O(h³)`` at the cost of one more read per lookup); ``"cubic"``,
+    the slopes at the texels for bicubic Hermite lookups (exact for bicubics, ``O(h⁴)``, four times
+    the reads). All derivatives are exact (from the SH expansion). ``table_scale`` None: the default
+    of the interpolation (:data:`DEFAULT_TABLE_SCALE`).
+    """
+    if interpolation not in INTERPOLATIONS:
+        raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, got {interpolation!r}")
+    heights = band_heights(order, DEFAULT_TABLE_SCALE[interpolation] if table_scale is None else table_scale)
     wa = 2 * max(heights) + 2
-    blocks, row0, r = [], [], 0
+    blocks, derivs, row0, r = [], [], [], 0
     scale = band_scale(order, env_sh.dtype, env_sh.device)
+    dev = env_sh.device
     for l, h in enumerate(heights):
-        w = 2 * h
-        theta = math.pi * (torch.arange(h + 2, dtype=torch.float64) - 0.5) / h
-        phi = 2 * math.pi * (torch.arange(w + 2, dtype=torch.float64) - 0.5) / w
-        lat = sh_latitude_basis(torch.cos(theta), torch.sin(theta), l + 1)
-        lon = sh_longitude_basis(phi, l + 1)
-        coeffs = torch.zeros(env_sh.shape[0], (l + 1) ** 2, dtype=env_sh.dtype, device=env_sh.device)
-        sl = slice(l * l, (l + 1) ** 2)
+        w, n = 2 * h, l + 1
+        coeffs = torch.zeros(env_sh.shape[0], n * n, dtype=env_sh.dtype, device=dev)
+        sl = slice(l * l, n * n)
         coeffs = torch.cat([coeffs[:, : l * l], env_sh[:, sl] * scale[sl]], 1)
-        block = sh_synthesize_grid(coeffs, lat.to(env_sh.device), lon.to(env_sh.device), l + 1)  # (3, h+2, w+2)
-        blocks.append(torch.nn.functional.pad(block, (0, wa - (w + 2))))
+
+        def synth(lat, lon, rows, cols):  # (3, rows, cols) zero-padded to (3, h + 2, wa)
+            g = sh_synthesize_grid(coeffs, lat.to(dev), lon.to(dev), n)
+            return torch.nn.functional.pad(g, (0, wa - cols, 0, h + 2 - rows))
+
+        texel = torch.arange(h + 2, dtype=torch.float64), torch.arange(w + 2, dtype=torch.float64)
+        theta, phi = math.pi * (texel[0] - 0.5) / h, 2 * math.pi * (texel[1] - 0.5) / w
+        blocks.append(synth(sh_latitude_basis(torch.cos(theta), torch.sin(theta), n), sh_longitude_basis(phi, n),
+                            h + 2, w + 2))
+        step = math.pi / h  # texel size in θ and in φ (W_l = 2 H_l)
+        if interpolation == "quadratic":
+            tc, pc = math.pi * texel[0][:-1] / h, 2 * math.pi * texel[1][:-1] / w  # cell centres
+            (lat, _, lat2), (lon, _, lon2) = _latitude_derivatives(tc, n, 2), _longitude_derivatives(pc, n, 2)
+            half = 0.5 * step * step
+            derivs.append(torch.stack([synth(lat2 * half, lon, h + 1, w + 1), synth(lat, lon2 * half, h + 1, w + 1)]))
+        elif interpolation == "cubic":
+            (lat, lat1), (lon, lon1) = _latitude_derivatives(theta, n, 1), _longitude_derivatives(phi, n, 1)
+            derivs.append(torch.stack([synth(a * sa, b * sb, h + 2, w + 2)
+                                       for a, b, sa, sb in ((lat1, lon, step, 1), (lat, lon1, 1, step),
+                                                            (lat1, lon1, step, step))]))
         row0.append(r)
         r += h + 2
-    return BandAtlas(torch.cat(blocks, 1), heights, row0)
+    return BandAtlas(torch.cat(blocks, 1), heights, row0, interpolation, torch.cat(derivs, 2) if derivs else None)
