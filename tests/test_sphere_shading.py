@@ -73,7 +73,7 @@ def _ramamoorthi_hanrahan(L, n):
     )
 
 
-@pytest.mark.parametrize("lookup,tol", [("sh", 1e-6), ("table", 1e-3)])
+@pytest.mark.parametrize("lookup,tol", [("sh", 1e-6), ("table", 1e-4)])
 def test_lambert_order3_equals_ramamoorthi_hanrahan(lookup, tol):
     env = _rand_env(16, sun=False)
     n, v, _ = _rand_gbuffer(40)
@@ -81,7 +81,58 @@ def test_lambert_order3_equals_ramamoorthi_hanrahan(lookup, tol):
     E = _ramamoorthi_hanrahan(sh_project(env, 3), n[0, :, :, 0].T)  # (3, P)
     ref = 0.8 / math.pi * E
     err = float((out[0, :, :, 0] - ref).abs().max() / ref.abs().max())
-    assert err < tol  # measured: 2e-16 ("sh"), ~1e-4 ("table", table_scale 16)
+    assert err < tol  # measured: 2e-16 ("sh"), 1.6e-5 ("table"; 7.7e-4 with the bilinear lookups)
+
+
+def _disc_source_env(h=32, radius=0.03, power=2e4, seed=0):
+    """A smooth sky plus a small bright disc (a compact sun-like source, the hard case for the tables)."""
+    g = torch.Generator().manual_seed(seed)
+    d = ifd.sphere.envmap_directions(h, dtype=torch.float64)
+    sky = 0.5 + 0.3 * d[..., 2] + 0.1 * torch.rand(h, 2 * h, generator=g, dtype=torch.float64)
+    c = torch.tensor([math.sin(0.7) * math.cos(1.3), math.sin(0.7) * math.sin(1.3), math.cos(0.7)], dtype=torch.float64)
+    disc = ((d @ c) > math.cos(radius)).to(torch.float64)
+    return torch.stack([sky, 0.9 * sky, 1.2 * sky]) + power * disc * torch.tensor([1.0, 0.9, 0.7])[:, None, None].double()
+
+
+def _lambert_band_factors(order):
+    """Ramamoorthi–Hanrahan 2001 Eq. 8-9: irradiance = Σ_l A_l Σ_m L_lm Y_lm(n), A_l in closed form."""
+    a = []
+    for l in range(order):
+        if l == 0:
+            al = math.pi
+        elif l == 1:
+            al = 2 * math.pi / 3
+        elif l % 2:
+            al = 0.0
+        else:
+            al = 2 * math.pi * (-1) ** (l // 2 - 1) / ((l + 2) * (l - 1)) * math.factorial(l) / (2**l * math.factorial(l // 2) ** 2)
+        a += [al] * (2 * l + 1)
+    return torch.tensor(a, dtype=torch.float64)
+
+
+def test_default_tables_exact_on_a_compact_bright_source():
+    env = _disc_source_env()
+    n, v, _ = _rand_gbuffer(60, seed=4, min_cos=0.02)
+    pts = n[0, :, :, 0].T
+    # Lambert: against Ramamoorthi–Hanrahan (Eq. 13 at order 3, the general A_l at order 6)
+    for order in (3, 6):
+        sh = sh_project(env, order)
+        E = (real_sh(pts, order) @ (sh * _lambert_band_factors(order)).T).T
+        if order == 3:
+            assert float((E - _ramamoorthi_hanrahan(sh, pts)).abs().max() / E.abs().max()) < 1e-12
+        out = SphericalIFD(Lambert(), order, lights=0).prefilter(env)(n, v)[0, :, :, 0]
+        old = SphericalIFD(Lambert(), order, lights=0, interpolation="linear").prefilter(env)(n, v)[0, :, :, 0]
+        ref = E / math.pi
+        err = float((out - ref).abs().max() / ref.abs().max())
+        assert err < 1e-4  # measured 2.4e-5 (order 3), 3.0e-5 (order 6)
+        assert float((old - ref).abs().max() / ref.abs().max()) > 10 * err  # bilinear: 1.3e-3
+    # GGX: default table lookups against exact band lookups (lookup="sh", same weights)
+    for order in (6, 10):
+        s = SphericalIFD(GGX(0.3), order, lights=0, view_samples=16)
+        table = s.prefilter(env)(n, v)
+        s.lookup = "sh"
+        exact = s.prefilter(env)(n, v)
+        assert float((table - exact).abs().max() / exact.abs().max()) < 1e-3  # measured 1.1e-4, 6e-5
 
 
 def test_rotation_invariance_float64():
@@ -132,26 +183,33 @@ def test_band_limited_exactness_and_convergence():
 
     shaders = {k: SphericalIFD(brdf, order, lights=0, view_samples=k) for k in (48, 64, 96, 192)}
 
-    def run(views, lookup="table", table_scale=16.0):
+    def run(views, lookup="table", table_scale=16.0, interpolation="quadratic"):
         s = shaders[views]
-        s.lookup, s.table_scale = lookup, table_scale
+        s.lookup, s.table_scale, s.interpolation = lookup, table_scale, interpolation
         return s.prefilter_sh(coeffs)(n, v)[0, :, :, 0].T
 
     assert rel(run(64), ref) < 1e-3  # default tables (measured 6e-4)
     # view interpolation of the weights converges as O(dtheta^2) ...
     e_views = [rel(run(k, "sh"), ref) for k in (48, 96, 192)]
     assert e_views[1] < e_views[0] / 3 and e_views[2] < e_views[1] / 3 and e_views[2] < 6e-5
-    # ... and the bilinear band tables as O(table_scale^-2)
+    # ... and the band tables as O(h^2) (bilinear), O(h^3) (curvature-corrected), O(h^4) (Hermite)
+    # in the texel size h ~ 1 / table_scale
     exact = run(96, "sh")
-    e_tab = [rel(run(96, "table", k), exact) for k in (16, 32, 64)]
-    assert e_tab[1] < e_tab[0] / 3 and e_tab[2] < e_tab[1] / 3 and e_tab[2] < 4e-5
+    # measured ratios per doubling (table_scale 8 -> 16 -> 32): 5.2, 4.2 (linear); 12.4, 6.1 (quadratic);
+    # 18.5, 8.2 (cubic, down to 2e-8)
+    for interpolation, factor in (("linear", 3), ("quadratic", 5), ("cubic", 5)):
+        e_tab = [rel(run(96, "table", k, interpolation), exact) for k in (8, 16, 32)]
+        assert e_tab[1] < e_tab[0] / factor and e_tab[2] < e_tab[1] / factor, (interpolation, e_tab)
+    assert e_tab[2] < 1e-7
 
 
-def test_backends_agree_and_float32():
+@pytest.mark.parametrize("interpolation", ["quadratic", "linear", "cubic"])
+def test_backends_agree_and_float32(interpolation):
     env = _rand_env(16)
     n, v, t = _rand_gbuffer(30)
     for brdf in (GGX(0.3), AnisotropicGGX(0.2, 0.5)):
-        s = SphericalIFD(brdf, 5, lights=4, view_samples=24, azimuth_samples=6, backend="torch").prefilter(env)
+        s = SphericalIFD(brdf, 5, lights=4, view_samples=24, azimuth_samples=6, backend="torch",
+                         interpolation=interpolation).prefilter(env)
         ref = s(n, v, t)
         s.backend = "numba"
         fast = s(n, v, t)
@@ -255,6 +313,8 @@ def test_bad_inputs():
     s = SphericalIFD(GGX(0.3), 3, lights=1, view_samples=8)
     with pytest.raises(RuntimeError, match="prefilter"):
         s(n, v)
+    with pytest.raises(ValueError, match="interpolation must be one of"):
+        SphericalIFD(GGX(0.3), 3, lights=1, view_samples=8, interpolation="bicubic")
     s.prefilter(env)
     with pytest.raises(ValueError, match="unit vectors"):
         s(n * 2, v)
