@@ -537,11 +537,21 @@ class SphericalIFD(StatefulModule):
     view_samples, azimuth_samples, param_samples : int
         Resolution of the weight table over view elevation, view azimuth (anisotropic BRDFs only) and
         the BRDF's varying parameter (built on the first ``forward`` that passes it).
-    table_scale : float
-        Rows per band of the prefiltered tables: ``H_l = ceil(table_scale (l+1))``.
+    table_scale : float, optional
+        Rows per band of the prefiltered tables: ``H_l = ceil(table_scale (l+1))`` (default 16, or 8
+        for ``interpolation="cubic"``).
     lookup : {"table", "sh"}
-        ``"table"``: bilinear lookups into the tabulated ``f_l`` (fast); ``"sh"``: evaluate the SH
+        ``"table"``: lookups into the tabulated ``f_l`` (fast); ``"sh"``: evaluate the SH
         expansion of ``f_l`` at every lookup (paper Eq. 11, last line; exact, slow, for checks).
+    interpolation : {"quadratic", "linear", "cubic"}
+        How ``"table"`` lookups interpolate (:func:`~torch_ifd.sphere.tables.build_band_atlas`).
+        ``"quadratic"`` (default): bilinear minus a curvature correction from the exact second
+        derivatives of ``f_l`` at the cell centre; error ``O(table_scale**-3)``, measured 2e-5
+        (Lambert order 3 against Ramamoorthi–Hanrahan) and 1e-4 (GGX against exact band lookups) on
+        a map with a compact sun, about 1.3x the time of ``"linear"``, plain bilinear lookups
+        (``O(table_scale**-2)``, 1e-3 and 4e-3 on the same map). ``"cubic"``: bicubic Hermite from the
+        exact slopes, ``O(table_scale**-4)`` (2e-5 at ``table_scale=8``) at about 2.5x the time of
+        ``"linear"``. The tables hold 3x (quadratic) or 4x (cubic) the values of bilinear ones.
     chunk : int
         Pixels per chunk (bounds peak memory to about ``chunk * (N**2 + K) * 40`` bytes).
     param_range : (float, float), optional
@@ -574,8 +584,8 @@ class SphericalIFD(StatefulModule):
     -----
     Cost: prefilter O(N n) for an ``n``-texel map (exact SH projection as matrix products, then one
     table per band); shading O(N² + K) per pixel. The error has three parts: SH truncation of the
-    residual map (the only part with ``lookup="sh"`` and exact tables), bilinear interpolation of
-    ``f_l`` (shrinks as ``table_scale**-2``), and interpolation of the weights over the view
+    residual map (the only part with ``lookup="sh"`` and exact tables), interpolation of
+    ``f_l`` (see ``interpolation``), and interpolation of the weights over the view
     (``view_samples``). Differentiable with respect to the map (through ``prefilter``) and to
     per-pixel parameters and albedo.
     """

@@ -10,8 +10,10 @@ quadrature, and converted to IFD weights :math:`\\lambda_l = M_l^{-1} c_l`. All 
 band functions :math:`f_l(\\omega) = \\sqrt{4\\pi/(2l+1)}\\sum_m e_l^m y_l^m(\\omega)`, which are
 tabulated on one lat-long grid per band with ``H_l = ceil(table_scale (l+1))`` rows (resolution
 matched to the band's frequency), one row past each pole and one column of circular longitude
-padding (evaluated from the expansion itself, so bilinear lookups are seamless), and packed
-vertically into a single atlas so that all lookups of a pixel chunk are one ``grid_sample`` call.
+padding (evaluated from the expansion itself, so lookups are seamless), and packed vertically into
+a single atlas so that all lookups of a pixel chunk are one ``grid_sample`` call. Exact derivatives
+of ``f_l`` tabulated beside it make the lookups exact for quadratics (``interpolation="quadratic"``,
+the default) or bicubics (``"cubic"``) instead of bilinear functions (``"linear"``).
 """
 from __future__ import annotations
 
