@@ -15,6 +15,15 @@ Sections (all printed side by side in one run):
 * ``accuracy``: float64, the five shipped maps at 64x128 and 128x256, 24x24 sphere G-buffer, relative
   RMSE against brute force, ``lights`` 0 and 256; float32 vs float64.
 * ``exactness``: band-limited environment, IFD vs the exact band-limited integral, as tables refine.
+* ``lookups``: the band-table interpolations (``linear`` = the bilinear lookups of earlier versions,
+  ``quadratic`` = the default, ``cubic``) on a synthetic map with a compact bright disc (a sun):
+  Lambert vs Ramamoorthi–Hanrahan's closed form, GGX vs exact band lookups (``lookup="sh"``), and
+  the throughput of each at order 8 (lights=0) and order 12 (lights=256), interleaved min-of-5 in
+  one run.
+* ``table``: per shipped map (128x256) and per option, relative RMSE vs quadrature on a 24x24 sphere,
+  over all pixels and separately on the rims (n.v < 0.2) and the rest, and the shading time
+  (256x256 float32 G-buffer): Lambert order 8, GGX 0.3 order 12 and 16, anisotropic GGX (0.2, 0.5)
+  order 12, all with lights=256.
 * ``splitsum``: equal-time comparison with a prefiltered radiance map looked up once along the
   reflection direction times a directional-albedo LUT (Karis 2013, "split sum").
 """
@@ -108,7 +117,7 @@ def section_tables(order=12):
         print(f"{repr(brdf)[:60]:60s} {time.perf_counter() - t:7.2f} s   table {tuple(s.weights.shape)}")
     t = time.perf_counter()
     s = SphericalIFD(GGX(0.3), order, lights=0)
-    s._param_table()
+    s.tables(with_param=True)
     print(f"GGX alpha-parameter table (16 alphas in [0.1, 1]): {time.perf_counter() - t:.2f} s")
 
 
@@ -192,6 +201,116 @@ def section_exactness():
         print(f"Lambert order 3 vs Ramamoorthi-Hanrahan ({name}): max rel {float((o - E).abs().max() / E.abs().max()):.2e}")
 
 
+INTERPOLATIONS = ("linear", "quadratic", "cubic")
+
+
+def _disc_source_env(h=64, radius=0.02, power=3e4, theta0=0.7, phi0=1.3, seed=0):
+    """Smooth noisy sky plus a small bright disc (a compact sun): the hard case for the band tables."""
+    g = torch.Generator().manual_seed(seed)
+    d = envmap_directions(h, dtype=torch.float64)
+    sky = 0.5 + 0.3 * d[..., 2] + 0.1 * torch.rand(h, 2 * h, generator=g, dtype=torch.float64)
+    c = torch.tensor([math.sin(theta0) * math.cos(phi0), math.sin(theta0) * math.sin(phi0), math.cos(theta0)], dtype=torch.float64)
+    disc = ((d @ c) > math.cos(radius)).to(torch.float64)
+    return torch.stack([sky, 0.9 * sky, 1.2 * sky]) + power * disc * torch.tensor([1.0, 0.9, 0.7], dtype=torch.float64)[:, None, None]
+
+
+def _lambert_band_factors(order):
+    """Ramamoorthi–Hanrahan: Lambert irradiance = Σ_l A_l Σ_m L_lm Y_lm(n), A_l in closed form."""
+    a = []
+    for l in range(order):
+        if l < 2:
+            al = (math.pi, 2 * math.pi / 3)[l]
+        elif l % 2:
+            al = 0.0
+        else:
+            al = 2 * math.pi * (-1) ** (l // 2 - 1) / ((l + 2) * (l - 1)) * math.factorial(l) / (2**l * math.factorial(l // 2) ** 2)
+        a += [al] * (2 * l + 1)
+    return torch.tensor(a, dtype=torch.float64)
+
+
+def _interleaved_min(funcs, repeat=5):
+    """Min wall time of each callable over ``repeat`` interleaved rounds (after one warm-up each)."""
+    for f in funcs.values():
+        f()
+    best = {k: float("inf") for k in funcs}
+    for _ in range(repeat):
+        for k, f in funcs.items():
+            t = time.perf_counter()
+            f()
+            best[k] = min(best[k], time.perf_counter() - t)
+    return best
+
+
+def section_lookups(size=512):
+    from torch_ifd.sphere import sh_project
+
+    print("\n== lookups: band-table interpolation on a map with a compact sun (128x256, disc radius 0.02 rad), "
+          "max rel error over 400 random pixels ==")
+    env = _disc_source_env(128)
+    g = torch.Generator().manual_seed(1)
+    n = torch.nn.functional.normalize(torch.randn(400, 3, generator=g, dtype=torch.float64), dim=-1)
+    v = torch.nn.functional.normalize(torch.randn(400, 3, generator=g, dtype=torch.float64), dim=-1)
+    v = torch.nn.functional.normalize(torch.where((v * n).sum(-1, keepdim=True) < 0, -v, v) + 0.05 * n, dim=-1)
+    img = lambda x: x.T.reshape(1, 3, -1, 1).contiguous()  # noqa: E731
+    ni, vi = img(n), img(v)
+    rel = lambda a, b: float((a - b).abs().max() / b.abs().max())  # noqa: E731
+    print(f"{'interpolation':>13} {'Lambert o3 vs RH':>16} {'Lambert o8 vs RH':>16} {'GGX o6 vs sh':>12} {'GGX o10 vs sh':>13}")
+    ggx = {o: SphericalIFD(GGX(0.3), o, lights=0) for o in (6, 10)}
+    exact = {}
+    for o, s in ggx.items():
+        s.lookup = "sh"
+        exact[o] = s.prefilter(env)(ni, vi)
+        s.lookup = "table"
+    for interp in INTERPOLATIONS:
+        errs = []
+        for o in (3, 8):
+            sh = sh_project(env, o)
+            E = (real_sh(n, o) @ (sh * _lambert_band_factors(o)).T).T / math.pi
+            errs.append(rel(SphericalIFD(Lambert(), o, lights=0, interpolation=interp).prefilter(env)(ni, vi)[0, :, :, 0], E))
+        for o, s in ggx.items():
+            s.interpolation, s.table_scale = interp, {"cubic": 8.0}.get(interp, 16.0)
+            errs.append(rel(s.prefilter(env)(ni, vi), exact[o]))
+        print(f"{interp:>13} {errs[0]:16.2e} {errs[1]:16.2e} {errs[2]:12.2e} {errs[3]:13.2e}", flush=True)
+    print(f"\n== lookups: shading time, {size}x{size} sphere, city map (1024x512), float32, "
+          f"interleaved min of 5, torch threads={torch.get_num_threads()} ==")
+    city = read_envmap(bundled_envmap_path("city"))
+    gb = sphere_gbuffer(size, dtype=torch.float32)
+    gn, gv, m = gb["normal"], gb["view"], gb["mask"]
+    npx = int(m.sum())
+    for order, lights in ((8, 0), (12, 256)):
+        shaders = {i: SphericalIFD(GGX(0.3), order, lights, interpolation=i).prefilter(city) for i in INTERPOLATIONS}
+        best = _interleaved_min({i: (lambda s=s: s(gn, gv, mask=m)) for i, s in shaders.items()})
+        row = ", ".join(f"{i} {best[i]:.3f} s ({npx / best[i] / 1e6:.2f} Mpx/s, {best[i] / best['linear']:.2f}x)" for i in INTERPOLATIONS)
+        print(f"order {order:2d} lights {lights:3d}: {row}", flush=True)
+
+
+def section_table(height=128, size=24, time_size=256, names=None):
+    print(f"\n== table: per map ({height}x{2 * height}) and option, rel RMSE vs quadrature on a {size}x{size} sphere "
+          f"(all / rims n.v<0.2 / rest), shading time on {time_size}x{time_size} float32 (min of 3) ==")
+    gb = sphere_gbuffer(size)
+    n, v, t, m = gb["normal"], gb["view"], gb["tangent"], gb["mask"]
+    nv = (n * v).sum(1, keepdim=True)
+    rim, rest = m & (nv < 0.2), m & (nv >= 0.2)
+    tg = sphere_gbuffer(time_size, dtype=torch.float32)
+    names = names or bundled_envmap_names()
+    cases = [("Lambert", Lambert(), 8), ("GGX 0.3", GGX(0.3), 12), ("GGX 0.3", GGX(0.3), 16),
+             ("aniso GGX (0.2,0.5)", AnisotropicGGX(0.2, 0.5), 12)]
+    shaders = [(c, b, o, SphericalIFD(b, o, 256)) for c, b, o in cases]
+    print(f"rims: {int(rim.sum())} of {int(m.sum())} pixels")
+    print(f"{'map':>10} {'BRDF':>20} {'order':>5} {'lookups':>9} {'all':>7} {'rims':>7} {'rest':>7} {'time s':>7}")
+    for name in names:
+        env = load_bundled_envmap(name, height, torch.float64)
+        for c, b, o, s in shaders:
+            ref = shade_reference(env, n, v, b, t, mask=m)
+            for interp in ("linear", "quadratic"):
+                s.interpolation = interp
+                s.prefilter(env)
+                out = s(n, v, t, mask=m)
+                tt = _interleaved_min({0: lambda: s(tg["normal"], tg["view"], tg["tangent"], mask=tg["mask"])}, 3)[0]
+                e = [rel_rmse(out, ref, k) * 100 for k in (m, rim, rest)]
+                print(f"{name:>10} {c:>20} {o:5d} {interp:>9} {e[0]:6.2f}% {e[1]:6.2f}% {e[2]:6.2f}% {tt:7.3f}", flush=True)
+
+
 def section_splitsum(size=512, acc_size=32, height=128):
     print(f"\n== split-sum vs IFD at equal time: GGX 0.3, f0 0.04; time on {size}^2, error on {acc_size}^2 ({height}x{2 * height} map, float64 ref) ==")
     brdf = GGX(0.3)
@@ -260,7 +379,7 @@ def section_splitsum(size=512, acc_size=32, height=128):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="64x128 maps only in the accuracy sweep")
-    ap.add_argument("--sections", default="speed,tables,accuracy,exactness,splitsum")
+    ap.add_argument("--sections", default="speed,tables,accuracy,exactness,lookups,table,splitsum")
     args = ap.parse_args()
     secs = args.sections.split(",")
     if "speed" in secs:
@@ -271,6 +390,10 @@ def main():
         section_accuracy(heights=(64,) if args.quick else (64, 128))
     if "exactness" in secs:
         section_exactness()
+    if "lookups" in secs:
+        section_lookups()
+    if "table" in secs:
+        section_table()
     if "splitsum" in secs:
         section_splitsum()
 
