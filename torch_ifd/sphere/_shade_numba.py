@@ -138,18 +138,23 @@ def _shade_pixel(p, n, v, t, aniso, pcoord, dirs, dir_of, sy, oy, sx, ox, atlas,
 # The lookup loops: r >= 0.5 and c >= 0.5 by construction of the padded atlas, and both stay one
 # texel inside its far edges, so truncation is floor and no clamping is needed.
 @numba.njit(inline="always", fastmath=True, error_model="numpy")
+def _cell(th, ph, dir_of, sy, oy, sx, ox, k):
+    """Atlas cell ``(r0, c0)`` of lookup ``k`` and the fractions ``(fr, fc)`` inside it."""
+    j = dir_of[k]
+    r = th[j] * sy[k] + oy[k]
+    c = ph[j] * sx[k] + ox[k]
+    r0 = int(r)
+    c0 = int(c)
+    return r0, c0, r - r0, c - c0
+
+
+@numba.njit(inline="always", fastmath=True, error_model="numpy")
 def _sum_linear(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2):
     acc0 = 0.0
     acc1 = 0.0
     acc2 = 0.0
     for k in range(dir_of.shape[0]):
-        j = dir_of[k]
-        r = th[j] * sy[k] + oy[k]
-        c = ph[j] * sx[k] + ox[k]
-        r0 = int(r)
-        c0 = int(c)
-        fr = r - r0
-        fc = c - c0
+        r0, c0, fr, fc = _cell(th, ph, dir_of, sy, oy, sx, ox, k)
         w00 = (1 - fr) * (1 - fc)
         w01 = (1 - fr) * fc
         w10 = fr * (1 - fc)
@@ -167,13 +172,7 @@ def _sum_quadratic(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2):
     acc1 = 0.0
     acc2 = 0.0
     for k in range(dir_of.shape[0]):
-        j = dir_of[k]
-        r = th[j] * sy[k] + oy[k]
-        c = ph[j] * sx[k] + ox[k]
-        r0 = int(r)
-        c0 = int(c)
-        fr = r - r0
-        fc = c - c0
+        r0, c0, fr, fc = _cell(th, ph, dir_of, sy, oy, sx, ox, k)
         # bilinear in lerp form (fewer operations than the four corner weights)
         qr = fr * (1 - fr)
         qc = fc * (1 - fc)
@@ -198,12 +197,8 @@ def _sum_cubic(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2):
     acc1 = 0.0
     acc2 = 0.0
     for k in range(dir_of.shape[0]):
-        j = dir_of[k]
-        r = th[j] * sy[k] + oy[k]
-        c = ph[j] * sx[k] + ox[k]
-        r0 = int(r)
-        c0 = int(c)
-        s0, s1, s2 = _hermite_lookup(atlas, r0, c0, r - r0, c - c0)
+        r0, c0, fr, fc = _cell(th, ph, dir_of, sy, oy, sx, ox, k)
+        s0, s1, s2 = _hermite_lookup(atlas, r0, c0, fr, fc)
         acc0 += g[0, k] * s0
         acc1 += g[c1, k] * s1
         acc2 += g[c2, k] * s2
