@@ -302,13 +302,20 @@ def section_table(height=128, size=24, time_size=256, names=None):
         env = load_bundled_envmap(name, height, torch.float64)
         for c, b, o, s in shaders:
             ref = shade_reference(env, n, v, b, t, mask=m)
+            envs = {}
             for interp in ("linear", "quadratic"):
                 s.interpolation = interp
-                s.prefilter(env)
-                out = s(n, v, t, mask=m)
-                tt = _interleaved_min({0: lambda: s(tg["normal"], tg["view"], tg["tangent"], mask=tg["mask"])}, 3)[0]
-                e = [rel_rmse(out, ref, k) * 100 for k in (m, rim, rest)]
-                print(f"{name:>10} {c:>20} {o:5d} {interp:>9} {e[0]:6.2f}% {e[1]:6.2f}% {e[2]:6.2f}% {tt:7.3f}", flush=True)
+                envs[interp] = s.prefilter(env).environment
+
+            def shade_with(interp, gbuf):
+                s._env = envs[interp]
+                return s(gbuf["normal"], gbuf["view"], gbuf["tangent"], mask=gbuf["mask"])
+
+            # both options timed in interleaved rounds, so that their ratio survives a changing load
+            times = _interleaved_min({i: (lambda i=i: shade_with(i, tg)) for i in envs}, 3)
+            for interp in envs:
+                e = [rel_rmse(shade_with(interp, gb), ref, k) * 100 for k in (m, rim, rest)]
+                print(f"{name:>10} {c:>20} {o:5d} {interp:>9} {e[0]:6.2f}% {e[1]:6.2f}% {e[2]:6.2f}% {times[interp]:7.3f}", flush=True)
 
 
 def section_splitsum(size=512, acc_size=32, height=128):
