@@ -56,8 +56,9 @@ PATCH = 8
 PATCH_STRIDE = 3
 #: standard deviation (pixels) of the Gaussian window that averages the local risk estimates
 SURE_WINDOW = 4.0
-#: IFD terms of the pilot's filter family
-PILOT_TERMS = 24
+#: IFD terms of the pilot's filter family (24 measured 0.06 dB better over 18 benchmark cases at
+#: 1.2x the time of the whole denoiser)
+PILOT_TERMS = 16
 #: the largest accepted ``strength`` (the noise level used is ``strength * sigma``)
 MAX_STRENGTH = 4.0
 #: halo (pixels) of the tiles: the pilot's reach (lookups and structure tensors, about 40 px), plus a
@@ -337,7 +338,7 @@ def denoise(
 
     Notes
     -----
-    See the module docstring for the three steps. Cost per pixel and channel: the pilot's ``2 × 24``
+    See the module docstring for the three steps. Cost per pixel and channel: the pilot's ``2 × 16``
     IFD lookups on two planes (image and probe), three 64-point transforms per patch on a stride-3
     grid, and a few separable blurs. Differentiable with respect to ``image``
     (the noise estimate and the guidance are treated as fixed).
