@@ -230,14 +230,20 @@ print(best)
 """
 
 
-def thread_timing(repeats: int, busy: bool):
+def thread_timing(repeats: int, busy: bool, wait_policy=None):
+    """Best wall time with 1 and 2 threads; ``wait_policy``: OMP_WAIT_POLICY of the children (None:
+    OpenMP's default, what a library user gets; the command line sets PASSIVE)."""
     hog = subprocess.Popen([sys.executable, "-c", "while True: pass"]) if busy else None
+    env = dict(os.environ)
+    env.pop("OMP_WAIT_POLICY", None)
+    if wait_policy:
+        env["OMP_WAIT_POLICY"] = wait_policy
     try:
         best = {1: float("inf"), 2: float("inf")}
         for _ in range(repeats):
             for n in (1, 2):
                 res = subprocess.run([sys.executable, "-c", THREAD_SCRIPT, str(n)], capture_output=True, text=True,
-                                     check=True, cwd=str(ROOT))
+                                     check=True, cwd=str(ROOT), env=env)
                 best[n] = min(best[n], float(res.stdout.split()[-1]))
         return best
     finally:
@@ -358,9 +364,10 @@ def extra_measurements(tmp, cases, args):
               f"torch-ifd denoise {t['ours']:.1f} s, NL-means script {t['nlm']:.1f} s, ratio {t['ours'] / t['nlm']:.2f}x")
     if args.threads:
         for busy in (False, True):
-            t = thread_timing(3, busy)
-            print(f"threads ({'beside one busy process' if busy else 'quiet'}): 1 thread {t[1]:.2f} s, "
-                  f"2 threads {t[2]:.2f} s, speed-up {t[1] / t[2]:.2f}x")
+            for policy in (None, "PASSIVE"):
+                t = thread_timing(3, busy, policy)
+                print(f"threads ({'beside one busy process' if busy else 'quiet'}, OMP_WAIT_POLICY "
+                      f"{policy or 'unset'}): 1 thread {t[1]:.2f} s, 2 threads {t[2]:.2f} s, speed-up {t[1] / t[2]:.2f}x")
     if args.clean:
         p_clean, p_jpeg, p_jpeg_ours = clean_check(tmp)
         print(f"\nclean 8-bit PNG: ours vs input {p_clean:.2f} dB; JPEG q95 vs original {p_jpeg:.2f} dB, "
