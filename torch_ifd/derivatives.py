@@ -162,7 +162,7 @@ def hessian(
     check_image(image, "image")
     g0, g1, g2 = gaussian_kernels1d(sigma, truncate, dtype=image.dtype)
     _check_border(border_type, image, g0.numel() // 2)
-    g0, g1, g2 = (k.to(image.device)[None] for k in (g0, g1, g2))
+    g0, g1, g2 = (k.to(image.device) for k in (g0, g1, g2))
     hxx = separable_filter(image, g2, g0, border_type=border_type)
     hxy = separable_filter(image, g1, g1, border_type=border_type)
     hyy = separable_filter(image, g0, g2, border_type=border_type)
@@ -201,18 +201,32 @@ def structure_tensor(
         ``(B, C', 3, H, W)`` with ``(J_xx, J_xy, J_yy)``; ``C' = 1`` if ``reduce_channels``.
     """
     check_image(image, "image")
-    g0, g1, _ = gaussian_kernels1d(sigma, truncate, dtype=image.dtype)
-    w0, _, _ = gaussian_kernels1d(rho, truncate, dtype=image.dtype)
+    # the kernels validate sigma, rho and truncate; their radius decides whether the border fits
+    g0 = gaussian_kernels1d(sigma, truncate, dtype=image.dtype)[0]
+    w0 = gaussian_kernels1d(rho, truncate, dtype=image.dtype)[0]
     _check_border(border_type, image, max(g0.numel(), w0.numel()) // 2)
-    g0, g1, w0 = (k.to(image.device)[None] for k in (g0, g1, w0))
-    fx = separable_filter(image, g1, g0, border_type=border_type)
-    fy = separable_filter(image, g0, g1, border_type=border_type)
+    fx, fy = gaussian_gradient(image, sigma, truncate, border_type)
     J = torch.stack((fx * fx, fx * fy, fy * fy), dim=2)  # (B, C, 3, H, W)
     if reduce_channels:
         J = J.sum(dim=1, keepdim=True)
     B, C = J.shape[:2]
-    J = separable_filter(J.flatten(1, 2), w0, w0, border_type=border_type)
+    J = gaussian_average(J.flatten(1, 2), rho, truncate, border_type)
     return J.view(B, C, 3, *image.shape[-2:])
+
+
+def gaussian_gradient(image: torch.Tensor, sigma: float, truncate: float,
+                      border_type: str) -> Tuple[torch.Tensor, torch.Tensor]:
+    """``(f_x, f_y)`` of ``G_sigma * f`` for every plane of ``(B, C, H, W)`` (the kernels of
+    :func:`gaussian_kernels1d`); the derivative step of :func:`structure_tensor`."""
+    g0, g1, _ = (k.to(image.device) for k in gaussian_kernels1d(sigma, truncate, dtype=image.dtype))
+    return (separable_filter(image, g1, g0, border_type=border_type),
+            separable_filter(image, g0, g1, border_type=border_type))
+
+
+def gaussian_average(x: torch.Tensor, rho: float, truncate: float, border_type: str) -> torch.Tensor:
+    """``G_rho * x`` for every plane of ``(B, C, H, W)``; the integration step of :func:`structure_tensor`."""
+    w0 = gaussian_kernels1d(rho, truncate, dtype=x.dtype)[0].to(x.device)
+    return separable_filter(x, w0, w0, border_type=border_type)
 
 
 def eigen2x2(tensor: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -27,7 +27,8 @@ from torch import nn
 from ._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor
 from ._separable import separable_filter
 from .decomposition_cache import FITTER_VERSIONS, PACKAGED_DECOMPOSITIONS, cached_decomposition, decomposition_file_name
-from .derivatives import eigen2x2, gaussian_kernels1d, hessian_decomposition_specs, ifd_hessian, structure_tensor
+from .derivatives import (eigen2x2, gaussian_average, gaussian_gradient, gaussian_kernels1d, hessian_decomposition_specs,
+                          ifd_hessian, structure_tensor)
 
 __all__ = [
     "anisotropic_smooth",
@@ -335,12 +336,8 @@ def _gradient_energy(image: torch.Tensor, sigma: float, rho: float, border_type:
     Equals ``J_xx + J_yy`` of :func:`torch_ifd.structure_tensor` (same kernels, truncated at 4
     sigmas) without forming the off-diagonal term: one averaged plane instead of three.
     """
-    g0, g1, _ = gaussian_kernels1d(sigma, 4.0, dtype=image.dtype)
-    w0, _, _ = gaussian_kernels1d(rho, 4.0, dtype=image.dtype)
-    g0, g1, w0 = (k.to(image.device) for k in (g0, g1, w0))
-    fx = separable_filter(image, g1, g0, border_type=border_type)
-    fy = separable_filter(image, g0, g1, border_type=border_type)
-    return separable_filter((fx * fx + fy * fy).sum(dim=1, keepdim=True), w0, w0, border_type=border_type)
+    fx, fy = gaussian_gradient(image, sigma, 4.0, border_type)
+    return gaussian_average((fx * fx + fy * fy).sum(dim=1, keepdim=True), rho, 4.0, border_type)
 
 
 def _tiles(n: int, tile: int, halo: int):

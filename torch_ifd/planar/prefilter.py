@@ -33,6 +33,7 @@ import torch
 
 from .._backends import is_compiling
 from .._checks import check_image, check_real
+from .._separable import separable_filter
 
 __all__ = [
     "TRUNCATE",
@@ -102,8 +103,6 @@ def reflect_pad(image: torch.Tensor, pad_h: int, pad_w: int) -> torch.Tensor:
 
 def _separable_blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
     """Blur ``(N, H, W)`` by a sampled Gaussian with two 1D correlations (reflect borders)."""
-    from .._separable import separable_filter
-
     k = gaussian_kernel1d(sigma, image.dtype, image.device)
     r = k.numel() // 2
     if r >= min(image.shape[-2:]):  # torch's reflect padding needs the kernel inside the image
