@@ -194,7 +194,87 @@ def test_bad_arguments_are_clear_errors(kwargs, exc, words):
 def test_bad_images_are_clear_errors():
     with pytest.raises(TypeError, match="image"):
         ifd.denoise(np.zeros((1, 1, 8, 8)))
-    with pytest.raises(TypeError, match="floating"):
-        ifd.denoise(torch.zeros(1, 1, 8, 8, dtype=torch.uint8))
+    with pytest.raises(TypeError, match="uint8"):
+        ifd.denoise(torch.zeros(1, 1, 8, 8, dtype=torch.int32))
+    with pytest.raises(ValueError, match=r"\(B, C, H, W\)"):
+        ifd.denoise(torch.zeros(8, 8, dtype=torch.uint8))
     with pytest.raises(ValueError, match="finite"):
         ifd.denoise(torch.full((1, 1, 8, 8), float("nan")))
+
+
+# ------------------------------------------------------------------------------------------------
+# integer images, out=, the hashed probe
+# ------------------------------------------------------------------------------------------------
+def _noisy_uint8(H, W, C, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    yy, xx = torch.meshgrid(torch.linspace(0, 1, H), torch.linspace(0, 1, W), indexing="ij")
+    clean = torch.stack([0.5 + 0.3 * torch.sin(6 * xx + c) * torch.cos(4 * yy) for c in range(C)])[None]
+    noisy = clean + 0.08 * torch.randn(clean.shape, generator=gen)
+    return (noisy.clamp(0, 1) * 255).round().to(torch.uint8)
+
+
+def _quantised(x, top=255.0, dtype=torch.uint8):
+    # the oracle: io.write_image's rounding of a floating result
+    return (x.to(torch.float64).clamp(0, 1) * top).round().to(dtype)
+
+
+def test_rademacher_probe_is_a_function_of_the_coordinates():
+    from torch_ifd.denoising import rademacher_probe
+
+    full = rademacher_probe(3, 3, (0, 96), (0, 80))
+    assert full.shape == (3, 1, 96, 80) and bool((full.abs() == 1).all())
+    assert abs(float(full.mean())) < 0.02  # balanced
+    # windows are cut from the same pattern, channels and seeds differ
+    assert torch.equal(rademacher_probe(3, 3, (37, 90), (5, 61)), full[..., 37:90, 5:61])
+    assert float((full[0] == full[1]).float().mean()) < 0.55
+    assert float((rademacher_probe(4, 3, (0, 96), (0, 80)) == full).float().mean()) < 0.55
+    # no visible structure: neighbouring pixels are uncorrelated
+    assert abs(float((full[..., 1:, :] * full[..., :-1, :]).mean())) < 0.03
+    assert abs(float((full[..., :, 1:] * full[..., :, :-1]).mean())) < 0.03
+
+
+def test_integer_noise_estimate_equals_the_floating_one():
+    from torch_ifd.denoising import _noise_level_blocks
+    from torch_ifd.smoothing import estimate_noise_sigma
+
+    img = _noisy_uint8(75, 62, 3)
+    ref = estimate_noise_sigma(img.to(torch.float32) / 255)
+    assert torch.equal(_noise_level_blocks(img, 255.0, rows=7), ref)  # several blocks, odd sizes
+
+
+@pytest.mark.parametrize("C", [1, 3])
+def test_uint8_image_equals_the_floating_result_rounded(C):
+    img = _noisy_uint8(150, 170, C, seed=C)
+    as_float = img.to(torch.float32) / 255
+    for tile in (None, 96):  # untiled, and tiled with the halo crossing tiles
+        got = ifd.denoise(img, tile_size=tile)
+        assert got.dtype == torch.uint8 and got.shape == img.shape
+        assert torch.equal(got, _quantised(ifd.denoise(as_float, tile_size=tile))), tile
+
+
+def test_uint16_image_and_out_view_with_alpha_left_alone():
+    # an (H, W, 4) array as the CLI holds it: colour denoised in place of the output's colour, alpha kept
+    rgba = torch.from_numpy(np.random.default_rng(0).integers(0, 65536, (40, 50, 4), dtype=np.uint16))
+    out = rgba.clone()
+    colour_in = rgba[..., :3].permute(2, 0, 1)[None]
+    colour_out = out[..., :3].permute(2, 0, 1)[None]
+    got = ifd.denoise(colour_in, sigma=0.1, out=colour_out)
+    assert got is colour_out and got.dtype == torch.uint16
+    assert torch.equal(out[..., 3], rgba[..., 3])
+    ref = _quantised(ifd.denoise(colour_in.to(torch.float32) / 65535, sigma=0.1), 65535.0, torch.uint16)
+    assert torch.equal(colour_out, ref)
+    # a floating image into an integer output, and strength 0 copies
+    f = colour_in.to(torch.float32) / 65535
+    o8 = torch.empty(colour_in.shape, dtype=torch.uint8)
+    ifd.denoise(f, strength=0, out=o8)
+    assert torch.equal(o8, _quantised(f))
+
+
+def test_out_argument_errors():
+    img = torch.rand(1, 1, 16, 16)
+    with pytest.raises(ValueError, match=r"out must have the image's shape \(1, 1, 16, 16\)"):
+        ifd.denoise(img, out=torch.empty(1, 1, 16, 15))
+    with pytest.raises(TypeError, match="out must be a floating, uint8 or uint16"):
+        ifd.denoise(img, out=torch.empty(1, 1, 16, 16, dtype=torch.int64))
+    with pytest.raises(TypeError, match="out must be a tensor"):
+        ifd.denoise(img, out=np.empty((1, 1, 16, 16)))

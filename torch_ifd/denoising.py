@@ -47,7 +47,7 @@ from torch import nn
 from ._checks import check_image, check_int, check_real
 
 __all__ = ["denoise", "Denoiser", "opponent_matrix", "to_opponent", "from_opponent", "wiener_dct", "steered_pilot",
-           "sure_blend"]
+           "sure_blend", "rademacher_probe"]
 
 #: side of the DCT patches of the Wiener step (pixels)
 PATCH = 8
@@ -279,30 +279,144 @@ def _denoise_planes(planes: torch.Tensor, sigma: torch.Tensor, probe: torch.Tens
     return sure_blend(planes, pilot, div_pilot, wiener, div_wiener, sigma)
 
 
-def _probe(planes: torch.Tensor, planes_per_image: int, seed: int) -> torch.Tensor:
-    """±1 probe of the planes: the same pattern for every image of a batch (results do not depend on
-    the batch) and one pattern for a whole image (tiles see what an untiled pass sees)."""
-    g = torch.Generator().manual_seed(seed)
-    one = torch.randint(0, 2, (planes_per_image, *planes.shape[1:]), generator=g) * 2 - 1
-    return one.repeat(planes.shape[0] // planes_per_image, 1, 1, 1).to(planes)
+_MASK32 = 0xFFFFFFFF
 
 
-def _denoise_tiled(planes, sigma, tile_size, probe):
-    from .smoothing import map_tiles
-
-    H, W = planes.shape[-2:]
-    if tile_size is None or (H <= tile_size and W <= tile_size):
-        return _denoise_planes(planes, sigma, probe)
-    tile_size = -(-tile_size // TILE_ALIGN) * TILE_ALIGN
-    return map_tiles(lambda tile, p: _denoise_planes(tile, sigma, p), planes, (probe,), tile_size, TILE_HALO)
+def _mul32(h: torch.Tensor, c: int) -> torch.Tensor:
+    """``(h * c) mod 2**32`` for int64 ``h`` holding 32-bit values, in 16-bit halves so no product
+    reaches ``2**63`` (signed overflow is undefined in the kernels underneath)."""
+    return (h * (c & 0xFFFF) + (((h * (c >> 16)) & 0xFFFF) << 16)) & _MASK32
 
 
-def _noise_level(image: torch.Tensor, sigma) -> torch.Tensor:
+def _mix32(h):
+    """MurmurHash3's 32-bit finaliser (an int or an int64 tensor of 32-bit values): every input bit
+    flips each output bit with probability about 1/2."""
+    if isinstance(h, int):
+        return int(_mix32(torch.tensor(h & _MASK32, dtype=torch.int64)))
+    h = h ^ (h >> 16)
+    h = _mul32(h, 0x85EBCA6B)
+    h = h ^ (h >> 13)
+    h = _mul32(h, 0xC2B2AE35)
+    return h ^ (h >> 16)
+
+
+def rademacher_probe(seed: int, channels: int, rows: Tuple[int, int], cols: Tuple[int, int],
+                     dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
+    r"""A ±1 pattern ``(channels, 1, h, w)`` that is a fixed function of (seed, channel, row, column).
+
+    The risk estimate's probe, made by hashing each pixel's coordinates (MurmurHash3's finaliser)
+    rather than drawn from a generator, so any window of it costs only its own pixels: tiles of a
+    huge image, or the images of a batch, see exactly the pattern an untiled pass sees.
+
+    Parameters
+    ----------
+    seed : int
+        Pattern seed.
+    channels : int
+        Number of planes (each its own pattern).
+    rows, cols : (int, int)
+        Half-open ranges ``[start, stop)`` of image coordinates.
+
+    Examples
+    --------
+    >>> p = rademacher_probe(0, 1, (0, 64), (0, 64))
+    >>> bool((p.abs() == 1).all()), abs(float(p.mean())) < 0.1
+    (True, True)
+    >>> bool((rademacher_probe(0, 1, (16, 32), (8, 40)) == p[..., 16:32, 8:40]).all())
+    True
+    """
+    key = _mix32(_mix32(seed & _MASK32) ^ ((seed >> 32) & _MASK32))
+    y = torch.arange(*rows, dtype=torch.int64, device=device)
+    x = torch.arange(*cols, dtype=torch.int64, device=device)
+    c = torch.arange(channels, dtype=torch.int64, device=device)
+    h = _mix32(c ^ key)[:, None] ^ (y & _MASK32)[None, :]
+    h = _mix32(_mix32(h)[:, :, None] ^ (x & _MASK32)[None, None, :])
+    return (1 - 2 * (h & 1)).to(dtype)[:, None]
+
+
+#: integer sample types :func:`denoise` reads and writes, and their full-scale values
+_INTEGER_TOPS = {torch.uint8: 255.0, torch.uint16: 65535.0}
+
+
+def _integer_top(x: torch.Tensor, name: str) -> Optional[float]:
+    """Full-scale value of an integer image (None for a floating one); TypeError for other types."""
+    if x.is_floating_point():
+        return None
+    if x.dtype not in _INTEGER_TOPS:
+        raise TypeError(f"{name} must be a floating, uint8 or uint16 tensor, got dtype {x.dtype}")
+    return _INTEGER_TOPS[x.dtype]
+
+
+def _noise_level_blocks(image: torch.Tensor, top: float, rows: int = 512) -> torch.Tensor:
+    """:func:`~torch_ifd.smoothing.estimate_noise_sigma` of ``image / top`` (float32, as
+    :func:`~torch_ifd.io.read_image` scales it) for an integer image, converted in blocks of rows:
+    the same values and the same median, with float32 wavelet coefficients at a quarter of the
+    image's size as the only full-size buffer."""
+    B, C, H, W = image.shape
+    H2, W2 = H // 2, W // 2
+    hh = torch.empty(B, C, H2, W2, dtype=torch.float32, device=image.device)
+    for r in range(0, H2, rows):
+        x = image[..., 2 * r: 2 * min(H2, r + rows), : 2 * W2].to(torch.float32) / top
+        hh[:, :, r: r + rows] = 0.5 * (x[..., 0::2, 0::2] - x[..., 0::2, 1::2] - x[..., 1::2, 0::2] + x[..., 1::2, 1::2])
+    mad = hh.abs_().flatten(2).median(dim=-1).values
+    return (mad / 0.6745).mean(dim=1)
+
+
+def _noise_level(image: torch.Tensor, sigma, top: Optional[float]) -> torch.Tensor:
     from .smoothing import _noise_levels
 
     if sigma is None and min(image.shape[-2:]) < 2:
         raise ValueError(f"image must be at least 2x2 to estimate its noise, got {tuple(image.shape[-2:])}")
-    return _noise_levels(sigma, image, name="sigma", allow_zero=True)
+    if sigma is None and top is not None:
+        return _noise_level_blocks(image, top)
+    like = image if top is None else image[:1, :1, :1, :1].to(torch.float32)
+    return _noise_levels(sigma, like.expand(image.shape[0], -1, -1, -1), name="sigma", allow_zero=True)
+
+
+def _check_out(out: Optional[torch.Tensor], image: torch.Tensor) -> Optional[float]:
+    """Full-scale value of ``out`` (None: floating); errors name ``out``."""
+    if not isinstance(out, torch.Tensor):
+        raise TypeError(f"out must be a tensor, got {type(out).__name__}")
+    if tuple(out.shape) != tuple(image.shape):
+        raise ValueError(f"out must have the image's shape {tuple(image.shape)}, got {tuple(out.shape)}")
+    if out.device != image.device:
+        raise ValueError(f"out must be on the image's device {image.device}, got {out.device}")
+    return _integer_top(out, "out")
+
+
+def _store(out: torch.Tensor, where, value: torch.Tensor, top: Optional[float]) -> None:
+    """Write ``value`` (floating, [0, 1] scale) into ``out[where]``; integer outputs are clipped and
+    rounded in float64 like :func:`torch_ifd.io.write_image`."""
+    if top is None:
+        out[where] = value
+    else:
+        out[where] = value.to(torch.float64).clamp_(0.0, 1.0).mul_(top).round_().to(out.dtype)
+
+
+def _denoise_windows(image, out, noise, tile_size, seed, top, out_top):
+    """Denoise ``image`` into ``out`` tile by tile: each haloed window is converted (integer samples
+    to ``[0, 1]``, RGB to opponent), denoised with its own window of the hashed probe, converted
+    back and its core stored. Only one window's planes are ever in floating point."""
+    from .smoothing import _tiles
+
+    B, C, H, W = image.shape
+    dtype = torch.float32 if top is not None else image.dtype
+    sigma_planes = noise.to(dtype).clamp_min(1e-6).repeat_interleave(C)
+    if tile_size is None or (H <= tile_size and W <= tile_size):
+        rows, cols = [(0, H, 0, H)], [(0, W, 0, W)]
+    else:
+        tile_size = -(-tile_size // TILE_ALIGN) * TILE_ALIGN
+        rows, cols = _tiles(H, tile_size, TILE_HALO), _tiles(W, tile_size, TILE_HALO)
+    for r0, r1, rr0, rr1 in rows:
+        for c0, c1, cc0, cc1 in cols:
+            x = image[..., rr0:rr1, cc0:cc1]
+            x = x if top is None else x.to(dtype) / top
+            planes = (to_opponent(x) if C == 3 else x).reshape(B * C, 1, rr1 - rr0, cc1 - cc0)
+            probe = rademacher_probe(seed, C, (rr0, rr1), (cc0, cc1), dtype, x.device).repeat(B, 1, 1, 1)
+            den = _denoise_planes(planes, sigma_planes, probe).reshape(B, C, rr1 - rr0, cc1 - cc0)
+            den = den[..., r0 - rr0: r1 - rr0, c0 - cc0: c1 - cc0]
+            _store(out, (..., slice(r0, r1), slice(c0, c1)), from_opponent(den) if C == 3 else den, out_top)
+    return out
 
 
 def denoise(
@@ -311,57 +425,82 @@ def denoise(
     strength: float = 1.0,
     tile_size: Optional[int] = 768,
     seed: int = 0,
+    out: Optional[torch.Tensor] = None,
 ) -> torch.Tensor:
     r"""Remove white Gaussian noise from an image (IFD-steered pilot, DCT Wiener refinement, SURE blend).
 
     Parameters
     ----------
     image : Tensor
-        ``(B, C, H, W)`` floating image, values nominally in ``[0, 1]`` (``sigma`` is in the same
-        units). ``C = 3`` is taken as RGB and denoised in an opponent colour space; any other
-        channel count is denoised channel by channel.
+        ``(B, C, H, W)`` image: floating, values nominally in ``[0, 1]`` (``sigma`` is in the same
+        units), or ``uint8``/``uint16`` samples, read as fractions of 255/65535 (and processed in
+        float32). ``C = 3`` is taken as RGB and denoised in an opponent colour space; any other
+        channel count is denoised channel by channel. Views (e.g. the colour channels of an
+        ``(H, W, 4)`` array, permuted) are read without a copy.
     sigma : float or Tensor, optional
-        Noise standard deviation (a float, or a ``(B,)`` tensor). Estimated per image from the finest
-        diagonal wavelet coefficients (:func:`torch_ifd.smoothing.estimate_noise_sigma`) when omitted.
+        Noise standard deviation in ``[0, 1]`` units (a float, or a ``(B,)`` tensor). Estimated per
+        image from the finest diagonal wavelet coefficients
+        (:func:`torch_ifd.smoothing.estimate_noise_sigma`) when omitted.
     strength : float
         Multiplier of the noise level the filters assume, in ``[0, 4]``: above 1 smooths more, below 1
         keeps more detail (and more noise); 0 returns the input unchanged.
     tile_size : int or None
         Process images larger than this in overlapping tiles to bound memory (None: never).
     seed : int
-        Seed of the Rademacher probe of the risk estimate (results are deterministic for a seed).
+        Seed of the Rademacher probe of the risk estimate (:func:`rademacher_probe`; results are
+        deterministic for a seed).
+    out : Tensor, optional
+        Where to write the result: the image's shape, floating or ``uint8``/``uint16`` (rounded,
+        clipped to the full scale), any strides. Default: a new tensor of the image's dtype.
 
     Returns
     -------
     Tensor
-        ``(B, C, H, W)``, same dtype and device. Not clipped.
+        ``(B, C, H, W)``, ``out`` or a new tensor of the image's dtype and device. Floating results
+        are not clipped.
 
     Notes
     -----
     See the module docstring for the three steps. Cost per pixel and channel: the pilot's ``2 × 16``
     IFD lookups on two planes (image and probe), three 64-point transforms per patch on a stride-3
-    grid, and a few separable blurs. Differentiable with respect to ``image``
+    grid, and a few separable blurs. Differentiable with respect to a floating ``image``
     (the noise estimate and the guidance are treated as fixed).
+
+    **Memory.** Tiles are converted to floating point one at a time, so beyond the input and the
+    output the peak is one tile's working set (about 0.5 GB at ``tile_size = 768``, whatever the
+    image size). With integer input and output, a 16384² gray image needs 0.5 GB for each of them.
 
     Examples
     --------
     >>> noisy = (torch.rand(1, 3, 64, 64) * 0.1 + 0.45)
     >>> denoise(noisy, sigma=0.03).shape
     torch.Size([1, 3, 64, 64])
+    >>> denoise((noisy * 255).round().to(torch.uint8), sigma=0.03).dtype
+    torch.uint8
     """
-    check_image(image, "image", finite=True)
+    from ._checks import check_tensor
+
+    check_tensor(image, "image")
+    top = _integer_top(image, "image")
+    if top is None:
+        check_image(image, "image", finite=True)
+    elif image.dim() != 4 or min(image.shape) < 1:
+        raise ValueError(f"image must have shape (B, C, H, W) and not be empty, got shape {tuple(image.shape)}")
     strength = check_real(strength, "strength", minimum=0.0, maximum=MAX_STRENGTH)
     if tile_size is not None:
         tile_size = check_int(tile_size, "tile_size", minimum=64)
     seed = check_int(seed, "seed")
-    noise = _noise_level(image, sigma) * strength
+    out_top = top if out is None else _check_out(out, image)
+    if out is None:
+        out = torch.empty_like(image, memory_format=torch.contiguous_format)
+    noise = _noise_level(image, sigma, top) * strength
     if strength == 0.0 or not bool((noise > 0).any()):
-        return image.clone()
-    B, C, H, W = image.shape
-    planes = to_opponent(image).reshape(B * C, 1, H, W)
-    sigma_planes = noise.clamp_min(1e-6).repeat_interleave(C)
-    out = _denoise_tiled(planes, sigma_planes, tile_size, _probe(planes, C, seed))
-    return from_opponent(out.reshape(B, C, H, W))
+        if out_top == top:
+            out.copy_(image)
+        else:
+            _store(out, (...,), image if top is None else image.to(torch.float32) / top, out_top)
+        return out
+    return _denoise_windows(image, out, noise, tile_size, seed, top, out_top)
 
 
 class Denoiser(nn.Module):
