@@ -482,3 +482,37 @@ def test_openmp_threads_sleep_unless_the_user_chose(preset):
             "print(os.environ.get('OMP_WAIT_POLICY'), 'torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout.split()
     assert out == [preset or "PASSIVE", "False"]
+
+
+def test_batch_overlapping_reads_and_writes_gives_each_image_its_own_result(tmp_path, capsys, monkeypatch):
+    # oracle: the Python function on each image alone, rounded as write_image rounds; the batch reads
+    # ahead and writes behind in threads, and a write that fails (a full disk, say) stops nothing
+    import torch_ifd
+    from torch_ifd import cli, io
+
+    real_write = io.write_image_array
+
+    def failing_write(path, *a, **k):
+        if path.name == "2.png":
+            raise OSError(f"cannot write '{path}': No space left on device")
+        return real_write(path, *a, **k)
+
+    monkeypatch.setattr(io, "write_image_array", failing_write)
+
+    folder = tmp_path / "in"
+    folder.mkdir()
+    images = {f"{k}.png": _img(C=c, seed=k, H=36 + 4 * k, W=44) for k, c in enumerate((3, 1, 3, 3))}
+    for name, im in images.items():
+        write_image(folder / name, im)
+    for read_ahead in (cli.READ_AHEAD_SAMPLES, 0):  # threads overlapping, and one image at a time
+        monkeypatch.setattr(cli, "READ_AHEAD_SAMPLES", read_ahead)
+        code, _, err = _run(capsys, "denoise", folder, "-o", tmp_path / "out", "-q", "--overwrite")
+        assert code == 1
+        errors = err.strip().splitlines()
+        assert len(errors) == 1 and "2.png" in errors[0] and "nothing written" in errors[0], err
+        assert not (tmp_path / "out" / "2.png").exists()
+        for name in ("0.png", "1.png", "3.png"):
+            x, _ = read_image(folder / name)
+            ref = (torch_ifd.denoise(x).double().clamp(0, 1) * 255).round() / 255
+            got, _ = read_image(tmp_path / "out" / name, dtype=torch.float64)
+            assert torch.equal(got, ref), (name, read_ahead)

@@ -338,19 +338,25 @@ def _prepare_folders(pairs: List[Tuple[Path, Path]], create: bool) -> None:
 
 @contextmanager
 def _notes():
-    """Print torch_ifd.io's conversion/metadata notices as one line each on stderr."""
+    """Print torch_ifd.io's conversion/metadata notices as one line each on stderr, as they come.
+
+    The notices may come from the batch's reading and writing threads: the handler is installed
+    (and removed) on the main thread, around the whole batch, and only called from the others.
+    """
     from .io import ImageNotice
 
-    with warnings.catch_warnings(record=True) as caught:
+    with warnings.catch_warnings():
         warnings.simplefilter("always", ImageNotice)
-        try:
-            yield
-        finally:
-            for w in caught:
-                if issubclass(w.category, ImageNotice):
-                    print(f"{PROG}: note: {' '.join(str(w.message).split())}", file=sys.stderr)
-                else:
-                    warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+        show_other = warnings.showwarning
+
+        def show(message, category, filename, lineno, file=None, line=None):
+            if issubclass(category, ImageNotice):
+                print(f"{PROG}: note: {' '.join(str(message).split())}", file=sys.stderr)
+            else:
+                show_other(message, category, filename, lineno, file, line)
+
+        warnings.showwarning = show
+        yield
 
 
 # ------------------------------------------------------------------------------------------------
@@ -387,33 +393,76 @@ def _load_mask(path: str, args, device):
     return m.to(device)
 
 
-def _denoise_one(src: Path, dst: Path, args, mask, device) -> None:
-    import torch
+#: an image whose header declares more samples than this (pixels x colour planes) is not read
+#: ahead of its turn, and waits for the previous output to be written: memory holds one big image
+READ_AHEAD_SAMPLES = 48 * 2**20
+_SAMPLE_TYPES = {8: "uint8", 16: "uint16", 32: "float32"}
+_FULL_SCALE = {8: 255.0, 16: 65535.0, 32: 1.0}
 
-    from .io import read_image, write_image
 
-    with _notes():
-        image, info = read_image(src, max_pixels=_max_pixels(args))
-    colour = image[:, : 3 if info.channels >= 3 else 1]
-    if mask is not None and tuple(mask.shape[-2:]) != tuple(image.shape[-2:]):
-        raise ValueError(
-            f"--mask is {mask.shape[-1]}x{mask.shape[-2]} but '{src}' is {image.shape[-1]}x{image.shape[-2]} (W x H)"
-        )
-    with torch.no_grad():
-        out = _smooth(colour.to(device), args, mask=mask).cpu()
-    if info.channels in (2, 4):  # alpha is passed through untouched
-        out = torch.cat([out, image[:, -1:]], dim=1)
-    bits = info.bit_depth
+def _output_bits(src: Path, dst: Path, info) -> int:
+    """Sample depth written to ``dst``: the input's, where the format can store it."""
     ext = dst.suffix.lower()
     if ext in (".jpg", ".jpeg"):
-        bits = 8
-        if out.shape[1] in (2, 4):
+        if info.channels in (2, 4):
             raise ValueError(f"'{src}' has an alpha channel, which JPEG '{dst}' cannot store; write .png or .tif")
-    elif ext == ".png" and bits == 32:
-        bits = 16
+        return 8
+    return 16 if ext == ".png" and info.bit_depth == 32 else info.bit_depth
+
+
+def _read_input(src: Path, args):
+    from .io import read_image_array
+
+    return read_image_array(src, max_pixels=_max_pixels(args))
+
+
+def _denoise_array(src: Path, dst: Path, arr, info, args, mask, device):
+    """Denoise the stored samples ``arr`` (H, W, C) into a new array of the output's sample type.
+
+    Integer images go to :func:`torch_ifd.denoise` as integer tensors (views, no floating copy of
+    the image: it converts tile by tile); alpha is copied. With ``--mask`` the image is blended in
+    floating point.
+    """
+    import numpy as np
+    import torch
+
+    from .denoising import _store, denoise
+
+    if mask is not None and tuple(mask.shape[-2:]) != tuple(arr.shape[:2]):
+        raise ValueError(
+            f"--mask is {mask.shape[-1]}x{mask.shape[-2]} but '{src}' is {arr.shape[1]}x{arr.shape[0]} (W x H)"
+        )
+    bits = _output_bits(src, dst, info)
+    colour = 3 if info.channels >= 3 else 1
+    if not arr.flags.writeable:  # torch.from_numpy warns on read-only arrays
+        arr = arr.copy()
+    out = np.empty(arr.shape, dtype=_SAMPLE_TYPES[bits])
+    samples, out_t = torch.from_numpy(arr), torch.from_numpy(out)
+    if info.channels in (2, 4):  # alpha is passed through untouched (rescaled if the depth changes)
+        if bits == info.bit_depth:
+            out[..., -1] = arr[..., -1]
+        else:
+            alpha = samples[..., -1].to(torch.float32) / _FULL_SCALE[info.bit_depth]
+            _store(out_t, (..., -1), alpha, _FULL_SCALE[bits] if bits != 32 else None)
+    image = samples[..., :colour].permute(2, 0, 1)[None].to(device)
+    target = out_t[..., :colour].permute(2, 0, 1)[None]
+    result = target if device.type == "cpu" else torch.empty(target.shape, dtype=target.dtype, device=device)
+    with torch.no_grad():
+        if mask is None:
+            denoise(image, sigma=args.noise, strength=args.strength, out=result)
+        else:
+            x = image.to(torch.float32) / _FULL_SCALE[info.bit_depth]
+            _store(result, (...,), _smooth(x, args, mask=mask), _FULL_SCALE[bits] if bits != 32 else None)
+    if result is not target:
+        target.copy_(result)
+    return out
+
+
+def _write_output(dst: Path, out, info, args) -> None:
+    from .io import write_image_array
+
     dst.parent.mkdir(parents=True, exist_ok=True)  # --recursive sub-folders (the top one was checked)
-    with _notes():
-        write_image(dst, out.clamp(0, 1) if bits != 32 else out, bit_depth=bits, overwrite=args.overwrite, info=info)
+    write_image_array(dst, out, overwrite=args.overwrite, info=info)
 
 
 def _demo_image():
@@ -488,24 +537,59 @@ def _plan_denoise(args) -> Tuple[List[Tuple[Path, Path]], bool]:
 
 
 def _denoise_pairs(pairs: List[Tuple[Path, Path]], args, mask, device, who: str = "") -> List[Path]:
-    """Denoise every pair, a failing file reported on one line (prefixed ``who``); returns the inputs that failed."""
+    """Denoise every pair, a failing file reported on one line (prefixed ``who``); returns the inputs that failed.
+
+    The next image is read, and the last result written, in two helper threads while the current
+    image is denoised (Pillow's and zlib's codecs release the GIL): on a folder of photos the
+    files' decoding and encoding, about a fifth of the work, then overlap the filtering.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
     iterator = pairs
     if not args.quiet and len(pairs) > 1 and sys.stderr.isatty():  # no '\r' progress lines in logs
         from tqdm import tqdm
 
         iterator = tqdm(pairs, desc=f"denoise{' (' + who + ')' if who else ''}", unit="image", file=sys.stderr)
     failed: List[Path] = []
-    for src, dst in iterator:
-        try:
-            _denoise_one(src, dst, args, mask, device)
-        except KeyboardInterrupt:
-            raise
-        except Exception as e:  # one bad file must not end the batch: report it on one line and go on
-            failed.append(src)
-            text = str(e)
-            if str(src) not in text:
-                text = f"'{src}': {type(e).__name__}: {text}"
-            _print_error(f"{who + ': ' if who else ''}{text}; nothing written for it")
+
+    def report(src: Path, e: Exception) -> None:  # one bad file must not end the batch: say so and go on
+        failed.append(src)
+        text = str(e)
+        if str(src) not in text:
+            text = f"'{src}': {type(e).__name__}: {text}"
+        _print_error(f"{who + ': ' if who else ''}{text}; nothing written for it")
+
+    def finish(pending) -> None:
+        if pending is not None:
+            try:
+                pending[1].result()
+            except Exception as e:
+                report(pending[0], e)
+
+    with _notes(), ThreadPoolExecutor(1, thread_name_prefix="torch-ifd-read") as reader, \
+            ThreadPoolExecutor(1, thread_name_prefix="torch-ifd-write") as writer:
+        ahead = {}
+        writing = None
+        for i, (src, dst) in enumerate(iterator):
+            if i + 1 < len(pairs) and _header_cost(pairs[i + 1][0]) <= READ_AHEAD_SAMPLES:
+                ahead[i + 1] = reader.submit(_read_input, pairs[i + 1][0], args)
+            try:
+                if i in ahead:
+                    arr, info = ahead.pop(i).result()
+                else:  # a big image: the previous output leaves memory before it comes in
+                    finish(writing)
+                    writing = None
+                    arr, info = _read_input(src, args)
+                out = _denoise_array(src, dst, arr, info, args, mask, device)
+            except Exception as e:
+                report(src, e)
+                continue
+            finally:
+                arr = None
+            finish(writing)
+            writing = (src, writer.submit(_write_output, dst, out, info, args))
+            out = None
+        finish(writing)
     return failed
 
 

@@ -40,6 +40,7 @@ import math
 from functools import lru_cache
 from typing import Optional, Tuple, Union
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -279,25 +280,16 @@ def _denoise_planes(planes: torch.Tensor, sigma: torch.Tensor, probe: torch.Tens
     return sure_blend(planes, pilot, div_pilot, wiener, div_wiener, sigma)
 
 
-_MASK32 = 0xFFFFFFFF
-
-
-def _mul32(h: torch.Tensor, c: int) -> torch.Tensor:
-    """``(h * c) mod 2**32`` for int64 ``h`` holding 32-bit values, in 16-bit halves so no product
-    reaches ``2**63`` (signed overflow is undefined in the kernels underneath)."""
-    return (h * (c & 0xFFFF) + (((h * (c >> 16)) & 0xFFFF) << 16)) & _MASK32
-
-
-def _mix32(h):
-    """MurmurHash3's 32-bit finaliser (an int or an int64 tensor of 32-bit values): every input bit
+def _mix32(h: np.ndarray) -> np.ndarray:
+    """MurmurHash3's 32-bit finaliser, in place on a uint32 array (numpy's uint32 arithmetic wraps
+    modulo 2**32 by definition, torch's signed int64 would need split products): every input bit
     flips each output bit with probability about 1/2."""
-    if isinstance(h, int):
-        return int(_mix32(torch.tensor(h & _MASK32, dtype=torch.int64)))
-    h = h ^ (h >> 16)
-    h = _mul32(h, 0x85EBCA6B)
-    h = h ^ (h >> 13)
-    h = _mul32(h, 0xC2B2AE35)
-    return h ^ (h >> 16)
+    h ^= h >> np.uint32(16)
+    h *= np.uint32(0x85EBCA6B)
+    h ^= h >> np.uint32(13)
+    h *= np.uint32(0xC2B2AE35)
+    h ^= h >> np.uint32(16)
+    return h
 
 
 def rademacher_probe(seed: int, channels: int, rows: Tuple[int, int], cols: Tuple[int, int],
@@ -325,13 +317,16 @@ def rademacher_probe(seed: int, channels: int, rows: Tuple[int, int], cols: Tupl
     >>> bool((rademacher_probe(0, 1, (16, 32), (8, 40)) == p[..., 16:32, 8:40]).all())
     True
     """
-    key = _mix32(_mix32(seed & _MASK32) ^ ((seed >> 32) & _MASK32))
-    y = torch.arange(*rows, dtype=torch.int64, device=device)
-    x = torch.arange(*cols, dtype=torch.int64, device=device)
-    c = torch.arange(channels, dtype=torch.int64, device=device)
-    h = _mix32(c ^ key)[:, None] ^ (y & _MASK32)[None, :]
-    h = _mix32(_mix32(h)[:, :, None] ^ (x & _MASK32)[None, None, :])
-    return (1 - 2 * (h & 1)).to(dtype)[:, None]
+    if min(rows[1] - rows[0], cols[1] - cols[0], channels) < 0 or min(rows[0], cols[0]) < 0:
+        raise ValueError(f"rows and cols must be ranges of non-negative coordinates, got {rows} and {cols}")
+    words = np.array([seed & 0xFFFFFFFF, (seed >> 32) & 0xFFFFFFFF], dtype=np.uint32)
+    key = _mix32(_mix32(words[:1]) ^ words[1:])
+    y = np.arange(*rows, dtype=np.uint64).astype(np.uint32)
+    x = np.arange(*cols, dtype=np.uint64).astype(np.uint32)
+    h = _mix32(np.arange(channels, dtype=np.uint32) ^ key)[:, None] ^ y[None, :]
+    h = _mix32(_mix32(h)[:, :, None] ^ x[None, None, :])
+    signs = np.subtract(1, 2 * (h & np.uint32(1)).astype(np.int8), dtype=np.int8)
+    return torch.from_numpy(signs).to(dtype=dtype, device=device)[:, None]
 
 
 #: integer sample types :func:`denoise` reads and writes, and their full-scale values

@@ -53,7 +53,9 @@ __all__ = [
     "ImageNotice",
     "ImageReadError",
     "read_image",
+    "read_image_array",
     "write_image",
+    "write_image_array",
     "SUPPORTED_EXTENSIONS",
     "DEFAULT_MAX_PIXELS",
     "is_image_path",
@@ -360,6 +362,66 @@ def _read_tiff(path: Path, max_pixels: Optional[int]):
     return arr, dict(mode=mode, dpi=dpi, text=(), icc_profile=icc, exif=None, orientation=orientation)
 
 
+def read_image_array(path: PathLike, max_pixels: Optional[int] = DEFAULT_MAX_PIXELS) -> Tuple[np.ndarray, ImageInfo]:
+    """Read an image file's samples as stored, upright, with its metadata: ``(H, W, C)`` numpy.
+
+    What :func:`read_image` reads, before the conversion to a floating tensor: ``uint8`` (8-bit),
+    ``uint16`` (16-bit) or ``float32`` (float TIFF) samples, one byte or two per sample instead of
+    four, which is what a huge image should be held in (:func:`torch_ifd.denoise` reads integer
+    tensors tile by tile).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        A ``.png``, ``.jpg``/``.jpeg`` or ``.tif``/``.tiff`` file.
+    max_pixels : int or None
+        Refuse files whose header declares more than this many pixels (width x height), before
+        decoding; ``None`` removes the limit.
+
+    Returns
+    -------
+    array : numpy.ndarray
+        ``(H, W, C)``, ``C`` in {1, 2, 3, 4}, C-contiguous. EXIF orientation is applied.
+    info : ImageInfo
+        As for :func:`read_image`.
+
+    Raises
+    ------
+    As :func:`read_image`.
+    """
+    path = Path(path)
+    fmt = _format_of(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such image file: '{path}'")
+    try:
+        if fmt == "tiff":
+            arr, meta = _read_tiff(path, max_pixels)
+        elif fmt == "png" and _png_bit_depth(path) == 16:
+            arr, meta = _read_png16(path, max_pixels)
+        else:
+            arr, meta = _read_pillow(path, max_pixels, fmt)
+    except ImageReadError as e:
+        raise ImageReadError(f"cannot read image '{path}': {e}") from None
+    except (MemoryError, Exception) as e:  # noqa: B014 - decoders raise many types (OSError, png.Error, ...)
+        # one message for every decoder failure, naming the file, so a batch can go on with the next
+        raise ImageReadError(f"cannot read image '{path}': {type(e).__name__}: {e}") from None
+    arr = np.asarray(arr)
+    if arr.ndim == 2:
+        arr = arr[..., None]
+    if arr.ndim != 3 or arr.shape[-1] not in (1, 2, 3, 4):
+        raise ImageReadError(f"cannot read image '{path}': unsupported array layout of shape {arr.shape}")
+    arr = _orient(arr, meta["orientation"])
+    if arr.dtype == np.uint8:
+        bits = 8
+    elif arr.dtype == np.uint16:
+        bits = 16
+    elif arr.dtype.kind == "f":
+        bits, arr = 32, arr.astype(np.float32, copy=False)
+    else:
+        raise ImageReadError(f"cannot read image '{path}': unsupported sample type {arr.dtype}")
+    return np.ascontiguousarray(arr), ImageInfo(bit_depth=bits, channels=arr.shape[-1], format=fmt, **meta)
+
+
 def read_image(
     path: PathLike, dtype: torch.dtype = torch.float32, max_pixels: Optional[int] = DEFAULT_MAX_PIXELS
 ) -> Tuple[torch.Tensor, ImageInfo]:
@@ -397,42 +459,20 @@ def read_image(
         message names the file.
     ValueError
         Unsupported extension.
+
+    See Also
+    --------
+    read_image_array : the stored samples, without the floating copy.
     """
-    path = Path(path)
-    fmt = _format_of(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no such image file: '{path}'")
-    try:
-        if fmt == "tiff":
-            arr, meta = _read_tiff(path, max_pixels)
-        elif fmt == "png" and _png_bit_depth(path) == 16:
-            arr, meta = _read_png16(path, max_pixels)
-        else:
-            arr, meta = _read_pillow(path, max_pixels, fmt)
-    except ImageReadError as e:
-        raise ImageReadError(f"cannot read image '{path}': {e}") from None
-    except (MemoryError, Exception) as e:  # noqa: B014 - decoders raise many types (OSError, png.Error, ...)
-        # one message for every decoder failure, naming the file, so a batch can go on with the next
-        raise ImageReadError(f"cannot read image '{path}': {type(e).__name__}: {e}") from None
-    arr = np.asarray(arr)
-    if arr.ndim == 2:
-        arr = arr[..., None]
-    if arr.ndim != 3 or arr.shape[-1] not in (1, 2, 3, 4):
-        raise ImageReadError(f"cannot read image '{path}': unsupported array layout of shape {arr.shape}")
-    arr = _orient(arr, meta["orientation"])
-    if arr.dtype == np.uint8:
-        bits, scale = 8, 255.0
-    elif arr.dtype == np.uint16:
-        bits, scale, arr = 16, 65535.0, arr.astype(np.int32)  # torch has few uint16 kernels
-    elif arr.dtype.kind == "f":
-        bits, scale, arr = 32, 1.0, arr.astype(np.float32, copy=False)
-    else:
-        raise ImageReadError(f"cannot read image '{path}': unsupported sample type {arr.dtype}")
+    arr, info = read_image_array(path, max_pixels)
+    scale = {8: 255.0, 16: 65535.0, 32: 1.0}[info.bit_depth]
+    if info.bit_depth == 16:
+        arr = arr.astype(np.int32)  # torch has few uint16 kernels
     # one floating copy, already in (C, H, W) order
-    image = torch.from_numpy(np.ascontiguousarray(arr)).permute(2, 0, 1).to(dtype, memory_format=torch.contiguous_format)
+    image = torch.from_numpy(arr).permute(2, 0, 1).to(dtype, memory_format=torch.contiguous_format)
     if scale != 1.0:
         image.div_(scale)
-    return image[None], ImageInfo(bit_depth=bits, channels=arr.shape[-1], format=fmt, **meta)
+    return image[None], info
 
 
 # ------------------------------------------------------------------------------------------------
@@ -590,16 +630,69 @@ def write_image(
     The image is first written to a hidden temporary file in the destination folder and then
     moved over ``path`` with :func:`os.replace` (atomic on POSIX and Windows), so readers never see
     a partial file and a failed write leaves any previous file intact.
+
+    See Also
+    --------
+    write_image_array : the same for samples already quantised (numpy ``uint8``/``uint16``).
     """
     path = Path(path)
     fmt = _format_of(path)
+    _check_bit_depth(fmt, bit_depth)
+    return _write_file(path, fmt, _to_array(image, bit_depth), bit_depth, overwrite, quality, info)
+
+
+def write_image_array(
+    path: PathLike,
+    array: np.ndarray,
+    overwrite: bool = True,
+    quality: int = 95,
+    info: Optional[ImageInfo] = None,
+) -> Path:
+    """Write ``(H, W, C)`` or ``(H, W)`` samples as they are, atomically (see :func:`write_image`).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Destination; the extension picks the format (PNG, JPEG, TIFF).
+    array : numpy.ndarray
+        ``uint8`` (any format), ``uint16`` (PNG, TIFF) or ``float32`` (TIFF) samples, ``C`` in
+        {1, 2, 3, 4}; the dtype is the bit depth written.
+    overwrite, quality, info
+        As for :func:`write_image`.
+
+    Returns
+    -------
+    Path
+        The path written.
+    """
+    path = Path(path)
+    fmt = _format_of(path)
+    if not isinstance(array, np.ndarray):
+        raise TypeError(f"array must be a numpy array, got {type(array).__name__}")
+    bit_depth = {np.dtype(np.uint8): 8, np.dtype(np.uint16): 16, np.dtype(np.float32): 32}.get(array.dtype)
+    if bit_depth is None:
+        raise TypeError(f"array must hold uint8, uint16 or float32 samples, got dtype {array.dtype}")
+    arr = array[..., None] if array.ndim == 2 else array
+    if arr.ndim != 3 or arr.shape[-1] not in (1, 2, 3, 4) or min(arr.shape) < 1:
+        raise ValueError(f"array must have shape (H, W, C) or (H, W) with C in 1..4, got {array.shape}")
+    _check_bit_depth(fmt, bit_depth)
+    if bit_depth == 32 and not np.isfinite(arr).all():
+        raise ValueError("array must be finite (it holds NaN or infinity)")
+    return _write_file(path, fmt, arr, bit_depth, overwrite, quality, info)
+
+
+def _check_bit_depth(fmt: str, bit_depth: int) -> None:
     if bit_depth not in _BIT_DEPTHS:
         raise ValueError(f"bit_depth must be 8, 16 or 32, got {bit_depth!r}")
     if fmt == "jpeg" and bit_depth != 8:
         raise ValueError(f"JPEG stores 8-bit images only, got bit_depth={bit_depth}; write a .png or .tif instead")
     if fmt == "png" and bit_depth == 32:
         raise ValueError("bit_depth=32 (float) is supported for TIFF only; use a .tif path or bit_depth 8/16")
-    arr = _to_array(image, bit_depth)
+
+
+def _write_file(path: Path, fmt: str, arr: np.ndarray, bit_depth: int, overwrite: bool, quality: int,
+                info: Optional[ImageInfo]) -> Path:
+    """The checks on the destination, then the atomic write of ``(H, W, C)`` samples."""
     if fmt == "jpeg" and arr.shape[-1] in (2, 4):
         raise ValueError("JPEG cannot store an alpha channel; write a .png or .tif instead, or drop the alpha")
     if not path.parent.is_dir():
