@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from kornia.filters import filter2d_separable
 
 from ._backends import HAVE_NUMBA, balanced, to_numpy, use_numba
 
@@ -101,7 +100,10 @@ if HAVE_NUMBA:
 
 
 def _kornia_path(x: torch.Tensor, kx: torch.Tensor, ky: torch.Tensor, border_type: str) -> torch.Tensor:
-    # all planes as the channels of one image: kornia then runs one depthwise convolution per pass
+    # all planes as the channels of one image: kornia then runs one depthwise convolution per pass.
+    # Imported here: the numba path (the CLI's) does not need kornia's half-second import.
+    from kornia.filters import filter2d_separable
+
     B, C, H, W = x.shape
     planes = x.reshape(1, B * C, H, W)
     out = filter2d_separable(planes, kx.to(x)[None], ky.to(x)[None], border_type=border_type)
