@@ -273,3 +273,46 @@ def test_content_that_does_not_match_the_extension_is_announced(tmp_path):
     image, info, notes = _read_with_notices(tmp_path / "really_png.jpg")
     assert len(notes) == 1 and "holds PNG data, not JPEG" in notes[0]
     assert np.array_equal(np.round(image[0].numpy().transpose(1, 2, 0) * 255).astype(np.uint8), arr)  # read losslessly
+
+
+@pytest.mark.parametrize("ext", [".png", ".tif", ".jpg"])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_sample_arrays_round_trip_and_match_independent_readers(tmp_path, ext, dtype):
+    from torch_ifd.io import read_image_array, write_image_array
+
+    if ext == ".jpg" and dtype == np.uint16:
+        with pytest.raises(ValueError, match="JPEG stores 8-bit"):
+            write_image_array(tmp_path / "a.jpg", np.zeros((4, 5, 3), dtype))
+        return
+    top = np.iinfo(dtype).max
+    arr = np.random.default_rng(1).integers(0, top + 1, (13, 17, 3), dtype=dtype)
+    p = write_image_array(tmp_path / f"a{ext}", arr)
+    ref = tifffile.imread(p) if ext == ".tif" else (iio.imread(p) if dtype == np.uint8 else None)
+    back, info = read_image_array(p)
+    assert back.dtype == dtype and back.shape == arr.shape and back.flags.c_contiguous
+    assert info.bit_depth == (8 if dtype == np.uint8 else 16) and info.channels == 3
+    if ext != ".jpg":
+        assert np.array_equal(back, arr)
+    if ref is not None:
+        assert np.array_equal(back, ref)
+    # read_image is the same samples over 2**bits - 1
+    image, _ = read_image(p, dtype=torch.float64)
+    assert torch.equal(image[0].permute(1, 2, 0), torch.from_numpy(back.astype(np.float64) / top))
+
+
+def test_sample_array_write_errors(tmp_path):
+    from torch_ifd.io import write_image_array
+
+    with pytest.raises(TypeError, match="uint8, uint16 or float32"):
+        write_image_array(tmp_path / "a.png", np.zeros((4, 5, 3), np.int32))
+    with pytest.raises(TypeError, match="numpy array"):
+        write_image_array(tmp_path / "a.png", torch.zeros(4, 5, 3, dtype=torch.uint8))
+    with pytest.raises(ValueError, match=r"\(H, W, C\)"):
+        write_image_array(tmp_path / "a.png", np.zeros((4, 5, 6), np.uint8))
+    with pytest.raises(ValueError, match="TIFF only"):
+        write_image_array(tmp_path / "a.png", np.zeros((4, 5), np.float32))
+    with pytest.raises(ValueError, match="finite"):
+        write_image_array(tmp_path / "a.tif", np.full((4, 5), np.nan, np.float32))
+    assert not list(tmp_path.iterdir())  # nothing written
+    gray = write_image_array(tmp_path / "g.png", np.arange(20, dtype=np.uint8).reshape(4, 5))
+    assert np.array_equal(iio.imread(gray), np.arange(20, dtype=np.uint8).reshape(4, 5))

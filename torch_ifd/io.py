@@ -3,7 +3,10 @@
 Images are returned as floating tensors in ``[0, 1]`` with ``C`` = 1 (gray), 2 (gray + alpha),
 3 (RGB) or 4 (RGBA), together with an :class:`ImageInfo` that remembers the file's bit depth and
 its metadata, so that a filtered image can be written back alike with
-``write_image(path, image, info.bit_depth, info=info)``.
+``write_image(path, image, info.bit_depth, info=info)``. :func:`read_image_array` and
+:func:`write_image_array` do the same with the samples as the file stores them (``(H, W, C)``
+numpy ``uint8``/``uint16``/``float32``): a quarter or half of the floating tensor's memory, for
+huge images (:func:`torch_ifd.denoise` takes integer tensors).
 
 What happens to each kind of file
 ---------------------------------
