@@ -64,6 +64,27 @@ def test_wiener_divergence_equals_the_autograd_jacobian_diagonal(step):
     assert torch.allclose(div[0, 0][inner], diag[inner], atol=1e-12)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("step", [1, 2, 3, 5])
+def test_wiener_kernel_equals_the_torch_path(dtype, step):
+    # the fused numba kernel (separable transforms, strip-shared passes, rows in disjoint rounds)
+    # against the unfold / (64, 64) matrix / fold path
+    g = torch.Generator().manual_seed(step)
+    y = torch.rand(3, 1, 29, 41, generator=g, dtype=torch.float64)
+    pilot = y + 0.1 * torch.randn(y.shape, generator=g, dtype=torch.float64)
+    sigma = torch.tensor([0.02, 0.1, 0.3], dtype=torch.float64)
+    ref = dn.wiener_dct(y, pilot, sigma, step=step, backend="torch")
+    got = dn.wiener_dct(y.to(dtype), pilot.to(dtype), sigma, step=step, backend="numba")
+    tol = 1e-12 if dtype == torch.float64 else 2e-5
+    for a, b in zip(got, ref):
+        assert a.dtype == dtype and a.shape == b.shape
+        assert float((a.double() - b).abs().max()) < tol
+    with pytest.raises(ValueError, match="gradient"):
+        dn.wiener_dct(y.requires_grad_(), pilot, sigma, backend="numba")
+    with pytest.raises(ValueError, match="8 x 8 patches"):
+        dn.wiener_dct(y.detach(), pilot, sigma, patch=4, backend="numba")
+
+
 def test_wiener_shrinks_noise_toward_the_pilot():
     clean = _camera(64)
     noisy = _noisy(clean, 0.1)

@@ -101,13 +101,19 @@ def from_opponent(image: torch.Tensor) -> torch.Tensor:
 # ------------------------------------------------------------------------------------------------
 # step 2: sliding-DCT empirical Wiener filter
 # ------------------------------------------------------------------------------------------------
-@lru_cache(maxsize=8)
-def _dct2_matrix(n: int, dtype: torch.dtype, device: str) -> torch.Tensor:
-    """``(n², n²)`` orthonormal 2D DCT-II: coefficients = ``K @ vec(patch)`` (row-major patch)."""
+def _dct_matrix(n: int) -> torch.Tensor:
+    """``(n, n)`` orthonormal 1D DCT-II in float64 (rows: frequencies)."""
     k = torch.arange(n, dtype=torch.float64)[:, None]
     i = torch.arange(n, dtype=torch.float64)[None]
     d = torch.cos(math.pi * (2 * i + 1) * k / (2 * n)) * math.sqrt(2.0 / n)
     d[0] /= math.sqrt(2.0)
+    return d
+
+
+@lru_cache(maxsize=8)
+def _dct2_matrix(n: int, dtype: torch.dtype, device: str) -> torch.Tensor:
+    """``(n², n²)`` orthonormal 2D DCT-II: coefficients = ``K @ vec(patch)`` (row-major patch)."""
+    d = _dct_matrix(n)
     return torch.kron(d, d).to(dtype=dtype, device=device)
 
 
@@ -122,7 +128,7 @@ def _patch_grid_pad(image: torch.Tensor, n: int, step: int) -> torch.Tensor:
 
 
 def wiener_dct(noisy: torch.Tensor, pilot: torch.Tensor, sigma: torch.Tensor, step: int = PATCH_STRIDE,
-               patch: int = PATCH) -> Tuple[torch.Tensor, torch.Tensor]:
+               patch: int = PATCH, backend: str = "auto") -> Tuple[torch.Tensor, torch.Tensor]:
     r"""Sliding-window DCT empirical Wiener filter of ``noisy`` guided by ``pilot``.
 
     Parameters
@@ -135,6 +141,11 @@ def wiener_dct(noisy: torch.Tensor, pilot: torch.Tensor, sigma: torch.Tensor, st
         Stride of the patch grid (1: every patch).
     patch : int
         Patch side ``n``.
+    backend : {'auto', 'torch', 'numba'}
+        ``'numba'``: the fused kernel of :mod:`torch_ifd._wiener` (CPU, no gradient, ``n = 8``;
+        separable transforms, about 6x fewer multiply-adds); ``'torch'``: unfold, matrix products
+        and fold (differentiable, any device); ``'auto'``: numba where it can run
+        (:mod:`torch_ifd._backends`).
 
     Returns
     -------
@@ -152,10 +163,23 @@ def wiener_dct(noisy: torch.Tensor, pilot: torch.Tensor, sigma: torch.Tensor, st
     with respect to :math:`y_i` is :math:`\sum_{P\ni i} w_P \sum_k g_{P,k} K_{k,i}^2 / \sum_{P\ni i} w_P`
     (reflections of :math:`y_i` into the border padding are neglected).
     """
+    from ._backends import to_numpy, use_numba
+    from ._wiener import PATCH as KERNEL_PATCH, wiener_accumulate
+
     N, _, H, W = noisy.shape
     n = patch
-    K = _dct2_matrix(n, noisy.dtype, str(noisy.device))
+    p = n - 1
+    crop = (..., slice(p, p + H), slice(p, p + W))
     yp = _patch_grid_pad(noisy, n, step)
+    unsupported = None if n == KERNEL_PATCH else f"the kernel is compiled for {KERNEL_PATCH} x {KERNEL_PATCH} patches"
+    if use_numba(backend, noisy.device, noisy.dtype, [noisy, pilot, sigma], unsupported=unsupported):
+        npdt = np.float32 if noisy.dtype == torch.float32 else np.float64
+        var = to_numpy(sigma.reshape(-1).to(noisy.dtype) ** 2, npdt)
+        numerator, centre, denominator = (torch.from_numpy(a)[:, None] for a in wiener_accumulate(
+            to_numpy(yp[:, 0], npdt), to_numpy(_patch_grid_pad(pilot, n, step)[:, 0], npdt), var,
+            _dct_matrix(n).numpy(), step))
+        return (numerator / denominator)[crop], (centre / denominator)[crop]
+    K = _dct2_matrix(n, noisy.dtype, str(noisy.device))
     size = yp.shape[-2:]
     coeffs = K @ F.unfold(yp, n, stride=step)                       # (N, n², L)
     guide = K @ F.unfold(_patch_grid_pad(pilot, n, step), n, stride=step)
@@ -165,8 +189,6 @@ def wiener_dct(noisy: torch.Tensor, pilot: torch.Tensor, sigma: torch.Tensor, st
     numerator = F.fold(K.T @ (gain * coeffs) * weight, size, n, stride=step)
     centre = F.fold((K * K).T @ gain * weight, size, n, stride=step)
     denominator = F.fold(weight.expand(-1, n * n, -1), size, n, stride=step)
-    p = n - 1
-    crop = (..., slice(p, p + H), slice(p, p + W))
     return (numerator / denominator)[crop], (centre / denominator)[crop]
 
 
