@@ -33,15 +33,16 @@ if HAVE_NUMBA:
     from numba import njit, prange
 
     @njit(parallel=True, fastmath=True, cache=True)
-    def _wiener_rows(noisy, pilot, var, d, dt, d2, step, first, stride, num, cen, den):
+    def _wiener_rows(noisy, pilot, var, d, d2, step, first, stride, num, cen, den):
         # noisy, pilot, num, cen, den (N, Hp, Wp); var (N,); d (n, n) the DCT matrix (rows:
-        # frequencies), dt its transpose, d2 = d * d. Patch rows first, first + stride, ... of every
-        # plane; patch (r, c) covers [r step, r step + n) x [c step, c step + n).
-        # Per patch row, the vertical transforms of its n-row strip are shared by all its patches:
-        # V = D S (n x Wp) for the noisy and the pilot strip; per patch only the horizontal
-        # transforms C = V[:, x0:x0+n] D^T remain. The inverse is split alike: the patches' (g C) D
-        # and g (D o D) are summed, weighted, into strip buffers, and D^T, (D o D)^T are applied
-        # once per strip (the left factor is the same for every patch of the row).
+        # frequencies), d2 = d * d. Patch rows first, first + stride, ... of every plane; patch
+        # (r, c) covers [r step, r step + n) x [c step, c step + n).
+        # Per patch row: (1) the vertical transforms of its n-row strip, V = D S (n x Wp), shared by
+        # all its patches; (2) each patch's horizontal transforms C = V[:, x0:x0+n] D^T, its gains
+        # and weight, and the inverse's horizontal half, with the loops ordered so the innermost
+        # runs over the row's patches (contiguous, vectorised: 8 x 8 loops per patch are too short);
+        # (3) the inverse's vertical half, applied once per strip (D^T is the left factor of every
+        # patch of the row, so the weighted patches are summed first).
         N, Hp, Wp = noisy.shape
         n = PATCH  # a compile-time constant: the patch loops unroll
         rows = (Hp - n) // step + 1
@@ -51,57 +52,78 @@ if HAVE_NUMBA:
             p = job // mine
             y0 = (first + (job - p * mine) * stride) * step
             s2 = var[p]
-            vy = np.zeros((n, Wp), dtype=noisy.dtype)  # D (noisy strip)
-            vq = np.zeros((n, Wp), dtype=noisy.dtype)  # D (pilot strip)
-            zn = np.zeros((n, Wp), dtype=noisy.dtype)  # sum of w (g C) D
-            zc = np.zeros((n, Wp), dtype=noisy.dtype)  # sum of w g (D o D)
-            wsum = np.zeros(Wp, dtype=noisy.dtype)     # sum of w over the patches covering a column
-            c = np.empty((n, n), dtype=noisy.dtype)
-            q = np.empty((n, n), dtype=noisy.dtype)
+            vy = np.zeros((n, Wp), dtype=noisy.dtype)        # D (noisy strip)
+            vq = np.zeros((n, Wp), dtype=noisy.dtype)        # D (pilot strip)
             for i in range(n):
                 for k in range(n):
                     dki = d[k, i]
-                    for x in range(Wp):  # contiguous, vectorised
+                    for x in range(Wp):
                         vy[k, x] += dki * noisy[p, y0 + i, x]
                         vq[k, x] += dki * pilot[p, y0 + i, x]
-            for col in range(cols):
-                x0 = col * step
-                for k in range(n):
-                    for l in range(n):
-                        c[k, l] = 0.0
-                        q[k, l] = 0.0
-                    for j in range(n):
-                        a = vy[k, x0 + j]
-                        b = vq[k, x0 + j]
-                        for l in range(n):
-                            c[k, l] += a * dt[j, l]
-                            q[k, l] += b * dt[j, l]
-                energy = 0.0
-                for k in range(n):
-                    for l in range(n):
-                        power = q[k, l] * q[k, l]
-                        gain = power / (power + s2)
-                        c[k, l] *= gain
-                        q[k, l] = gain
-                        energy += gain * gain
-                w = 1.0 / max(energy, 1e-6)
-                for k in range(n):
-                    for l in range(n):
-                        a = w * c[k, l]
-                        b = w * q[k, l]
-                        for j in range(n):
-                            zn[k, x0 + j] += a * d[l, j]
-                            zc[k, x0 + j] += b * d2[l, j]
-                for j in range(n):
-                    wsum[x0 + j] += w
+            # the strips' columns regrouped per patch: sy[k, j, col] = vy[k, col step + j]
+            sy = np.empty((n, n, cols), dtype=noisy.dtype)
+            sq = np.empty((n, n, cols), dtype=noisy.dtype)
             for k in range(n):
-                for i in range(n):
+                for j in range(n):
+                    for col in range(cols):
+                        sy[k, j, col] = vy[k, col * step + j]
+                        sq[k, j, col] = vq[k, col * step + j]
+            cy = np.zeros((n, n, cols), dtype=noisy.dtype)   # coefficients [k, l, patch]
+            cq = np.zeros((n, n, cols), dtype=noisy.dtype)
+            for k in range(n):
+                for l in range(n):
+                    for j in range(n):
+                        a = d[l, j]
+                        for col in range(cols):
+                            cy[k, l, col] += a * sy[k, j, col]
+                            cq[k, l, col] += a * sq[k, j, col]
+            energy = np.zeros(cols, dtype=noisy.dtype)
+            for k in range(n):
+                for l in range(n):
+                    for col in range(cols):
+                        power = cq[k, l, col] * cq[k, l, col]
+                        gain = power / (power + s2)
+                        cy[k, l, col] *= gain          # g C
+                        cq[k, l, col] = gain           # g
+                        energy[col] += gain * gain
+            for col in range(cols):
+                energy[col] = 1.0 / max(energy[col], 1e-6)   # the patch's aggregation weight
+            for k in range(n):
+                for l in range(n):
+                    for col in range(cols):
+                        cy[k, l, col] *= energy[col]
+                        cq[k, l, col] *= energy[col]
+            # horizontal half of the inverse: (w g C) D and (w g) (D o D), per patch
+            for k in range(n):
+                for j in range(n):
+                    for col in range(cols):
+                        sy[k, j, col] = 0.0
+                        sq[k, j, col] = 0.0
+                    for l in range(n):
+                        a = d[l, j]
+                        b = d2[l, j]
+                        for col in range(cols):
+                            sy[k, j, col] += a * cy[k, l, col]
+                            sq[k, j, col] += b * cq[k, l, col]
+            # summed into the strip, then the vertical half once per strip
+            for k in range(n):
+                for x in range(Wp):
+                    vy[k, x] = 0.0
+                    vq[k, x] = 0.0
+            wsum = np.zeros(Wp, dtype=noisy.dtype)
+            for col in range(cols):
+                for j in range(n):
+                    wsum[col * step + j] += energy[col]
+                    for k in range(n):
+                        vy[k, col * step + j] += sy[k, j, col]
+                        vq[k, col * step + j] += sq[k, j, col]
+            for i in range(n):
+                for k in range(n):
                     dki = d[k, i]
                     d2ki = d2[k, i]
                     for x in range(Wp):
-                        num[p, y0 + i, x] += dki * zn[k, x]
-                        cen[p, y0 + i, x] += d2ki * zc[k, x]
-            for i in range(n):
+                        num[p, y0 + i, x] += dki * vy[k, x]
+                        cen[p, y0 + i, x] += d2ki * vq[k, x]
                 for x in range(Wp):
                     den[p, y0 + i, x] += wsum[x]
 
@@ -138,6 +160,5 @@ def wiener_accumulate(noisy: np.ndarray, pilot: np.ndarray, var: np.ndarray, dct
     d = np.ascontiguousarray(dct, dtype=noisy.dtype)
     for first in range(min(stride, rows)):
         with balanced(N * ((rows - first + stride - 1) // stride)):
-            _wiener_rows(noisy, pilot, var.astype(noisy.dtype), d, np.ascontiguousarray(d.T), d * d, step, first, stride,
-                         num, cen, den)
+            _wiener_rows(noisy, pilot, var.astype(noisy.dtype), d, d * d, step, first, stride, num, cen, den)
     return num, cen, den
