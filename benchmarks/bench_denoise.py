@@ -288,6 +288,9 @@ def main(argv=None):
                     help="reuse BM3D results (PSNR, SSIM, seconds) stored in this file by an earlier run on the same "
                          "seeded PNGs, and store new ones there (BM3D takes 1-2 min per image)")
     ap.add_argument("--bm3d-only", action="store_true", help="only compute BM3D into --bm3d-cache")
+    ap.add_argument("--bm3d-live", metavar="CASES", default=None,
+                    help="comma-separated cases (e.g. camera_0.1,astronaut_0.1) on which BM3D and ours are timed "
+                         "again side by side in this run, for the speed ratio when --bm3d-cache holds older times")
     ap.add_argument("--timing-only", action="store_true",
                     help="skip the per-image comparison; only the --folder / --threads / --clean measurements")
     ap.add_argument("--bm3d-wait", action="store_true",
@@ -368,6 +371,17 @@ def extra_measurements(tmp, cases, args):
                 t = thread_timing(3, busy, policy)
                 print(f"threads ({'beside one busy process' if busy else 'quiet'}, OMP_WAIT_POLICY "
                       f"{policy or 'unset'}): 1 thread {t[1]:.2f} s, 2 threads {t[2]:.2f} s, speed-up {t[1] / t[2]:.2f}x")
+    if args.bm3d_live and _bm3d is not None:
+        live = [c for c in cases if f"{c['name']}_{c['sigma']}" in args.bm3d_live.split(",")]
+        ours(live[0], None)  # warm
+        for c in live:
+            t = {}
+            for name, fn in (("ours", ours), ("bm3d", bm3d)):
+                t0 = time.perf_counter()
+                fn(c, None)
+                t[name] = time.perf_counter() - t0
+            print(f"BM3D timed in this run, {c['name']} sigma {c['sigma']}: ours {t['ours']:.2f} s, BM3D {t['bm3d']:.1f} s "
+                  f"(BM3D/ours {t['bm3d'] / t['ours']:.0f}x)")
     if args.clean:
         p_clean, p_jpeg, p_jpeg_ours = clean_check(tmp)
         print(f"\nclean 8-bit PNG: ours vs input {p_clean:.2f} dB; JPEG q95 vs original {p_jpeg:.2f} dB, "
