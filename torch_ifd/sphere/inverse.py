@@ -147,37 +147,35 @@ class FixedGeometryShader(torch.nn.Module):
         self.register_buffer("local_y", y, persistent=False)
         self.register_buffer("local_view", wo, persistent=False)
         table = cached_weight_table(brdf, self.order, view_samples, 1, nodes, n_theta=slice_nodes)
-        self.register_buffer("transfer", torch.stack([self._transfer(table, i) for i in range(len(self.param_nodes))]),
-                             persistent=False)
+        self.register_buffer("transfer", self._transfer(table), persistent=False)
 
-    def _transfer(self, table: WeightTable, node: int, chunk: int = 8192) -> torch.Tensor:
-        """``(C, P, N**2)`` radiance of each SH basis function at parameter node ``node``.
+    def _transfer(self, table: WeightTable, chunk: int = 8192) -> torch.Tensor:
+        """``(nodes, C, P, N**2)`` radiance of each SH basis function at each parameter node.
 
         IFD with exact band lookups: basis function ``k`` of band ``l`` contributes
         ``sqrt(4 pi / (2l+1)) sum_j w_{lj}(view) Y_k(R d_{lj})`` over the band's ``2l+1`` rotated
         directions ``R d_{lj}`` (what ``SphericalIFD(lookup="sh")`` evaluates for a map).
         """
-        N = self.order
+        N, nodes = self.order, table.table.shape[1]
         dir_index = torch.tensor([j for l in range(N) for j in range(2 * l + 1)])
         band_of = torch.tensor([l for l in range(N) for _ in range(2 * l + 1)])
-        one = WeightTable(table.table[:, node:node + 1], table.channels, N, table.theta_max, None, False)
-        tabs = ShadingTables(self.brdf, N, zh_directions(N), dir_index, band_of, one, (1.0, 1.0))
         dtype, device = self.normal.dtype, self.normal.device
-        Z = tabs.directions.to(device=device, dtype=dtype)
+        Z = zh_directions(N).to(device=device, dtype=dtype)
         scale = band_scale(N, dtype, device)
-        out = []
+        out = torch.empty(nodes, table.channels, self.normal.shape[0], N * N, dtype=dtype, device=device)
         for s0 in range(0, self.normal.shape[0], chunk):
             sl = slice(s0, s0 + chunk)
             n, x, y = self.normal[sl], self.local_x[sl], self.local_y[sl]
-            w = _weights(tabs, self.local_view[sl], None)  # (C, N^2, P)
             D = Z[:, 0, None, None] * x[None] + Z[:, 1, None, None] * y[None] + Z[:, 2, None, None] * n[None]
-            Y = real_sh(D, N)  # (2N-1, P, N^2)
-            T = torch.empty(w.shape[0], n.shape[0], N * N, dtype=dtype, device=device)
-            for l in range(N):
-                band = slice(l * l, (l + 1) ** 2)
-                T[:, :, band] = torch.einsum("csp,spk->cpk", w[:, band], Y[dir_index[band]][:, :, band])
-            out.append(T * scale)
-        return torch.cat(out, 1)
+            Y = real_sh(D, N)  # (2N-1, P, N^2): the same rotated directions at every node
+            for i in range(nodes):
+                one = WeightTable(table.table[:, i:i + 1], table.channels, N, table.theta_max, None, False)
+                tabs = ShadingTables(self.brdf, N, Z, dir_index, band_of, one, (1.0, 1.0))
+                w = _weights(tabs, self.local_view[sl], None)  # (C, N^2, P)
+                for l in range(N):
+                    band = slice(l * l, (l + 1) ** 2)
+                    out[i, :, sl, band] = torch.einsum("csp,spk->cpk", w[:, band], Y[dir_index[band]][:, :, band])
+        return out * scale
 
     def _param_weights(self, param: torch.Tensor) -> Tuple[int, torch.Tensor]:
         lo, hi = self.param_range
@@ -325,6 +323,8 @@ class _LinearLighting:
         self.y, self.w, self.N2 = y, w, order * order
         self.norm2 = float((w * y * y).sum())
         self.ridge = ridge * sh_scale
+        # light powers get a tiny ridge, so that a light no pixel sees (behind every view) stays 0
+        self.light_ridge = 1e-12 * sh_scale
         grid = envmap_directions(grid_height, dtype=y.dtype, device=y.device).reshape(-1, 3)
         self.grid = real_sh(grid, order).cpu().to(torch.float64).numpy()  # (G, N^2) rows of the map constraint
 
@@ -337,10 +337,7 @@ class _LinearLighting:
         Aw = A * self.w[None, :, None]
         G = (Aw.transpose(1, 2) @ A).expand(3, M, M).clone()
         b = torch.einsum("cpm,dp->dm", Aw, self.y) if A.shape[0] == 1 else torch.einsum("cpm,cp->cm", Aw, self.y)
-        diag = torch.arange(N2, device=A.device)
-        G[:, diag, diag] += self.ridge
-        # a light column that is zero on every pixel (a light behind all views) gets a tiny ridge too
-        G.diagonal(dim1=1, dim2=2).add_(1e-12 * G.diagonal(dim1=1, dim2=2).mean(-1, keepdim=True))
+        G.diagonal(dim1=1, dim2=2).add_(self._ridge_diagonal(M, A))
         if not positive:
             return torch.linalg.solve(G, b)
         Gn, bn = G.cpu().to(torch.float64).numpy(), b.cpu().to(torch.float64).numpy()
@@ -362,6 +359,16 @@ class _LinearLighting:
             u = -r[:M] / r[M] if abs(r[M]) > 1e-300 else np.zeros(M)
             x[c] = solve_triangular(R, u + z)
         return torch.from_numpy(x).to(dtype=A.dtype, device=A.device)
+
+    def _ridge_diagonal(self, M: int, like: torch.Tensor) -> torch.Tensor:
+        d = torch.full((M,), self.light_ridge, dtype=like.dtype, device=like.device)
+        d[: self.N2] = self.ridge
+        return d
+
+    def objective(self, A: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """The minimised objective (loss plus the ridge terms, relative): at the solution, its gradient
+        with ``x`` held fixed is the derivative of its minimum over ``x`` (the envelope theorem)."""
+        return self.loss(A, x) + (self._ridge_diagonal(x.shape[1], x) * x * x).sum() / self.norm2
 
     @staticmethod
     def predict(A: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -533,17 +540,18 @@ def fit_lighting(
             zt, q, d = unpack(z)
             A = columns(q, d)
             x = solver.solve(A.detach(), False)
-            loss = solver.loss(A, x)  # the lighting held at its optimum: the gradient of the projected loss
-            loss.backward()
-            record(loss.detach(), q.detach() if fit_param else None, "refine")
-            return float(loss.detach()), zt.grad.cpu().numpy().astype(np.float64)
+            value = solver.objective(A, x)  # the lighting held at its optimum: the gradient of the projected objective
+            value.backward()
+            with torch.no_grad():
+                record(solver.loss(A, x), q.detach() if fit_param else None, "refine")
+            return float(value.detach()), zt.grad.cpu().numpy().astype(np.float64)
 
         z0 = np.concatenate([[to_u(p) if fit_param else 0.0], dirs.cpu().numpy().reshape(-1)])
         u_bounds = (to_u(lo), to_u(hi)) if fit_param else (0.0, 0.0)
         res = minimize(objective, z0, jac=True, method="L-BFGS-B", bounds=[u_bounds] + [(None, None)] * dirs.numel(),
                        options={"maxiter": steps, "ftol": 1e-12, "gtol": 1e-10})
         _, q, d = unpack(res.x)
-        p, dirs = (float(q) if fit_param else None), d.detach()
+        p, dirs = (float(q.detach()) if fit_param else None), d.detach()
     with torch.no_grad():
         x, _ = evaluate(columns(p, dirs), p, "final", positive)
     fit.sh, fit.light_dirs, fit.light_power = x[:, :N2].contiguous(), dirs, x[:, N2:].T.contiguous()
