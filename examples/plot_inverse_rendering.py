@@ -4,16 +4,19 @@ Inverse rendering on the CPU: lighting and GGX roughness from four photos of a s
 
 Four views of a glossy metal sphere (GGX, ``alpha = 0.3``, ``f0 = 0.9``) under the bundled ``city``
 map are rendered by brute-force quadrature over every texel (:func:`~torch_ifd.sphere.shade_reference`,
-the ground truth). Starting from a constant grey map and ``alpha = 0.5``, gradient descent through
-spherical IFD (:func:`~torch_ifd.sphere.fit_lighting`) recovers the lighting, as SH coefficients
-of a residual map at order 8 plus 8 point lights, and the roughness. A fifth view, never seen by
-the fit, checks the result.
+the ground truth). Starting from ``alpha = 0.5`` and no lights, :func:`~torch_ifd.sphere.fit_lighting`
+recovers the lighting, as SH coefficients of a residual map at order 8 plus 8 point lights, and
+the roughness. A fifth view, never seen by the fit, checks the result.
 
-:class:`~torch_ifd.sphere.FixedGeometryShader` makes this cheap: the views do not move, so
-:class:`~torch_ifd.sphere.SphericalIFD` shades each SH basis function once, at a few values of
-``alpha``, and every step of the descent is then one matrix product plus the exact evaluation of
-the lights. The figure shows the views (truth and fit), the held-back view, the true and the
-recovered maps, and the loss and ``alpha`` along the descent.
+:class:`~torch_ifd.sphere.FixedGeometryShader` makes this cheap: the views do not move, so the
+spherical-IFD radiance of each SH basis function is computed once, in closed form, at a few values
+of ``alpha``; the rendering is then linear in the lighting. For each ``alpha`` and set of light
+directions the fit solves for the SH coefficients and the light powers exactly (least squares; in
+the last solve constrained to a non-negative map and non-negative powers) and searches only
+``alpha`` and the directions: lights placed one at a time where the residual asks for them, a
+1-D search of ``alpha``, then L-BFGS-B on both, with gradients through spherical IFD. The figure
+shows the views (truth and fit), the held-back view, the true and the recovered maps, and the loss
+and ``alpha`` at every evaluation of the fit.
 
 Run::
 
@@ -42,6 +45,7 @@ from torch_ifd.sphere import (  # noqa: E402
     fit_lighting,
     load_bundled_envmap,
     shade_reference,
+    sh_synthesize,
     sphere_gbuffer,
 )
 
@@ -62,7 +66,7 @@ def main():
     ap.add_argument("--out", default="out")
     ap.add_argument("--map", default="city")
     ap.add_argument("--size", type=int, default=32)
-    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--steps", type=int, default=20, help="L-BFGS-B iterations")
     ap.add_argument("--lights", type=int, default=8)
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
@@ -78,14 +82,22 @@ def main():
     shader = FixedGeometryShader(GGX(0.5, f0), train["normal"], train["view"], mask=train["mask"], **options)
     held_shader = FixedGeometryShader(GGX(0.5, f0), held["normal"], held["view"], mask=held["mask"], **options)
     t2 = time.perf_counter()
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # products over a few thousand pixels: a second thread costs more than it gives
     fit = fit_lighting(shader, images, lights=args.lights, param_init=0.5, steps=args.steps)
+    torch.set_num_threads(threads)
     t3 = time.perf_counter()
     fitted = fit.render(shader)
     predicted = fit.render(held_shader)
     error = float((predicted - truth).norm() / truth.norm())
-    print(f"ground truth {t1 - t0:.1f} s, transfer {t2 - t1:.1f} s, descent {t3 - t2:.1f} s, total {t3 - t0:.1f} s "
-          f"(load average {os.getloadavg()[0]:.1f})")
-    print(f"alpha {fit.param:.4f} (truth {alpha_true}), held-out relative RMS error {100 * error:.2f}%")
+    recovered = fit.envmap(64)
+    sh_map = sh_synthesize(fit.sh, 64)
+    print(f"ground truth {t1 - t0:.1f} s, transfer {t2 - t1:.1f} s, fit {t3 - t2:.1f} s ({len(fit.losses)} evaluations), "
+          f"total {t3 - t0:.1f} s (load average {os.getloadavg()[0]:.1f})")
+    print(f"alpha {fit.param:.4f} (truth {alpha_true}), held-out relative RMS error {100 * error:.2f}%, "
+          f"training views {100 * float((fitted - images).norm() / images.norm()):.2f}%")
+    print(f"recovered SH map: min {float(sh_map.min()):.4g}, max {float(sh_map.max()):.4g} (64 x 128 texels); "
+          f"light powers >= {float(fit.light_power.min()):.3g}")
 
     exposure = 1.0 / float(images[train["mask"].expand_as(images)].mean())
     fig = plt.figure(figsize=(12, 7.2))
@@ -102,20 +114,24 @@ def main():
         ax.set_title(label, fontsize=8)
         ax.axis("off")
     env_exposure = 1.0 / float(env.mean())
-    for r, (m, label) in enumerate(((env, f"true map ({args.map})"), (fit.envmap(32), "recovered (SH 8 + lights)"))):
+    for r, (m, label) in enumerate(((env, f"true map ({args.map})"), (recovered, "recovered (SH 8 + lights)"))):
         ax = fig.add_subplot(grid[r, 5])
         ax.imshow(tonemap(m.float(), env_exposure))
         ax.set_title(label, fontsize=8)
         ax.axis("off")
+    stages = {"lights": "lights placed", "search": "alpha search", "refine": "L-BFGS-B", "final": "non-negative"}
     ax = fig.add_subplot(grid[2, :3])
-    ax.semilogy(fit.losses)
-    ax.set_xlabel("Adam step")
+    for stage, label in stages.items():
+        at = [i for i, s in enumerate(fit.stages) if s == stage]
+        ax.semilogy(at, [fit.losses[i] for i in at], ".", ms=4, label=label)
+    ax.set_xlabel("evaluation (lighting solved for alpha and the light directions)")
     ax.set_ylabel("relative squared error")
-    ax.set_title("loss on the four views", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.set_title(f"loss on the four views (fit: {t3 - t2:.1f} s)", fontsize=9)
     ax = fig.add_subplot(grid[2, 3:])
-    ax.plot(fit.params, label="fitted")
+    ax.plot(fit.params, ".-", ms=3, lw=0.8, label="fitted")
     ax.axhline(alpha_true, color="k", ls="--", lw=1, label="truth")
-    ax.set_xlabel("Adam step")
+    ax.set_xlabel("evaluation")
     ax.set_ylabel("GGX alpha")
     ax.legend(fontsize=8)
     ax.set_title(f"roughness: {fit.param:.3f} (truth {alpha_true})", fontsize=9)
