@@ -213,7 +213,7 @@ def test_projected_gradient_equals_finite_differences(scene):
     assert math.isclose(float(d.grad[0, 2]), float(fd_dir), rel_tol=1e-5)
 
 
-def test_fit_recovers_lighting_and_roughness():
+def test_fit_recovers_lighting_and_roughness(one_thread):
     """Four views of a GGX sphere under a sky with a sun, from alpha 0.5; a fifth view held back."""
     alpha_true, f0 = 0.35, 0.9
     env = _sky_with_sun()

@@ -17,9 +17,9 @@ interpolates its weight table; the point lights are evaluated exactly with the B
 
 :func:`fit_lighting` uses that the rendering is linear in the lighting: for a given parameter and
 light directions the SH coefficients and the light powers are the solution of a small least-squares
-problem, constrained so that the map is non-negative and the lights emit (variable projection,
-Golub and Pereyra 1973). Only the parameter and the light directions are searched, by a greedy
-placement of the lights, a 1-D search of the parameter and L-BFGS-B on both.
+problem (the last one constrained so that the map is non-negative and the lights emit): variable
+projection (Golub and Pereyra 1973). Only the parameter and the light directions are searched, by a
+greedy placement of the lights, a 1-D search of the parameter and L-BFGS-B on both.
 """
 from __future__ import annotations
 
@@ -386,7 +386,7 @@ def fit_lighting(
     *,
     lights: int = 16,
     param_init: Optional[float] = None,
-    steps: int = 40,
+    steps: int = 20,
     mask: Optional[torch.Tensor] = None,
     positive: bool = True,
     ridge: float = 1e-6,
@@ -398,9 +398,8 @@ def fit_lighting(
     The rendering is linear in the lighting, so for a parameter value and light directions the SH
     coefficients and light powers minimising the relative squared error
     :math:`\\sum|L - I|^2/\\sum|I|^2` over the masked pixels are the solution of a small
-    least-squares problem (:math:`N^2 + K` unknowns per colour channel), solved exactly at every
-    evaluation, with a small ridge on the SH coefficients and, with ``positive``, a non-negative map
-    (checked on a lat-long grid of :math:`2N \\times 4N` directions) and non-negative light powers.
+    least-squares problem (:math:`N^2 + K` unknowns per colour channel, a small ridge on the SH
+    coefficients), solved exactly at every evaluation: there is no starting map to descend from.
     Only the parameter and the light directions are searched:
 
     1. starting from ``param_init`` and a map of SH coefficients alone (no lights), the ``lights``
@@ -411,7 +410,13 @@ def fit_lighting(
     2. a bounded 1-D search of the parameter (Brent, in the table coordinate: logarithmic for GGX
        ``alpha``) with these lights; the lights are placed again at the parameter found;
     3. L-BFGS-B refines the parameter and the light directions together for at most ``steps``
-       iterations, with the gradient of the projected loss (the lighting held at its optimum).
+       iterations, with the gradient (autograd through the shader) of the projected objective: the
+       lighting held at its optimum, which by the envelope theorem is the gradient of the minimum;
+    4. with ``positive``, the last solve is constrained: the map non-negative at the
+       :math:`4N \\times 8N` directions of a lat-long grid (between them it may dip by a fraction of
+       a percent of its maximum) and the light powers non-negative. The searches use the
+       unconstrained solve, tens of times cheaper than this one (an NNLS-based least-distance
+       programme, Lawson and Hanson 1974).
 
     Parameters
     ----------
@@ -424,11 +429,12 @@ def fit_lighting(
     param_init : float, optional
         Start value of the parameter (default: the middle of the range, geometric if ``param_log``).
     steps : int
-        Iterations of L-BFGS-B (0: stop after the search).
+        Iterations of L-BFGS-B (0: stop after the search). Each solves the lighting once per
+        function evaluation (about 1.1 per iteration).
     mask : bool Tensor, shape (B, 1, H, W), optional
         Pixels that count in the loss (default: every pixel the shader shades).
     positive : bool
-        Keep the map (on the grid) and the light powers non-negative.
+        Constrain the final lighting: map (on the grid) and light powers non-negative.
     ridge : float
         Tikhonov weight of the SH coefficients, relative to the mean curvature of the data term.
     candidates : int
@@ -469,7 +475,7 @@ def fit_lighting(
         raise ValueError("param_init given, but the shader was built without param_range")
     T0 = shader.sh_transfer(p0 if fit_param else None)
     sh_scale = float((w[None, :, None] * T0 * T0).sum(1).mean())
-    solver = _LinearLighting(y, w, shader.order, sh_scale, ridge, max(3 * shader.order, 8))
+    solver = _LinearLighting(y, w, shader.order, sh_scale, ridge, max(4 * shader.order, 8))
     fit = LightingFit(sh=y.new_zeros(3, N2), light_dirs=y.new_zeros(0, 3), light_power=y.new_zeros(0, 3),
                       param=p0 if fit_param else None)
 
