@@ -5,7 +5,7 @@ Inverse rendering on the CPU: lighting and GGX roughness from four photos of a s
 Four views of a glossy metal sphere (GGX, ``alpha = 0.3``, ``f0 = 0.9``) under the bundled ``city``
 map are rendered by brute-force quadrature over every texel (:func:`~torch_ifd.sphere.shade_reference`,
 the ground truth). Starting from ``alpha = 0.5`` and no lights, :func:`~torch_ifd.sphere.fit_lighting`
-recovers the lighting, as SH coefficients of a residual map at order 8 plus 8 point lights, and
+recovers the lighting, as SH coefficients of a residual map at order 8 plus 32 point lights, and
 the roughness. A fifth view, never seen by the fit, checks the result.
 
 :class:`~torch_ifd.sphere.FixedGeometryShader` makes this cheap: the views do not move, so the
@@ -66,8 +66,8 @@ def main():
     ap.add_argument("--out", default="out")
     ap.add_argument("--map", default="city")
     ap.add_argument("--size", type=int, default=32)
-    ap.add_argument("--steps", type=int, default=20, help="L-BFGS-B iterations")
-    ap.add_argument("--lights", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=40, help="L-BFGS-B iterations")
+    ap.add_argument("--lights", type=int, default=32)
     args = ap.parse_args()
     os.makedirs(args.out, exist_ok=True)
     alpha_true, f0, order = 0.3, 0.9, 8

@@ -356,8 +356,9 @@ class _LinearLighting:
             rhs[-1] = 1.0
             v, _ = nnls(np.vstack([E.T, f[None]]), rhs, maxiter=50 * (M + C.shape[0]))
             r = np.vstack([E.T, f[None]]) @ v - rhs
-            u = -r[:M] / r[M] if abs(r[M]) > 1e-300 else np.zeros(M)
+            u = -r[:M] / r[M]  # r[M] != 0: the constraints hold at x = 0, so the programme is feasible
             x[c] = solve_triangular(R, u + z)
+        x[:, N2:] = np.maximum(x[:, N2:], 0.0)  # powers on the bound come back as -1e-18 and the like
         return torch.from_numpy(x).to(dtype=A.dtype, device=A.device)
 
     def _ridge_diagonal(self, M: int, like: torch.Tensor) -> torch.Tensor:
@@ -384,9 +385,9 @@ def fit_lighting(
     shader: FixedGeometryShader,
     images: torch.Tensor,
     *,
-    lights: int = 16,
+    lights: int = 32,
     param_init: Optional[float] = None,
-    steps: int = 20,
+    steps: int = 40,
     mask: Optional[torch.Tensor] = None,
     positive: bool = True,
     ridge: float = 1e-6,
