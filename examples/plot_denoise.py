@@ -1,7 +1,7 @@
 """Denoising photos: ``torch_ifd.denoise`` next to NL-means and BM3D, on a face, a flat sky and thin struts.
 
 ``torch_ifd.denoise`` estimates the noise level, smooths each opponent-colour channel with an
-IFD-steered anisotropic Gaussian (the pilot, 24 lookups per pixel), refines it with a sliding-DCT
+IFD-steered anisotropic Gaussian (the pilot, 16 lookups per pixel), refines it with a sliding-DCT
 empirical Wiener filter guided by the pilot, and blends the two per pixel where Stein's unbiased
 risk estimate says each is better. Three crops of scikit-image photographs with noise sigma 0.1,
 stored as 8-bit as a user would have them, show the three artifacts a denoiser is judged by:
