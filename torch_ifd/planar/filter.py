@@ -42,7 +42,7 @@ from torch import nn
 from .._backends import check_backend, is_compiling, to_numpy, use_numba
 from .._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor
 from .._state import StatefulModule, apply_to_container
-from ._lookup_numba import gather_points, shift_accumulate
+from ._lookup_numba import gather_image, gather_points, shift_accumulate
 from .prefilter import gaussian_stack, reflect_pad, reflect_range, scale_space_sigmas, stack_alignment, stack_reach
 
 __all__ = [
@@ -383,6 +383,25 @@ def _tile_order(H: int, W: int, device, tile: int = 16) -> torch.Tensor:
     return _tile_order_cpu(H, W, tile).to(device)
 
 
+def _numba_gather_block(pre, origin, size, angle, scale, param, ax, ay, zs, pmap, weights, offsets, term_z):
+    """:func:`~torch_ifd.planar._lookup_numba.gather_image` on a block of pixels: the maps go in at
+    their own size (a float stays one value), no coordinates and no permuted copies."""
+    stack_np = pre.channels_last_numpy()
+    npdt = stack_np.dtype
+    h, w = size
+
+    def block(values, varies):  # (B|1, N) -> (B|1, h, w), or (B|1, 1, 1) where the value is constant
+        v = values[:, :1] if not varies else values
+        return to_numpy(v.reshape(v.shape[0], h if varies else 1, w if varies else 1), npdt)
+
+    turns = isinstance(angle, torch.Tensor) or isinstance(scale, torch.Tensor)
+    maps = [block(ax, turns), block(ay, turns), block(zs, isinstance(scale, torch.Tensor)),
+            block(torch.zeros_like(ax[:, :1]) if pmap is None else pmap, isinstance(param, torch.Tensor))]
+    tables = [to_numpy(t, npdt) for t in (offsets[:, 0], offsets[:, 1], term_z, weights.reshape(-1, weights.shape[-1]))]
+    out = gather_image(stack_np, origin, size, *maps, *tables)
+    return torch.from_numpy(out).reshape(out.shape[0], out.shape[1], h * w).to(pre.stack.device)  # (B, C, N)
+
+
 def _numba_gather(pre, cx, cy, ax, ay, zs, pmap, weights, offsets, term_z) -> torch.Tensor:
     stack_np = pre.channels_last_numpy()
     npdt = stack_np.dtype
@@ -429,11 +448,12 @@ def _lookup_terms(pre: PrefilteredStack, decomposition, weights) -> Tuple[torch.
 
 
 def _lookup(pre: PrefilteredStack, cx, cy, angle, scale, param, terms, backend: str, max_chunk_bytes: int,
-            grad_inputs, tile_hw: Optional[Tuple[int, int]] = None) -> torch.Tensor:
+            grad_inputs, tile_hw: Optional[Tuple[int, int]] = None,
+            origin: Optional[Tuple[int, int]] = None) -> torch.Tensor:
     """``s`` lookups per point: positions ``cx, cy`` (B|1, N), angle/scale/param flat (B|1, N) or floats -> (B, C, N).
 
-    ``tile_hw``: the points are the pixels of an (H, W) image in row-major order; the numba path
-    then visits them in 16 x 16 tiles.
+    ``tile_hw``: the points are the pixels of an (h, w) block of the stack in row-major order, at
+    ``origin = (y0, x0)``; the numba path then visits them in 16 x 16 tiles.
     """
     stack = pre.stack
     B, dt = stack.shape[0], stack.dtype
@@ -451,6 +471,8 @@ def _lookup(pre: PrefilteredStack, cx, cy, angle, scale, param, terms, backend: 
         return _torch_gather(pre, cx, cy, ax, ay, zs, pmap, wts, offsets, term_z, max_chunk_bytes)
     if tile_hw is None:
         return _numba_gather(pre, cx, cy, ax, ay, zs, pmap, wts, offsets, term_z)
+    if stack.shape[1] <= 2 and origin is not None:
+        return _numba_gather_block(pre, origin, tile_hw, angle, scale, param, ax, ay, zs, pmap, wts, offsets, term_z)
     # visit pixels in 16 x 16 tiles: the texels of a tile's lookups then stay in L2, where a
     # row-major sweep streams every term's source rows again (measured 1.2x-1.4x faster, most
     # for wide filters whose terms read rows far apart)
@@ -533,7 +555,8 @@ def _filter_region(pre: PrefilteredStack, decomposition, angle, scale, param, we
         cx = torch.arange(x0, x0 + w, dtype=stack.dtype, device=stack.device).repeat(r).view(1, r * w)
         cy = torch.arange(y0 + r0, y0 + r0 + r, dtype=stack.dtype, device=stack.device).repeat_interleave(w).view(1, r * w)
         band = [_crop(v, r0, 0, r, w) for v in (angle, scale, param)]
-        part = _lookup(pre, cx, cy, *band, terms, backend, max_chunk_bytes, band, tile_hw=(r, w)).reshape(B, C, r, w)
+        part = _lookup(pre, cx, cy, *band, terms, backend, max_chunk_bytes, band, tile_hw=(r, w),
+                       origin=(y0 + r0, x0)).reshape(B, C, r, w)
         if r == h:
             return _output(part, pre)
         if out is None:
