@@ -44,10 +44,30 @@ if HAVE_NUMBA:
             p = period - p
         return p
 
+    @njit(inline="always", fastmath=True)
+    def _bilinear(stack, b, iz, iy, ix, iy1, ix1, c, w00, w01, w10, w11):
+        return (w00 * stack[b, iz, iy, ix, c] + w01 * stack[b, iz, iy, ix1, c]
+                + w10 * stack[b, iz, iy1, ix, c] + w11 * stack[b, iz, iy1, ix1, c])
+
+    @njit(inline="always", fastmath=True)
+    def _texel(stack, b, iz, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy, quadratic):
+        # bilinear read of channel c of slice iz; quadratic: minus the curvature correction
+        # phi_x (1/2 d_xx s) + phi_y (1/2 d_yy s), the planes stored in channels C + c and 2 C + c
+        v = _bilinear(stack, b, iz, iy, ix, iy1, ix1, c, w00, w01, w10, w11)
+        if quadratic:
+            v -= (phx * _bilinear(stack, b, iz, iy, ix, iy1, ix1, C + c, w00, w01, w10, w11)
+                  + phy * _bilinear(stack, b, iz, iy, ix, iy1, ix1, 2 * C + c, w00, w01, w10, w11))
+        return v
+
     @njit(parallel=True, fastmath=True, cache=True)
-    def _gather_kernel(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, weights, out):
-        # stack (B, J, H, W, C); cx, cy, ax, ay, zs, param (B, N); weights (P, S); out (B, N, C)
+    def _gather_kernel(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, weights, out, quadratic,
+                       slice_var, term_var):
+        # stack (B, J, H, W, C) or, quadratic, (B, J, H, W, 3C); cx, cy, ax, ay, zs, param (B, N);
+        # weights (P, S); out (B, N, C). slice_var (J,) ascending, term_var (S,): non-empty, the
+        # slices are mixed to the variance k^2 term_var[i] instead of linearly in z
         B, J, H, W, C = stack.shape
+        if quadratic:
+            C = C // 3
         N = cx.shape[1]
         S = term_ox.shape[0]
         P = weights.shape[0]
@@ -96,6 +116,21 @@ if HAVE_NUMBA:
                 fx = px - ix
                 fy = py - iy
                 fz = z - iz
+                if slice_var.shape[0] > 1:
+                    # the pair of slices whose variances bracket the scaled atom's, and the mix that
+                    # gives it exactly (start from the pair z picks: at most a step or two away)
+                    target = (a * a + s_ * s_) * term_var[i]
+                    while iz < J - 2 and target > slice_var[iz + 1]:
+                        iz += 1
+                    while iz > 0 and target < slice_var[iz]:
+                        iz -= 1
+                    fz = (target - slice_var[iz]) / (slice_var[iz + 1] - slice_var[iz])
+                    if fz < 0.0:
+                        fz = 0.0
+                    if fz > 1.0:
+                        fz = 1.0
+                phx = fx * (1.0 - fx)
+                phy = fy * (1.0 - fy)
                 ix1 = ix + 1 if W > 1 else ix
                 iy1 = iy + 1 if H > 1 else iy
                 iz1 = iz + 1 if J > 1 else iz
@@ -107,28 +142,14 @@ if HAVE_NUMBA:
                 wz1 = w * fz
                 if fz == 0.0:
                     # the slice coordinate is an integer (a constant scale: the stack holds exactly
-                    # the levels), so the upper slice has weight 0: skip its four reads
+                    # the levels), so the upper slice has weight 0: skip its reads
                     for c in range(C):
-                        out[b, n, c] += wz0 * (
-                            w00 * stack[b, iz, iy, ix, c]
-                            + w01 * stack[b, iz, iy, ix1, c]
-                            + w10 * stack[b, iz, iy1, ix, c]
-                            + w11 * stack[b, iz, iy1, ix1, c]
-                        )
+                        out[b, n, c] += wz0 * _texel(stack, b, iz, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11,
+                                                     phx, phy, quadratic)
                     continue
                 for c in range(C):
-                    v0 = (
-                        w00 * stack[b, iz, iy, ix, c]
-                        + w01 * stack[b, iz, iy, ix1, c]
-                        + w10 * stack[b, iz, iy1, ix, c]
-                        + w11 * stack[b, iz, iy1, ix1, c]
-                    )
-                    v1 = (
-                        w00 * stack[b, iz1, iy, ix, c]
-                        + w01 * stack[b, iz1, iy, ix1, c]
-                        + w10 * stack[b, iz1, iy1, ix, c]
-                        + w11 * stack[b, iz1, iy1, ix1, c]
-                    )
+                    v0 = _texel(stack, b, iz, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy, quadratic)
+                    v1 = _texel(stack, b, iz1, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy, quadratic)
                     out[b, n, c] += wz0 * v0 + wz1 * v1
 
 
@@ -195,10 +216,18 @@ def shift_accumulate(stack, term_j, term_dy, term_dx, term_w):
     return out
 
 
-def gather_points(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, weights):
-    """Run the fused kernel on numpy arrays (see module docstring); returns ``(B, N, C)``."""
+def gather_points(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, weights, quadratic=False,
+                  slice_var=None, term_var=None):
+    """Run the fused kernel on numpy arrays (see module docstring); returns ``(B, N, C)``.
+
+    ``quadratic``: ``stack`` is ``(B, J, H, W, 3C)``, the curvature planes after the channels.
+    ``slice_var`` (J,), ``term_var`` (S,): mix the slices of a scale space by variance.
+    """
     B, J, H, W, C = stack.shape
-    out = np.empty((B, cx.shape[1], C), dtype=stack.dtype)  # zeroed per point by the kernel
+    out = np.empty((B, cx.shape[1], C // 3 if quadratic else C), dtype=stack.dtype)  # zeroed per point by the kernel
+    if slice_var is None:
+        slice_var = term_var = np.zeros(0, dtype=stack.dtype)
     with balanced(B * cx.shape[1]):
-        _gather_kernel(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, weights, out)
+        _gather_kernel(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, weights, out, quadratic,
+                       slice_var, term_var)
     return out

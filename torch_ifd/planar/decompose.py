@@ -59,6 +59,7 @@ from .._checks import check_int, check_real
 from ..sparse import debias_normal, operator_norm_squared, sparsa
 from .dictionary import _SIGNED_FACTOR, GaussianDictionary, _signed, choose_level_sigmas, detail_scale, energy_extent
 from .kernels import check_kernel
+from .filter import check_interpolation
 from .moments import check_moment_transforms, moment_rows
 
 __all__ = ["Decomposition2d", "decompose2d", "decompose2d_family", "FITTER_VERSION"]
@@ -68,6 +69,7 @@ __all__ = ["Decomposition2d", "decompose2d", "decompose2d_family", "FITTER_VERSI
 FITTER_VERSION = 2
 
 _FOOTPRINT = 4.0  # a Gaussian atom is treated as reaching 4 sigma
+_DEFAULT_TRANSFORMS = ((0.0, 1.0),)  # default moment_transforms: the canonical frame
 
 #: ``format`` tag of saved decompositions, and the version of the layout written (read: 1 and 2)
 SAVE_FORMAT = "torch_ifd.Decomposition2d"
@@ -328,15 +330,24 @@ def _check_common(terms, tol, spacing, min_sigma, prune, ridge):
     return terms, tol, spacing, min_sigma, prune, ridge
 
 
-def _check_moments(preserve_sum, moments, transforms):
+def _check_moments(preserve_sum, moments, transforms, interpolation="linear"):
     """``None`` (no constraint) or ``(order, transforms)`` for the final debias."""
     if not isinstance(preserve_sum, bool):
         raise TypeError(f"preserve_sum must be a bool, got {type(preserve_sum).__name__}")
     if moments is not None and (isinstance(moments, bool) or moments not in (0, 1, 2)):
         raise ValueError(f"moments must be None, 0, 1 or 2 (the highest moment order matched), got {moments!r}")
+    transforms = check_moment_transforms(transforms)
+    if check_interpolation(interpolation):
+        # quadratic lookups apply the moments of lookups at exact positions, at every transform
+        if transforms not in (None, _DEFAULT_TRANSFORMS):
+            raise ValueError(
+                f"moment_transforms only applies to interpolation='linear' (quadratic lookups hold the "
+                f"moments at every transform); leave it at its default, got {transforms!r}"
+            )
+        transforms = None
     if not preserve_sum or moments is None:
         return None
-    return int(moments), check_moment_transforms(transforms)
+    return int(moments), transforms
 
 
 def _check_levels(levels):
@@ -632,7 +643,8 @@ def _fit_on_levels(targets, sigmas, terms, tol, spacing, prune, moments, group, 
 def decompose2d(
     kernel: torch.Tensor, terms: int = 64, tol: Optional[float] = None, levels=None, *,
     spacing: float = 1.0, min_sigma: float = 0.8, prune: float = 1e-3, preserve_sum: bool = True,
-    moments: Optional[int] = 2, moment_transforms: Optional[Sequence] = ((0.0, 1.0),), ridge: float = 1e-10,
+    moments: Optional[int] = 2, moment_transforms: Optional[Sequence] = _DEFAULT_TRANSFORMS, ridge: float = 1e-10,
+    interpolation: str = "linear",
 ) -> Decomposition2d:
     r"""Fit the isotropic filter decomposition of a 2D filter (steps 1-5 of the module notes).
 
@@ -664,8 +676,14 @@ def decompose2d(
     moment_transforms : sequence of (angle, scale) or of angles, or None
         Where order 2 holds *with* the bilinear lookups' share (and at their quarter turns); default
         the canonical frame. ``None``: without that share. Orders 0, 1 hold at every transform.
+        Only for ``interpolation="linear"``.
     ridge : float
         Relative Tikhonov term in debiasing (conditioning of nearly collinear supports), ``>= 0``.
+    interpolation : {"linear", "quadratic"}
+        The lookups the fit is for (``ifd_filter2d(..., interpolation=...)``). ``"quadratic"``
+        lookups add no share to the second moments, so the constraints are those of lookups at exact
+        positions and order 2 holds at every angle and scale (to ~1e-6 relative, the sampled
+        Gaussians' variance); apply the result with ``interpolation="quadratic"``.
 
     Returns
     -------
@@ -681,7 +699,7 @@ def decompose2d(
     g = check_kernel(kernel, "kernel").cpu()
     terms, tol, spacing, min_sigma, prune, ridge = _check_common(terms, tol, spacing, min_sigma, prune, ridge)
     levels = _check_levels(levels)
-    constraint = _check_moments(preserve_sum, moments, moment_transforms)
+    constraint = _check_moments(preserve_sum, moments, moment_transforms, interpolation)
     W, offsets, lev, sig, err = _build(g[None], terms, tol, levels, spacing, min_sigma, prune, constraint,
                                        group=False, ridge=ridge)
     return Decomposition2d(W[0], offsets, lev, sig, float(err[0]), g, is_family=False)
@@ -698,8 +716,9 @@ def decompose2d_family(
     prune: float = 1e-3,
     preserve_sum: bool = True,
     moments: Optional[int] = 2,
-    moment_transforms: Optional[Sequence] = ((0.0, 1.0),),
+    moment_transforms: Optional[Sequence] = _DEFAULT_TRANSFORMS,
     ridge: float = 1e-10,
+    interpolation: str = "linear",
 ) -> Decomposition2d:
     r"""Fit a family of filters on ONE shared support (joint sparsity), weights ``(P, s)``.
 
@@ -714,7 +733,7 @@ def decompose2d_family(
     ----------
     kernels : sequence of Tensor
         ``P >= 1`` odd-sized 2D kernels (sizes may differ; they are zero padded about their centres).
-    terms, tol, levels, spacing, min_sigma, prune, preserve_sum, moments, moment_transforms, ridge
+    terms, tol, levels, spacing, min_sigma, prune, preserve_sum, moments, moment_transforms, ridge, interpolation
         As in :func:`decompose2d`; ``tol`` applies to the worst member, each member gets its own
         moments.
 
@@ -737,7 +756,7 @@ def decompose2d_family(
     targets = torch.stack([_pad_to(k, (Ky, Kx)) for k in ks])
     terms, tol, spacing, min_sigma, prune, ridge = _check_common(terms, tol, spacing, min_sigma, prune, ridge)
     levels = _check_levels(levels)
-    constraint = _check_moments(preserve_sum, moments, moment_transforms)
+    constraint = _check_moments(preserve_sum, moments, moment_transforms, interpolation)
     W, offsets, lev, sig, err = _build(targets, terms, tol, levels, spacing, min_sigma, prune, constraint,
                                        group=True, ridge=ridge)
     return Decomposition2d(W, offsets, lev, sig, err, targets, is_family=True)

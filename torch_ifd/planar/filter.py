@@ -23,6 +23,22 @@ Three lookup paths compute the same sum:
 * **torch** (any device, differentiable w.r.t. the image, ``angle``, ``scale`` and the weights):
   one 3D ``grid_sample`` per chunk of terms on the (slice, row, column) volume.
 
+Two interpolations (``interpolation=``):
+
+* ``"linear"`` (default): bilinear in space, linear in the slice coordinate. A bilinear read at
+  sub-pixel ``p`` returns ``x^2`` as ``x^2 + frac(p)(1 - frac(p))``, and a slice mixed linearly in
+  ``log sigma`` from two neighbours has a variance off by up to ~3% (``per_octave = 3``): the applied
+  filter's second moments then depend on the per-pixel transform.
+* ``"quadratic"``: exact on quadratic slices. Bilinear minus the curvature correction
+  :math:`\phi(p_x)\,\tfrac12\delta_{xx} s + \phi(p_y)\,\tfrac12\delta_{yy} s`
+  (:math:`\phi(t) = \mathrm{frac}(t)(1 - \mathrm{frac}(t))`, :math:`\delta_{xx}, \delta_{yy}` the
+  second differences of the slice, themselves read bilinearly at ``p``: the interpolant stays
+  continuous), and neighbouring slices mixed with the weight that gives the Gaussian variance of the
+  requested scale exactly instead of linearly in ``log sigma``. The applied filter's moments of
+  order <= 2 are then those of the lookups at exact positions, at every angle and scale
+  (:mod:`torch_ifd.planar.moments`). Costs: 3x the texel reads (the two curvature planes are
+  interleaved with the stack's channels) and 3x the stack's memory.
+
 Conventions: images ``(B, C, H, W)``; pixel centres at integer coordinates; ``x`` along ``W``,
 ``y`` along ``H`` (down); ``angle`` rotates the filter's +x axis toward +y. Borders reflect about
 the outermost pixel centres, for any reach (images smaller than the filter work).
@@ -43,9 +59,12 @@ from .._backends import check_backend, is_compiling, to_numpy, use_numba
 from .._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor
 from .._state import StatefulModule, apply_to_container
 from ._lookup_numba import gather_points, shift_accumulate
+from .moments import sampled_gaussian_variance
 from .prefilter import gaussian_stack, reflect_pad, reflect_range, scale_space_sigmas, stack_alignment, stack_reach
 
 __all__ = [
+    "INTERPOLATIONS",
+    "curvature_planes",
     "PrefilteredStack",
     "prefilter_stack",
     "filter_prefiltered",
@@ -70,6 +89,55 @@ LOOKUP_BAND_PIXELS = 2**20
 DEFAULT_MAX_MEMORY = 512 * 2**20
 #: dtypes the lookups compute in; half and bfloat16 inputs are computed in float32 and cast back
 _COMPUTE_DTYPES = (torch.float32, torch.float64)
+#: lookup interpolations (see the module notes)
+INTERPOLATIONS = ("linear", "quadratic")
+
+
+def check_interpolation(interpolation) -> bool:
+    """Validate ``interpolation``; True for ``"quadratic"``."""
+    if interpolation not in INTERPOLATIONS:
+        raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, got {interpolation!r}")
+    return interpolation == "quadratic"
+
+
+def curvature_planes(stack: torch.Tensor) -> torch.Tensor:
+    r"""Half second differences of every slice along x and y: ``(B, C, J, H, W) -> (B, 2C, J, H, W)``.
+
+    Channels ``[0, C)`` hold :math:`\tfrac12 (s_{x-1} - 2 s_x + s_{x+1})`, channels ``[C, 2C)`` the same
+    along y, with the borders reflected about the outermost pixel centres (as the lookups reflect).
+    On a quadratic slice they are its constant :math:`\tfrac12 \partial_{xx}`, :math:`\tfrac12 \partial_{yy}`.
+    Differentiable (a linear map of ``stack``).
+    """
+    def half_second_difference(x: torch.Tensor, dim: int) -> torch.Tensor:
+        n = x.shape[dim]
+        if n == 1:
+            return torch.zeros_like(x)
+        prev = torch.cat([x.narrow(dim, 1, 1), x.narrow(dim, 0, n - 1)], dim)  # x[i - 1], reflected at 0
+        nxt = torch.cat([x.narrow(dim, 1, n - 1), x.narrow(dim, n - 2, 1)], dim)  # x[i + 1], reflected at n - 1
+        return 0.5 * (prev + nxt) - x
+
+    return torch.cat([half_second_difference(stack, -1), half_second_difference(stack, -2)], dim=1)
+
+
+def _variance_mix(slice_var: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    r"""Fractional slice coordinates ``j + t`` that mix slices ``j, j + 1`` of a scale space (variances
+    ``slice_var`` (J,), ascending) into the variance ``target``: ``(1 - t) v_j + t v_{j+1} = target``
+    (clamped to the stack's range). Differentiable w.r.t. ``target``."""
+    J = slice_var.numel()
+    j = (torch.searchsorted(slice_var, target.detach().contiguous()) - 1).clamp(0, J - 2)
+    v0, v1 = slice_var[j], slice_var[j + 1]
+    return j.to(target.dtype) + ((target - v0) / (v1 - v0)).clamp(0.0, 1.0)
+
+
+def _variances(pre: "PrefilteredStack", decomposition) -> Optional[Tuple[torch.Tensor, torch.Tensor]]:
+    """(slice variances (J,), term variances (s,)) of the sampled prefilter Gaussians, float64 on
+    the CPU, when ``pre`` is a scale space (quadratic lookups then mix slices by variance), else None."""
+    if len(pre.sigmas) < 2 or pre.scale_max <= pre.scale_min * (1 + 1e-9):
+        return None
+    _, _, levels, level_sigmas = _terms(decomposition)
+    slice_var = sampled_gaussian_variance(torch.tensor(pre.sigmas, dtype=torch.float64))
+    term_var = sampled_gaussian_variance(level_sigmas.detach().cpu().to(torch.float64))[levels.cpu()]
+    return slice_var, term_var
 
 
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -123,12 +191,24 @@ class PrefilteredStack:
     scale_max: float
     _channels_last: Optional[np.ndarray] = None
     output_dtype: Optional[torch.dtype] = None
+    _quadratic_channels_last: Optional[np.ndarray] = None
 
-    def channels_last_numpy(self) -> np.ndarray:
-        """The stack as a contiguous ``(B, J, H, W, C)`` numpy array (cached), for the numba path."""
+    def channels_last_numpy(self, quadratic: bool = False) -> np.ndarray:
+        """The stack as a contiguous ``(B, J, H, W, C)`` numpy array (cached), for the numba path;
+        ``quadratic``: ``(B, J, H, W, 3C)`` with the :func:`curvature_planes` after the channels."""
+        if quadratic:
+            if self._quadratic_channels_last is None:
+                vol = self.quadratic_volume(self.stack.detach())
+                self._quadratic_channels_last = vol.permute(0, 2, 3, 4, 1).contiguous().cpu().numpy()
+            return self._quadratic_channels_last
         if self._channels_last is None:
             self._channels_last = self.stack.detach().permute(0, 2, 3, 4, 1).contiguous().cpu().numpy()
         return self._channels_last
+
+    @staticmethod
+    def quadratic_volume(stack: torch.Tensor) -> torch.Tensor:
+        """``(B, 3C, J, H, W)``: the stack followed by its :func:`curvature_planes` (what quadratic lookups read)."""
+        return torch.cat([stack, curvature_planes(stack)], dim=1)
 
     @property
     def nbytes(self) -> int:
@@ -139,6 +219,7 @@ class PrefilteredStack:
         # workers started by spawn) would write a second copy of the stack
         state = dict(self.__dict__)
         state["_channels_last"] = None
+        state["_quadratic_channels_last"] = None
         return state
 
 
@@ -257,25 +338,36 @@ def _member_weights(weights: torch.Tensor, p: float) -> torch.Tensor:
 # --------------------------------------------------------------------------------------------
 # lookup paths
 # --------------------------------------------------------------------------------------------
-def _shift_filter(pre: PrefilteredStack, w: torch.Tensor, d: torch.Tensor, z: torch.Tensor, use_numba: bool) -> torch.Tensor:
+def _shift_filter(pre: PrefilteredStack, w: torch.Tensor, d: torch.Tensor, z: torch.Tensor, use_numba: bool,
+                  quadratic: bool = False) -> torch.Tensor:
     """Spatially constant transform: a sum of bilinear whole-image shifts of stack slices.
 
     ``w`` (s,) weights, ``d`` (s, 2) displaced offsets in pixels (x, y), ``z`` (s,) slice
     coordinates (float64, CPU). A fractional ``z`` splits a term over two neighbouring slices.
+    ``quadratic``: the curvature planes are shifted too, as slices ``J + j`` (x) and ``2 J + j`` (y)
+    weighted by ``-frac (1 - frac)`` of the term's offset, and slices mix by variance.
     """
     stack = pre.stack
     B, C, J, H, W = stack.shape
     z = z.clamp(0, J - 1)
     j0 = torch.floor(z).clamp(max=max(J - 2, 0))
     fz = z - j0
+    if quadratic:
+        q = curvature_planes(stack).view(B, 2, C, J, H, W)
+        stack = torch.cat([stack, q[:, 0], q[:, 1]], dim=2)  # (B, C, 3J, H, W)
     x0, y0 = torch.floor(d[:, 0]), torch.floor(d[:, 1])
     fx, fy = d[:, 0] - x0, d[:, 1] - y0
     bil = torch.stack([(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx], 1)  # (s, 4)
     # split each term over slices j0 and j0 + 1 (dropping empty halves)
     j = torch.cat([j0, (j0 + 1).clamp(max=J - 1)]).long()
     zw = torch.cat([1 - fz, fz])
-    keep = zw > 1e-12
-    idx = torch.arange(w.numel()).repeat(2)[keep]
+    term = torch.arange(w.numel()).repeat(2)
+    if quadratic:  # the same taps on the curvature planes, weighted by -phi_x, -phi_y
+        j = torch.cat([j, j + J, j + 2 * J])
+        zw = torch.cat([zw, -(fx * (1 - fx)).repeat(2) * zw, -(fy * (1 - fy)).repeat(2) * zw])
+        term = term.repeat(3)
+    keep = zw.abs() > 1e-12
+    idx = term[keep]
     j, zw = j[keep], zw[keep]
     dy, dx = y0.long()[idx], x0.long()[idx]
     tap = bil[idx] * zw[:, None]  # (T, 4) float64, without the term weight
@@ -320,14 +412,20 @@ def _torch_gather(
     offsets: torch.Tensor,
     term_z: torch.Tensor,
     max_chunk_bytes: int,
+    quadratic: bool = False,
+    variances: Optional[Tuple[torch.Tensor, torch.Tensor]] = None,
 ) -> torch.Tensor:
     """Differentiable lookups with one 3D ``grid_sample`` per chunk of terms -> (B, C, N).
 
     ``cx, cy, ax, ay, zs, pmap``: (B, N) (``pmap`` None for a constant weight vector, in which
-    case ``weights`` is (s,)); otherwise ``weights`` is (P, s).
+    case ``weights`` is (s,)); otherwise ``weights`` is (P, s). ``quadratic``: the samples are read
+    from the stack and its curvature planes in one ``grid_sample`` and corrected (module notes);
+    ``variances`` (slice (J,), term (s,)): slices mixed by variance.
     """
     stack = pre.stack
     B, C, J, H, W = stack.shape
+    if quadratic:
+        stack = PrefilteredStack.quadratic_volume(stack)  # (B, 3C, J, H, W), differentiable
     N = cx.shape[1]
     S = offsets.shape[0]
     dt = stack.dtype
@@ -335,7 +433,7 @@ def _torch_gather(
     nx = 2.0 / (W - 1) if W > 1 else 0.0
     ny = 2.0 / (H - 1) if H > 1 else 0.0
     nz = 2.0 / (J - 1) if J > 1 else 0.0
-    per_term = B * N * (C + 8) * stack.element_size()
+    per_term = B * N * (stack.shape[1] + 8) * stack.element_size()
     chunk = max(1, min(S, int(max_chunk_bytes // max(per_term, 1))))
     if pmap is not None:
         P = weights.shape[0]
@@ -350,13 +448,23 @@ def _torch_gather(
         sl = slice(start, min(S, start + chunk))
         ox = ox_all[sl].view(1, -1, 1)
         oy = oy_all[sl].view(1, -1, 1)
-        gx = (cx[:, None] + ax[:, None] * ox - ay[:, None] * oy) * nx - (1.0 if W > 1 else 0.0)
-        gy = (cy[:, None] + ay[:, None] * ox + ax[:, None] * oy) * ny - (1.0 if H > 1 else 0.0)
-        gz = (term_z[sl].to(dt).view(1, -1, 1) + zs[:, None]).clamp(0, J - 1) * nz - (1.0 if J > 1 else 0.0)
-        grid = torch.stack([gx, gy, gz], -1).unsqueeze(3)  # (B, T, N, 1, 3)
+        px = cx[:, None] + ax[:, None] * ox - ay[:, None] * oy  # (B, T, N) pixels
+        py = cy[:, None] + ay[:, None] * ox + ax[:, None] * oy
+        if variances is None:
+            z = (term_z[sl].to(dt).view(1, -1, 1) + zs[:, None]).clamp(0, J - 1)
+        else:  # the slices that mix into the scaled atom's variance k^2 v(sigma_i)
+            slice_var, term_var = (v.to(device=stack.device, dtype=dt) for v in variances)
+            z = _variance_mix(slice_var, (ax * ax + ay * ay)[:, None] * term_var[sl].view(1, -1, 1))
+        grid = torch.stack([px * nx - (1.0 if W > 1 else 0.0), py * ny - (1.0 if H > 1 else 0.0),
+                            z * nz - (1.0 if J > 1 else 0.0)], -1).unsqueeze(3)  # (B, T, N, 1, 3)
         vals = torch.nn.functional.grid_sample(
             stack, grid, mode="bilinear", padding_mode="reflection", align_corners=True
-        )[..., 0]  # (B, C, T, N)
+        )[..., 0]  # (B, C or 3C, T, N)
+        if quadratic:
+            # frac (1 - frac) is the same for a coordinate and its reflections about pixel centres
+            fx, fy = px - px.detach().floor(), py - py.detach().floor()
+            vals = (vals[:, :C] - (fx * (1 - fx)).unsqueeze(1) * vals[:, C:2 * C]
+                    - (fy * (1 - fy)).unsqueeze(1) * vals[:, 2 * C:])
         if pmap is None:
             part = torch.einsum("bctn,t->bcn", vals, weights[sl].to(dt))
         else:
@@ -383,14 +491,16 @@ def _tile_order(H: int, W: int, device, tile: int = 16) -> torch.Tensor:
     return _tile_order_cpu(H, W, tile).to(device)
 
 
-def _numba_gather(pre, cx, cy, ax, ay, zs, pmap, weights, offsets, term_z) -> torch.Tensor:
-    stack_np = pre.channels_last_numpy()
+def _numba_gather(pre, cx, cy, ax, ay, zs, pmap, weights, offsets, term_z, quadratic: bool = False,
+                  variances=None) -> torch.Tensor:
+    stack_np = pre.channels_last_numpy(quadratic)
     npdt = stack_np.dtype
     B = stack_np.shape[0]
     pm = torch.zeros_like(cx) if pmap is None else pmap
     coords = [to_numpy(t.expand(B, -1), npdt) for t in (cx, cy, ax, ay, zs, pm)]
     tables = [to_numpy(t, npdt) for t in (offsets[:, 0], offsets[:, 1], term_z, weights.reshape(-1, weights.shape[-1]))]
-    out = gather_points(stack_np, *coords, *tables)
+    var = {} if variances is None else dict(slice_var=to_numpy(variances[0], npdt), term_var=to_numpy(variances[1], npdt))
+    out = gather_points(stack_np, *coords, *tables, quadratic=quadratic, **var)
     return torch.from_numpy(out).permute(0, 2, 1).to(pre.stack.device)  # (B, C, N)
 
 
@@ -417,19 +527,20 @@ def _check_weights(weights, decomposition_weights: torch.Tensor) -> torch.Tensor
     return weights
 
 
-def _lookup_terms(pre: PrefilteredStack, decomposition, weights) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(member weights (P, s), offsets (s, 2), slice coordinates of the terms (s,)), on the stack's device."""
+def _lookup_terms(pre: PrefilteredStack, decomposition, weights, quadratic: bool = False) -> tuple:
+    """(member weights (P, s), offsets (s, 2), slice coordinates of the terms (s,)), on the stack's
+    device, and, for quadratic lookups on a scale space, the variances of :func:`_variances` (else None)."""
     w_all, offsets, levels, _ = _terms(decomposition)
     if weights is not None:
         w_all = _check_weights(weights, decomposition.weights)
         w_all = w_all.reshape(1, -1) if w_all.dim() == 1 else w_all
     dev = pre.stack.device
     term_z = pre.level_offsets.to(dev)[levels.to(dev)]
-    return w_all.to(dev), offsets.to(dev), term_z
+    return w_all.to(dev), offsets.to(dev), term_z, _variances(pre, decomposition) if quadratic else None
 
 
 def _lookup(pre: PrefilteredStack, cx, cy, angle, scale, param, terms, backend: str, max_chunk_bytes: int,
-            grad_inputs, tile_hw: Optional[Tuple[int, int]] = None) -> torch.Tensor:
+            grad_inputs, tile_hw: Optional[Tuple[int, int]] = None, quadratic: bool = False) -> torch.Tensor:
     """``s`` lookups per point: positions ``cx, cy`` (B|1, N), angle/scale/param flat (B|1, N) or floats -> (B, C, N).
 
     ``tile_hw``: the points are the pixels of an (H, W) image in row-major order; the numba path
@@ -437,7 +548,7 @@ def _lookup(pre: PrefilteredStack, cx, cy, angle, scale, param, terms, backend: 
     """
     stack = pre.stack
     B, dt = stack.shape[0], stack.dtype
-    w_all, offsets, term_z = terms
+    w_all, offsets, term_z, variances = terms
     ang, sc = _flat_map(angle, cx), _flat_map(scale, cx)
     ax, ay = sc * torch.cos(ang), sc * torch.sin(ang)
     zs = pre.per_octave * torch.log2(sc / pre.scale_ref)
@@ -448,15 +559,15 @@ def _lookup(pre: PrefilteredStack, cx, cy, angle, scale, param, terms, backend: 
     else:
         pmap, wts = None, _member_weights(w_all, 0.0 if param is None else float(param))
     if not use_numba(backend, stack.device, stack.dtype, [stack, *grad_inputs, wts]):
-        return _torch_gather(pre, cx, cy, ax, ay, zs, pmap, wts, offsets, term_z, max_chunk_bytes)
+        return _torch_gather(pre, cx, cy, ax, ay, zs, pmap, wts, offsets, term_z, max_chunk_bytes, quadratic, variances)
     if tile_hw is None:
-        return _numba_gather(pre, cx, cy, ax, ay, zs, pmap, wts, offsets, term_z)
+        return _numba_gather(pre, cx, cy, ax, ay, zs, pmap, wts, offsets, term_z, quadratic, variances)
     # visit pixels in 16 x 16 tiles: the texels of a tile's lookups then stay in L2, where a
     # row-major sweep streams every term's source rows again (measured 1.2x-1.4x faster, most
     # for wide filters whose terms read rows far apart)
     perm = _tile_order(*tile_hw, stack.device)
     sel = [t[:, perm] for t in (cx, cy, ax, ay, zs)] + [None if pmap is None else pmap[:, perm]]
-    vals = _numba_gather(pre, *sel, wts, offsets, term_z)
+    vals = _numba_gather(pre, *sel, wts, offsets, term_z, quadratic, variances)
     out = torch.empty_like(vals)
     out[:, :, perm] = vals
     return out
@@ -466,7 +577,7 @@ def _compute_stack(pre: PrefilteredStack) -> PrefilteredStack:
     """``pre`` with a float32 stack when it holds half/bfloat16 values (cast per call)."""
     if pre.stack.dtype in _COMPUTE_DTYPES:
         return pre
-    return dataclasses.replace(pre, stack=pre.stack.float(), _channels_last=None)
+    return dataclasses.replace(pre, stack=pre.stack.float(), _channels_last=None, _quadratic_channels_last=None)
 
 
 def _output(out: torch.Tensor, pre: PrefilteredStack) -> torch.Tensor:
@@ -475,12 +586,15 @@ def _output(out: torch.Tensor, pre: PrefilteredStack) -> torch.Tensor:
 
 def _shift_terms(pre: PrefilteredStack, terms, angle: float, scale: float, param) -> Tuple[torch.Tensor, ...]:
     """Weights, displacements (float64, CPU) and slice coordinates of a spatially constant transform."""
-    w_all, offsets, term_z = terms
+    w_all, offsets, term_z, variances = terms
     w = _member_weights(w_all, 0.0 if param is None else float(param))
     c, s_ = math.cos(angle) * scale, math.sin(angle) * scale
     off64 = offsets.to(torch.float64).cpu()
     d = torch.stack([c * off64[:, 0] - s_ * off64[:, 1], s_ * off64[:, 0] + c * off64[:, 1]], 1)
-    z = term_z.to(torch.float64).cpu() + pre.per_octave * math.log2(scale / pre.scale_ref)
+    if variances is None:
+        z = term_z.to(torch.float64).cpu() + pre.per_octave * math.log2(scale / pre.scale_ref)
+    else:  # quadratic lookups on a scale space: the slices that mix into the variance k^2 v(sigma_i)
+        z = _variance_mix(variances[0], scale * scale * variances[1])
     return w, d, z
 
 
@@ -497,16 +611,21 @@ def filter_prefiltered(
     weights: Optional[torch.Tensor] = None,
     backend: str = "auto",
     max_chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+    interpolation: str = "linear",
 ) -> torch.Tensor:
     """Apply a decomposed filter to an already prefiltered image (see :func:`ifd_filter2d`).
 
-    ``weights`` overrides ``decomposition.weights`` (same shape), e.g. a learnable parameter.
+    ``weights`` overrides ``decomposition.weights`` (same shape), e.g. a learnable parameter;
+    ``interpolation`` is ``"linear"`` or ``"quadratic"`` (see :func:`ifd_filter2d`).
     """
-    return _filter_region(pre, decomposition, angle, scale, param, weights, check_backend(backend), max_chunk_bytes)
+    quadratic = check_interpolation(interpolation)
+    return _filter_region(pre, decomposition, angle, scale, param, weights, check_backend(backend), max_chunk_bytes,
+                          quadratic=quadratic)
 
 
 def _filter_region(pre: PrefilteredStack, decomposition, angle, scale, param, weights, backend: str,
-                   max_chunk_bytes: int, region: Optional[Tuple[int, int, int, int]] = None) -> torch.Tensor:
+                   max_chunk_bytes: int, region: Optional[Tuple[int, int, int, int]] = None,
+                   quadratic: bool = False) -> torch.Tensor:
     """:func:`filter_prefiltered` on the pixels ``region = (y0, x0, h, w)`` of the stack only (all by
     default); the maps then cover the region, ``(B|1, 1, h, w)``. Returns ``(B, C, h, w)``."""
     pre = _compute_stack(pre)
@@ -514,7 +633,7 @@ def _filter_region(pre: PrefilteredStack, decomposition, angle, scale, param, we
     B, C, J, H, W = stack.shape
     y0, x0, h, w = (0, 0, H, W) if region is None else region
     like = stack[:, :1, 0, y0:y0 + h, x0:x0 + w]  # (B, 1, h, w) view for validation of the maps
-    terms = _lookup_terms(pre, decomposition, weights)
+    terms = _lookup_terms(pre, decomposition, weights, quadratic)
     angle = _reduced_angle(check_scalar_or_map(angle, "angle", like))
     scale = check_scalar_or_map(scale, "scale", like, positive=True)
     param = _check_param(param, terms[0].shape[0], like)
@@ -522,7 +641,7 @@ def _filter_region(pre: PrefilteredStack, decomposition, angle, scale, param, we
     if not any(isinstance(v, torch.Tensor) for v in (angle, scale, param)):
         # spatially constant transform: whole-image shifts
         wt, d, z = _shift_terms(pre, terms, angle, scale, param)
-        out = _shift_filter(pre, wt, d, z, use_numba(backend, stack.device, stack.dtype, [stack, wt]))
+        out = _shift_filter(pre, wt, d, z, use_numba(backend, stack.device, stack.dtype, [stack, wt]), quadratic)
         return _output(out[:, :, y0:y0 + h, x0:x0 + w], pre)
     # rows in bands of about LOOKUP_BAND_PIXELS: the per-pixel coordinates of the lookups (some 26
     # values a pixel) then stay bounded whatever the image size
@@ -533,7 +652,8 @@ def _filter_region(pre: PrefilteredStack, decomposition, angle, scale, param, we
         cx = torch.arange(x0, x0 + w, dtype=stack.dtype, device=stack.device).repeat(r).view(1, r * w)
         cy = torch.arange(y0 + r0, y0 + r0 + r, dtype=stack.dtype, device=stack.device).repeat_interleave(w).view(1, r * w)
         band = [_crop(v, r0, 0, r, w) for v in (angle, scale, param)]
-        part = _lookup(pre, cx, cy, *band, terms, backend, max_chunk_bytes, band, tile_hw=(r, w)).reshape(B, C, r, w)
+        part = _lookup(pre, cx, cy, *band, terms, backend, max_chunk_bytes, band, tile_hw=(r, w),
+                       quadratic=quadratic).reshape(B, C, r, w)
         if r == h:
             return _output(part, pre)
         if out is None:
@@ -574,6 +694,7 @@ def sample_prefiltered(
     weights: Optional[torch.Tensor] = None,
     backend: str = "auto",
     max_chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+    interpolation: str = "linear",
 ) -> torch.Tensor:
     """Filtered values at arbitrary points.
 
@@ -583,12 +704,14 @@ def sample_prefiltered(
     decomposition : Decomposition2d
     points : Tensor, shape (B, P, 2), ``(x, y)`` pixel coordinates (any real values)
     angle, scale, param : float or Tensor of shape (B, P) (batch 1 broadcasts)
+    weights, backend, max_chunk_bytes, interpolation : as in :func:`ifd_filter2d`
 
     Returns
     -------
     Tensor, shape (B, C, P)
     """
     backend = check_backend(backend)
+    quadratic = check_interpolation(interpolation)
     pre = _compute_stack(pre)
     stack = pre.stack
     points = _check_points(points, stack.shape[0], stack.device)
@@ -596,14 +719,15 @@ def sample_prefiltered(
     like = points.new_empty(stack.shape[0], 1, points.shape[1], 1)
     angle = _reduced_angle(_point_values(angle, "angle", like))
     scale = _point_values(scale, "scale", like, positive=True)
-    terms = _lookup_terms(pre, decomposition, weights)
+    terms = _lookup_terms(pre, decomposition, weights, quadratic)
     if param is not None:
         param = _check_param(_point_values(param, "param", like), terms[0].shape[0], like)
     if points.shape[1] == 0:  # nothing to sample (the lookups and range checks need points)
         return _output(stack.new_zeros(stack.shape[0], stack.shape[1], 0), pre)
     _check_scale_in_range(scale, pre)
     cx, cy = points[..., 0].to(stack.dtype), points[..., 1].to(stack.dtype)
-    out = _lookup(pre, cx, cy, angle, scale, param, terms, backend, max_chunk_bytes, (points, angle, scale, param))
+    out = _lookup(pre, cx, cy, angle, scale, param, terms, backend, max_chunk_bytes, (points, angle, scale, param),
+                  quadratic=quadratic)
     return _output(out, pre)
 
 
@@ -619,6 +743,7 @@ def ifd_filter2d(
     backend: str = "auto",
     max_chunk_bytes: int = DEFAULT_CHUNK_BYTES,
     max_memory: Optional[int] = None,
+    interpolation: str = "linear",
 ) -> torch.Tensor:
     r"""Filter an image with a decomposed filter, transformed differently at every pixel.
 
@@ -641,6 +766,11 @@ def ifd_filter2d(
     max_chunk_bytes : int, bound on the temporary memory of one chunk of lookups (torch path)
     max_memory : int, optional; bound (bytes) on the working memory of one pass (default
         :data:`DEFAULT_MAX_MEMORY`, 512 MiB); an image that needs more is filtered in tiles
+    interpolation : {"linear", "quadratic"}; how the stack is read between pixels and slices.
+        ``"quadratic"`` is exact on quadratic slices, so a filter fitted for it
+        (``decompose2d(..., interpolation="quadratic")``) keeps its moments of order <= 2, hence
+        its exactness on quadratic images, at every per-pixel angle and scale; it reads 3x the
+        texels and holds 3x the stack (see the module notes)
 
     Returns
     -------
@@ -680,6 +810,7 @@ def ifd_filter2d(
     """
     check_image(image, "image")
     backend = check_backend(backend)
+    quadratic = check_interpolation(interpolation)
     per_octave = check_int(per_octave, "per_octave", minimum=1, maximum=MAX_PER_OCTAVE)
     max_memory = DEFAULT_MAX_MEMORY if max_memory is None else check_int(max_memory, "max_memory", minimum=1)
     scale_v = check_scalar_or_map(scale, "scale", _like(image, scale), positive=True)  # its range picks the slices
@@ -691,16 +822,17 @@ def ifd_filter2d(
             return torch.cat([
                 ifd_filter2d(image[b:b + 1], decomposition, _sample(angle, b), scale_v[b:b + 1], _sample(param, b),
                              weights=weights, per_octave=per_octave, backend=backend, max_chunk_bytes=max_chunk_bytes,
-                             max_memory=max_memory)
+                             max_memory=max_memory, interpolation=interpolation)
                 for b in range(image.shape[0])
             ])
     scale_range = _scale_range(scale_v)
-    plan = None if is_compiling() else _tile_plan(image, decomposition, scale_range, per_octave, max_memory)
+    plan = None if is_compiling() else _tile_plan(image, decomposition, scale_range, per_octave, max_memory, quadratic)
     if plan is None:
         pre = prefilter_stack(image, decomposition, scale_range, per_octave)
-        return _filter_region(pre, decomposition, angle, scale, param, weights, backend, max_chunk_bytes)
+        return _filter_region(pre, decomposition, angle, scale, param, weights, backend, max_chunk_bytes,
+                              quadratic=quadratic)
     return _filter_tiled(image, decomposition, angle, scale, param, weights, backend, max_chunk_bytes,
-                         scale_range, per_octave, *plan)
+                         scale_range, per_octave, *plan, quadratic=quadratic)
 
 
 def _like(image: torch.Tensor, value) -> torch.Tensor:
@@ -725,16 +857,18 @@ def _crop(value, y0: int, x0: int, h: int, w: int):
     return value
 
 
-def _pass_bytes(h: int, w: int, channels: int, slices: int, fft_pad: int, element_size: int) -> int:
-    """Working memory of one untiled pass over an ``h x w`` region: the stack, the FFT temporaries of
-    prefiltering (about three padded planes per channel) and the lookups' per-pixel coordinates."""
+def _pass_bytes(h: int, w: int, channels: int, slices: int, fft_pad: int, element_size: int,
+                copies: int = 1) -> int:
+    """Working memory of one untiled pass over an ``h x w`` region: ``copies`` stacks (3 for quadratic
+    lookups: the stack and its curvature planes), the FFT temporaries of prefiltering (about three
+    padded planes per channel) and the lookups' per-pixel coordinates."""
     padded = (h + 2 * fft_pad) * (w + 2 * fft_pad)
     lookups = min(h * w, LOOKUP_BAND_PIXELS + 16 * w)
-    return element_size * (channels * slices * h * w + 3 * channels * padded + (26 + 2 * channels) * lookups)
+    return element_size * (copies * channels * slices * h * w + 3 * channels * padded + (26 + 2 * channels) * lookups)
 
 
 def _tile_plan(image: torch.Tensor, decomposition, scale_range: Tuple[float, float], per_octave: int,
-               max_memory: int) -> Optional[Tuple[int, int]]:
+               max_memory: int, quadratic: bool = False) -> Optional[Tuple[int, int]]:
     """``(tile, halo)`` in pixels when one pass over ``image`` would need more than ``max_memory``
     bytes of working memory, else None.
 
@@ -750,7 +884,8 @@ def _tile_plan(image: torch.Tensor, decomposition, scale_range: Tuple[float, flo
     esize = torch.empty((), dtype=_compute_dtype(image.dtype)).element_size()
     fft_pad = int(math.ceil(5.0 * max(sigmas)))
     J = len(sigmas)
-    if _pass_bytes(H, W, B * C, J, fft_pad, esize) <= max_memory:
+    copies = 3 if quadratic else 1
+    if _pass_bytes(H, W, B * C, J, fft_pad, esize, copies) <= max_memory:
         return None
     align = stack_alignment(sigmas)
     reach = int(math.ceil(kmax * float(offsets.detach().double().norm(dim=1).max()) if offsets.numel() else 0)) + 2
@@ -760,10 +895,10 @@ def _tile_plan(image: torch.Tensor, decomposition, scale_range: Tuple[float, flo
     if tile >= H and tile >= W:
         return None
     # the largest tile (a multiple of align) whose crop fits; the halo's share shrinks as tiles grow
-    while _pass_bytes(2 * tile + 2 * halo, 2 * tile + 2 * halo, B * C, J, fft_pad, esize) <= max_memory:
+    while _pass_bytes(2 * tile + 2 * halo, 2 * tile + 2 * halo, B * C, J, fft_pad, esize, copies) <= max_memory:
         tile *= 2
     step = align
-    while _pass_bytes(tile + step + 2 * halo, tile + step + 2 * halo, B * C, J, fft_pad, esize) <= max_memory:
+    while _pass_bytes(tile + step + 2 * halo, tile + step + 2 * halo, B * C, J, fft_pad, esize, copies) <= max_memory:
         tile += step
         step *= 2
     # as many tiles as that size needs, evened out (no thin last row or column of tiles)
@@ -773,7 +908,7 @@ def _tile_plan(image: torch.Tensor, decomposition, scale_range: Tuple[float, flo
 
 
 def _filter_tiled(image, decomposition, angle, scale, param, weights, backend: str, max_chunk_bytes: int,
-                  scale_range, per_octave: int, tile: int, halo: int) -> torch.Tensor:
+                  scale_range, per_octave: int, tile: int, halo: int, quadratic: bool = False) -> torch.Tensor:
     """:func:`ifd_filter2d` tile by tile: each tile is prefiltered from a crop with ``halo`` margin over
     the same scale range as the whole image and looked up on its own pixels only."""
     B, C, H, W = image.shape
@@ -786,7 +921,7 @@ def _filter_tiled(image, decomposition, angle, scale, param, weights, backend: s
             pre = prefilter_stack(crop, decomposition, scale_range, per_octave)
             part = _filter_region(pre, decomposition, _crop(angle, y0, x0, h, w), _crop(scale, y0, x0, h, w),
                                   _crop(param, y0, x0, h, w), weights, backend, max_chunk_bytes,
-                                  region=(y0 - cy, x0 - cx, h, w))
+                                  region=(y0 - cy, x0 - cx, h, w), quadratic=quadratic)
             del pre
             if out is None:
                 out = part.new_empty(B, C, H, W)
@@ -810,6 +945,7 @@ class IFDFilter2d(StatefulModule):
     max_chunk_bytes : int, temporary-memory bound of the torch lookup path
     max_memory : int, optional; working-memory bound (bytes) of one pass of the layer, above which
         it filters in tiles (default :data:`DEFAULT_MAX_MEMORY`; see :func:`ifd_filter2d`)
+    interpolation : {"linear", "quadratic"}, how the lookups read the stack (see :func:`ifd_filter2d`)
 
     Notes
     -----
@@ -845,9 +981,12 @@ class IFDFilter2d(StatefulModule):
         backend: str = "auto",
         max_chunk_bytes: int = DEFAULT_CHUNK_BYTES,
         max_memory: Optional[int] = None,
+        interpolation: str = "linear",
     ) -> None:
         """Build the layer from a decomposition; the parameters are described in the class docstring."""
         super().__init__()
+        check_interpolation(interpolation)
+        self.interpolation = interpolation
         w, offsets, levels, sigmas = _terms(decomposition)
         self.decomposition = decomposition
         self.per_octave = check_int(per_octave, "per_octave", minimum=1, maximum=MAX_PER_OCTAVE)
@@ -881,7 +1020,8 @@ class IFDFilter2d(StatefulModule):
         if self._pre is not None and self.prefiltered_stack is not None:
             rest = apply_to_container(dataclasses.replace(self._pre, stack=self.prefiltered_stack[:0]), fn, keep_dtype=True)
             out_dtype = None if self.prefiltered_stack.dtype in _COMPUTE_DTYPES else self.prefiltered_stack.dtype
-            self._pre = dataclasses.replace(rest, stack=self.prefiltered_stack, _channels_last=None, output_dtype=out_dtype)
+            self._pre = dataclasses.replace(rest, stack=self.prefiltered_stack, _channels_last=None, _quadratic_channels_last=None,
+                                            output_dtype=out_dtype)
         return self
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
@@ -913,7 +1053,7 @@ class IFDFilter2d(StatefulModule):
         return ifd_filter2d(
             image, self._dec(), angle, scale, param, weights=self.weights,
             per_octave=self.per_octave, backend=self.backend, max_chunk_bytes=self.max_chunk_bytes,
-            max_memory=self.max_memory,
+            max_memory=self.max_memory, interpolation=self.interpolation,
         )
 
     def prefilter(self, image: torch.Tensor, scale_range: Union[float, Tuple[float, float]] = 1.0) -> PrefilteredStack:
@@ -934,26 +1074,27 @@ class IFDFilter2d(StatefulModule):
         if self._pre is None or self.prefiltered_stack is None:
             raise RuntimeError("call layer.prefilter(image) before layer.filter(...) or layer.sample(...)")
         if self._pre.stack is not self.prefiltered_stack:  # the buffer was reassigned
-            self._pre = dataclasses.replace(self._pre, stack=self.prefiltered_stack, _channels_last=None)
+            self._pre = dataclasses.replace(self._pre, stack=self.prefiltered_stack, _channels_last=None, _quadratic_channels_last=None)
         return self._pre
 
     def filter(self, angle: ScalarOrMap = 0.0, scale: ScalarOrMap = 1.0, param: Optional[ScalarOrMap] = None) -> torch.Tensor:
         """Filter the prefiltered image, O(s) per pixel. Returns (B, C, H, W)."""
         return filter_prefiltered(
             self._need_pre(), self._dec(), angle, scale, param, weights=self.weights,
-            backend=self.backend, max_chunk_bytes=self.max_chunk_bytes,
+            backend=self.backend, max_chunk_bytes=self.max_chunk_bytes, interpolation=self.interpolation,
         )
 
     def sample(self, points: torch.Tensor, angle=0.0, scale=1.0, param=None) -> torch.Tensor:
         """Filtered values at ``points`` (B, P, 2) as (x, y) pixels; angle/scale/param floats or (B, P). Returns (B, C, P)."""
         return sample_prefiltered(
             self._need_pre(), self._dec(), points, angle, scale, param, weights=self.weights,
-            backend=self.backend, max_chunk_bytes=self.max_chunk_bytes,
+            backend=self.backend, max_chunk_bytes=self.max_chunk_bytes, interpolation=self.interpolation,
         )
 
     def extra_repr(self) -> str:
         P, s = self.weights.shape
-        return f"terms={s}, members={P}, levels={self.level_sigmas.numel()}, backend={self.backend!r}"
+        return (f"terms={s}, members={P}, levels={self.level_sigmas.numel()}, backend={self.backend!r}, "
+                f"interpolation={self.interpolation!r}")
 
 
 @dataclass
