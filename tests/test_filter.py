@@ -377,3 +377,132 @@ def test_state_dict_identifies_the_decomposition():
         a.weights.mul_(1.5)
     c.load_state_dict(a.state_dict())
     assert torch.equal(c.weights, a.weights)
+
+
+# ------------------------------------------------------------------------------------------------
+# quadratic lookups (interpolation="quadratic")
+# ------------------------------------------------------------------------------------------------
+def _one_atom(sigma=1.3):
+    """One unit atom at the origin: a lookup of it at p reads the prefiltered slice at p."""
+    return Mixture(torch.ones(1, dtype=torch.float64), torch.zeros(1, 2, dtype=torch.float64),
+                   torch.zeros(1, dtype=torch.int64), torch.tensor([sigma], dtype=torch.float64))
+
+
+def _quadratic_image(H, W, seed):
+    rng = np.random.default_rng(seed)
+    a = rng.standard_normal(6)
+    yy, xx = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    f = lambda x, y: 0.5 * a[0] * x**2 + a[1] * x * y + 0.5 * a[2] * y**2 + a[3] * x + a[4] * y + a[5]  # noqa: E731
+    return f(xx - W / 2, yy - H / 2)[None, None], f, a
+
+
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_quadratic_lookup_of_a_quadratic_slice_is_exact_at_any_point(backend):
+    # oracle: the polynomial itself. The slice is f blurred by the prefilter's unit-sum, zero-mean sampled
+    # Gaussian of variance v per axis, i.e. f + (a_xx + a_yy) v / 2; a lookup at p must return that at p
+    from torch_ifd.planar.moments import bilinear_variance, sampled_gaussian_variance
+
+    atom = _one_atom()
+    v = float(sampled_gaussian_variance(atom.level_sigmas)[0])
+    img, f, a = _quadratic_image(40, 44, seed=2)
+    pre = prefilter_stack(img, atom)
+    g = torch.Generator().manual_seed(0)
+    pts = torch.rand(1, 200, 2, generator=g, dtype=torch.float64) * torch.tensor([44 - 24.0, 40 - 24.0]) + 12.0
+    x, y = pts[0, :, 0], pts[0, :, 1]
+    slice_value = f(x - 22, y - 20) + 0.5 * (a[0] + a[2]) * v
+    quad = ifd.sample_prefiltered(pre, atom, pts, backend=backend, interpolation="quadratic")[0, 0]
+    assert float((quad - slice_value).abs().max()) < 1e-9 * float(slice_value.abs().max())
+    # the linear lookup is unchanged: bilinear reads x^2 as x^2 + frac(x)(1 - frac(x))
+    lin = ifd.sample_prefiltered(pre, atom, pts, backend=backend)[0, 0]
+    expected = slice_value + 0.5 * (a[0] * bilinear_variance(x) + a[2] * bilinear_variance(y))
+    assert float((lin - expected).abs().max()) < 1e-9 * float(slice_value.abs().max())
+
+
+def test_curvature_planes_are_half_second_differences_with_reflection():
+    from torch_ifd.planar.filter import curvature_planes
+
+    s = torch.rand(2, 3, 2, 5, 6, dtype=torch.float64)
+    q = curvature_planes(s)
+    assert q.shape == (2, 6, 2, 5, 6)
+    pad = np.pad(s.numpy(), [(0, 0)] * 3 + [(1, 1), (1, 1)], mode="reflect")  # numpy's reflect: about the edge centres
+    qx = 0.5 * (pad[..., 1:-1, :-2] + pad[..., 1:-1, 2:]) - s.numpy()
+    qy = 0.5 * (pad[..., :-2, 1:-1] + pad[..., 2:, 1:-1]) - s.numpy()
+    np.testing.assert_allclose(q[:, :3].numpy(), qx, atol=1e-15)
+    np.testing.assert_allclose(q[:, 3:].numpy(), qy, atol=1e-15)
+    # a single column has no x curvature (the lookups never leave it)
+    assert torch.equal(curvature_planes(s[..., :1])[:, :3], torch.zeros(2, 3, 2, 5, 1, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_quadratic_numba_torch_and_shift_paths_agree(dtype):
+    img = torch.rand(2, 3, 21, 26, dtype=dtype)
+    fam = random_mixture(family=2, seed=1, spread=30.0)
+    angle, scale, param = (m.to(dtype) for m in smooth_maps(21, 26))
+    param = param.clamp(0, 1)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    for kw in (dict(angle=angle, scale=scale, param=param), dict(angle=angle, scale=1.3, param=0.25),
+               dict(angle=0.7, scale=0.8, param=0.6)):
+        a = ifd.ifd_filter2d(img, fam, backend="torch", interpolation="quadratic", **kw)
+        b = ifd.ifd_filter2d(img, fam, backend="numba", interpolation="quadratic", **kw)
+        assert (a - b).abs().max() < tol
+    # the shift path (constant transform) and the gather path (constant maps) compute the same sum
+    H, W = img.shape[-2:]
+    const = dict(angle=torch.full((1, 1, H, W), 0.7, dtype=dtype), scale=torch.full((1, 1, H, W), 0.8, dtype=dtype),
+                 param=torch.full((1, 1, H, W), 0.6, dtype=dtype))
+    for backend in ("torch", "numba"):
+        a = ifd.ifd_filter2d(img, fam, 0.7, 0.8, 0.6, backend=backend, interpolation="quadratic")
+        b = ifd.ifd_filter2d(img, fam, backend=backend, interpolation="quadratic", **const)
+        assert (a - b).abs().max() < tol
+    # on a scale space (a prefilter for a range of scales) too: there the slices are mixed by variance
+    pre = prefilter_stack(img, fam, (0.7, 1.4))
+    for backend in ("torch", "numba"):
+        a = filter_prefiltered(pre, fam, 0.7, 0.9, 0.6, backend=backend, interpolation="quadratic")
+        b = filter_prefiltered(pre, fam, backend=backend, interpolation="quadratic",
+                               **dict(const, scale=torch.full((1, 1, H, W), 0.9, dtype=dtype)))
+        assert (a - b).abs().max() < tol
+
+
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_quadratic_lookups_match_brute_force_and_beat_bilinear(backend):
+    img = camera_patch()
+    mix = random_mixture()
+    angle, scale, _ = smooth_maps(*img.shape[-2:])
+    ref = exact_mixture_filter(img, mix, angle, scale)
+    quad = psnr(ifd.ifd_filter2d(img, mix, angle, scale, backend=backend, interpolation="quadratic")[0, 0], ref)
+    lin = psnr(ifd.ifd_filter2d(img, mix, angle, scale, backend=backend)[0, 0], ref)
+    assert quad > 60.0 and quad > lin, (quad, lin)
+
+
+def test_quadratic_gradients_image_angle_scale_weights():
+    mix = random_mixture(s=4, seed=7, spread=6.0)
+    img = torch.rand(1, 1, 7, 8, dtype=torch.float64, requires_grad=True)
+    angle, scale, _ = smooth_maps(7, 8)
+    angle = angle.clone().requires_grad_(True)
+    scale = scale.clone().requires_grad_(True)
+    w = mix.weights.clone().requires_grad_(True)
+
+    def fn(x, a, s, ww):
+        return filter_prefiltered(prefilter_stack(x, mix, (0.6, 1.5)), mix, a, s, weights=ww, interpolation="quadratic")
+
+    assert torch.autograd.gradcheck(fn, (img, angle, scale, w), fast_mode=True)
+    assert torch.autograd.gradcheck(lambda x, ww: ifd.ifd_filter2d(x, mix, 0.4, 1.1, weights=ww, interpolation="quadratic"),
+                                    (img, w), fast_mode=True)
+
+
+def test_quadratic_module_and_bad_interpolation():
+    img = camera_patch(20, 22)
+    mix = random_mixture(seed=2)
+    angle, scale, _ = smooth_maps(20, 22)
+    layer = ifd.IFDFilter2d(mix, interpolation="quadratic")
+    want = ifd.ifd_filter2d(img, mix, angle, scale, interpolation="quadratic")
+    assert torch.allclose(layer(img, angle, scale), want, atol=1e-12)
+    layer.prefilter(img, (float(scale.min()), float(scale.max())))
+    assert torch.allclose(layer.filter(angle, scale), want, atol=1e-12)
+    assert "quadratic" in repr(layer)
+    for bad in ("cubic", None, 2):
+        with pytest.raises(ValueError, match="interpolation"):
+            ifd.ifd_filter2d(img, mix, interpolation=bad)
+        with pytest.raises(ValueError, match="interpolation"):
+            ifd.IFDFilter2d(mix, interpolation=bad)
+    with pytest.raises(ValueError, match="interpolation"):
+        ifd.sample_prefiltered(layer.prefiltered, mix, torch.zeros(1, 3, 2, dtype=torch.float64), interpolation="cubic")
