@@ -391,6 +391,57 @@ def test_fitted_kernels_are_exact_on_random_quadratics(name):
         assert np.abs(out - closed[inner]).max() / size < 1e-9
 
 
+@pytest.mark.parametrize("name", ["xx", "xy", "regression"])
+def test_fits_for_quadratic_lookups_are_exact_on_random_quadratics_at_per_pixel_angle_and_scale(name):
+    # oracle: the closed form of the kernel's own discrete moments, rotated and scaled per pixel
+    # (_target_moments: the transformed filter's moments, brute force over its pixels), applied to
+    # the quadratic. Bilinear lookups missed this by 1.5e-2 (xx) and 0.7 (regression) of the curvature.
+    from torch_ifd.planar.filter import ifd_filter2d
+
+    g = _regression_kernel() if name == "regression" else gaussian_derivative(2.0, order=name)
+    dec = decompose2d(g, terms=48, interpolation="quadratic")
+    assert dec.num_terms <= 48
+    kmax = 1.25
+    r = int(math.ceil(kmax * float((dec.offsets.norm(dim=1) + 5.0 * dec.term_sigmas).max()))) + 2
+    H = W = 2 * r + 10
+    inner = (slice(r, H - r), slice(r, W - r))
+    x, y = _grid(H, W)
+    for seed in range(2):
+        f, fx, fy, (axx, axy, ayy) = _quadratic(H, W, seed)
+        angle = 0.3 + seed + 0.05 * x - 0.03 * y
+        scale = 1.0 + 0.25 * np.sin(x / 7.0) * np.cos(y / 5.0)
+        out = ifd_filter2d(torch.from_numpy(f)[None, None], dec, torch.from_numpy(angle)[None, None],
+                           torch.from_numpy(scale)[None, None], interpolation="quadratic")[0, 0].numpy()[inner]
+        m = _target_moments(g)
+        c, s, k = np.cos(angle[inner]), np.sin(angle[inner]), scale[inner]
+        # moments of the filter rotated by R and scaled by k: k R m1 and k^2 R M2 R^T
+        m1x, m1y = k * (c * m[1] - s * m[2]), k * (s * m[1] + c * m[2])
+        mxx = k * k * (c * c * m[3] - 2 * c * s * m[4] + s * s * m[5])
+        mxy = k * k * (c * s * (m[3] - m[5]) + (c * c - s * s) * m[4])
+        myy = k * k * (s * s * m[3] + 2 * c * s * m[4] + c * c * m[5])
+        closed = (m[0] * f[inner] + m1x * fx[inner] + m1y * fy[inner]
+                  + 0.5 * (axx * mxx + 2 * axy * mxy + ayy * myy))
+        size = math.sqrt(axx**2 + axy**2 + ayy**2)
+        assert np.abs(out - closed).max() / size < 1e-6, (seed, np.abs(out - closed).max() / size)
+        if name == "regression":  # and the regression reproduces the quadratic itself
+            assert np.abs(out - f[inner]).max() / size < 1e-3
+
+
+def test_quadratic_fits_hold_the_moments_of_exact_lookups():
+    g = gaussian_derivative(2.0, order="xx")
+    dec = decompose2d(g, terms=32, interpolation="quadratic")
+    same = decompose2d(g, terms=32, moment_transforms=None)  # the rows of lookups at exact positions
+    assert torch.equal(dec.weights, same.weights)
+    scale = float(np.abs(_target_moments(g)).max())
+    for angle in (0.0, 0.7, 2.1):
+        np.testing.assert_allclose(_applied_moments(dec, angle, bilinear=False) / scale,
+                                   _target_moments(g, angle) / scale, atol=1e-9)
+    with pytest.raises(ValueError, match="moment_transforms"):
+        decompose2d(g, terms=8, interpolation="quadratic", moment_transforms=((0.4, 1.0),))
+    with pytest.raises(ValueError, match="interpolation"):
+        decompose2d(g, terms=8, interpolation="cubic")
+
+
 def test_linear_images_are_exact_at_per_pixel_angle_and_scale():
     # orders 0 and 1 are transform invariant: bilinear lookups are exact on linear functions
     from torch_ifd.planar.filter import ifd_filter2d

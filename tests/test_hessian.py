@@ -227,5 +227,24 @@ def test_ifd_hessian_sigma_map_exact_where_sigma_is_the_fitted_scale():
     left = h[:, r:-r, r:f.shape[-1] // 2]
     right = h[:, r:-r, f.shape[-1] // 2:-r]
     assert float((left - A[:, None, None]).abs().max() / A.norm()) < 1e-8
-    # where the map is not 2 the bilinear lookups' share of the second moment is not matched (~1e-2)
-    assert float((right - A[:, None, None]).abs().max() / A.norm()) < 3e-2
+    # where the map is not 2 too: quadratic lookups add no share to the second moment (bilinear ones
+    # missed it by up to 1e-2 there)
+    assert float((right - A[:, None, None]).abs().max() / A.norm()) < 1e-8
+
+
+@pytest.mark.parametrize("lo, hi", [(1.1, 2.9), (0.6, 6.0)])
+def test_ifd_hessian_exact_on_random_quadratics_at_per_pixel_sigma(lo, hi):
+    # oracle: the closed-form Hessian of the quadratic; the issue asks <= 1e-3 relative on interior
+    # pixels. Bilinear lookups gave 6e-2 for a map in [1.1, 2.9] (their share of the second moment and
+    # the variance of slices mixed linearly in log sigma both depend on the scale)
+    from torch_ifd.derivatives import ifd_hessian
+
+    r = _ifd_margin(hi)
+    n = 2 * r + 10
+    y, x = torch.meshgrid(torch.arange(n, dtype=torch.float64), torch.arange(n + 4, dtype=torch.float64), indexing="ij")
+    sigma = (lo + (hi - lo) * (0.5 + 0.5 * torch.sin(x / 9.0) * torch.cos(y / 6.0)))[None, None]
+    for seed in range(2):
+        f, A = _random_quadratic(n, n + 4, seed)
+        h = ifd_hessian(f[None, None], sigma)[0, 0, :, r:-r, r:-r]
+        err = float((h - A[:, None, None]).abs().max() / A.norm())
+        assert err < 1e-8, (seed, err)
