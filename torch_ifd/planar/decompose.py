@@ -29,15 +29,20 @@ Fitting (:func:`decompose2d`):
    Order 0 (``sum(w) = sum(g)``) keeps constant images constant under a normalised blur and sends
    them to zero under a derivative; order 2 makes Hessians and local-regression kernels exact on
    quadratic images. Bilinear lookups add ``frac(p)(1 - frac(p))`` per axis to the second moment
-   of a term read at sub-pixel ``p``, a share that depends on the angle and scale: it is matched
-   at the listed ``moment_transforms`` (default the canonical frame; quarter turns of them hold
-   too) and nowhere else, so at other per-pixel angles order 2 is off by that share (measured on
-   random quadratics, 48 terms: 1.5e-2 of the curvature for ``dxx G(2)``, 0.16 for a local-regression
-   kernel). Orders 0 and 1 hold at every transform. Measured cost, 32-128 terms: <= 0.4 dB of
-   kernel fit and <= 0.4 dB of image PSNR at per-pixel angle and scale (Gaussians, aspect 1-16, and
-   Gaussian derivatives; ``benchmarks/accuracy_filter2d.py`` cases). Matching more transforms is
+   of a term read at sub-pixel ``p``, a share that depends on the angle and scale: with
+   ``interpolation="linear"`` it is matched at the listed ``moment_transforms`` (default the
+   canonical frame; quarter turns of them hold too) and nowhere else. Matching more transforms is
    costly (the Hessian's xx filter at scales 1 and 1.5: 42.5 -> 27.6 dB): the shares vary from
-   transform to transform almost independently and steering them takes large weights.
+   transform to transform almost independently and steering them takes large weights. A fit with
+   ``interpolation="quadratic"`` is for quadratic lookups (``ifd_filter2d(...,
+   interpolation="quadratic")``), which add no share: order 2 then holds at every per-pixel angle
+   and scale. Measured on random quadratics at per-pixel angles and scales 0.75-1.25, 48 terms
+   (relative to the curvature): ``dxx G(2)`` 2.1e-2 (linear) -> 1.5e-4 (quadratic; the sampled
+   kernel's own moments differ from the ideal operator's by that), a second-order local-regression
+   kernel 0.68 -> 3e-10. Orders 0 and 1 hold at every transform either way. Measured cost of the
+   constraints, 32-128 terms: <= 0.4 dB of kernel fit and <= 0.4 dB of image PSNR at per-pixel
+   angle and scale (Gaussians, aspect 1-16, and Gaussian derivatives;
+   ``benchmarks/accuracy_filter2d.py`` cases).
    Wide kernels (finest detail and atoms >= 2 px) are fitted in steps 1-4 on a grid of every
    ``q``-th pixel (Gaussians are scale invariant), which cuts the cost by ``~q^2``; this last step
    and ``kernel_error`` use the full-resolution grid.

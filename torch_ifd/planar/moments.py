@@ -30,9 +30,22 @@ be exact at the transforms it was constrained for (and, for moments of order ``<
 them). The filter scaled by ``k`` (integral kept) has moments ``k^{|a|} R`` -rotated ones, so
 each transform's order-2 rows are divided by ``k^2`` and compared with ``R T_2 R^T``.
 
-Not covered: slices of a per-pixel scale *map* interpolate linearly in ``log sigma`` between
-scale-space levels (their variance is then a convex combination of neighbouring ``v``), and
-slices with ``sigma >= 12`` px come from a decimated grid; neither can be matched by fixed weights.
+**Quadratic lookups** (``interpolation="quadratic"`` of :func:`~torch_ifd.ifd_filter2d`) subtract
+``phi(p_x) d_xx/2 + phi(p_y) d_yy/2`` (second differences of the slice), which is exact on
+quadratic slices: the applied atom's moments lose the ``phi`` terms. On a scale space they also
+mix the two slices around ``k sigma_i`` to the variance ``k^2 v(sigma_i)`` exactly, where slices
+mixed linearly in ``log sigma`` have a convex combination of neighbouring ``v`` (up to ~3% off
+at 3 slices per octave). The rows without ``phi`` (``bilinear=False``, :func:`moment_rows` with
+``transforms=None``) then hold at every angle and at every scale a scale space serves; for one
+constant scale the stack holds the exact blurs ``h_{k sigma_i}``, off by
+``sum_i w_i (v(k sigma_i) / k^2 - v(sigma_i))`` (~1e-6 relative where ``k sigma_i >= 0.8`` px).
+Measured on random quadratics at per-pixel angles and scales 0.75-1.25 (48 terms,
+``tests/test_decompose.py``): ``dxx G(2)`` 2.1e-2 of the curvature with bilinear lookups and the
+canonical-frame fit, 1.5e-4 with quadratic ones (the sampled kernel's own moments: to rounding
+against those), a second-order local-regression kernel 0.68 -> 3e-10.
+
+Not covered: slices with ``sigma >= 12`` px come from a decimated grid (their upsampling is
+bilinear), which fixed weights cannot match.
 """
 from __future__ import annotations
 
@@ -107,7 +120,8 @@ def applied_moments(offsets: torch.Tensor, sigmas: torch.Tensor, angle: float = 
     is looked up at ``p_i = k R o_i`` in the image blurred by ``h_{k sigma_i}``; see the module notes
     for its moments. Order-1 rows are divided by ``k``, order-2 rows by ``k^2``, so that they compare
     with the canonical filter's moments rotated by ``R`` (:func:`moment_rows`). ``bilinear=False``
-    leaves out the lookups' ``phi`` terms (the moments of lookups at exact positions).
+    leaves out the lookups' ``phi`` terms (the moments of lookups at exact positions, and of
+    quadratic lookups).
     """
     c, s = math.cos(angle), math.sin(angle)
     o = offsets.to(torch.float64)
@@ -146,9 +160,9 @@ def moment_rows(offsets: torch.Tensor, sigmas: torch.Tensor, kernels: torch.Tens
     targets ``R(theta)``-rotated kernel moments (:func:`kernel_moments`); rows that repeat across
     transforms (the zeroth and first moments, which do not depend on ``phi`` or ``v``) are kept once.
     ``transforms=None``: one set of rows without the bilinear ``phi`` terms, i.e. the moments the
-    filter has at any angle (scale 1) where the lookups fall on pixel centres, for kernels applied at
-    per-pixel angles, whose ``phi`` terms cannot all be matched (see the module notes). At scale
-    ``k`` they then hold up to ``sum_i w_i (v(k sigma_i) / k^2 - v(sigma_i))``, ~1e-6 relative.
+    filter has at any angle (scale 1) where the lookups fall on pixel centres, and at every angle and
+    scale with quadratic lookups (see the module notes): the rows of
+    ``decompose2d(..., interpolation="quadratic")``.
 
     Returns
     -------
