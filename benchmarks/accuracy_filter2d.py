@@ -6,7 +6,10 @@ derivatives of Gaussians, on interior pixels of ``skimage.data.camera()``, with 
 exact output's range for derivatives (the issue's targets: >= 50 dB for aspect <= 8 at s <= 64,
 >= 45 dB for aspect 16 at s <= 128, >= 40 dB for second derivatives).
 
-Run:  python benchmarks/accuracy_filter2d.py [--pixels 64]
+Each case is run twice: fitted for and applied with bilinear lookups (``interpolation="linear"``,
+the default) and with quadratic lookups (``interpolation="quadratic"``), side by side.
+
+Run:  python benchmarks/accuracy_filter2d.py [--pixels 64] [--quick]
 """
 import argparse
 import math
@@ -23,6 +26,7 @@ from torch_ifd.planar.reference import anisotropic_gaussian_fn, exact_filter2d, 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pixels", type=int, default=64, help="output pixels per side of the evaluated region")
+    ap.add_argument("--quick", action="store_true", help="the cases up to 64 terms and sigma_u <= 16 only")
     args = ap.parse_args()
     img = torch.from_numpy(skimage.data.camera().astype(np.float64) / 255)[None, None]
     N = args.pixels
@@ -39,23 +43,27 @@ def main():
             k, fn = ifd.anisotropic_gaussian(su, sv), anisotropic_gaussian_fn(su, sv)
         else:
             k, fn = ifd.gaussian_derivative(su, sv, order=order), gaussian_derivative_fn(su, sv, order)
-        t = time.perf_counter()
-        dec = ifd.decompose2d(k, terms=terms)
-        t_fit = time.perf_counter() - t
-        out = ifd.ifd_filter2d(crop, dec, angle, scale)
         pix = torch.stack(torch.meshgrid(torch.arange(R, R + N), torch.arange(R, R + N), indexing="xy"), -1).reshape(-1, 2)
         ref = exact_filter2d(crop, fn, R, angle, scale, pixels=pix)
-        e = out[0, 0][pix[:, 1], pix[:, 0]] - ref[0, 0]
         peak = 1.0 if order is None else float(ref.max() - ref.min())
-        p = 20 * math.log10(peak / float(e.pow(2).mean().sqrt()))
         name = f"G({su:g}, {sv:g})" if order is None else f"d{order} G({su:g}, {sv:g})"
-        print(f"{name:18s} aspect {su / sv:5.1f}  terms {dec.num_terms:4d}  kernel err {dec.kernel_error:.1e}  "
-              f"max|w| {float(dec.weights.abs().max()):.3f}  PSNR {p:6.1f} dB  (fit {t_fit:.1f} s)", flush=True)
+        cols = []
+        for interpolation in ("linear", "quadratic"):
+            t = time.perf_counter()
+            dec = ifd.decompose2d(k, terms=terms, interpolation=interpolation)
+            t_fit = time.perf_counter() - t
+            out = ifd.ifd_filter2d(crop, dec, angle, scale, interpolation=interpolation)
+            e = out[0, 0][pix[:, 1], pix[:, 0]] - ref[0, 0]
+            p = 20 * math.log10(peak / float(e.pow(2).mean().sqrt()))
+            cols.append(f"{interpolation[:4]}: fit {-20 * math.log10(dec.kernel_error):5.1f} dB "
+                        f"max|w| {float(dec.weights.abs().max()):.3f} PSNR {p:6.1f} dB ({t_fit:.1f} s)")
+        print(f"{name:18s} aspect {su / sv:5.1f}  terms {dec.num_terms:4d} | " + " | ".join(cols), flush=True)
 
-    for su, sv in [(8.0, 8.0), (4.0, 2.0), (16.0, 4.0), (16.0, 2.0), (12.0, 1.5), (32.0, 4.0), (64.0, 8.0)]:
+    big = [] if args.quick else [(32.0, 4.0), (64.0, 8.0)]
+    for su, sv in [(8.0, 8.0), (4.0, 2.0), (16.0, 4.0), (16.0, 2.0), (12.0, 1.5)] + big:
         for terms in (32, 64):
             run(su, sv, terms)
-    for su, sv in [(24.0, 1.5), (32.0, 2.0), (64.0, 4.0)]:
+    for su, sv in ([] if args.quick else [(24.0, 1.5), (32.0, 2.0), (64.0, 4.0)]):
         for terms in (64, 128):
             run(su, sv, terms)
     for order in ("xx", "xy", "yy"):

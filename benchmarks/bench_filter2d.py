@@ -11,7 +11,11 @@ Compared on one RGB image with per-pixel angle and scale (and, for families, asp
 
 Accuracy is PSNR (peak 1) against the exact float64 filter on random interior pixels.
 
-Run:  python benchmarks/bench_filter2d.py [--size 1024] [--quick]
+The section "quadratic vs linear lookups" times ``interpolation="quadratic"`` against the default
+bilinear lookups (wall time, min of interleaved repeats) and compares their PSNR, each with the fit
+made for it; ``--interpolation-only`` runs just that section.
+
+Run:  python benchmarks/bench_filter2d.py [--size 1024] [--quick] [--interpolation-only]
 """
 from __future__ import annotations
 
@@ -166,12 +170,59 @@ def section(title):
     print(f"\n== {title} " + "=" * max(0, 70 - len(title)))
 
 
+def interleaved(fns, repeat=5):
+    """Min wall time of each of ``fns`` over ``repeat`` interleaved rounds (after one warm-up each)."""
+    for fn in fns:
+        fn()
+    best = [float("inf")] * len(fns)
+    for _ in range(repeat):
+        for i, fn in enumerate(fns):
+            t = time.perf_counter()
+            fn()
+            best[i] = min(best[i], time.perf_counter() - t)
+    return best
+
+
+def interpolation_section(img, angle, scale, dec, kernel, kmin, kmax, at, ref, terms):
+    """Quadratic vs linear lookups: time ratio (same decomposition) and PSNR (each with its own fit)."""
+    import os
+
+    section("quadratic vs linear lookups (interpolation=)")
+    print(f"load average {os.getloadavg()[0]:.2f}; wall times, min of 5 interleaved repeats")
+    dec_q = ifd.decompose2d(kernel, terms=terms, interpolation="quadratic")
+    pre = prefilter_stack(img, dec, (kmin, kmax))
+    pre.channels_last_numpy()
+    t_planes = interleaved([lambda: pre.quadratic_volume(pre.stack)], repeat=3)[0]
+    pre.channels_last_numpy(quadratic=True)
+    t_lin, t_quad = interleaved([lambda: filter_prefiltered(pre, dec, angle, scale),
+                                 lambda: filter_prefiltered(pre, dec, angle, scale, interpolation="quadratic")])
+    print(f"per-pixel gather (numba): linear {t_lin:.3f} s, quadratic {t_quad:.3f} s -> RATIO quadratic/linear "
+          f"{t_quad / t_lin:.2f}; curvature planes {t_planes:.3f} s once per stack (3x its {pre.nbytes / 2**20:.0f} MiB)")
+    pre1 = prefilter_stack(img, dec, 1.0)
+    c_lin, c_quad = interleaved([lambda: filter_prefiltered(pre1, dec, 0.7, 1.0),
+                                 lambda: filter_prefiltered(pre1, dec, 0.7, 1.0, interpolation="quadratic")])
+    print(f"constant transform (shift path): linear {c_lin:.3f} s, quadratic {c_quad:.3f} s -> RATIO {c_quad / c_lin:.2f}")
+    small = img[..., :256, :256]
+    a_s, k_s = angle[..., :256, :256], scale[..., :256, :256]
+    pre_s = prefilter_stack(small, dec, (kmin, kmax))
+    g_lin, g_quad = interleaved([lambda: filter_prefiltered(pre_s, dec, a_s, k_s, backend="torch"),
+                                 lambda: filter_prefiltered(pre_s, dec, a_s, k_s, backend="torch", interpolation="quadratic")],
+                                repeat=2)
+    print(f"torch path (256 x 256 crop): linear {g_lin:.3f} s, quadratic {g_quad:.3f} s -> RATIO {g_quad / g_lin:.2f}")
+    p_lin = psnr(at(filter_prefiltered(pre, dec, angle, scale)), ref[0])
+    pre_q = prefilter_stack(img, dec_q, (kmin, kmax))
+    p_quad = psnr(at(filter_prefiltered(pre_q, dec_q, angle, scale, interpolation="quadratic")), ref[0])
+    print(f"PSNR vs exact: linear (fit for linear) {p_lin:.1f} dB, quadratic (fit for quadratic) {p_quad:.1f} dB; "
+          f"kernel error {dec.kernel_error:.2e} vs {dec_q.kernel_error:.2e}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", type=int, default=1024)
     ap.add_argument("--terms", type=int, default=64)
     ap.add_argument("--quick", action="store_true", help="fewer bank configurations and sigma sweeps")
     ap.add_argument("--points", type=int, default=600, help="pixels where the exact filter is evaluated")
+    ap.add_argument("--interpolation-only", action="store_true", help="run only the quadratic vs linear section")
     args = ap.parse_args()
     torch.manual_seed(0)
     n = args.size
@@ -201,6 +252,10 @@ def main():
 
     def at(out):
         return out[0][:, pix[:, 1], pix[:, 0]]
+
+    if args.interpolation_only:
+        interpolation_section(img, angle, scale, dec, ifd.anisotropic_gaussian(su, sv), kmin, kmax, at, ref, args.terms)
+        return
 
     section("IFD, per-pixel angle and scale")
     t_pre, pre = timeit(lambda: prefilter_stack(img, dec, (kmin, kmax)), repeat=1)
@@ -334,6 +389,8 @@ def main():
                   f"{match[2]} terms, {match[0]:.2f} s, {match[1]:.1f} dB -> RATIO IFD/bank time {match[0] / tb:.3f} (target <= 0.5)")
         else:
             print(f"bank {K:3d} x {S} x {len(aspects)}: {tb:7.2f} s, PSNR {pb:5.1f} dB | no IFD family variant reached it")
+
+    interpolation_section(img, angle, scale, dec, ifd.anisotropic_gaussian(su, sv), kmin, kmax, at, ref, args.terms)
 
     section("memory")
     print(f"stack (per-pixel scale) {pre.nbytes / 2**20:.0f} MiB + channels-last copy {pre.nbytes / 2**20:.0f} MiB; "
