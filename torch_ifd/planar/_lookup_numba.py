@@ -63,8 +63,9 @@ if HAVE_NUMBA:
     def _gather_kernel(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, weights, out, quadratic,
                        slice_var, term_var):
         # stack (B, J, H, W, C) or, quadratic, (B, J, H, W, 3C); cx, cy, ax, ay, zs, param (B, N);
-        # weights (P, S); out (B, N, C). slice_var (J,) ascending, term_var (S,): non-empty, the
-        # slices are mixed to the variance k^2 term_var[i] instead of linearly in z
+        # weights (P, S); out (B, N, C). slice_var (J,) ascending, term_var (S,): non-empty, three
+        # slices are mixed by quadratic (Lagrange) interpolation in the variance at k^2 term_var[i]
+        # instead of two linearly in z
         B, J, H, W, C = stack.shape
         if quadratic:
             C = C // 3
@@ -116,41 +117,60 @@ if HAVE_NUMBA:
                 fx = px - ix
                 fy = py - iy
                 fz = z - iz
+                wz0 = w * (1.0 - fz)
+                wz1 = w * fz
+                wz2 = 0.0
                 if slice_var.shape[0] > 1:
-                    # the pair of slices whose variances bracket the scaled atom's, and the mix that
-                    # gives it exactly (start from the pair z picks: at most a step or two away)
+                    # the slices whose variances bracket the scaled atom's (start from the pair z picks:
+                    # at most a step or two away), then Lagrange weights in the variance on three
+                    # slices from there (two when the stack has two)
                     target = (a * a + s_ * s_) * term_var[i]
+                    target = min(max(target, slice_var[0]), slice_var[J - 1])
                     while iz < J - 2 and target > slice_var[iz + 1]:
                         iz += 1
                     while iz > 0 and target < slice_var[iz]:
                         iz -= 1
-                    fz = (target - slice_var[iz]) / (slice_var[iz + 1] - slice_var[iz])
-                    if fz < 0.0:
-                        fz = 0.0
-                    if fz > 1.0:
-                        fz = 1.0
+                    if J > 2:
+                        if iz > J - 3:
+                            iz = J - 3
+                        va = slice_var[iz]
+                        vb = slice_var[iz + 1]
+                        vc = slice_var[iz + 2]
+                        wz0 = w * ((target - vb) * (target - vc) / ((va - vb) * (va - vc)))
+                        wz1 = w * ((target - va) * (target - vc) / ((vb - va) * (vb - vc)))
+                        wz2 = w * ((target - va) * (target - vb) / ((vc - va) * (vc - vb)))
+                    else:
+                        t = (target - slice_var[0]) / (slice_var[1] - slice_var[0])
+                        wz0 = w * (1.0 - t)
+                        wz1 = w * t
                 phx = fx * (1.0 - fx)
                 phy = fy * (1.0 - fy)
                 ix1 = ix + 1 if W > 1 else ix
                 iy1 = iy + 1 if H > 1 else iy
-                iz1 = iz + 1 if J > 1 else iz
                 w00 = (1.0 - fy) * (1.0 - fx)
                 w01 = (1.0 - fy) * fx
                 w10 = fy * (1.0 - fx)
                 w11 = fy * fx
-                wz0 = w * (1.0 - fz)
-                wz1 = w * fz
-                if fz == 0.0:
-                    # the slice coordinate is an integer (a constant scale: the stack holds exactly
-                    # the levels), so the upper slice has weight 0: skip its reads
+                if wz2 != 0.0:
+                    for c in range(C):
+                        out[b, n, c] += (
+                            wz0 * _texel(stack, b, iz, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy, quadratic)
+                            + wz1 * _texel(stack, b, iz + 1, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy,
+                                           quadratic)
+                            + wz2 * _texel(stack, b, iz + 2, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy,
+                                           quadratic))
+                elif wz1 != 0.0:
+                    for c in range(C):
+                        out[b, n, c] += (
+                            wz0 * _texel(stack, b, iz, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy, quadratic)
+                            + wz1 * _texel(stack, b, iz + 1, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy,
+                                           quadratic))
+                else:
+                    # one slice (a constant scale: the stack holds exactly the levels; or a scale on a
+                    # slice): skip the reads of the others
                     for c in range(C):
                         out[b, n, c] += wz0 * _texel(stack, b, iz, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11,
                                                      phx, phy, quadratic)
-                    continue
-                for c in range(C):
-                    v0 = _texel(stack, b, iz, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy, quadratic)
-                    v1 = _texel(stack, b, iz1, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy, quadratic)
-                    out[b, n, c] += wz0 * v0 + wz1 * v1
 
 
     @njit(inline="always")
@@ -221,7 +241,8 @@ def gather_points(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, we
     """Run the fused kernel on numpy arrays (see module docstring); returns ``(B, N, C)``.
 
     ``quadratic``: ``stack`` is ``(B, J, H, W, 3C)``, the curvature planes after the channels.
-    ``slice_var`` (J,), ``term_var`` (S,): mix the slices of a scale space by variance.
+    ``slice_var`` (J,), ``term_var`` (S,): mix three slices of a scale space by quadratic
+    interpolation in the variance (see :func:`torch_ifd.planar.filter.variance_taps`).
     """
     B, J, H, W, C = stack.shape
     out = np.empty((B, cx.shape[1], C // 3 if quadratic else C), dtype=stack.dtype)  # zeroed per point by the kernel

@@ -33,11 +33,13 @@ Two interpolations (``interpolation=``):
   :math:`\phi(p_x)\,\tfrac12\delta_{xx} s + \phi(p_y)\,\tfrac12\delta_{yy} s`
   (:math:`\phi(t) = \mathrm{frac}(t)(1 - \mathrm{frac}(t))`, :math:`\delta_{xx}, \delta_{yy}` the
   second differences of the slice, themselves read bilinearly at ``p``: the interpolant stays
-  continuous), and neighbouring slices mixed with the weight that gives the Gaussian variance of the
-  requested scale exactly instead of linearly in ``log sigma``. The applied filter's moments of
-  order <= 2 are then those of the lookups at exact positions, at every angle and scale
-  (:mod:`torch_ifd.planar.moments`). Costs: 3x the texel reads (the two curvature planes are
-  interleaved with the stack's channels) and 3x the stack's memory.
+  continuous); on a scale space, three neighbouring slices mixed by quadratic interpolation in the
+  variance (:func:`variance_taps`), which gives the Gaussian variance of the requested scale exactly
+  instead of two slices mixed linearly in ``log sigma``. The applied filter's moments of order <= 2
+  are then those of the lookups at exact positions, at every angle and scale
+  (:mod:`torch_ifd.planar.moments`). Costs: 3x the texel reads per slice (the two curvature planes
+  are interleaved with the stack's channels), 3 slices instead of 2 on a scale space, and 3x the
+  stack's memory.
 
 Conventions: images ``(B, C, H, W)``; pixel centres at integer coordinates; ``x`` along ``W``,
 ``y`` along ``H`` (down); ``angle`` rotates the filter's +x axis toward +y. Borders reflect about
@@ -119,14 +121,34 @@ def curvature_planes(stack: torch.Tensor) -> torch.Tensor:
     return torch.cat([half_second_difference(stack, -1), half_second_difference(stack, -2)], dim=1)
 
 
-def _variance_mix(slice_var: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    r"""Fractional slice coordinates ``j + t`` that mix slices ``j, j + 1`` of a scale space (variances
-    ``slice_var`` (J,), ascending) into the variance ``target``: ``(1 - t) v_j + t v_{j+1} = target``
-    (clamped to the stack's range). Differentiable w.r.t. ``target``."""
+def variance_taps(slice_var: torch.Tensor, target: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    r"""Slices ``j, j + 1, j + 2`` of a scale space and their weights, mixing them into the variance ``target``.
+
+    ``slice_var`` (J,) ascending variances of the slices; ``target`` any shape, clamped to their range.
+    The weights are the Lagrange weights of quadratic interpolation in the variance on the three
+    slices from the one below ``target`` (the last three at the top; two slices when ``J = 2``):
+    they sum to 1 and give the variance ``target`` and the squared variance ``target^2`` exactly, so
+    the mixed Gaussians have the requested second moments (quadratic lookups stay exact) and, for
+    the fourth, those of a Gaussian. Measured on ``camera()``, one slice of sigma 1.5-9.5 px at
+    3 slices per octave: 2-6 dB closer to the exact blur than two slices mixed linearly in
+    ``log sigma``, which were 3-6 dB closer than two mixed linearly in the variance. The weights are
+    continuous in ``target`` (a unit vector at each slice) and differentiable w.r.t. it.
+
+    Returns
+    -------
+    j : Tensor, int64, the shape of ``target``
+    weights : Tensor, ``target.shape + (3,)``
+    """
     J = slice_var.numel()
-    j = (torch.searchsorted(slice_var, target.detach().contiguous()) - 1).clamp(0, J - 2)
-    v0, v1 = slice_var[j], slice_var[j + 1]
-    return j.to(target.dtype) + ((target - v0) / (v1 - v0)).clamp(0.0, 1.0)
+    x = torch.minimum(torch.maximum(target, slice_var[0]), slice_var[-1])
+    j = (torch.searchsorted(slice_var, x.detach().contiguous()) - 1).clamp(0, max(J - 3, 0))
+    if J == 2:
+        t = (x - slice_var[0]) / (slice_var[1] - slice_var[0])
+        return j, torch.stack([1 - t, t, torch.zeros_like(t)], -1)
+    va, vb, vc = slice_var[j], slice_var[j + 1], slice_var[j + 2]
+    return j, torch.stack([(x - vb) * (x - vc) / ((va - vb) * (va - vc)),
+                           (x - va) * (x - vc) / ((vb - va) * (vb - vc)),
+                           (x - va) * (x - vb) / ((vc - va) * (vc - vb))], -1)
 
 
 def _variances(pre: "PrefilteredStack", decomposition) -> Optional[Tuple[torch.Tensor, torch.Tensor]]:
@@ -343,28 +365,35 @@ def _shift_filter(pre: PrefilteredStack, w: torch.Tensor, d: torch.Tensor, z: to
     """Spatially constant transform: a sum of bilinear whole-image shifts of stack slices.
 
     ``w`` (s,) weights, ``d`` (s, 2) displaced offsets in pixels (x, y), ``z`` (s,) slice
-    coordinates (float64, CPU). A fractional ``z`` splits a term over two neighbouring slices.
+    coordinates (float64, CPU), or the ``(first slice, weights (s, 3))`` of :func:`variance_taps`.
+    A fractional ``z`` splits a term over two neighbouring slices.
     ``quadratic``: the curvature planes are shifted too, as slices ``J + j`` (x) and ``2 J + j`` (y)
     weighted by ``-frac (1 - frac)`` of the term's offset, and slices mix by variance.
     """
     stack = pre.stack
     B, C, J, H, W = stack.shape
-    z = z.clamp(0, J - 1)
-    j0 = torch.floor(z).clamp(max=max(J - 2, 0))
-    fz = z - j0
+    if isinstance(z, tuple):  # (first slice, weights (s, 3)) of variance_taps
+        j0, zws = z
+        j = torch.cat([(j0 + d).clamp(max=J - 1) for d in range(3)])
+        zw = zws.t().reshape(-1)
+        term = torch.arange(w.numel()).repeat(3)
+    else:
+        z = z.clamp(0, J - 1)
+        j0 = torch.floor(z).clamp(max=max(J - 2, 0))
+        fz = z - j0
+        # split each term over slices j0 and j0 + 1 (dropping empty halves)
+        j = torch.cat([j0, (j0 + 1).clamp(max=J - 1)]).long()
+        zw = torch.cat([1 - fz, fz])
+        term = torch.arange(w.numel()).repeat(2)
     if quadratic:
         q = curvature_planes(stack).view(B, 2, C, J, H, W)
         stack = torch.cat([stack, q[:, 0], q[:, 1]], dim=2)  # (B, C, 3J, H, W)
     x0, y0 = torch.floor(d[:, 0]), torch.floor(d[:, 1])
     fx, fy = d[:, 0] - x0, d[:, 1] - y0
     bil = torch.stack([(1 - fy) * (1 - fx), (1 - fy) * fx, fy * (1 - fx), fy * fx], 1)  # (s, 4)
-    # split each term over slices j0 and j0 + 1 (dropping empty halves)
-    j = torch.cat([j0, (j0 + 1).clamp(max=J - 1)]).long()
-    zw = torch.cat([1 - fz, fz])
-    term = torch.arange(w.numel()).repeat(2)
     if quadratic:  # the same taps on the curvature planes, weighted by -phi_x, -phi_y
         j = torch.cat([j, j + J, j + 2 * J])
-        zw = torch.cat([zw, -(fx * (1 - fx)).repeat(2) * zw, -(fy * (1 - fy)).repeat(2) * zw])
+        zw = torch.cat([zw, -(fx * (1 - fx))[term] * zw, -(fy * (1 - fy))[term] * zw])
         term = term.repeat(3)
     keep = zw.abs() > 1e-12
     idx = term[keep]
@@ -433,7 +462,7 @@ def _torch_gather(
     nx = 2.0 / (W - 1) if W > 1 else 0.0
     ny = 2.0 / (H - 1) if H > 1 else 0.0
     nz = 2.0 / (J - 1) if J > 1 else 0.0
-    per_term = B * N * (stack.shape[1] + 8) * stack.element_size()
+    per_term = B * N * (stack.shape[1] + 8) * stack.element_size() * (1 if variances is None else 3)
     chunk = max(1, min(S, int(max_chunk_bytes // max(per_term, 1))))
     if pmap is not None:
         P = weights.shape[0]
@@ -452,19 +481,23 @@ def _torch_gather(
         py = cy[:, None] + ay[:, None] * ox + ax[:, None] * oy
         if variances is None:
             z = (term_z[sl].to(dt).view(1, -1, 1) + zs[:, None]).clamp(0, J - 1)
-        else:  # the slices that mix into the scaled atom's variance k^2 v(sigma_i)
+        else:  # three slices that mix into the scaled atom's variance k^2 v(sigma_i): 3 reads a term
             slice_var, term_var = (v.to(device=stack.device, dtype=dt) for v in variances)
-            z = _variance_mix(slice_var, (ax * ax + ay * ay)[:, None] * term_var[sl].view(1, -1, 1))
+            j, zw = variance_taps(slice_var, (ax * ax + ay * ay)[:, None] * term_var[sl].view(1, -1, 1))
+            z = torch.cat([(j + d).clamp(max=J - 1).to(dt) for d in range(3)], 1)  # (B, 3T, N) slices
+            px, py = px.repeat(1, 3, 1), py.repeat(1, 3, 1)
         grid = torch.stack([px * nx - (1.0 if W > 1 else 0.0), py * ny - (1.0 if H > 1 else 0.0),
                             z * nz - (1.0 if J > 1 else 0.0)], -1).unsqueeze(3)  # (B, T, N, 1, 3)
         vals = torch.nn.functional.grid_sample(
             stack, grid, mode="bilinear", padding_mode="reflection", align_corners=True
-        )[..., 0]  # (B, C or 3C, T, N)
+        )[..., 0]  # (B, C or 3C, T or 3T, N)
         if quadratic:
             # frac (1 - frac) is the same for a coordinate and its reflections about pixel centres
             fx, fy = px - px.detach().floor(), py - py.detach().floor()
             vals = (vals[:, :C] - (fx * (1 - fx)).unsqueeze(1) * vals[:, C:2 * C]
                     - (fy * (1 - fy)).unsqueeze(1) * vals[:, 2 * C:])
+        if variances is not None:  # the three slices' weights: back to (B, C, T, N)
+            vals = (vals.unflatten(2, (3, -1)) * zw.permute(0, 3, 1, 2).unsqueeze(1)).sum(2)
         if pmap is None:
             part = torch.einsum("bctn,t->bcn", vals, weights[sl].to(dt))
         else:
@@ -594,7 +627,7 @@ def _shift_terms(pre: PrefilteredStack, terms, angle: float, scale: float, param
     if variances is None:
         z = term_z.to(torch.float64).cpu() + pre.per_octave * math.log2(scale / pre.scale_ref)
     else:  # quadratic lookups on a scale space: the slices that mix into the variance k^2 v(sigma_i)
-        z = _variance_mix(variances[0], scale * scale * variances[1])
+        z = variance_taps(variances[0], scale * scale * variances[1])
     return w, d, z
 
 
