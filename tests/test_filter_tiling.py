@@ -58,6 +58,23 @@ def test_tiled_equals_one_pass(dec, backend, monkeypatch):
     assert float((tiled - whole).abs().max()) <= 1e-5 * float(whole.abs().max())
 
 
+def test_tiled_quadratic_lookups_equal_one_pass(dec, monkeypatch):
+    # quadratic lookups read the curvature planes, one texel further out: the halo still covers them
+    img = torch.rand(1, 2, 150, 187, generator=torch.Generator().manual_seed(4))
+    angle, scale = maps(1, 150, 187, hi=1.5)
+    whole = ifd.ifd_filter2d(img, dec, angle, scale, interpolation="quadratic")
+    calls = count_passes(monkeypatch)
+    tiled = ifd.ifd_filter2d(img, dec, angle, scale, max_memory=2**20, interpolation="quadratic")
+    assert len(calls) > 4, calls
+    assert float((tiled - whole).abs().max()) <= 1e-5 * float(whole.abs().max())
+    # the plan counts the curvature planes: a quadratic pass tiles where a linear one just fits
+    H, W = 150, 187
+    sigmas = filt._stack_sigmas(dec.level_sigmas, 0.5, 1.5, 3)[0]
+    need = filt._pass_bytes(H, W, 2, len(sigmas), int(5.0 * max(sigmas)) + 1, 4)
+    assert filt._tile_plan(img, dec, (0.5, 1.5), 3, need) is None
+    assert filt._tile_plan(img, dec, (0.5, 1.5), 3, need, quadratic=True) is not None
+
+
 def test_tiled_equals_one_pass_constant_transform_and_module(dec):
     img = torch.rand(1, 3, 120, 130, generator=torch.Generator().manual_seed(2))
     layer = ifd.IFDFilter2d(dec, max_memory=2**19)
