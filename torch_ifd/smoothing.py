@@ -172,6 +172,8 @@ def family_filter(terms: int, dtype: torch.dtype, device: str):
     """The :class:`~torch_ifd.IFDFilter2d` of :func:`smoothing_family` (unit-sum members), built once per dtype/device."""
     from .planar import IFDFilter2d
 
+    # bilinear lookups: quadratic ones (interpolation="quadratic") took 2-3x the lookup time, and this
+    # blur family constrains only its sum (moments=0), so their exactness on quadratics buys nothing here
     return IFDFilter2d(_unit_sum(smoothing_family(terms))).to(device=device, dtype=dtype)
 
 
