@@ -182,7 +182,8 @@ def test_sample_equals_dense_filter_at_pixel_centres():
     assert torch.allclose(vals_t, vals_n, atol=1e-12)
 
 
-def test_gradients_image_angle_scale_weights():
+@pytest.mark.parametrize("interpolation", ["linear", "quadratic"])
+def test_gradients_image_angle_scale_weights(interpolation):
     mix = random_mixture(s=4, seed=7, spread=6.0)
     img = torch.rand(1, 1, 7, 8, dtype=torch.float64, requires_grad=True)
     angle, scale, _ = smooth_maps(7, 8)
@@ -193,11 +194,12 @@ def test_gradients_image_angle_scale_weights():
     def fn(x, a, s, ww):
         # a fixed scale range: ifd_filter2d would place the scale-space grid at the map's own
         # min/max, which finite differences of the extreme pixels move
-        return filter_prefiltered(prefilter_stack(x, mix, (0.6, 1.5)), mix, a, s, weights=ww)
+        return filter_prefiltered(prefilter_stack(x, mix, (0.6, 1.5)), mix, a, s, weights=ww, interpolation=interpolation)
 
     assert torch.autograd.gradcheck(fn, (img, angle, scale, w), fast_mode=True)
     # constant transform (shift path) is differentiable w.r.t. image and weights too
-    assert torch.autograd.gradcheck(lambda x, ww: ifd.ifd_filter2d(x, mix, 0.4, 1.1, weights=ww), (img, w), fast_mode=True)
+    assert torch.autograd.gradcheck(lambda x, ww: ifd.ifd_filter2d(x, mix, 0.4, 1.1, weights=ww, interpolation=interpolation),
+                                    (img, w), fast_mode=True)
 
 
 def test_learnable_weights_learn_a_filter():
@@ -471,22 +473,6 @@ def test_quadratic_lookups_match_brute_force_and_beat_bilinear(backend):
     quad = psnr(ifd.ifd_filter2d(img, mix, angle, scale, backend=backend, interpolation="quadratic")[0, 0], ref)
     lin = psnr(ifd.ifd_filter2d(img, mix, angle, scale, backend=backend)[0, 0], ref)
     assert quad > 60.0 and quad > lin, (quad, lin)
-
-
-def test_quadratic_gradients_image_angle_scale_weights():
-    mix = random_mixture(s=4, seed=7, spread=6.0)
-    img = torch.rand(1, 1, 7, 8, dtype=torch.float64, requires_grad=True)
-    angle, scale, _ = smooth_maps(7, 8)
-    angle = angle.clone().requires_grad_(True)
-    scale = scale.clone().requires_grad_(True)
-    w = mix.weights.clone().requires_grad_(True)
-
-    def fn(x, a, s, ww):
-        return filter_prefiltered(prefilter_stack(x, mix, (0.6, 1.5)), mix, a, s, weights=ww, interpolation="quadratic")
-
-    assert torch.autograd.gradcheck(fn, (img, angle, scale, w), fast_mode=True)
-    assert torch.autograd.gradcheck(lambda x, ww: ifd.ifd_filter2d(x, mix, 0.4, 1.1, weights=ww, interpolation="quadratic"),
-                                    (img, w), fast_mode=True)
 
 
 def test_quadratic_module_and_bad_interpolation():
