@@ -39,7 +39,9 @@ Two interpolations (``interpolation=``):
   are then those of the lookups at exact positions, at every angle and scale
   (:mod:`torch_ifd.planar.moments`). Costs: 3x the texel reads per slice (the two curvature planes
   are interleaved with the stack's channels), 3 slices instead of 2 on a scale space, and 3x the
-  stack's memory.
+  stack's memory; measured (``benchmarks/bench_filter2d.py``, 64 terms, 512 x 512 RGB) 2.3x the
+  time of bilinear lookups on the numba gather, 3.9x on the shift path, 7.9x on the torch path,
+  and 85.5 instead of 75.8 dB against the exact filter, each with the fit made for it.
 
 Conventions: images ``(B, C, H, W)``; pixel centres at integer coordinates; ``x`` along ``W``,
 ``y`` along ``H`` (down); ``angle`` rotates the filter's +x axis toward +y. Borders reflect about
