@@ -107,16 +107,17 @@ def test_family_param_map_matches_brute_force():
     assert psnr(out[0, 0], ref) > 60.0
 
 
+@pytest.mark.parametrize("interpolation", ["linear", "quadratic"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_numba_and_torch_paths_agree(dtype):
+def test_numba_and_torch_paths_agree(dtype, interpolation):
     img = torch.rand(2, 3, 21, 26, dtype=dtype)
     fam = random_mixture(family=2, seed=1, spread=30.0)
     angle, scale, param = (m.to(dtype) for m in smooth_maps(21, 26))
     param = param.clamp(0, 1)
     tol = 1e-5 if dtype == torch.float32 else 1e-12
     for kw in (dict(angle=angle, scale=scale, param=param), dict(angle=angle, scale=1.3, param=0.25), dict(angle=0.7, scale=0.8, param=0.6)):
-        a = ifd.ifd_filter2d(img, fam, backend="torch", **kw)
-        b = ifd.ifd_filter2d(img, fam, backend="numba", **kw)
+        a = ifd.ifd_filter2d(img, fam, backend="torch", interpolation=interpolation, **kw)
+        b = ifd.ifd_filter2d(img, fam, backend="numba", interpolation=interpolation, **kw)
         assert (a - b).abs().max() < tol
 
 
@@ -436,17 +437,10 @@ def test_curvature_planes_are_half_second_differences_with_reflection():
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_quadratic_numba_torch_and_shift_paths_agree(dtype):
+def test_quadratic_shift_and_gather_paths_agree(dtype):
     img = torch.rand(2, 3, 21, 26, dtype=dtype)
     fam = random_mixture(family=2, seed=1, spread=30.0)
-    angle, scale, param = (m.to(dtype) for m in smooth_maps(21, 26))
-    param = param.clamp(0, 1)
     tol = 1e-5 if dtype == torch.float32 else 1e-12
-    for kw in (dict(angle=angle, scale=scale, param=param), dict(angle=angle, scale=1.3, param=0.25),
-               dict(angle=0.7, scale=0.8, param=0.6)):
-        a = ifd.ifd_filter2d(img, fam, backend="torch", interpolation="quadratic", **kw)
-        b = ifd.ifd_filter2d(img, fam, backend="numba", interpolation="quadratic", **kw)
-        assert (a - b).abs().max() < tol
     # the shift path (constant transform) and the gather path (constant maps) compute the same sum
     H, W = img.shape[-2:]
     const = dict(angle=torch.full((1, 1, H, W), 0.7, dtype=dtype), scale=torch.full((1, 1, H, W), 0.8, dtype=dtype),
