@@ -107,10 +107,11 @@ def test_family_param_map_matches_brute_force():
     assert psnr(out[0, 0], ref) > 60.0
 
 
+@pytest.mark.parametrize("channels", [1, 2, 3])  # 1 and 2: the block kernel; 3: the point kernel
 @pytest.mark.parametrize("interpolation", ["linear", "quadratic"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_numba_and_torch_paths_agree(dtype, interpolation):
-    img = torch.rand(2, 3, 21, 26, dtype=dtype)
+def test_numba_and_torch_paths_agree(dtype, interpolation, channels):
+    img = torch.rand(2, channels, 21, 26, dtype=dtype)
     fam = random_mixture(family=2, seed=1, spread=30.0)
     angle, scale, param = (m.to(dtype) for m in smooth_maps(21, 26))
     param = param.clamp(0, 1)
@@ -119,6 +120,25 @@ def test_numba_and_torch_paths_agree(dtype, interpolation):
         a = ifd.ifd_filter2d(img, fam, backend="torch", interpolation=interpolation, **kw)
         b = ifd.ifd_filter2d(img, fam, backend="numba", interpolation=interpolation, **kw)
         assert (a - b).abs().max() < tol
+
+
+def test_block_kernel_reads_its_band_and_tile_of_the_stack():
+    # bands of rows (LOOKUP_BAND_PIXELS) and tiles (max_memory) start away from the stack's origin:
+    # the block kernel must read its own pixels, checked against the torch path
+    from torch_ifd.planar import filter as planar_filter
+
+    img = torch.rand(1, 2, 90, 70, dtype=torch.float64)
+    fam = random_mixture(family=2, seed=3, spread=12.0)
+    angle, scale, param = (m.double() for m in smooth_maps(90, 70))
+    kw = dict(angle=angle, scale=1.1, param=param.clamp(0, 1))
+    ref = ifd.ifd_filter2d(img, fam, backend="torch", **kw)
+    saved = planar_filter.LOOKUP_BAND_PIXELS
+    try:
+        planar_filter.LOOKUP_BAND_PIXELS = 16 * 70  # 16-row bands
+        banded = ifd.ifd_filter2d(img, fam, backend="numba", **kw)
+    finally:
+        planar_filter.LOOKUP_BAND_PIXELS = saved
+    assert (banded - ref).abs().max() < 1e-12
 
 
 def test_constant_maps_equal_constant_floats():
