@@ -37,6 +37,7 @@ from .directions import MAX_IFD_ORDER, zh_directions
 from .envmap import check_envmap, clean_envmap, envmap_directions, envmap_solid_angles, sh_project
 from .harmonics import real_sh
 from .lights import extract_lights
+from .residual import ResidualDetail, detail_correction, residual_detail, supports_detail
 from .tables import (DEFAULT_TABLE_SCALE, INTERPOLATIONS, WeightTable, band_scale, build_band_atlas, build_weight_table,
                      cached_weight_table)
 
@@ -153,6 +154,8 @@ class PrefilteredEnvironment:
     interpolation : str, how lookups interpolate the band tables (:func:`~.tables.build_band_atlas`)
     derivatives : Tensor, shape (D, 3, Ha, Wa), or None; the derivatives of the band tables that
         ``interpolation`` uses (:class:`~.tables.BandAtlas`)
+    detail : ResidualDetail or None; what the SH bands of the residual miss, for ``residual_samples``
+        (:func:`~.residual.residual_detail`)
     """
 
     sh: torch.Tensor
@@ -164,6 +167,7 @@ class PrefilteredEnvironment:
     interpolation: str = "linear"
     derivatives: Optional[torch.Tensor] = None
     _numpy: Optional[np.ndarray] = None  # channels-last float64 copy of atlas and derivatives for the kernel
+    detail: Optional[ResidualDetail] = None
 
     def texel_geometry(self, band_of: torch.Tensor) -> torch.Tensor:
         """Per lookup ``(4, s)`` float64: atlas row = ``θ a_y + b_y``, column = ``φ a_x + b_x`` (texel units)."""
@@ -189,11 +193,12 @@ class PrefilteredEnvironment:
 
 def prefilter_environment(env: torch.Tensor, order: int, lights: int = 0, light_block: int = 1,
                           lookup: str = "table", table_scale: Optional[float] = None,
-                          interpolation: str = "cubic") -> PrefilteredEnvironment:
+                          interpolation: str = "cubic", detail: bool = False) -> PrefilteredEnvironment:
     """Split ``lights`` bright lights off ``env`` ``(3, H, 2H)``, project the rest on ``order`` SH bands
     and (``lookup="table"``) tabulate its prefiltered bands. Differentiable in ``env``.
 
-    ``table_scale`` None: the default of the ``interpolation`` (``tables.DEFAULT_TABLE_SCALE``)."""
+    ``table_scale`` None: the default of the ``interpolation`` (``tables.DEFAULT_TABLE_SCALE``).
+    ``detail``: also keep what the bands miss of the residual (:func:`~.residual.residual_detail`)."""
     check_envmap(env)
     e = clean_envmap(env.to(torch.float64))
     h = e.shape[1]
@@ -207,7 +212,10 @@ def prefilter_environment(env: torch.Tensor, order: int, lights: int = 0, light_
         r1, d1, p1 = extract_lights(e, k1, 1)
         residual, d2, p2 = extract_lights(r1, k - k1, light_block)
         ldirs, lpow = torch.cat([d1, d2]), torch.cat([p1, p2])
-    return environment_from_sh(sh_project(residual, order), order, lookup, table_scale, ldirs, lpow, interpolation)
+    pre = environment_from_sh(sh_project(residual, order), order, lookup, table_scale, ldirs, lpow, interpolation)
+    if detail:
+        pre.detail = residual_detail(residual, pre.sh)
+    return pre
 
 
 def environment_from_sh(sh: torch.Tensor, order: int, lookup: str = "table", table_scale: Optional[float] = None,
@@ -339,10 +347,12 @@ def shade_prefiltered(
     lookup: str = "table",
     backend: str = "auto",
     chunk: int = 16384,
+    residual_samples: int = 0,
 ) -> torch.Tensor:
     """Outgoing radiance ``(B, 3, H, W)`` of a G-buffer lit by a prefiltered environment (see :class:`SphericalIFD`).
 
-    Half/bfloat16 G-buffers are shaded in float32 and the result cast back.
+    Half/bfloat16 G-buffers are shaded in float32 and the result cast back. ``residual_samples``:
+    directions per pixel of the detail correction (:mod:`.residual`; needs ``env.detail``).
     """
     b = tables.brdf
     _check_gbuffer(normal, view, tangent, mask, need_tangent=not b.isotropic)
@@ -364,6 +374,8 @@ def shade_prefiltered(
     fused = use_numba(backend, normal.device, dtype, grads, None if lookup == "table" else f"lookup={lookup!r}")
     sub = (n[idx], v[idx], None if t is None else t[idx], None if p is None else p[idx])
     vals = _shade_numba(env, tables, *sub) if fused else _shade_chunks(env, tables, *sub, lookup, chunk)
+    if residual_samples and env.detail is not None:
+        vals = vals.to(dtype) + _detail_chunks(env, b, *sub, residual_samples, chunk)
     img = n.new_zeros(n.shape[0], 3).index_put((idx,), vals.to(dtype)).reshape(B, H, W, 3).permute(0, 3, 1, 2)
     return (img if albedo is None else img * albedo).to(out_dtype)
 
@@ -371,6 +383,18 @@ def shade_prefiltered(
 def _shade_chunks(env, tables, n, v, t, p, lookup: str, chunk: int) -> torch.Tensor:
     pieces = [_shade(env, tables, n[s0:s0 + chunk], v[s0:s0 + chunk], None if t is None else t[s0:s0 + chunk],
                      None if p is None else p[s0:s0 + chunk], lookup) for s0 in range(0, n.shape[0], chunk)]
+    return torch.cat(pieces) if pieces else n.new_zeros(0, 3)
+
+
+def _detail_chunks(env, brdf, n, v, t, p, samples: int, chunk: int) -> torch.Tensor:
+    """The residual detail correction of pixels ``(P, 3)`` (0 where the view is below the surface)."""
+    per = max(1, chunk // max(1, samples // 8))  # the correction holds (P, samples) intermediates
+    pieces = []
+    for s0 in range(0, n.shape[0], per):
+        sl = slice(s0, s0 + per)
+        x, y, wo = local_frames(n[sl], v[sl], None if t is None else t[sl])
+        c = detail_correction(env.detail, brdf, samples, n[sl], x, y, wo, None if p is None else p[sl])
+        pieces.append(torch.where((wo[:, 2] > 0)[:, None], c, torch.zeros((), dtype=n.dtype, device=n.device)))
     return torch.cat(pieces) if pieces else n.new_zeros(0, 3)
 
 
@@ -628,12 +652,13 @@ class SphericalIFD(StatefulModule):
         slice_nodes: Optional[int] = None,
         light_block: Union[int, str] = "auto",
         interpolation: str = "cubic",
+        residual_samples: int = 0,
     ):
         super().__init__()
         opts = _check_options(brdf, order, lights, view_samples=view_samples, azimuth_samples=azimuth_samples,
                               param_samples=param_samples, table_scale=table_scale, lookup=lookup, chunk=chunk,
                               backend=backend, param_range=param_range, slice_nodes=slice_nodes, light_block=light_block,
-                              interpolation=interpolation)
+                              interpolation=interpolation, residual_samples=residual_samples)
         for name, value in opts.items():
             setattr(self, name, value)
         tables = build_shading_tables(brdf, self.order, self.view_samples, self.azimuth_samples,
@@ -659,7 +684,7 @@ class SphericalIFD(StatefulModule):
         check_envmap(env)
         block = _light_block_for(self.light_block, self.brdf, env.shape[1])
         self._env = prefilter_environment(env, self.order, self.lights, block, self.lookup, self.table_scale,
-                                          self.interpolation)
+                                          self.interpolation, self.residual_samples > 0)
         return self
 
     def prefilter_sh(self, coeffs: torch.Tensor) -> "SphericalIFD":
@@ -719,12 +744,14 @@ class SphericalIFD(StatefulModule):
             raise RuntimeError("call prefilter(env) before shading")
         with_param = isinstance(params, dict) and self.brdf.param_name is not None and self.brdf.param_name in params
         return shade_prefiltered(self._env, self.tables(with_param), normal, view, tangent, params, mask,
-                                 lookup=self.lookup, backend=self.backend, chunk=self.chunk)
+                                 lookup=self.lookup, backend=self.backend, chunk=self.chunk,
+                                 residual_samples=self.residual_samples)
 
 
 _DEFAULTS = dict(view_samples=64, azimuth_samples=16, param_samples=16, table_scale=None, lookup="table",
                  interpolation="cubic",
-                 chunk=16384, backend="auto", param_range=None, slice_nodes=None, light_block="auto")
+                 chunk=16384, backend="auto", param_range=None, slice_nodes=None, light_block="auto",
+                 residual_samples=0)
 
 
 def _check_options(brdf: BRDF, order: int, lights: int, **opts) -> dict:
@@ -740,6 +767,10 @@ def _check_options(brdf: BRDF, order: int, lights: int, **opts) -> dict:
     if o["interpolation"] not in INTERPOLATIONS:
         raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, got {o['interpolation']!r}")
     block = o["light_block"] if o["light_block"] == "auto" else check_int(o["light_block"], "light_block", minimum=1)
+    samples = check_int(o["residual_samples"], "residual_samples", minimum=0)
+    if samples and not supports_detail(brdf):
+        raise ValueError(f"residual_samples > 0 needs a GGX or AnisotropicGGX lobe (alone or in a sum with smooth "
+                         f"lobes), got {brdf!r}; pass residual_samples=0")
     return dict(
         brdf=brdf,
         order=check_int(order, "order", minimum=1, maximum=MAX_IFD_ORDER),
@@ -756,6 +787,7 @@ def _check_options(brdf: BRDF, order: int, lights: int, **opts) -> dict:
         chunk=check_int(o["chunk"], "chunk", minimum=1),
         light_block=block,
         slice_nodes=None if o["slice_nodes"] is None else check_int(o["slice_nodes"], "slice_nodes", minimum=4),
+        residual_samples=samples,
     )
 
 
@@ -806,9 +838,10 @@ def spherical_ifd(
                                   o["param_samples"] if with_param else None, o["param_range"], o["slice_nodes"])
     check_envmap(env)
     block = _light_block_for(o["light_block"], brdf, env.shape[1])
-    pre = prefilter_environment(env, o["order"], o["lights"], block, o["lookup"], o["table_scale"], o["interpolation"])
+    pre = prefilter_environment(env, o["order"], o["lights"], block, o["lookup"], o["table_scale"], o["interpolation"],
+                                o["residual_samples"] > 0)
     return shade_prefiltered(pre, tables, normal, view, tangent, params, mask, lookup=o["lookup"],
-                             backend=o["backend"], chunk=o["chunk"])
+                             backend=o["backend"], chunk=o["chunk"], residual_samples=o["residual_samples"])
 
 
 def shade_reference(

@@ -1,0 +1,120 @@
+"""Residual detail correction (torch_ifd.sphere.residual) against brute-force quadrature."""
+import math
+
+import pytest
+import torch
+
+from torch_ifd.sphere import (GGX, AnisotropicGGX, Lambert, SphericalIFD, envmap_directions, envmap_solid_angles,
+                              shade_reference, sphere_gbuffer)
+from torch_ifd.sphere.quadrature import hemisphere_quadrature
+from torch_ifd.sphere.residual import detail_correction, residual_detail, supports_detail
+from torch_ifd.sphere.shading import local_frames
+
+
+def _detailed_map(h=32, seed=0):
+    """A sky gradient plus sharp-edged bright patches: much detail beyond a few SH bands."""
+    g = torch.Generator().manual_seed(seed)
+    d = envmap_directions(h, dtype=torch.float64)
+    base = 0.6 + 0.4 * d[..., 2]
+    patches = (torch.sin(7 * d[..., 0] + 3) * torch.sin(9 * d[..., 1] + 1) * torch.sin(5 * d[..., 2]) > 0.2).double()
+    noise = torch.rand(h, 2 * h, generator=g, dtype=torch.float64)
+    return torch.stack([base + 3 * patches + 0.3 * noise, base + 2.5 * patches, base + 2 * patches + 0.3 * noise])
+
+
+def _rel_rmse(a, ref, m):
+    mm = m.expand_as(ref)
+    return float(((a[mm] - ref[mm]) ** 2).mean().sqrt() / (ref[mm] ** 2).mean().sqrt())
+
+
+def _views(count, seed):
+    """Local views ``(P, 3)`` with elevations up to 89 degrees and any azimuth."""
+    g = torch.Generator().manual_seed(seed)
+    th = torch.rand(count, generator=g, dtype=torch.float64) * math.radians(89)
+    ph = torch.rand(count, generator=g, dtype=torch.float64) * 2 * math.pi
+    return torch.stack([th.sin() * ph.cos(), th.sin() * ph.sin(), th.cos()], -1)
+
+
+@pytest.mark.parametrize("brdf", [GGX(0.3), GGX(0.5, (0.9, 0.6, 0.3)), AnisotropicGGX(0.2, 0.5)], ids=repr)
+def test_constant_detail_gives_the_directional_albedo(brdf):
+    # H = 1 everywhere: the estimate is then ∫ ρ cos dω, computed independently by hemisphere quadrature
+    h = 16
+    detail = residual_detail(torch.ones(3, h, 2 * h, dtype=torch.float64), torch.zeros(3, 1, dtype=torch.float64))
+    wo = _views(6, 1)
+    eye = torch.eye(3, dtype=torch.float64)
+    n, x, y = (eye[2].expand(6, 3), eye[0].expand(6, 3), eye[1].expand(6, 3))
+    est = detail_correction(detail, brdf, 4096, n, x, y, wo)
+    dirs, wq = hemisphere_quadrature(400)
+    ref = torch.stack([((brdf.eval(dirs, w.expand_as(dirs)) * (dirs[..., 2] * wq)[..., None]).sum((0, 1))) for w in wo])
+    assert torch.allclose(est, ref.expand_as(est), rtol=3e-3, atol=1e-4)
+
+
+def test_pyramid_keeps_the_integral_and_wraps():
+    env = _detailed_map(16)
+    det = residual_detail(env, torch.zeros(3, 1, dtype=torch.float64))
+    assert det.heights == [16, 8, 4]
+    for k, (hk, r0) in enumerate(zip(det.heights, det.row0)):
+        lev = det.atlas[:, r0:r0 + hk, : 2 * hk + 2]
+        inner = lev[:, :, 1:-1]
+        assert torch.equal(lev[:, :, 0], inner[:, :, -1]) and torch.equal(lev[:, :, -1], inner[:, :, 0])
+        total = (inner * envmap_solid_angles(hk, dtype=torch.float64)[:, None]).sum((1, 2))
+        ref = (env * envmap_solid_angles(16, dtype=torch.float64)[:, None]).sum((1, 2))
+        assert torch.allclose(total, ref, rtol=1e-12), k
+
+
+@pytest.mark.parametrize("brdf,order", [(GGX(0.3), 6), (AnisotropicGGX(0.2, 0.5), 6)], ids=["ggx", "aniso"])
+def test_correction_brings_ifd_to_quadrature(brdf, order):
+    env = _detailed_map(32)
+    gb = sphere_gbuffer(12)
+    n, v, t, m = gb["normal"], gb["view"], gb["tangent"], gb["mask"]
+    ref = shade_reference(env, n, v, brdf, t, mask=m)
+    plain = SphericalIFD(brdf, order, lights=16).prefilter(env)(n, v, t, mask=m)
+    fixed = SphericalIFD(brdf, order, lights=16, residual_samples=64).prefilter(env)(n, v, t, mask=m)
+    e0, e1 = _rel_rmse(plain, ref, m), _rel_rmse(fixed, ref, m)
+    assert e0 > 0.02  # the map has detail that order 6 misses
+    assert e1 < 0.4 * e0, (e0, e1)
+
+
+def test_alpha_map_matches_scalar_alpha_and_sums_sample_their_glossy_lobe():
+    env = _detailed_map(16)
+    gb = sphere_gbuffer(8)
+    n, v, m = gb["normal"], gb["view"], gb["mask"]
+    s = SphericalIFD(GGX(0.3), 4, lights=8, residual_samples=16).prefilter(env)
+    scalar = s(n, v, mask=m)
+    amap = s(n, v, params={"alpha": torch.full((1, 1, 8, 8), 0.3, dtype=torch.float64)}, mask=m)
+    assert torch.allclose(scalar, amap, rtol=2e-3, atol=1e-6)  # the α table vs the fixed-α table
+    # Lambert + GGX: the correction is the GGX lobe's (Lambert is smooth, resolved by the bands)
+    both = SphericalIFD(Lambert(0.5) + GGX(0.3), 4, lights=8, residual_samples=16).prefilter(env)
+    lam = SphericalIFD(Lambert(0.5), 4, lights=8).prefilter(env)
+    plain = SphericalIFD(GGX(0.3), 4, lights=8).prefilter(env)
+    assert torch.allclose(both(n, v, mask=m), lam(n, v, mask=m) + scalar, rtol=1e-6, atol=1e-8)
+    assert not torch.allclose(scalar, plain(n, v, mask=m), rtol=1e-4)
+
+
+def test_frames_and_grazing_views_stay_finite():
+    det = residual_detail(_detailed_map(16), torch.zeros(3, 1, dtype=torch.float64))
+    wo = torch.tensor([[0.0, 0.0, 1.0], [1.0, 0.0, 1e-9], [0.0, 1.0, 1e-6]], dtype=torch.float64)
+    wo = wo / wo.norm(dim=-1, keepdim=True)
+    n = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64).expand(3, 3)
+    x, y, _ = local_frames(n, torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64).expand(3, 3), None)
+    for b in (GGX(0.1), AnisotropicGGX(0.1, 0.9)):
+        assert torch.isfinite(detail_correction(det, b, 8, n, x, y, wo)).all()
+
+
+def test_differentiable_in_the_map():
+    env = (_detailed_map(4) + 0.5).requires_grad_(True)
+    gb = sphere_gbuffer(3)
+    n, v, m = gb["normal"], gb["view"], gb["mask"]
+
+    def f(e):
+        return SphericalIFD(GGX(0.4), 2, lights=0, residual_samples=4, lookup="sh").prefilter(e)(n, v, mask=m)
+
+    assert torch.autograd.gradcheck(f, (env,), eps=1e-6, atol=1e-5)
+
+
+def test_bad_options():
+    assert supports_detail(GGX()) and supports_detail(Lambert() + AnisotropicGGX())
+    assert not supports_detail(Lambert()) and not supports_detail(GGX() + GGX(0.5))
+    with pytest.raises(ValueError, match="residual_samples"):
+        SphericalIFD(Lambert(), 3, residual_samples=8)
+    with pytest.raises(ValueError, match="residual_samples"):
+        SphericalIFD(GGX(), 3, residual_samples=-1)
