@@ -118,3 +118,21 @@ def test_bad_options():
         SphericalIFD(Lambert(), 3, residual_samples=8)
     with pytest.raises(ValueError, match="residual_samples"):
         SphericalIFD(GGX(), 3, residual_samples=-1)
+
+
+@pytest.mark.parametrize("brdf", [GGX(0.2, (0.9, 0.6, 0.3)), AnisotropicGGX(0.2, 0.5)], ids=["ggx", "aniso"])
+def test_fused_kernel_matches_torch_path(brdf):
+    env = _detailed_map(16)
+    gb = sphere_gbuffer(10, eye=(0.3, -1.0, 0.4))
+    n, v, t, m = gb["normal"], gb["view"], gb["tangent"], gb["mask"]
+    s = SphericalIFD(brdf, 3, lights=4, residual_samples=24).prefilter(env)
+    s.backend = "torch"
+    slow = s(n, v, t, mask=m)
+    s.backend = "numba"
+    fast = s(n, v, t, mask=m)
+    assert torch.allclose(fast, slow, rtol=1e-9, atol=1e-12)
+    pm = {brdf.param_name: torch.linspace(0.2, 0.6, 100, dtype=torch.float64).reshape(1, 1, 10, 10)}
+    s.backend = "torch"
+    slow = s(n, v, t, params=pm, mask=m)
+    s.backend = "numba"
+    assert torch.allclose(s(n, v, t, params=pm, mask=m), slow, rtol=1e-9, atol=1e-12)

@@ -27,15 +27,15 @@ import math
 from dataclasses import dataclass
 from typing import List, Optional, Tuple
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .brdf import BRDF, GGX, AnisotropicGGX, SumBRDF
+from .._backends import to_numpy
+from .brdf import BRDF, GGX, AnisotropicGGX, SumBRDF, _rgb3
 from .envmap import downsample_envmap, envmap_solid_angles, sh_synthesize
 
-import os
-_LOD_BIAS = float(os.environ.get("LODB", "0"))
-__all__ = ["ResidualDetail", "residual_detail", "detail_correction", "supports_detail"]
+__all__ = ["ResidualDetail", "residual_detail", "detail_correction", "detail_correction_fused", "supports_detail"]
 
 
 @dataclass
@@ -54,6 +54,13 @@ class ResidualDetail:
     atlas: torch.Tensor
     heights: List[int]
     row0: List[int]
+    _numpy: Optional[np.ndarray] = None  # channels-last float64 copy for the kernel
+
+    def atlas_numpy(self) -> np.ndarray:
+        """``(Ha, Wa, 3)`` float64 (the kernel's layout)."""
+        if self._numpy is None:
+            self._numpy = to_numpy(self.atlas.detach().permute(1, 2, 0), np.float64)
+        return self._numpy
 
 
 def residual_detail(residual: torch.Tensor, sh: torch.Tensor, min_height: int = 4) -> ResidualDetail:
@@ -195,7 +202,7 @@ def detail_correction(detail: ResidualDetail, brdf: BRDF, samples: int, n: torch
     h0 = detail.heights[0]
     sin_t = torch.hypot(world[..., 0], world[..., 1]).clamp_min(math.pi / h0)
     texel = (math.pi / h0) ** 2 * sin_t
-    lod = 0.5 * torch.log2((1.0 / (samples * pdf.clamp_min(1e-30)) / texel).clamp_min(1.0)) + _LOD_BIAS
+    lod = 0.5 * torch.log2((1.0 / (samples * pdf.clamp_min(1e-30)) / texel).clamp_min(1.0))
     hv = _lookup(detail, world, lod)  # (3, P, S)
     if weight.shape[-1] == 1:
         return (hv * weight[..., 0][None]).mean(-1).transpose(0, 1)
@@ -204,3 +211,25 @@ def detail_correction(detail: ResidualDetail, brdf: BRDF, samples: int, n: torch
 
 def _param_owner(brdf: BRDF) -> Optional[BRDF]:
     return brdf if isinstance(brdf, (GGX, AnisotropicGGX)) else getattr(brdf, "_owner", None)
+
+
+def detail_correction_fused(detail: ResidualDetail, brdf: BRDF, samples: int, n: torch.Tensor, v: torch.Tensor,
+                            t: Optional[torch.Tensor] = None, param: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """:func:`detail_correction` of pixels with normals, views (and tangents) ``(P, 3)`` by the fused CPU
+    kernel (float64, no autograd; 0 where the view is below the surface)."""
+    from ._residual_numba import detail_kernel, lattice_disc
+
+    lobe = _glossy_lobe(brdf)
+    if lobe is None:
+        raise ValueError(f"residual samples need a GGX or AnisotropicGGX lobe, got {brdf!r}")
+    f64 = np.float64
+    nn_, vv = to_numpy(n, f64), to_numpy(v, f64)
+    tt = nn_ if t is None else to_numpy(t, f64)
+    ax, ay = _roughness(lobe, param, brdf, n[:1] if param is None else n)
+    u1, u2 = _lattice(samples, torch.float64, "cpu")
+    d1, d2 = lattice_disc(u1.numpy(), u2.numpy())
+    out = np.zeros((nn_.shape[0], 3), dtype=f64)
+    detail_kernel(nn_, vv, tt, t is not None, to_numpy(ax[:, 0], f64), to_numpy(ay[:, 0], f64),
+                  np.asarray(_rgb3(lobe.f0), dtype=f64), d1, d2, detail.atlas_numpy(),
+                  np.asarray(detail.heights, dtype=np.int64), np.asarray(detail.row0, dtype=np.int64), out)
+    return torch.from_numpy(out)

@@ -37,7 +37,7 @@ from .directions import MAX_IFD_ORDER, zh_directions
 from .envmap import check_envmap, clean_envmap, envmap_directions, envmap_solid_angles, sh_project
 from .harmonics import real_sh
 from .lights import extract_lights
-from .residual import ResidualDetail, detail_correction, residual_detail, supports_detail
+from .residual import ResidualDetail, detail_correction, detail_correction_fused, residual_detail, supports_detail
 from .tables import (DEFAULT_TABLE_SCALE, INTERPOLATIONS, WeightTable, band_scale, build_band_atlas, build_weight_table,
                      cached_weight_table)
 
@@ -370,12 +370,15 @@ def shade_prefiltered(
     idx = torch.arange(n.shape[0], device=normal.device)
     if mask is not None:
         idx = idx[_pixels(mask)[:, 0]]
-    grads = (normal, view, tangent, param_map, env.atlas, env.derivatives, env.light_power)
+    grads = (normal, view, tangent, param_map, env.atlas, env.derivatives, env.light_power,
+             None if env.detail is None else env.detail.atlas)
     fused = use_numba(backend, normal.device, dtype, grads, None if lookup == "table" else f"lookup={lookup!r}")
     sub = (n[idx], v[idx], None if t is None else t[idx], None if p is None else p[idx])
     vals = _shade_numba(env, tables, *sub) if fused else _shade_chunks(env, tables, *sub, lookup, chunk)
     if residual_samples and env.detail is not None:
-        vals = vals.to(dtype) + _detail_chunks(env, b, *sub, residual_samples, chunk)
+        detail = (detail_correction_fused(env.detail, b, residual_samples, *sub) if fused
+                  else _detail_chunks(env, b, *sub, residual_samples, chunk))
+        vals = vals + detail.to(vals.dtype)
     img = n.new_zeros(n.shape[0], 3).index_put((idx,), vals.to(dtype)).reshape(B, H, W, 3).permute(0, 3, 1, 2)
     return (img if albedo is None else img * albedo).to(out_dtype)
 
