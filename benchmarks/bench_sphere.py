@@ -24,6 +24,11 @@ Sections (all printed side by side in one run):
   over all pixels and separately on the rims (n.v < 0.2) and the rest, and the shading time
   (256x256 float32 G-buffer): Lambert order 8, GGX 0.3 order 12 and 16, anisotropic GGX (0.2, 0.5)
   order 12, all with lights=256.
+* ``rims``: the residual detail correction (``residual_samples``, :mod:`torch_ifd.sphere.residual`)
+  per shipped map (128x256): GGX 0.3 at orders 12 and 16 and anisotropic GGX (0.2, 0.5) at order 12,
+  lights=256, for 0-192 samples and light clusters of the default size and of at most 2 texels;
+  relative RMSE vs quadrature on a 24x24 sphere (all / rims n.v<0.2 / rest), and the shading time
+  of each option on a 256x256 float32 sphere (city map, interleaved min of 3, ratio to no samples).
 * ``splitsum``: equal-time comparison with a prefiltered radiance map looked up once along the
   reflection direction times a directional-albedo LUT (Karis 2013, "split sum").
 """
@@ -318,6 +323,47 @@ def section_table(height=128, size=24, time_size=256, names=None):
                 print(f"{name:>10} {c:>20} {o:5d} {interp:>9} {e[0]:6.2f}% {e[1]:6.2f}% {e[2]:6.2f}% {times[interp]:7.3f}", flush=True)
 
 
+RIM_OPTIONS = [("GGX 0.3", 12, "auto", (0, 32, 64, 96, 128, 192)), ("GGX 0.3", 12, 2, (64, 96, 128)),
+               ("GGX 0.3", 16, "auto", (0, 32, 64, 96)), ("GGX 0.3", 16, 2, (64, 96)),
+               ("aniso GGX (0.2,0.5)", 12, "auto", (0, 64, 96)), ("aniso GGX (0.2,0.5)", 12, 2, (64, 96))]
+
+
+def section_rims(height=128, size=24, time_size=256, names=None):
+    print(f"\n== rims: residual_samples per map ({height}x{2 * height}) and option, lights=256, rel RMSE vs quadrature "
+          f"on a {size}x{size} sphere (all / rims n.v<0.2 / rest); shading time on {time_size}x{time_size} float32, "
+          f"city, interleaved min of 3, torch threads={torch.get_num_threads()} ==")
+    brdfs = {"GGX 0.3": GGX(0.3), "aniso GGX (0.2,0.5)": AnisotropicGGX(0.2, 0.5)}
+    opts = [(c, o, blk, S) for c, o, blk, samples in RIM_OPTIONS for S in samples]
+    shaders = {k: SphericalIFD(brdfs[k[0]], k[1], 256, light_block=k[2], residual_samples=k[3]) for k in opts}
+    tg = sphere_gbuffer(time_size, dtype=torch.float32)
+    city = load_bundled_envmap("city", height, torch.float32)
+    times = {}
+    for c, o, blk, _ in RIM_OPTIONS:  # each row of options timed in interleaved rounds, against no samples
+        group = [k for k in opts if k[:3] == (c, o, blk)] + [(c, o, "auto", 0)]
+        pre = {k: SphericalIFD(brdfs[c], o, 256, light_block=k[2], residual_samples=k[3]).prefilter(city) for k in group}
+        times.update(_interleaved_min({k: (lambda s=s: s(tg["normal"], tg["view"], tg["tangent"], mask=tg["mask"]))
+                                       for k, s in pre.items()}, 3))
+    gb = sphere_gbuffer(size)
+    n, v, t, m = gb["normal"], gb["view"], gb["tangent"], gb["mask"]
+    nv = (n * v).sum(1, keepdim=True)
+    rim, rest = m & (nv < 0.2), m & (nv >= 0.2)
+    print(f"{'map':>10} {'BRDF':>20} {'order':>5} {'block':>5} {'samples':>7} {'all':>7} {'rims':>7} {'rest':>7} "
+          f"{'time s':>7} {'x time':>6}")
+    worst = {}
+    for name in names or bundled_envmap_names():
+        env = load_bundled_envmap(name, height, torch.float64)
+        refs = {c: shade_reference(env, n, v, b, t, mask=m) for c, b in brdfs.items()}
+        for k in opts:
+            c, o, blk, S = k
+            e = [rel_rmse(shaders[k].prefilter(env)(n, v, t, mask=m), refs[c], r) * 100 for r in (m, rim, rest)]
+            worst[k] = max(worst.get(k, 0.0), e[0])
+            print(f"{name:>10} {c:>20} {o:5d} {str(blk):>5} {S:7d} {e[0]:6.2f}% {e[1]:6.2f}% {e[2]:6.2f}% "
+                  f"{times[k]:7.3f} {times[k] / times[(c, o, 'auto', 0)]:6.2f}", flush=True)
+    print("worst over maps (all pixels):")
+    for (c, o, blk, S), e in worst.items():
+        print(f"  {c:>20} order {o:2d} block {str(blk):>4} samples {S:3d}: {e:.2f}%")
+
+
 def section_splitsum(size=512, acc_size=32, height=128):
     print(f"\n== split-sum vs IFD at equal time: GGX 0.3, f0 0.04; time on {size}^2, error on {acc_size}^2 ({height}x{2 * height} map, float64 ref) ==")
     brdf = GGX(0.3)
@@ -386,7 +432,7 @@ def section_splitsum(size=512, acc_size=32, height=128):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="64x128 maps only in the accuracy sweep")
-    ap.add_argument("--sections", default="speed,tables,accuracy,exactness,lookups,table,splitsum")
+    ap.add_argument("--sections", default="speed,tables,accuracy,exactness,lookups,table,rims,splitsum")
     args = ap.parse_args()
     secs = args.sections.split(",")
     if "speed" in secs:
@@ -401,6 +447,8 @@ def main():
         section_lookups()
     if "table" in secs:
         section_table()
+    if "rims" in secs:
+        section_rims()
     if "splitsum" in secs:
         section_splitsum()
 

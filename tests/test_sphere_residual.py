@@ -21,6 +21,9 @@ def _detailed_map(h=32, seed=0):
     return torch.stack([base + 3 * patches + 0.3 * noise, base + 2.5 * patches, base + 2 * patches + 0.3 * noise])
 
 
+SMALL = dict(view_samples=16, azimuth_samples=4)  # coarse weight tables: fast to build, enough for these checks
+
+
 def _rel_rmse(a, ref, m):
     mm = m.expand_as(ref)
     return float(((a[mm] - ref[mm]) ** 2).mean().sqrt() / (ref[mm] ** 2).mean().sqrt())
@@ -42,8 +45,8 @@ def test_constant_detail_gives_the_directional_albedo(brdf):
     wo = _views(6, 1)
     eye = torch.eye(3, dtype=torch.float64)
     n, x, y = (eye[2].expand(6, 3), eye[0].expand(6, 3), eye[1].expand(6, 3))
-    est = detail_correction(detail, brdf, 4096, n, x, y, wo)
-    dirs, wq = hemisphere_quadrature(400)
+    est = detail_correction(detail, brdf, 2048, n, x, y, wo)
+    dirs, wq = hemisphere_quadrature(200)
     ref = torch.stack([((brdf.eval(dirs, w.expand_as(dirs)) * (dirs[..., 2] * wq)[..., None]).sum((0, 1))) for w in wo])
     assert torch.allclose(est, ref.expand_as(est), rtol=3e-3, atol=1e-4)
 
@@ -67,8 +70,8 @@ def test_correction_brings_ifd_to_quadrature(brdf, order):
     gb = sphere_gbuffer(12)
     n, v, t, m = gb["normal"], gb["view"], gb["tangent"], gb["mask"]
     ref = shade_reference(env, n, v, brdf, t, mask=m)
-    plain = SphericalIFD(brdf, order, lights=16).prefilter(env)(n, v, t, mask=m)
-    fixed = SphericalIFD(brdf, order, lights=16, residual_samples=64).prefilter(env)(n, v, t, mask=m)
+    plain = SphericalIFD(brdf, order, lights=16, **SMALL).prefilter(env)(n, v, t, mask=m)
+    fixed = SphericalIFD(brdf, order, lights=16, residual_samples=64, **SMALL).prefilter(env)(n, v, t, mask=m)
     e0, e1 = _rel_rmse(plain, ref, m), _rel_rmse(fixed, ref, m)
     assert e0 > 0.02  # the map has detail that order 6 misses
     assert e1 < 0.4 * e0, (e0, e1)
@@ -78,14 +81,16 @@ def test_alpha_map_matches_scalar_alpha_and_sums_sample_their_glossy_lobe():
     env = _detailed_map(16)
     gb = sphere_gbuffer(8)
     n, v, m = gb["normal"], gb["view"], gb["mask"]
-    s = SphericalIFD(GGX(0.3), 4, lights=8, residual_samples=16).prefilter(env)
+    # α = 0.3 is a node of the parameter table, so both tables hold the same weights
+    s = SphericalIFD(GGX(0.3), 4, lights=8, residual_samples=16, param_range=(0.3, 0.6), param_samples=2,
+                     **SMALL).prefilter(env)
     scalar = s(n, v, mask=m)
     amap = s(n, v, params={"alpha": torch.full((1, 1, 8, 8), 0.3, dtype=torch.float64)}, mask=m)
-    assert torch.allclose(scalar, amap, rtol=2e-3, atol=1e-6)  # the α table vs the fixed-α table
+    assert torch.allclose(scalar, amap, rtol=1e-9, atol=1e-12)
     # Lambert + GGX: the correction is the GGX lobe's (Lambert is smooth, resolved by the bands)
-    both = SphericalIFD(Lambert(0.5) + GGX(0.3), 4, lights=8, residual_samples=16).prefilter(env)
-    lam = SphericalIFD(Lambert(0.5), 4, lights=8).prefilter(env)
-    plain = SphericalIFD(GGX(0.3), 4, lights=8).prefilter(env)
+    both = SphericalIFD(Lambert(0.5) + GGX(0.3), 4, lights=8, residual_samples=16, **SMALL).prefilter(env)
+    lam = SphericalIFD(Lambert(0.5), 4, lights=8, **SMALL).prefilter(env)
+    plain = SphericalIFD(GGX(0.3), 4, lights=8, **SMALL).prefilter(env)
     assert torch.allclose(both(n, v, mask=m), lam(n, v, mask=m) + scalar, rtol=1e-6, atol=1e-8)
     assert not torch.allclose(scalar, plain(n, v, mask=m), rtol=1e-4)
 
@@ -105,8 +110,10 @@ def test_differentiable_in_the_map():
     gb = sphere_gbuffer(3)
     n, v, m = gb["normal"], gb["view"], gb["mask"]
 
+    s = SphericalIFD(GGX(0.4), 2, lights=0, residual_samples=4, lookup="sh", **SMALL)
+
     def f(e):
-        return SphericalIFD(GGX(0.4), 2, lights=0, residual_samples=4, lookup="sh").prefilter(e)(n, v, mask=m)
+        return s.prefilter(e)(n, v, mask=m)
 
     assert torch.autograd.gradcheck(f, (env,), eps=1e-6, atol=1e-5)
 
@@ -125,7 +132,8 @@ def test_fused_kernel_matches_torch_path(brdf):
     env = _detailed_map(16)
     gb = sphere_gbuffer(10, eye=(0.3, -1.0, 0.4))
     n, v, t, m = gb["normal"], gb["view"], gb["tangent"], gb["mask"]
-    s = SphericalIFD(brdf, 3, lights=4, residual_samples=24).prefilter(env)
+    s = SphericalIFD(brdf, 3, lights=4, residual_samples=24, param_samples=3, param_range=(0.2, 0.6),
+                     **SMALL).prefilter(env)
     s.backend = "torch"
     slow = s(n, v, t, mask=m)
     s.backend = "numba"

@@ -612,6 +612,13 @@ class SphericalIFD(StatefulModule):
     backend : {"auto", "torch", "numba"}
         ``"torch"``: differentiable ``grid_sample`` path (any device). ``"numba"``: fused CPU kernel
         (no autograd; table lookups only). ``"auto"`` takes the kernel on CPU when no gradient is needed.
+    residual_samples : int
+        Directions per pixel of the residual detail correction (:mod:`torch_ifd.sphere.residual`):
+        what ``order`` bands miss of the residual map, sampled along the GGX lobe (0: off). It
+        removes most of the error of glossy lobes at grazing views and of maps with fine detail
+        (measured, GGX 0.3, order 12, 256 lights, forest 128x256: 3.2% -> 0.6% with 96 samples, rims
+        12% -> 1%), deterministic (the same directions for every pixel, no noise). Needs a GGX or
+        AnisotropicGGX lobe (alone or summed with smooth lobes) and a map given to :meth:`prefilter`.
 
     Examples
     --------
