@@ -26,7 +26,7 @@ Sections (all printed side by side in one run):
   order 12, all with lights=256.
 * ``rims``: the residual detail correction (``residual_samples``, :mod:`torch_ifd.sphere.residual`)
   per shipped map (128x256): GGX 0.3 at orders 12 and 16 and anisotropic GGX (0.2, 0.5) at order 12,
-  lights=256, for 0-192 samples and light clusters of the default size and of at most 2 texels;
+  lights=256, for 0-192 samples (light clusters of the default size, and of 4 texels for comparison);
   relative RMSE vs quadrature on a 24x24 sphere (all / rims n.v<0.2 / rest), and the shading time
   of each option on a 256x256 float32 sphere (city map, interleaved min of 3, ratio to no samples).
 * ``splitsum``: equal-time comparison with a prefiltered radiance map looked up once along the
@@ -323,9 +323,10 @@ def section_table(height=128, size=24, time_size=256, names=None):
                 print(f"{name:>10} {c:>20} {o:5d} {interp:>9} {e[0]:6.2f}% {e[1]:6.2f}% {e[2]:6.2f}% {times[interp]:7.3f}", flush=True)
 
 
-RIM_OPTIONS = [("GGX 0.3", 12, "auto", (0, 32, 64, 96, 128, 192)), ("GGX 0.3", 12, 2, (64, 96, 128)),
-               ("GGX 0.3", 16, "auto", (0, 32, 64, 96)), ("GGX 0.3", 16, 2, (64, 96)),
-               ("aniso GGX (0.2,0.5)", 12, "auto", (0, 64, 96)), ("aniso GGX (0.2,0.5)", 12, 2, (64, 96))]
+# light_block "auto" clusters 4x4 texels of a 128-row map for these lobes without samples, 2x2 with
+# them; the rows with block 4 show what the smaller clusters gain
+RIM_OPTIONS = [("GGX 0.3", 12, "auto", (0, 32, 64, 96, 128, 192)), ("GGX 0.3", 12, 4, (96,)),
+               ("GGX 0.3", 16, "auto", (0, 32, 64, 96)), ("aniso GGX (0.2,0.5)", 12, "auto", (0, 64, 96, 128))]
 
 
 def section_rims(height=128, size=24, time_size=256, names=None):

@@ -144,3 +144,12 @@ def test_fused_kernel_matches_torch_path(brdf):
     slow = s(n, v, t, params=pm, mask=m)
     s.backend = "numba"
     assert torch.allclose(s(n, v, t, params=pm, mask=m), slow, rtol=1e-9, atol=1e-12)
+
+
+def test_auto_light_clusters_are_smaller_with_residual_samples():
+    from torch_ifd.sphere.shading import _light_block_for
+
+    # GGX 0.3 on a 128-row map: clusters up to a third of the lobe (4 texels = 0.098 rad) without
+    # samples, up to a sixth (2 texels) with them, where the clusters' point-light error dominates
+    assert _light_block_for("auto", GGX(0.3), 128) == 4
+    assert _light_block_for("auto", GGX(0.3), 128, residual_samples=96) == 2

@@ -602,8 +602,9 @@ class SphericalIFD(StatefulModule):
         Size (texels) of the square clusters that become lights (:func:`~torch_ifd.sphere.extract_lights`).
         ``1``: single texels, exact against texel quadrature and exactly equivariant under rotations by
         whole texels. ``"auto"`` (default): the largest power of two dividing ``H`` whose angular size
-        ``block * π / H`` is at most a third of the BRDF's lobe width, so that ``K`` lights cover more
-        of large bright areas (measured: GGX 0.3 order 12, courtyard 128x256, 2.9% -> 1.0%).
+        ``block * π / H`` is at most a third of the BRDF's lobe width (a sixth with ``residual_samples``),
+        so that ``K`` lights cover more of large bright areas (measured: GGX 0.3 order 12, courtyard
+        128x256, 2.9% -> 1.0%).
     slice_nodes : int, optional
         Gauss–Legendre nodes in θ of a uniform grid for projecting BRDF slices (see
         :func:`~torch_ifd.sphere.tables.quadrature_size`). Default: per-view grids graded toward the
@@ -692,7 +693,7 @@ class SphericalIFD(StatefulModule):
         Negative values (lossy-compression noise) are clamped to 0. Differentiable in ``env``.
         """
         check_envmap(env)
-        block = _light_block_for(self.light_block, self.brdf, env.shape[1])
+        block = _light_block_for(self.light_block, self.brdf, env.shape[1], self.residual_samples)
         self._env = prefilter_environment(env, self.order, self.lights, block, self.lookup, self.table_scale,
                                           self.interpolation, self.residual_samples > 0)
         return self
@@ -811,15 +812,17 @@ def _check_param_range_arg(param_range, brdf: BRDF) -> Tuple[float, float]:
     return (lo, hi)
 
 
-def _light_block_for(light_block, brdf: BRDF, height: int) -> int:
+def _light_block_for(light_block, brdf: BRDF, height: int, residual_samples: int = 0) -> int:
     """Size of the light clusters (see ``SphericalIFD(light_block=...)``)."""
     if light_block != "auto":
         if height % light_block:
             raise ValueError(f"light_block {light_block} must divide the map height {height}")
         return light_block
-    width = float(brdf.lobe_width(brdf.default_param()))
+    # with residual samples the bands' misses are corrected, and what remains is the point-light
+    # approximation of each cluster: smaller clusters (measured: courtyard, 96 samples, 0.94% -> 0.81%)
+    width = float(brdf.lobe_width(brdf.default_param())) / (6 if residual_samples else 3)
     b = 1
-    while height % (2 * b) == 0 and 2 * b * math.pi / height <= width / 3:
+    while height % (2 * b) == 0 and 2 * b * math.pi / height <= width:
         b *= 2
     return b
 
@@ -847,7 +850,7 @@ def spherical_ifd(
     tables = build_shading_tables(brdf, o["order"], o["view_samples"], o["azimuth_samples"],
                                   o["param_samples"] if with_param else None, o["param_range"], o["slice_nodes"])
     check_envmap(env)
-    block = _light_block_for(o["light_block"], brdf, env.shape[1])
+    block = _light_block_for(o["light_block"], brdf, env.shape[1], o["residual_samples"])
     pre = prefilter_environment(env, o["order"], o["lights"], block, o["lookup"], o["table_scale"], o["interpolation"],
                                 o["residual_samples"] > 0)
     return shade_prefiltered(pre, tables, normal, view, tangent, params, mask, lookup=o["lookup"],
