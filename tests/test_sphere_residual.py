@@ -153,3 +153,15 @@ def test_auto_light_clusters_are_smaller_with_residual_samples():
     # samples, up to a sixth (2 texels) with them, where the clusters' point-light error dominates
     assert _light_block_for("auto", GGX(0.3), 128) == 4
     assert _light_block_for("auto", GGX(0.3), 128, residual_samples=96) == 2
+
+
+def test_empty_mask_and_float32():
+    env = _detailed_map(16)
+    gb = sphere_gbuffer(6, dtype=torch.float32)
+    s = SphericalIFD(GGX(0.3), 3, lights=4, residual_samples=8, **SMALL).prefilter(env)
+    none = torch.zeros_like(gb["mask"])
+    for backend in ("torch", "numba"):
+        s.backend = backend
+        assert torch.equal(s(gb["normal"], gb["view"], mask=none), torch.zeros(1, 3, 6, 6))
+        out = s(gb["normal"], gb["view"], mask=gb["mask"])
+        assert out.dtype == torch.float32 and torch.isfinite(out).all()
