@@ -566,12 +566,15 @@ def _denoise_pairs(pairs: List[Tuple[Path, Path]], args, mask, device, who: str 
             except Exception as e:
                 report(pending[0], e)
 
+    # header sizes first, on this thread alone: warnings filters are process-wide, and the
+    # catch_warnings of a header read here would race the reading thread's notices
+    small = [_header_cost(src) <= READ_AHEAD_SAMPLES for src, _ in pairs]
     with _notes(), ThreadPoolExecutor(1, thread_name_prefix="torch-ifd-read") as reader, \
             ThreadPoolExecutor(1, thread_name_prefix="torch-ifd-write") as writer:
         ahead = {}
         writing = None
         for i, (src, dst) in enumerate(iterator):
-            if i + 1 < len(pairs) and _header_cost(pairs[i + 1][0]) <= READ_AHEAD_SAMPLES:
+            if i + 1 < len(pairs) and small[i + 1]:
                 ahead[i + 1] = reader.submit(_read_input, pairs[i + 1][0], args)
             try:
                 if i in ahead:
