@@ -14,8 +14,16 @@ import math
 import numba
 import numpy as np
 
+# fastmath without "reassoc": reassociation lets LLVM vectorize the lookup loops' sums, and the
+# vectorized loop reads the atlas with AVX gathers, which are slow on this class of CPU (measured: the
+# order-8 lookups 1.6-1.7x slower with fastmath=FASTMATH than without reassociation, on a Xeon @ 2 GHz;
+# benchmarks/bench_sphere.py, section lookups). The other flags keep their speed-ups.
+FASTMATH = {"nnan", "ninf", "nsz", "arcp", "contract", "afn"}
+#: pixels per iteration of the shading kernel's parallel loop (each allocates its scratch once)
+PIXEL_BLOCK = 128
 
-@numba.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
+
+@numba.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
 def shade_kernel(n, v, t, aniso, pcoord, dirs, band_of, dir_of, sy, oy, sx, ox, atlas, weights, theta_max, out):
     """``atlas`` is ``(Ha, Wa, 3 + 3D)``: the values of the band tables, then the ``D`` derivatives
     of ``tables.BandAtlas`` (RGB each), which select the interpolation: ``D = 0`` bilinear,
@@ -24,7 +32,7 @@ def shade_kernel(n, v, t, aniso, pcoord, dirs, band_of, dir_of, sy, oy, sx, ox, 
     J = dirs.shape[0]
     S = band_of.shape[0]
     C = weights.shape[3]
-    block = 128
+    block = PIXEL_BLOCK
     nblocks = (P + block - 1) // block
     for bi in numba.prange(nblocks):
         th = np.empty(J, dtype=atlas.dtype)
@@ -67,7 +75,7 @@ def _local_frame(p, n, v, t, aniso):
     return nx, ny, nz, ax, ay, az, bx, by, bz, wx, wy, vn
 
 
-@numba.njit(inline="always", fastmath=True, error_model="numpy")
+@numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
 def _shade_pixel(p, n, v, t, aniso, pcoord, dirs, dir_of, sy, oy, sx, ox, atlas, weights, theta_max, out, th, ph, g):
     J = dirs.shape[0]
     S = dir_of.shape[0]
@@ -137,7 +145,7 @@ def _shade_pixel(p, n, v, t, aniso, pcoord, dirs, dir_of, sy, oy, sx, ox, atlas,
 
 # The lookup loops: r >= 0.5 and c >= 0.5 by construction of the padded atlas, and both stay one
 # texel inside its far edges, so truncation is floor and no clamping is needed.
-@numba.njit(inline="always", fastmath=True, error_model="numpy")
+@numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
 def _cell(th, ph, dir_of, sy, oy, sx, ox, k):
     """Atlas cell ``(r0, c0)`` of lookup ``k`` and the fractions ``(fr, fc)`` inside it."""
     j = dir_of[k]
@@ -148,7 +156,7 @@ def _cell(th, ph, dir_of, sy, oy, sx, ox, k):
     return r0, c0, r - r0, c - c0
 
 
-@numba.njit(inline="always", fastmath=True, error_model="numpy")
+@numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
 def _sum_linear(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2):
     acc0 = 0.0
     acc1 = 0.0
@@ -165,7 +173,7 @@ def _sum_linear(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2):
     return acc0, acc1, acc2
 
 
-@numba.njit(inline="always", fastmath=True, error_model="numpy")
+@numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
 def _sum_quadratic(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2):
     """Bilinear minus ``t(1-t) f_aa/2 + u(1-u) f_bb/2`` at the cell centre (exact for quadratics)."""
     acc0 = 0.0
@@ -182,7 +190,7 @@ def _sum_quadratic(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2):
     return acc0, acc1, acc2
 
 
-@numba.njit(inline="always", fastmath=True, error_model="numpy")
+@numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
 def _lerp2_corrected(atlas, r0, c0, fr, fc, qr, qc, ch):
     a = atlas[r0, c0, ch]
     b = atlas[r0 + 1, c0, ch]
@@ -191,7 +199,7 @@ def _lerp2_corrected(atlas, r0, c0, fr, fc, qr, qc, ch):
     return a + fr * (b - a) - qr * atlas[r0, c0, 3 + ch] - qc * atlas[r0, c0, 6 + ch]
 
 
-@numba.njit(inline="always", fastmath=True, error_model="numpy")
+@numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
 def _sum_cubic(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2):
     acc0 = 0.0
     acc1 = 0.0
@@ -205,7 +213,7 @@ def _sum_cubic(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2):
     return acc0, acc1, acc2
 
 
-@numba.njit(inline="always", fastmath=True, error_model="numpy")
+@numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
 def _hermite_lookup(atlas, r0, c0, fr, fc):
     """Bicubic Hermite interpolation in the cell ``[r0, r0+1] x [c0, c0+1]`` from the values and the
     derivatives stored at its corners (exact for bicubic polynomials); returns the 3 channels."""
@@ -225,7 +233,7 @@ def _hermite_lookup(atlas, r0, c0, fr, fc):
             _hermite_channel(atlas, r0, c0, 2, ha0, ha1, hb0, hb1, va0, va1, vb0, vb1))
 
 
-@numba.njit(inline="always", fastmath=True, error_model="numpy")
+@numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
 def _hermite_channel(atlas, r0, c0, ch, ha0, ha1, hb0, hb1, va0, va1, vb0, vb1):
     r1 = r0 + 1
     c1 = c0 + 1
@@ -243,12 +251,15 @@ LAMBERT, PHONG, GGX_CODE, ANISO_GGX = 0, 1, 2, 3
 MODEL_CODES = {"lambert": LAMBERT, "phong": PHONG, "ggx": GGX_CODE, "aniso_ggx": ANISO_GGX}
 
 
-@numba.njit(parallel=True, cache=True, fastmath=False, error_model="numpy")
+@numba.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
 def lights_kernel(n, v, t, aniso, pcoord, has_param, ldirs, lpow, code, color, a1, a2, out):
-    """Add ``Σ_k Φ_k ρ(ω_k, ω_o) max(n·ω_k, 0)`` to ``out`` (same frames as :func:`shade_kernel`)."""
+    """Add ``Σ_k Φ_k ρ(ω_k, ω_o) max(n·ω_k, 0)`` to ``out`` (same frames as :func:`shade_kernel`).
+
+    ``ldirs``, ``lpow``: ``(3, K)``, one row per component, so that the loop over the lights reads
+    them with unit stride and LLVM vectorizes it (branch-free: lights below the surface are
+    selected away, not skipped). The per-pixel factors (the view's masking term, the roughness of
+    the pixel) are computed once per pixel, not once per light."""
     P = n.shape[0]
-    K = ldirs.shape[0]
-    inv_pi = 1.0 / math.pi
     for p in numba.prange(P):
         nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz = _local_frame(p, n, v, t, aniso)
         if oz <= 0.0:
@@ -260,50 +271,126 @@ def lights_kernel(n, v, t, aniso, pcoord, has_param, ldirs, lpow, code, color, a
                 q2 = pcoord[p]
             else:
                 q1 = pcoord[p]
-        co = max(oz, 1e-12)
-        acc0 = 0.0
-        acc1 = 0.0
-        acc2 = 0.0
-        for k in range(K):
-            lx, ly, lz = ldirs[k, 0], ldirs[k, 1], ldirs[k, 2]
-            iz = lx * nx + ly * ny + lz * nz
-            if iz <= 0.0:
-                continue
-            ix = lx * ax + ly * ay + lz * az
-            iy = lx * bx + ly * by + lz * bz
-            r0 = r1 = r2 = 0.0
-            if code == LAMBERT:
-                r0, r1, r2 = color[0] * inv_pi, color[1] * inv_pi, color[2] * inv_pi
-            elif code == PHONG:
-                c = max(-ox * ix - oy * iy + oz * iz, 0.0)
-                val = (q1 + 2.0) / (2.0 * math.pi) * c**q1
-                r0, r1, r2 = color[0] * val, color[1] * val, color[2] * val
-            else:
-                hx, hy, hz = ix + ox, iy + oy, iz + oz
-                hn = max(math.sqrt(hx * hx + hy * hy + hz * hz), 1e-30)
-                hx, hy, hz = hx / hn, hy / hn, hz / hn
-                ci = max(iz, 1e-12)
-                if code == GGX_CODE:
-                    s2 = q1 * q1
-                    d = s2 / (math.pi * (hz * hz * (s2 - 1.0) + 1.0) ** 2)
-                    li = 0.5 * (math.sqrt(1.0 + s2 * (1.0 - ci * ci) / (ci * ci)) - 1.0)
-                    lo = 0.5 * (math.sqrt(1.0 + s2 * (1.0 - co * co) / (co * co)) - 1.0)
-                else:
-                    au, av = q1, q2
-                    e = (hx / au) ** 2 + (hy / av) ** 2 + hz * hz
-                    d = 1.0 / (math.pi * au * av * e * e)
-                    li = 0.5 * (math.sqrt(1.0 + (au * au * ix * ix + av * av * iy * iy) / (ci * ci)) - 1.0)
-                    lo = 0.5 * (math.sqrt(1.0 + (au * au * ox * ox + av * av * oy * oy) / (co * co)) - 1.0)
-                g2 = 1.0 / (1.0 + li + lo)
-                base = d * g2 / (4.0 * ci * co)
-                vh = min(max(ix * hx + iy * hy + iz * hz, 0.0), 1.0)
-                f5 = (1.0 - vh) ** 5
-                r0 = (color[0] + (1.0 - color[0]) * f5) * base
-                r1 = (color[1] + (1.0 - color[1]) * f5) * base
-                r2 = (color[2] + (1.0 - color[2]) * f5) * base
-            acc0 += r0 * iz * lpow[k, 0]
-            acc1 += r1 * iz * lpow[k, 1]
-            acc2 += r2 * iz * lpow[k, 2]
+        if code == LAMBERT:
+            acc0, acc1, acc2 = _lights_lambert(ldirs, lpow, nx, ny, nz, color)
+        elif code == PHONG:
+            acc0, acc1, acc2 = _lights_phong(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz, color, q1)
+        elif code == GGX_CODE:
+            acc0, acc1, acc2 = _lights_ggx(ldirs, lpow, nx, ny, nz, v[p, 0], v[p, 1], v[p, 2], oz, color, q1)
+        else:
+            acc0, acc1, acc2 = _lights_aniso_ggx(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz,
+                                                 color, q1, q2)
         out[p, 0] += acc0
         out[p, 1] += acc1
         out[p, 2] += acc2
+
+
+@numba.njit(inline="always", fastmath=True, error_model="numpy")
+def _lights_lambert(ldirs, lpow, nx, ny, nz, color):
+    acc0 = 0.0
+    acc1 = 0.0
+    acc2 = 0.0
+    for k in range(ldirs.shape[1]):
+        iz = ldirs[0, k] * nx + ldirs[1, k] * ny + ldirs[2, k] * nz
+        w = iz if iz > 0.0 else 0.0
+        acc0 += w * lpow[0, k]
+        acc1 += w * lpow[1, k]
+        acc2 += w * lpow[2, k]
+    inv_pi = 1.0 / math.pi
+    return acc0 * color[0] * inv_pi, acc1 * color[1] * inv_pi, acc2 * color[2] * inv_pi
+
+
+@numba.njit(inline="always", fastmath=True, error_model="numpy")
+def _lights_phong(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz, color, q1):
+    acc0 = 0.0
+    acc1 = 0.0
+    acc2 = 0.0
+    for k in range(ldirs.shape[1]):
+        lx, ly, lz = ldirs[0, k], ldirs[1, k], ldirs[2, k]
+        iz = lx * nx + ly * ny + lz * nz
+        if iz <= 0.0:
+            continue
+        ix = lx * ax + ly * ay + lz * az
+        iy = lx * bx + ly * by + lz * bz
+        c = max(-ox * ix - oy * iy + oz * iz, 0.0)
+        w = c**q1 * iz
+        acc0 += w * lpow[0, k]
+        acc1 += w * lpow[1, k]
+        acc2 += w * lpow[2, k]
+    f = (q1 + 2.0) / (2.0 * math.pi)
+    return acc0 * color[0] * f, acc1 * color[1] * f, acc2 * color[2] * f
+
+
+@numba.njit(inline="always", fastmath=True, error_model="numpy")
+def _lights_ggx(ldirs, lpow, nx, ny, nz, vx, vy, vz, oz, color, alpha):
+    """Isotropic GGX from world-space cosines (``ω_i·ω_o = l·v`` in any orthonormal frame), in the
+    form of ``brdf._half_vector_cosines``: ``|ω_i + ω_o|² = 2 + 2 ω_i·ω_o``."""
+    s2 = alpha * alpha
+    co = max(oz, 1e-12)
+    lo = 0.5 * (math.sqrt(1.0 + s2 * (1.0 - co * co) / (co * co)) - 1.0)
+    acc0 = 0.0
+    acc1 = 0.0
+    acc2 = 0.0
+    acc_f0 = 0.0
+    acc_f1 = 0.0
+    acc_f2 = 0.0
+    for k in range(ldirs.shape[1]):
+        lx, ly, lz = ldirs[0, k], ldirs[1, k], ldirs[2, k]
+        iz = lx * nx + ly * ny + lz * nz
+        dot = lx * vx + ly * vy + lz * vz
+        ci = max(iz, 1e-12)
+        inv = 1.0 / math.sqrt(max(2.0 + 2.0 * dot, 1e-60))
+        ch = (iz + oz) * inv
+        x = 1.0 - min(max((1.0 + dot) * inv, 0.0), 1.0)
+        x2 = x * x
+        f5 = x2 * x2 * x
+        tt = ch * ch * (s2 - 1.0) + 1.0
+        li = 0.5 * (math.sqrt(1.0 + s2 * (1.0 - ci * ci) / (ci * ci)) - 1.0)
+        # D G2 / (4 cos_i cos_o) times the cosine cos_i: the cos_i cancels
+        w = s2 / (math.pi * (tt * tt) * (1.0 + li + lo) * 4.0 * co)
+        w = w if iz > 0.0 else 0.0
+        # Schlick f0 + (1 - f0) f5, summed as f0 Σ w Φ + (1 - f0) Σ w f5 Φ
+        acc0 += w * lpow[0, k]
+        acc1 += w * lpow[1, k]
+        acc2 += w * lpow[2, k]
+        acc_f0 += w * f5 * lpow[0, k]
+        acc_f1 += w * f5 * lpow[1, k]
+        acc_f2 += w * f5 * lpow[2, k]
+    return (color[0] * acc0 + (1.0 - color[0]) * acc_f0, color[1] * acc1 + (1.0 - color[1]) * acc_f1,
+            color[2] * acc2 + (1.0 - color[2]) * acc_f2)
+
+
+@numba.njit(inline="always", fastmath=True, error_model="numpy")
+def _lights_aniso_ggx(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz, color, au, av):
+    co = max(oz, 1e-12)
+    lo = 0.5 * (math.sqrt(1.0 + (au * au * ox * ox + av * av * oy * oy) / (co * co)) - 1.0)
+    acc0 = 0.0
+    acc1 = 0.0
+    acc2 = 0.0
+    acc_f0 = 0.0
+    acc_f1 = 0.0
+    acc_f2 = 0.0
+    for k in range(ldirs.shape[1]):
+        lx, ly, lz = ldirs[0, k], ldirs[1, k], ldirs[2, k]
+        iz = lx * nx + ly * ny + lz * nz
+        ix = lx * ax + ly * ay + lz * az
+        iy = lx * bx + ly * by + lz * bz
+        dot = ix * ox + iy * oy + iz * oz
+        ci = max(iz, 1e-12)
+        inv = 1.0 / math.sqrt(max(2.0 + 2.0 * dot, 1e-60))
+        hx, hy, hz = (ix + ox) * inv, (iy + oy) * inv, (iz + oz) * inv
+        x = 1.0 - min(max((1.0 + dot) * inv, 0.0), 1.0)
+        x2 = x * x
+        f5 = x2 * x2 * x
+        e = (hx / au) ** 2 + (hy / av) ** 2 + hz * hz
+        li = 0.5 * (math.sqrt(1.0 + (au * au * ix * ix + av * av * iy * iy) / (ci * ci)) - 1.0)
+        w = 1.0 / (math.pi * au * av * (e * e) * (1.0 + li + lo) * 4.0 * co)
+        w = w if iz > 0.0 else 0.0
+        acc0 += w * lpow[0, k]
+        acc1 += w * lpow[1, k]
+        acc2 += w * lpow[2, k]
+        acc_f0 += w * f5 * lpow[0, k]
+        acc_f1 += w * f5 * lpow[1, k]
+        acc_f2 += w * f5 * lpow[2, k]
+    return (color[0] * acc0 + (1.0 - color[0]) * acc_f0, color[1] * acc1 + (1.0 - color[1]) * acc_f1,
+            color[2] * acc2 + (1.0 - color[2]) * acc_f2)

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .._backends import check_backend, is_compiling, to_numpy, use_numba
+from .._backends import balanced, check_backend, is_compiling, to_numpy, use_numba
 from .._checks import check_finite, check_image, check_int, check_real, check_scalar_or_map
 from .._state import StatefulModule, apply_to_container
 from .brdf import BRDF
@@ -384,7 +384,7 @@ def _weight_table_numpy(wt: WeightTable, order: int) -> np.ndarray:
 
 def _shade_numba(env: PrefilteredEnvironment, tables: ShadingTables, n, v, t, p) -> torch.Tensor:
     """The fused CPU kernels (one compiled float64 signature; the caller casts back)."""
-    from ._shade_numba import MODEL_CODES, lights_kernel, shade_kernel
+    from ._shade_numba import MODEL_CODES, PIXEL_BLOCK, lights_kernel, shade_kernel
 
     f64 = np.float64
     wt = tables.views if p is None else tables.params
@@ -394,15 +394,18 @@ def _shade_numba(env: PrefilteredEnvironment, tables: ShadingTables, n, v, t, p)
     pc = np.zeros(1, dtype=f64) if p is None else to_numpy(_param_coord(p, tables) * (weights.shape[0] - 1), f64)
     geo = [to_numpy(g, f64) for g in env.texel_geometry(tables.band_of.cpu())]
     out = np.empty((nn_.shape[0], 3), dtype=f64)
-    shade_kernel(nn_, vv, tt, t is not None, pc, to_numpy(tables.directions, f64), to_numpy(tables.band_of, np.int64),
-                 to_numpy(tables.dir_index, np.int64), *geo, env.atlas_numpy(), weights, wt.theta_max, out)
+    with balanced(-(-nn_.shape[0] // PIXEL_BLOCK)):
+        shade_kernel(nn_, vv, tt, t is not None, pc, to_numpy(tables.directions, f64),
+                     to_numpy(tables.band_of, np.int64), to_numpy(tables.dir_index, np.int64), *geo,
+                     env.atlas_numpy(), weights, wt.theta_max, out)
     spec = tables.brdf.fused_lights()
     if env.light_dirs.shape[0] and spec is not None:
         model, color, a1, a2 = spec
         pv = np.zeros(1, dtype=f64) if p is None else to_numpy(p, f64)
-        lights_kernel(nn_, vv, tt, t is not None, pv, p is not None, to_numpy(env.light_dirs, f64),
-                      to_numpy(env.light_power, f64), MODEL_CODES[model], np.asarray(color, dtype=f64),
-                      float(a1), float(a2), out)
+        with balanced(nn_.shape[0]):  # lights as (3, K) rows: see lights_kernel
+            lights_kernel(nn_, vv, tt, t is not None, pv, p is not None, to_numpy(env.light_dirs.T, f64),
+                          to_numpy(env.light_power.T, f64), MODEL_CODES[model], np.asarray(color, dtype=f64),
+                          float(a1), float(a2), out)
     res = torch.from_numpy(out)
     if env.light_dirs.shape[0] and spec is None:  # a BRDF without a fused form: its lights through eval
         res = res + _chunked_lights(env, tables, n, v, t, p).to(res.dtype)
