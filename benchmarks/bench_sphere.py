@@ -19,7 +19,8 @@ Sections (all printed side by side in one run):
   ``quadratic`` = the default, ``cubic``) on a synthetic map with a compact bright disc (a sun):
   Lambert vs Ramamoorthi–Hanrahan's closed form, GGX vs exact band lookups (``lookup="sh"``), and
   the throughput of each at order 8 (lights=0) and order 12 (lights=256), interleaved min-of-5 in
-  one run.
+  one run, beside ``before``: the linear lookups through the kernels of the version before the
+  curvature-corrected lookups came in (read from git, ``_sphere_before.py``).
 * ``table``: per shipped map (128x256) and per option, relative RMSE vs quadrature on a 24x24 sphere,
   over all pixels and separately on the rims (n.v < 0.2) and the rest, and the shading time
   (256x256 float32 G-buffer): Lambert order 8, GGX 0.3 order 12 and 16, anisotropic GGX (0.2, 0.5)
@@ -61,6 +62,9 @@ from torch_ifd.sphere import (
     sphere_gbuffer,
 )
 from torch_ifd.sphere.merl import merl_table_from_brdf
+
+_sys.path.insert(0, _os.path.dirname(_os.path.abspath(__file__)))
+from _sphere_before import BEFORE, kernels_of, using  # noqa: E402
 from torch_ifd.sphere.quadrature import hemisphere_quadrature
 
 
@@ -271,17 +275,34 @@ def section_lookups(size=512):
             s.interpolation, s.table_scale = interp, {"cubic": 8.0}.get(interp, 16.0)
             errs.append(rel(s.prefilter(env)(ni, vi), exact[o]))
         print(f"{interp:>13} {errs[0]:16.2e} {errs[1]:16.2e} {errs[2]:12.2e} {errs[3]:13.2e}", flush=True)
+    before = kernels_of(BEFORE)
     print(f"\n== lookups: shading time, {size}x{size} sphere, city map (1024x512), float32, "
-          f"interleaved min of 5, torch threads={torch.get_num_threads()} ==")
+          f"interleaved min of 5, torch threads={torch.get_num_threads()}, load average {_load()} ==")
+    print(f"'before': interpolation='linear' through the kernels of {BEFORE} (git), the kernels of this version "
+          f"otherwise; ratios to 'before'" + ("" if before else " (no git history here: 'before' left out)"))
     city = read_envmap(bundled_envmap_path("city"))
     gb = sphere_gbuffer(size, dtype=torch.float32)
     gn, gv, m = gb["normal"], gb["view"], gb["mask"]
     npx = int(m.sum())
     for order, lights in ((8, 0), (12, 256)):
         shaders = {i: SphericalIFD(GGX(0.3), order, lights, interpolation=i).prefilter(city) for i in INTERPOLATIONS}
-        best = _interleaved_min({i: (lambda s=s: s(gn, gv, mask=m)) for i, s in shaders.items()})
-        row = ", ".join(f"{i} {best[i]:.3f} s ({npx / best[i] / 1e6:.2f} Mpx/s, {best[i] / best['linear']:.2f}x)" for i in INTERPOLATIONS)
+        funcs = {i: (lambda s=s: s(gn, gv, mask=m)) for i, s in shaders.items()}
+        if before is not None:
+            funcs = {"before": lambda: _with_kernels(before, funcs["linear"]), **funcs}
+        best = _interleaved_min(funcs)
+        ref = best.get("before", best["linear"])
+        row = ", ".join(f"{i} {best[i]:.3f} s ({npx / best[i] / 1e6:.2f} Mpx/s, {best[i] / ref:.2f}x)" for i in funcs)
         print(f"order {order:2d} lights {lights:3d}: {row}", flush=True)
+    print(f"load average after: {_load()}")
+
+
+def _load():
+    return ", ".join(f"{x:.1f}" for x in _os.getloadavg())
+
+
+def _with_kernels(module, f):
+    with using(module):
+        return f()
 
 
 def section_table(height=128, size=24, time_size=256, names=None):

@@ -18,7 +18,8 @@ Sections (printed side by side in one run):
   brute-force quadrature (``shade_reference``) with a roughness map.
 * ``first frame``: 512x512 sphere G-buffer with a roughness map and an albedo map, ``city`` map at
   128x256, order 12, 256 lights, from the constructor to the first image: cold (empty disk cache) and
-  warm (tables cached by an earlier run).
+  warm (tables cached by an earlier run); and the shading of that frame alone through the kernels of
+  the version before the curvature-corrected lookups (``_sphere_before.py``) and through these.
 """
 from __future__ import annotations
 
@@ -38,6 +39,9 @@ except ImportError:  # pragma: no cover
     _sys.path.insert(0, _os.path.dirname(_os.path.dirname(_os.path.abspath(__file__))))
 
 from torch_ifd.sphere import GGX, SphericalIFD, load_bundled_envmap, shade_reference, sphere_gbuffer
+
+_sys.path.insert(0, _os.path.dirname(_os.path.abspath(__file__)))
+from _sphere_before import BEFORE, kernels_of, using  # noqa: E402
 from torch_ifd.sphere.tables import build_weight_table, cached_weight_table, lobe_quadrature_size, quadrature_size
 
 
@@ -156,6 +160,22 @@ def section_first_frame(order, size=512):
     t = time.perf_counter()
     s(n, v, mask=m)
     print(f"(shading alone with one constant alpha, tables built: {time.perf_counter() - t:.2f} s)")
+    before = kernels_of(BEFORE)
+    if before is not None:  # the alpha-map frame, shading alone: the kernels of BEFORE vs these, interleaved
+        lin = SphericalIFD(GGX(0.3), order, 256, interpolation="linear").prefilter(env)
+        lin._param_wt = s.tables(True).params
+        best = {"before": float("inf"), "now": float("inf")}
+        for _ in range(3):
+            for key in best:
+                t = time.perf_counter()
+                if key == "before":
+                    with using(before):
+                        lin(n, v, params={"alpha": alpha, "albedo": albedo}, mask=m)
+                else:
+                    s(n, v, params={"alpha": alpha, "albedo": albedo}, mask=m)
+                best[key] = min(best[key], time.perf_counter() - t)
+        print(f"shading the alpha-map frame, min of 3 interleaved: kernels of {BEFORE} (linear lookups) "
+              f"{best['before']:.2f} s, now (default lookups) {best['now']:.2f} s ({best['before'] / best['now']:.2f}x faster)")
 
     frame()  # numba compilation (cached by numba on disk after the first run of the package)
     saved = os.environ.get("TORCH_IFD_CACHE")

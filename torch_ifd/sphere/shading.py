@@ -74,7 +74,9 @@ def _check_unit(x: torch.Tensor, name: str, mask: Optional[torch.Tensor], tol: f
         )
 
 
-def _check_gbuffer(normal, view, tangent, mask, need_tangent: bool):
+def _check_gbuffer(normal, view, tangent, mask, need_tangent: bool, units: bool = True):
+    """``units=False``: leave the unit-norm checks of normal and view to the caller (``shade_prefiltered``
+    checks the gathered pixels instead: no pass over the background, no mask)."""
     check_image(normal, "normal")  # finiteness is checked with the unit norm below
     if normal.shape[1] != 3:
         raise ValueError(f"normal must have shape (B, 3, H, W), got shape {tuple(normal.shape)}")
@@ -88,8 +90,9 @@ def _check_gbuffer(normal, view, tangent, mask, need_tangent: bool):
             raise ValueError(
                 f"mask must have shape {(normal.shape[0], 1) + tuple(normal.shape[2:])}, got {tuple(mask.shape)}"
             )
-    _check_unit(normal, "normal", mask)
-    _check_unit(view, "view", mask)
+    if units:
+        _check_unit(normal, "normal", mask)
+        _check_unit(view, "view", mask)
     if need_tangent and tangent is None:
         raise ValueError("tangent is required for an anisotropic BRDF: pass a (B, 3, H, W) tangent map")
     if tangent is not None:
@@ -189,7 +192,7 @@ class PrefilteredEnvironment:
 
 def prefilter_environment(env: torch.Tensor, order: int, lights: int = 0, light_block: int = 1,
                           lookup: str = "table", table_scale: Optional[float] = None,
-                          interpolation: str = "cubic") -> PrefilteredEnvironment:
+                          interpolation: str = "quadratic") -> PrefilteredEnvironment:
     """Split ``lights`` bright lights off ``env`` ``(3, H, 2H)``, project the rest on ``order`` SH bands
     and (``lookup="table"``) tabulate its prefiltered bands. Differentiable in ``env``.
 
@@ -212,7 +215,7 @@ def prefilter_environment(env: torch.Tensor, order: int, lights: int = 0, light_
 
 def environment_from_sh(sh: torch.Tensor, order: int, lookup: str = "table", table_scale: Optional[float] = None,
                         light_dirs: Optional[torch.Tensor] = None, light_power: Optional[torch.Tensor] = None,
-                        interpolation: str = "cubic") -> PrefilteredEnvironment:
+                        interpolation: str = "quadratic") -> PrefilteredEnvironment:
     """A :class:`PrefilteredEnvironment` of SH coefficients ``(3, >= order**2)`` (and optional lights)."""
     sh = sh[:, : order**2].to(torch.float64)
     ldirs = sh.new_zeros(0, 3) if light_dirs is None else light_dirs
@@ -345,7 +348,7 @@ def shade_prefiltered(
     Half/bfloat16 G-buffers are shaded in float32 and the result cast back.
     """
     b = tables.brdf
-    _check_gbuffer(normal, view, tangent, mask, need_tangent=not b.isotropic)
+    _check_gbuffer(normal, view, tangent, mask, need_tangent=not b.isotropic, units=False)
     out_dtype = normal.dtype
     dtype = out_dtype if out_dtype in (torch.float32, torch.float64) else torch.float32
     normal, view = normal.to(dtype), view.to(dtype)
@@ -363,6 +366,8 @@ def shade_prefiltered(
     grads = (normal, view, tangent, param_map, env.atlas, env.derivatives, env.light_power)
     fused = use_numba(backend, normal.device, dtype, grads, None if lookup == "table" else f"lookup={lookup!r}")
     sub = (n[idx], v[idx], None if t is None else t[idx], None if p is None else p[idx])
+    _check_unit(sub[0], "normal", None)  # (P, 3): the shaded pixels only
+    _check_unit(sub[1], "view", None)
     vals = _shade_numba(env, tables, *sub) if fused else _shade_chunks(env, tables, *sub, lookup, chunk)
     img = n.new_zeros(n.shape[0], 3).index_put((idx,), vals.to(dtype)).reshape(B, H, W, 3).permute(0, 3, 1, 2)
     return (img if albedo is None else img * albedo).to(out_dtype)
@@ -630,7 +635,7 @@ class SphericalIFD(StatefulModule):
         param_range: Optional[tuple] = None,
         slice_nodes: Optional[int] = None,
         light_block: Union[int, str] = "auto",
-        interpolation: str = "cubic",
+        interpolation: str = "quadratic",
     ):
         super().__init__()
         opts = _check_options(brdf, order, lights, view_samples=view_samples, azimuth_samples=azimuth_samples,
@@ -726,7 +731,7 @@ class SphericalIFD(StatefulModule):
 
 
 _DEFAULTS = dict(view_samples=64, azimuth_samples=16, param_samples=16, table_scale=None, lookup="table",
-                 interpolation="cubic",
+                 interpolation="quadratic",
                  chunk=16384, backend="auto", param_range=None, slice_nodes=None, light_block="auto")
 
 
