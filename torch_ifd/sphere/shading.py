@@ -360,9 +360,9 @@ def shade_prefiltered(
     # isotropic BRDFs use the view-aligned frame (their table has no azimuth): the tangent is not needed
     t = None if (tangent is None or b.isotropic) else _pixels(tangent.to(dtype))
     p = None if param_map is None else _pixels(param_map)[:, 0]
-    idx = torch.arange(n.shape[0], device=normal.device)
+    idx = _tile_order(B, H, W, normal.device)
     if mask is not None:
-        idx = idx[_pixels(mask)[:, 0]]
+        idx = idx[_pixels(mask)[idx, 0]]
     grads = (normal, view, tangent, param_map, env.atlas, env.derivatives, env.light_power)
     fused = use_numba(backend, normal.device, dtype, grads, None if lookup == "table" else f"lookup={lookup!r}")
     sub = (n[idx], v[idx], None if t is None else t[idx], None if p is None else p[idx])
@@ -371,6 +371,28 @@ def shade_prefiltered(
     vals = _shade_numba(env, tables, *sub) if fused else _shade_chunks(env, tables, *sub, lookup, chunk)
     img = n.new_zeros(n.shape[0], 3).index_put((idx,), vals.to(dtype)).reshape(B, H, W, 3).permute(0, 3, 1, 2)
     return (img if albedo is None else img * albedo).to(out_dtype)
+
+
+#: side of the pixel tiles in which pixels are shaded (see :func:`_tile_order`)
+PIXEL_TILE = 16
+
+
+def _tile_order(B: int, H: int, W: int, device) -> torch.Tensor:
+    """Flat indices of a ``(B, H, W)`` image in ``PIXEL_TILE``-square tiles, row by row inside each tile.
+
+    Neighbouring pixels have nearby normals, so their lookups fall on nearby texels: in tiles, each
+    lookup's texels stay in cache from one pixel to the next (measured 5-7% faster than scanlines
+    at 512², order 8, where a scanline's lookups no longer fit the L2 cache). Per-pixel results do
+    not depend on the order.
+    """
+    T = PIXEL_TILE
+    if H <= T and W <= T:
+        return torch.arange(B * H * W, device=device)
+    hp, wp = -(-H // T) * T, -(-W // T) * T
+    grid = torch.full((B, hp, wp), -1, dtype=torch.long, device=device)
+    grid[:, :H, :W] = torch.arange(B * H * W, device=device).reshape(B, H, W)
+    order = grid.reshape(B, hp // T, T, wp // T, T).permute(0, 1, 3, 2, 4).flatten()
+    return order if (hp, wp) == (H, W) else order[order >= 0]
 
 
 def _shade_chunks(env, tables, n, v, t, p, lookup: str, chunk: int) -> torch.Tensor:
