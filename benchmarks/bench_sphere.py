@@ -232,16 +232,18 @@ def _lambert_band_factors(order):
     return torch.tensor(a, dtype=torch.float64)
 
 
-def _interleaved_min(funcs, repeat=5):
-    """Min wall time of each callable over ``repeat`` interleaved rounds (after one warm-up each)."""
+def _interleaved_min(funcs, repeat=5, clock=time.perf_counter):
+    """Min time of each callable over ``repeat`` interleaved rounds (after one warm-up each); ``clock``:
+    wall time, or ``time.process_time`` for the CPU time of this process (which other processes on
+    the machine change much less, with one thread)."""
     for f in funcs.values():
         f()
     best = {k: float("inf") for k in funcs}
     for _ in range(repeat):
         for k, f in funcs.items():
-            t = time.perf_counter()
+            t = clock()
             f()
-            best[k] = min(best[k], time.perf_counter() - t)
+            best[k] = min(best[k], clock() - t)
     return best
 
 
@@ -277,7 +279,7 @@ def section_lookups(size=512):
         print(f"{interp:>13} {errs[0]:16.2e} {errs[1]:16.2e} {errs[2]:12.2e} {errs[3]:13.2e}", flush=True)
     before = kernels_of(BEFORE)
     print(f"\n== lookups: shading time, {size}x{size} sphere, city map (1024x512), float32, "
-          f"interleaved min of 5, torch threads={torch.get_num_threads()}, load average {_load()} ==")
+          f"interleaved min of 5 (wall) / 3 (CPU), torch threads={torch.get_num_threads()}, load average {_load()} ==")
     print(f"'before': interpolation='linear' through the kernels of {BEFORE} (git), the kernels of this version "
           f"otherwise; ratios to 'before'" + ("" if before else " (no git history here: 'before' left out)"))
     city = read_envmap(bundled_envmap_path("city"))
@@ -289,10 +291,16 @@ def section_lookups(size=512):
         funcs = {i: (lambda s=s: s(gn, gv, mask=m)) for i, s in shaders.items()}
         if before is not None:
             funcs = {"before": lambda: _with_kernels(before, funcs["linear"]), **funcs}
-        best = _interleaved_min(funcs)
-        ref = best.get("before", best["linear"])
-        row = ", ".join(f"{i} {best[i]:.3f} s ({npx / best[i] / 1e6:.2f} Mpx/s, {best[i] / ref:.2f}x)" for i in funcs)
-        print(f"order {order:2d} lights {lights:3d}: {row}", flush=True)
+        for label, clock, threads, repeat in (("wall", time.perf_counter, None, 5), ("1-thread CPU", time.process_time, 1, 3)):
+            saved = torch.get_num_threads()
+            torch.set_num_threads(threads or saved)  # also numba's pool (torch_ifd._backends)
+            try:
+                best = _interleaved_min(funcs, repeat, clock)
+            finally:
+                torch.set_num_threads(saved)
+            ref = best.get("before", best["linear"])
+            row = ", ".join(f"{i} {best[i]:.3f} s ({npx / best[i] / 1e6:.2f} Mpx/s, {best[i] / ref:.2f}x)" for i in funcs)
+            print(f"order {order:2d} lights {lights:3d} {label:>12}: {row}", flush=True)
     print(f"load average after: {_load()}")
 
 
