@@ -275,11 +275,9 @@ def lights_kernel(n, v, t, aniso, pcoord, has_param, ldirs, lpow, code, color, a
             acc0, acc1, acc2 = _lights_lambert(ldirs, lpow, nx, ny, nz, color)
         elif code == PHONG:
             acc0, acc1, acc2 = _lights_phong(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz, color, q1)
-        elif code == GGX_CODE:
-            acc0, acc1, acc2 = _lights_ggx(ldirs, lpow, nx, ny, nz, v[p, 0], v[p, 1], v[p, 2], oz, color, q1)
         else:
-            acc0, acc1, acc2 = _lights_aniso_ggx(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz,
-                                                 color, q1, q2)
+            acc0, acc1, acc2 = _lights_ggx(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, v[p, 0], v[p, 1], v[p, 2],
+                                           ox, oy, oz, color, q1, q2, code == ANISO_GGX)
         out[p, 0] += acc0
         out[p, 1] += acc1
         out[p, 2] += acc2
@@ -322,48 +320,17 @@ def _lights_phong(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz, c
 
 
 @numba.njit(inline="always", fastmath=True, error_model="numpy")
-def _lights_ggx(ldirs, lpow, nx, ny, nz, vx, vy, vz, oz, color, alpha):
-    """Isotropic GGX from world-space cosines (``ω_i·ω_o = l·v`` in any orthonormal frame), in the
-    form of ``brdf._half_vector_cosines``: ``|ω_i + ω_o|² = 2 + 2 ω_i·ω_o``."""
-    s2 = alpha * alpha
+def _lights_ggx(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, vx, vy, vz, ox, oy, oz, color, au, av, aniso):
+    """GGX (``aniso``: anisotropic, roughness ``au`` along ``a``, ``av`` along ``b``; else isotropic,
+    ``au``) in the form of ``brdf._half_vector_cosines``: ``|ω_i + ω_o|² = 2 + 2 ω_i·ω_o``. The
+    isotropic case needs no local frame: ``ω_i·ω_o = l·v`` in any orthonormal frame. ``aniso`` is
+    the same for every light, so LLVM takes the branches out of the loop."""
+    s2 = au * au
     co = max(oz, 1e-12)
-    lo = 0.5 * (math.sqrt(1.0 + s2 * (1.0 - co * co) / (co * co)) - 1.0)
-    acc0 = 0.0
-    acc1 = 0.0
-    acc2 = 0.0
-    acc_f0 = 0.0
-    acc_f1 = 0.0
-    acc_f2 = 0.0
-    for k in range(ldirs.shape[1]):
-        lx, ly, lz = ldirs[0, k], ldirs[1, k], ldirs[2, k]
-        iz = lx * nx + ly * ny + lz * nz
-        dot = lx * vx + ly * vy + lz * vz
-        ci = max(iz, 1e-12)
-        inv = 1.0 / math.sqrt(max(2.0 + 2.0 * dot, 1e-60))
-        ch = (iz + oz) * inv
-        x = 1.0 - min(max((1.0 + dot) * inv, 0.0), 1.0)
-        x2 = x * x
-        f5 = x2 * x2 * x
-        tt = ch * ch * (s2 - 1.0) + 1.0
-        li = 0.5 * (math.sqrt(1.0 + s2 * (1.0 - ci * ci) / (ci * ci)) - 1.0)
-        # D G2 / (4 cos_i cos_o) times the cosine cos_i: the cos_i cancels
-        w = s2 / (math.pi * (tt * tt) * (1.0 + li + lo) * 4.0 * co)
-        w = w if iz > 0.0 else 0.0
-        # Schlick f0 + (1 - f0) f5, summed as f0 Σ w Φ + (1 - f0) Σ w f5 Φ
-        acc0 += w * lpow[0, k]
-        acc1 += w * lpow[1, k]
-        acc2 += w * lpow[2, k]
-        acc_f0 += w * f5 * lpow[0, k]
-        acc_f1 += w * f5 * lpow[1, k]
-        acc_f2 += w * f5 * lpow[2, k]
-    return (color[0] * acc0 + (1.0 - color[0]) * acc_f0, color[1] * acc1 + (1.0 - color[1]) * acc_f1,
-            color[2] * acc2 + (1.0 - color[2]) * acc_f2)
-
-
-@numba.njit(inline="always", fastmath=True, error_model="numpy")
-def _lights_aniso_ggx(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz, color, au, av):
-    co = max(oz, 1e-12)
-    lo = 0.5 * (math.sqrt(1.0 + (au * au * ox * ox + av * av * oy * oy) / (co * co)) - 1.0)
+    if aniso:
+        lo = 0.5 * (math.sqrt(1.0 + (au * au * ox * ox + av * av * oy * oy) / (co * co)) - 1.0)
+    else:
+        lo = 0.5 * (math.sqrt(1.0 + s2 * (1.0 - co * co) / (co * co)) - 1.0)
     acc0 = 0.0
     acc1 = 0.0
     acc2 = 0.0
@@ -375,22 +342,32 @@ def _lights_aniso_ggx(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, o
         iz = lx * nx + ly * ny + lz * nz
         ix = lx * ax + ly * ay + lz * az
         iy = lx * bx + ly * by + lz * bz
-        dot = ix * ox + iy * oy + iz * oz
+        dot = ix * ox + iy * oy + iz * oz if aniso else lx * vx + ly * vy + lz * vz
         ci = max(iz, 1e-12)
         inv = 1.0 / math.sqrt(max(2.0 + 2.0 * dot, 1e-60))
-        hx, hy, hz = (ix + ox) * inv, (iy + oy) * inv, (iz + oz) * inv
+        hz = (iz + oz) * inv
+        if aniso:
+            hx, hy = (ix + ox) * inv, (iy + oy) * inv
+            e = (hx / au) ** 2 + (hy / av) ** 2 + hz * hz
+            d = 1.0 / (math.pi * au * av * (e * e))
+            tan2 = (au * au * ix * ix + av * av * iy * iy) / (ci * ci)
+        else:
+            tt = hz * hz * (s2 - 1.0) + 1.0
+            d = s2 / (math.pi * (tt * tt))
+            tan2 = s2 * (1.0 - ci * ci) / (ci * ci)
+        li = 0.5 * (math.sqrt(1.0 + tan2) - 1.0)
+        # D G2 / (4 cos_i cos_o) times the cosine cos_i: the cos_i cancels
+        w = d / ((1.0 + li + lo) * 4.0 * co)
+        w = w if iz > 0.0 else 0.0
         x = 1.0 - min(max((1.0 + dot) * inv, 0.0), 1.0)
         x2 = x * x
-        f5 = x2 * x2 * x
-        e = (hx / au) ** 2 + (hy / av) ** 2 + hz * hz
-        li = 0.5 * (math.sqrt(1.0 + (au * au * ix * ix + av * av * iy * iy) / (ci * ci)) - 1.0)
-        w = 1.0 / (math.pi * au * av * (e * e) * (1.0 + li + lo) * 4.0 * co)
-        w = w if iz > 0.0 else 0.0
+        wf = w * (x2 * x2 * x)
+        # Schlick f0 + (1 - f0) (1 - ω_i·h)^5, summed as f0 Σ w Φ + (1 - f0) Σ w (1 - ω_i·h)^5 Φ
         acc0 += w * lpow[0, k]
         acc1 += w * lpow[1, k]
         acc2 += w * lpow[2, k]
-        acc_f0 += w * f5 * lpow[0, k]
-        acc_f1 += w * f5 * lpow[1, k]
-        acc_f2 += w * f5 * lpow[2, k]
+        acc_f0 += wf * lpow[0, k]
+        acc_f1 += wf * lpow[1, k]
+        acc_f2 += wf * lpow[2, k]
     return (color[0] * acc0 + (1.0 - color[0]) * acc_f0, color[1] * acc1 + (1.0 - color[1]) * acc_f1,
             color[2] * acc2 + (1.0 - color[2]) * acc_f2)
