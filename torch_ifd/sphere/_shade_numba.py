@@ -271,10 +271,9 @@ def lights_kernel(n, v, t, aniso, pcoord, has_param, ldirs, lpow, code, color, a
                 q2 = pcoord[p]
             else:
                 q1 = pcoord[p]
-        if code == LAMBERT:
-            acc0, acc1, acc2 = _lights_lambert(ldirs, lpow, nx, ny, nz, color)
-        elif code == PHONG:
-            acc0, acc1, acc2 = _lights_phong(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz, color, q1)
+        if code == LAMBERT or code == PHONG:
+            acc0, acc1, acc2 = _lights_phong(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz, color, q1,
+                                             code == LAMBERT)
         else:
             acc0, acc1, acc2 = _lights_ggx(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, v[p, 0], v[p, 1], v[p, 2],
                                            ox, oy, oz, color, q1, q2, code == ANISO_GGX)
@@ -284,38 +283,26 @@ def lights_kernel(n, v, t, aniso, pcoord, has_param, ldirs, lpow, code, color, a
 
 
 @numba.njit(inline="always", fastmath=True, error_model="numpy")
-def _lights_lambert(ldirs, lpow, nx, ny, nz, color):
-    acc0 = 0.0
-    acc1 = 0.0
-    acc2 = 0.0
-    for k in range(ldirs.shape[1]):
-        iz = ldirs[0, k] * nx + ldirs[1, k] * ny + ldirs[2, k] * nz
-        w = iz if iz > 0.0 else 0.0
-        acc0 += w * lpow[0, k]
-        acc1 += w * lpow[1, k]
-        acc2 += w * lpow[2, k]
-    inv_pi = 1.0 / math.pi
-    return acc0 * color[0] * inv_pi, acc1 * color[1] * inv_pi, acc2 * color[2] * inv_pi
-
-
-@numba.njit(inline="always", fastmath=True, error_model="numpy")
-def _lights_phong(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz, color, q1):
+def _lights_phong(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz, color, q1, lambert):
+    """Phong of exponent ``q1``, or (``lambert``) Lambert: the same loop without the lobe, which
+    then vectorizes (no power, and lights below the surface selected away)."""
     acc0 = 0.0
     acc1 = 0.0
     acc2 = 0.0
     for k in range(ldirs.shape[1]):
         lx, ly, lz = ldirs[0, k], ldirs[1, k], ldirs[2, k]
         iz = lx * nx + ly * ny + lz * nz
-        if iz <= 0.0:
-            continue
-        ix = lx * ax + ly * ay + lz * az
-        iy = lx * bx + ly * by + lz * bz
-        c = max(-ox * ix - oy * iy + oz * iz, 0.0)
-        w = c**q1 * iz
+        if lambert:
+            w = iz if iz > 0.0 else 0.0
+        else:
+            if iz <= 0.0:
+                continue
+            c = max(-ox * (lx * ax + ly * ay + lz * az) - oy * (lx * bx + ly * by + lz * bz) + oz * iz, 0.0)
+            w = c**q1 * iz
         acc0 += w * lpow[0, k]
         acc1 += w * lpow[1, k]
         acc2 += w * lpow[2, k]
-    f = (q1 + 2.0) / (2.0 * math.pi)
+    f = 1.0 / math.pi if lambert else (q1 + 2.0) / (2.0 * math.pi)
     return acc0 * color[0] * f, acc1 * color[1] * f, acc2 * color[2] * f
 
 
