@@ -594,7 +594,7 @@ class SphericalIFD(StatefulModule):
         (Lambert order 3 against Ramamoorthi–Hanrahan) and 1e-4 (GGX against exact band lookups) on
         a map with a compact sun, about 1.3x the time of ``"linear"``, plain bilinear lookups
         (``O(table_scale**-2)``, 1e-3 and 4e-3 on the same map). ``"cubic"``: bicubic Hermite from the
-        exact slopes, ``O(table_scale**-4)`` (2e-5 at ``table_scale=8``) at about 2.5x the time of
+        exact slopes, ``O(table_scale**-4)`` (2e-5 at ``table_scale=8``) at about 2x the time of
         ``"linear"``. The tables hold 3x (quadratic) or 4x (cubic) the values of bilinear ones.
     chunk : int
         Pixels per chunk (bounds peak memory to about ``chunk * (N**2 + K) * 40`` bytes).
