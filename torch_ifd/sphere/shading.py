@@ -29,7 +29,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .._backends import check_backend, is_compiling, to_numpy, use_numba
+from .._backends import balanced, check_backend, is_compiling, to_numpy, use_numba
 from .._checks import check_finite, check_image, check_int, check_real, check_scalar_or_map
 from .._state import StatefulModule, apply_to_container
 from .brdf import BRDF
@@ -75,7 +75,9 @@ def _check_unit(x: torch.Tensor, name: str, mask: Optional[torch.Tensor], tol: f
         )
 
 
-def _check_gbuffer(normal, view, tangent, mask, need_tangent: bool):
+def _check_gbuffer(normal, view, tangent, mask, need_tangent: bool, units: bool = True):
+    """``units=False``: leave the unit-norm checks of normal and view to the caller (``shade_prefiltered``
+    checks the gathered pixels instead: no pass over the background, no mask)."""
     check_image(normal, "normal")  # finiteness is checked with the unit norm below
     if normal.shape[1] != 3:
         raise ValueError(f"normal must have shape (B, 3, H, W), got shape {tuple(normal.shape)}")
@@ -89,8 +91,9 @@ def _check_gbuffer(normal, view, tangent, mask, need_tangent: bool):
             raise ValueError(
                 f"mask must have shape {(normal.shape[0], 1) + tuple(normal.shape[2:])}, got {tuple(mask.shape)}"
             )
-    _check_unit(normal, "normal", mask)
-    _check_unit(view, "view", mask)
+    if units:
+        _check_unit(normal, "normal", mask)
+        _check_unit(view, "view", mask)
     if need_tangent and tangent is None:
         raise ValueError("tangent is required for an anisotropic BRDF: pass a (B, 3, H, W) tangent map")
     if tangent is not None:
@@ -193,7 +196,7 @@ class PrefilteredEnvironment:
 
 def prefilter_environment(env: torch.Tensor, order: int, lights: int = 0, light_block: int = 1,
                           lookup: str = "table", table_scale: Optional[float] = None,
-                          interpolation: str = "cubic", detail: bool = False) -> PrefilteredEnvironment:
+                          interpolation: str = "quadratic", detail: bool = False) -> PrefilteredEnvironment:
     """Split ``lights`` bright lights off ``env`` ``(3, H, 2H)``, project the rest on ``order`` SH bands
     and (``lookup="table"``) tabulate its prefiltered bands. Differentiable in ``env``.
 
@@ -220,7 +223,7 @@ def prefilter_environment(env: torch.Tensor, order: int, lights: int = 0, light_
 
 def environment_from_sh(sh: torch.Tensor, order: int, lookup: str = "table", table_scale: Optional[float] = None,
                         light_dirs: Optional[torch.Tensor] = None, light_power: Optional[torch.Tensor] = None,
-                        interpolation: str = "cubic") -> PrefilteredEnvironment:
+                        interpolation: str = "quadratic") -> PrefilteredEnvironment:
     """A :class:`PrefilteredEnvironment` of SH coefficients ``(3, >= order**2)`` (and optional lights)."""
     sh = sh[:, : order**2].to(torch.float64)
     ldirs = sh.new_zeros(0, 3) if light_dirs is None else light_dirs
@@ -355,7 +358,7 @@ def shade_prefiltered(
     directions per pixel of the detail correction (:mod:`.residual`; needs ``env.detail``).
     """
     b = tables.brdf
-    _check_gbuffer(normal, view, tangent, mask, need_tangent=not b.isotropic)
+    _check_gbuffer(normal, view, tangent, mask, need_tangent=not b.isotropic, units=False)
     out_dtype = normal.dtype
     dtype = out_dtype if out_dtype in (torch.float32, torch.float64) else torch.float32
     normal, view = normal.to(dtype), view.to(dtype)
@@ -367,13 +370,15 @@ def shade_prefiltered(
     # isotropic BRDFs use the view-aligned frame (their table has no azimuth): the tangent is not needed
     t = None if (tangent is None or b.isotropic) else _pixels(tangent.to(dtype))
     p = None if param_map is None else _pixels(param_map)[:, 0]
-    idx = torch.arange(n.shape[0], device=normal.device)
+    idx = _tile_order(B, H, W, normal.device)
     if mask is not None:
-        idx = idx[_pixels(mask)[:, 0]]
+        idx = idx[_pixels(mask)[idx, 0]]
     grads = (normal, view, tangent, param_map, env.atlas, env.derivatives, env.light_power,
              None if env.detail is None else env.detail.atlas)
     fused = use_numba(backend, normal.device, dtype, grads, None if lookup == "table" else f"lookup={lookup!r}")
     sub = (n[idx], v[idx], None if t is None else t[idx], None if p is None else p[idx])
+    _check_unit(sub[0], "normal", None)  # (P, 3): the shaded pixels only
+    _check_unit(sub[1], "view", None)
     vals = _shade_numba(env, tables, *sub) if fused else _shade_chunks(env, tables, *sub, lookup, chunk)
     if residual_samples and env.detail is not None:
         detail = (detail_correction_fused(env.detail, b, residual_samples, *sub) if fused
@@ -381,6 +386,28 @@ def shade_prefiltered(
         vals = vals + detail.to(vals.dtype)
     img = n.new_zeros(n.shape[0], 3).index_put((idx,), vals.to(dtype)).reshape(B, H, W, 3).permute(0, 3, 1, 2)
     return (img if albedo is None else img * albedo).to(out_dtype)
+
+
+#: side of the pixel tiles in which pixels are shaded (see :func:`_tile_order`)
+PIXEL_TILE = 16
+
+
+def _tile_order(B: int, H: int, W: int, device) -> torch.Tensor:
+    """Flat indices of a ``(B, H, W)`` image in ``PIXEL_TILE``-square tiles, row by row inside each tile.
+
+    Neighbouring pixels have nearby normals, so their lookups fall on nearby texels: in tiles, each
+    lookup's texels stay in cache from one pixel to the next (measured 5-7% faster than scanlines
+    at 512², order 8, where a scanline's lookups no longer fit the L2 cache). Per-pixel results do
+    not depend on the order.
+    """
+    T = PIXEL_TILE
+    if H <= T and W <= T:
+        return torch.arange(B * H * W, device=device)
+    hp, wp = -(-H // T) * T, -(-W // T) * T
+    grid = torch.full((B, hp, wp), -1, dtype=torch.long, device=device)
+    grid[:, :H, :W] = torch.arange(B * H * W, device=device).reshape(B, H, W)
+    order = grid.reshape(B, hp // T, T, wp // T, T).permute(0, 1, 3, 2, 4).flatten()
+    return order if (hp, wp) == (H, W) else order[order >= 0]
 
 
 def _shade_chunks(env, tables, n, v, t, p, lookup: str, chunk: int) -> torch.Tensor:
@@ -411,7 +438,7 @@ def _weight_table_numpy(wt: WeightTable, order: int) -> np.ndarray:
 
 def _shade_numba(env: PrefilteredEnvironment, tables: ShadingTables, n, v, t, p) -> torch.Tensor:
     """The fused CPU kernels (one compiled float64 signature; the caller casts back)."""
-    from ._shade_numba import MODEL_CODES, lights_kernel, shade_kernel
+    from ._shade_numba import MODEL_CODES, PIXEL_BLOCK, lights_kernel, shade_kernel
 
     f64 = np.float64
     wt = tables.views if p is None else tables.params
@@ -421,15 +448,18 @@ def _shade_numba(env: PrefilteredEnvironment, tables: ShadingTables, n, v, t, p)
     pc = np.zeros(1, dtype=f64) if p is None else to_numpy(_param_coord(p, tables) * (weights.shape[0] - 1), f64)
     geo = [to_numpy(g, f64) for g in env.texel_geometry(tables.band_of.cpu())]
     out = np.empty((nn_.shape[0], 3), dtype=f64)
-    shade_kernel(nn_, vv, tt, t is not None, pc, to_numpy(tables.directions, f64), to_numpy(tables.band_of, np.int64),
-                 to_numpy(tables.dir_index, np.int64), *geo, env.atlas_numpy(), weights, wt.theta_max, out)
+    with balanced(-(-nn_.shape[0] // PIXEL_BLOCK)):
+        shade_kernel(nn_, vv, tt, t is not None, pc, to_numpy(tables.directions, f64),
+                     to_numpy(tables.band_of, np.int64), to_numpy(tables.dir_index, np.int64), *geo,
+                     env.atlas_numpy(), weights, wt.theta_max, out)
     spec = tables.brdf.fused_lights()
     if env.light_dirs.shape[0] and spec is not None:
         model, color, a1, a2 = spec
         pv = np.zeros(1, dtype=f64) if p is None else to_numpy(p, f64)
-        lights_kernel(nn_, vv, tt, t is not None, pv, p is not None, to_numpy(env.light_dirs, f64),
-                      to_numpy(env.light_power, f64), MODEL_CODES[model], np.asarray(color, dtype=f64),
-                      float(a1), float(a2), out)
+        with balanced(nn_.shape[0]):  # lights as (3, K) rows: see lights_kernel
+            lights_kernel(nn_, vv, tt, t is not None, pv, p is not None, to_numpy(env.light_dirs.T, f64),
+                          to_numpy(env.light_power.T, f64), MODEL_CODES[model], np.asarray(color, dtype=f64),
+                          float(a1), float(a2), out)
     res = torch.from_numpy(out)
     if env.light_dirs.shape[0] and spec is None:  # a BRDF without a fused form: its lights through eval
         res = res + _chunked_lights(env, tables, n, v, t, p).to(res.dtype)
@@ -591,7 +621,7 @@ class SphericalIFD(StatefulModule):
         (Lambert order 3 against Ramamoorthi–Hanrahan) and 1e-4 (GGX against exact band lookups) on
         a map with a compact sun, about 1.3x the time of ``"linear"``, plain bilinear lookups
         (``O(table_scale**-2)``, 1e-3 and 4e-3 on the same map). ``"cubic"``: bicubic Hermite from the
-        exact slopes, ``O(table_scale**-4)`` (2e-5 at ``table_scale=8``) at about 2.5x the time of
+        exact slopes, ``O(table_scale**-4)`` (2e-5 at ``table_scale=8``) at about 2x the time of
         ``"linear"``. The tables hold 3x (quadratic) or 4x (cubic) the values of bilinear ones.
     chunk : int
         Pixels per chunk (bounds peak memory to about ``chunk * (N**2 + K) * 40`` bytes).
@@ -662,7 +692,7 @@ class SphericalIFD(StatefulModule):
         param_range: Optional[tuple] = None,
         slice_nodes: Optional[int] = None,
         light_block: Union[int, str] = "auto",
-        interpolation: str = "cubic",
+        interpolation: str = "quadratic",
         residual_samples: int = 0,
     ):
         super().__init__()
@@ -760,7 +790,7 @@ class SphericalIFD(StatefulModule):
 
 
 _DEFAULTS = dict(view_samples=64, azimuth_samples=16, param_samples=16, table_scale=None, lookup="table",
-                 interpolation="cubic",
+                 interpolation="quadratic",
                  chunk=16384, backend="auto", param_range=None, slice_nodes=None, light_block="auto",
                  residual_samples=0)
 
