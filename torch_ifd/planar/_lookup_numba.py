@@ -59,6 +59,21 @@ if HAVE_NUMBA:
                   + phy * _bilinear(stack, b, iz, iy, ix, iy1, ix1, 2 * C + c, w00, w01, w10, w11))
         return v
 
+    @njit(inline="always")
+    def _cell(px, py, z, W, H, J):
+        # the lower corner of the 2 x 2 x 2 texels around (px, py, z) (reflected / clamped
+        # coordinates) and the fractions within the cell; the last cell is used at the far edges
+        ix = int(px)
+        iy = int(py)
+        iz = int(z)
+        if ix > W - 2:
+            ix = W - 2 if W > 1 else 0
+        if iy > H - 2:
+            iy = H - 2 if H > 1 else 0
+        if iz > J - 2:
+            iz = J - 2 if J > 1 else 0
+        return ix, iy, iz, px - ix, py - iy, z - iz
+
     @njit(parallel=True, fastmath=True, cache=True)
     def _gather_kernel(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, weights, out, quadratic,
                        slice_var, term_var):
@@ -105,18 +120,7 @@ if HAVE_NUMBA:
                     z = 0.0
                 if z > J - 1:
                     z = J - 1.0
-                ix = int(px)
-                iy = int(py)
-                iz = int(z)
-                if ix > W - 2:
-                    ix = W - 2 if W > 1 else 0
-                if iy > H - 2:
-                    iy = H - 2 if H > 1 else 0
-                if iz > J - 2:
-                    iz = J - 2 if J > 1 else 0
-                fx = px - ix
-                fy = py - iy
-                fz = z - iz
+                ix, iy, iz, fx, fy, fz = _cell(px, py, z, W, H, J)
                 wz0 = w * (1.0 - fz)
                 wz1 = w * fz
                 wz2 = 0.0
@@ -292,18 +296,7 @@ if HAVE_NUMBA:
                         px = _reflect(ox + x + a * dx - s_ * dy, W)
                         py = _reflect(oy + y + s_ * dx + a * dy, H)
                         z = min(max(term_z[i] + zshift, 0.0), J - 1.0)
-                        ix = int(px)
-                        iy = int(py)
-                        iz = int(z)
-                        if ix > W - 2:
-                            ix = W - 2 if W > 1 else 0
-                        if iy > H - 2:
-                            iy = H - 2 if H > 1 else 0
-                        if iz > J - 2:
-                            iz = J - 2 if J > 1 else 0
-                        fx = px - ix
-                        fy = py - iy
-                        fz = z - iz
+                        ix, iy, iz, fx, fy, fz = _cell(px, py, z, W, H, J)
                         ix1 = ix + 1 if W > 1 else ix
                         iy1 = iy + 1 if H > 1 else iy
                         w00 = (1.0 - fy) * (1.0 - fx)
