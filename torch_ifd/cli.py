@@ -396,8 +396,6 @@ def _load_mask(path: str, args, device):
 #: an image whose header declares more samples than this (pixels x colour planes) is not read
 #: ahead of its turn, and waits for the previous output to be written: memory holds one big image
 READ_AHEAD_SAMPLES = 48 * 2**20
-_SAMPLE_TYPES = {8: "uint8", 16: "uint16", 32: "float32"}
-_FULL_SCALE = {8: 255.0, 16: 65535.0, 32: 1.0}
 
 
 def _output_bits(src: Path, dst: Path, info) -> int:
@@ -426,7 +424,8 @@ def _denoise_array(src: Path, dst: Path, arr, info, args, mask, device):
     import numpy as np
     import torch
 
-    from .denoising import _store, denoise
+    from .denoising import _integer_top, _store, denoise
+    from .io import _BIT_DEPTHS
 
     if mask is not None and tuple(mask.shape[-2:]) != tuple(arr.shape[:2]):
         raise ValueError(
@@ -436,14 +435,18 @@ def _denoise_array(src: Path, dst: Path, arr, info, args, mask, device):
     colour = 3 if info.channels >= 3 else 1
     if not arr.flags.writeable:  # torch.from_numpy warns on read-only arrays
         arr = arr.copy()
-    out = np.empty(arr.shape, dtype=_SAMPLE_TYPES[bits])
+    out = np.empty(arr.shape, dtype=_BIT_DEPTHS[bits])
     samples, out_t = torch.from_numpy(arr), torch.from_numpy(out)
+    in_top, out_top = _integer_top(samples, "image"), _integer_top(out_t, "out")  # None: float samples
+
+    def as_float(t):
+        return t.to(torch.float32) if in_top is None else t.to(torch.float32) / in_top
+
     if info.channels in (2, 4):  # alpha is passed through untouched (rescaled if the depth changes)
         if bits == info.bit_depth:
             out[..., -1] = arr[..., -1]
         else:
-            alpha = samples[..., -1].to(torch.float32) / _FULL_SCALE[info.bit_depth]
-            _store(out_t, (..., -1), alpha, _FULL_SCALE[bits] if bits != 32 else None)
+            _store(out_t, (..., -1), as_float(samples[..., -1]), out_top)
     image = samples[..., :colour].permute(2, 0, 1)[None].to(device)
     target = out_t[..., :colour].permute(2, 0, 1)[None]
     result = target if device.type == "cpu" else torch.empty(target.shape, dtype=target.dtype, device=device)
@@ -451,8 +454,7 @@ def _denoise_array(src: Path, dst: Path, arr, info, args, mask, device):
         if mask is None:
             denoise(image, sigma=args.noise, strength=args.strength, out=result)
         else:
-            x = image.to(torch.float32) / _FULL_SCALE[info.bit_depth]
-            _store(result, (...,), _smooth(x, args, mask=mask), _FULL_SCALE[bits] if bits != 32 else None)
+            _store(result, (...,), _smooth(as_float(image), args, mask=mask), out_top)
     if result is not target:
         target.copy_(result)
     return out

@@ -369,12 +369,14 @@ def _noise_level_blocks(image: torch.Tensor, top: float, rows: int = 512) -> tor
     :func:`~torch_ifd.io.read_image` scales it) for an integer image, converted in blocks of rows:
     the same values and the same median, with float32 wavelet coefficients at a quarter of the
     image's size as the only full-size buffer."""
+    from .smoothing import haar_diagonal
+
     B, C, H, W = image.shape
     H2, W2 = H // 2, W // 2
     hh = torch.empty(B, C, H2, W2, dtype=torch.float32, device=image.device)
     for r in range(0, H2, rows):
-        x = image[..., 2 * r: 2 * min(H2, r + rows), : 2 * W2].to(torch.float32) / top
-        hh[:, :, r: r + rows] = 0.5 * (x[..., 0::2, 0::2] - x[..., 0::2, 1::2] - x[..., 1::2, 0::2] + x[..., 1::2, 1::2])
+        block = image[..., 2 * r: 2 * min(H2, r + rows), : 2 * W2].to(torch.float32) / top
+        hh[:, :, r: r + rows] = haar_diagonal(block)
     mad = hh.abs_().flatten(2).median(dim=-1).values
     return (mad / 0.6745).mean(dim=1)
 

@@ -80,6 +80,11 @@ MAX_SIGMA_ALONG = 1e4
 # ------------------------------------------------------------------------------------------------
 # noise level
 # ------------------------------------------------------------------------------------------------
+def haar_diagonal(x: torch.Tensor) -> torch.Tensor:
+    """Finest diagonal (HH) orthonormal Haar coefficients of ``(..., 2h, 2w)``: ``(..., h, w)``."""
+    return 0.5 * (x[..., 0::2, 0::2] - x[..., 0::2, 1::2] - x[..., 1::2, 0::2] + x[..., 1::2, 1::2])
+
+
 def estimate_noise_sigma(image: torch.Tensor) -> torch.Tensor:
     r"""Robust estimate of the standard deviation of additive white Gaussian noise.
 
@@ -104,8 +109,7 @@ def estimate_noise_sigma(image: torch.Tensor) -> torch.Tensor:
     H, W = image.shape[-2:]
     if H < 2 or W < 2:
         raise ValueError(f"image must be at least 2x2 to estimate its noise, got {H}x{W}")
-    x = image[..., : H // 2 * 2, : W // 2 * 2]
-    hh = 0.5 * (x[..., 0::2, 0::2] - x[..., 0::2, 1::2] - x[..., 1::2, 0::2] + x[..., 1::2, 1::2])
+    hh = haar_diagonal(image[..., : H // 2 * 2, : W // 2 * 2])
     mad = hh.abs().flatten(2).median(dim=-1).values  # (B, C)
     return (mad / 0.6745).mean(dim=1)
 

@@ -526,6 +526,11 @@ def _tile_order(H: int, W: int, device, tile: int = 16) -> torch.Tensor:
     return _tile_order_cpu(H, W, tile).to(device)
 
 
+def _term_tables(offsets, term_z, weights, npdt) -> list:
+    """The kernels' per-term tables: offsets x, y, slice coordinates, member weights (P, s)."""
+    return [to_numpy(t, npdt) for t in (offsets[:, 0], offsets[:, 1], term_z, weights.reshape(-1, weights.shape[-1]))]
+
+
 def _numba_gather_block(pre, origin, size, angle, scale, param, ax, ay, zs, pmap, weights, offsets, term_z):
     """:func:`~torch_ifd.planar._lookup_numba.gather_image` on a block of pixels: the maps go in at
     their own size (a float stays one value), no coordinates and no permuted copies."""
@@ -540,8 +545,7 @@ def _numba_gather_block(pre, origin, size, angle, scale, param, ax, ay, zs, pmap
     turns = isinstance(angle, torch.Tensor) or isinstance(scale, torch.Tensor)
     maps = [block(ax, turns), block(ay, turns), block(zs, isinstance(scale, torch.Tensor)),
             block(torch.zeros_like(ax[:, :1]) if pmap is None else pmap, isinstance(param, torch.Tensor))]
-    tables = [to_numpy(t, npdt) for t in (offsets[:, 0], offsets[:, 1], term_z, weights.reshape(-1, weights.shape[-1]))]
-    out = gather_image(stack_np, origin, size, *maps, *tables)
+    out = gather_image(stack_np, origin, size, *maps, *_term_tables(offsets, term_z, weights, npdt))
     return torch.from_numpy(out).reshape(out.shape[0], out.shape[1], h * w).to(pre.stack.device)  # (B, C, N)
 
 
@@ -552,7 +556,7 @@ def _numba_gather(pre, cx, cy, ax, ay, zs, pmap, weights, offsets, term_z, quadr
     B = stack_np.shape[0]
     pm = torch.zeros_like(cx) if pmap is None else pmap
     coords = [to_numpy(t.expand(B, -1), npdt) for t in (cx, cy, ax, ay, zs, pm)]
-    tables = [to_numpy(t, npdt) for t in (offsets[:, 0], offsets[:, 1], term_z, weights.reshape(-1, weights.shape[-1]))]
+    tables = _term_tables(offsets, term_z, weights, npdt)
     var = {} if variances is None else dict(slice_var=to_numpy(variances[0], npdt), term_var=to_numpy(variances[1], npdt))
     out = gather_points(stack_np, *coords, *tables, quadratic=quadratic, **var)
     return torch.from_numpy(out).permute(0, 2, 1).to(pre.stack.device)  # (B, C, N)
