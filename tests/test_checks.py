@@ -1,9 +1,10 @@
 """Tests for torch_ifd._checks messages: a wrong object is described by type and shape, never dumped."""
 import numpy as np
 import pytest
+import torch
 
 import torch_ifd as ifd
-from torch_ifd._checks import check_image, check_int
+from torch_ifd._checks import check_image, check_int, shares_memory
 
 
 def test_numpy_array_is_described_not_dumped():
@@ -22,3 +23,13 @@ def test_long_reprs_are_cut():
     with pytest.raises(TypeError) as err:
         check_int("x" * 500, "n")
     assert len(str(err.value)) < 150 and str(err.value).endswith("...")
+
+
+def test_shares_memory():
+    a = torch.zeros(4, 6)
+    assert shares_memory(a, a) and shares_memory(a[1:3], a[2:]) and shares_memory(a.t(), a[3, 5:])
+    assert not shares_memory(a[:2], a[2:]) and not shares_memory(a, a.clone())
+    assert not shares_memory(a[:0], a) and not shares_memory(a, 1.0)
+    buf = np.zeros((3, 3), dtype=np.float32)  # two tensors over one numpy buffer: different storages
+    assert shares_memory(torch.from_numpy(buf), torch.from_numpy(buf[2:]))
+    assert shares_memory(a.expand(2, 4, 6)[1], a[0, :1])  # stride-0 views

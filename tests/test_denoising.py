@@ -299,3 +299,13 @@ def test_out_argument_errors():
         ifd.denoise(img, out=torch.empty(1, 1, 16, 16, dtype=torch.int64))
     with pytest.raises(TypeError, match="out must be a tensor"):
         ifd.denoise(img, out=np.empty((1, 1, 16, 16)))
+
+
+def test_out_may_be_the_image_only_when_it_is_one_tile():
+    # tiles read a halo around them: in place, a tile would read what its neighbour already wrote
+    img = torch.rand(1, 1, 160, 160, generator=torch.Generator().manual_seed(3))
+    with pytest.raises(ValueError, match="out shares memory with image, which is denoised in overlapping tiles"):
+        ifd.denoise(img, sigma=0.1, tile_size=64, out=img)
+    x = img.clone()
+    assert ifd.denoise(x, sigma=0.1, tile_size=None, out=x) is x
+    assert torch.equal(x, ifd.denoise(img, sigma=0.1, tile_size=None))

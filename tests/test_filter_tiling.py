@@ -138,6 +138,66 @@ def test_half_maps_are_cast_per_tile(dec):
     assert float((got - want).abs().max()) <= 1e-5
 
 
+# ------------------------------------------------------------------ out= and in place
+@pytest.mark.parametrize("channels", [1, 3])
+def test_in_place_tiled_equals_one_pass(dec, channels, monkeypatch):
+    # halos wider than the tiles: a band's halo reaches rows of two bands above it
+    img = torch.rand(1, channels, 150, 187, generator=torch.Generator().manual_seed(7))
+    angle, scale = maps(1, 150, 187, hi=2.5)
+    whole = ifd.ifd_filter2d(img, dec, angle, scale)
+    tile, halo = filt._tile_plan(img, dec, (float(scale.min()), float(scale.max())), 3, 2**20)
+    assert halo > tile
+    calls = count_passes(monkeypatch)
+    x = img.clone()
+    got = ifd.ifd_filter2d(x, dec, angle, scale, max_memory=2**20, out=x)
+    assert got is x and len(calls) > 4
+    assert float((x - whole).abs().max()) <= 1e-5 * float(whole.abs().max())
+
+
+def test_in_place_batches_and_modules(dec):
+    img = torch.rand(2, 2, 96, 110, generator=torch.Generator().manual_seed(8))
+    angle, scale = maps(2, 96, 110)
+    scale[1] = scale[1] * 2.0  # per-sample scale spaces: each sample filtered into its own slice of out
+    whole = ifd.ifd_filter2d(img, dec, angle, scale)
+    x = img.clone()
+    ifd.IFDFilter2d(dec, max_memory=2**19)(x, angle, scale, out=x)
+    assert float((x - whole).abs().max()) <= 1e-5 * float(whole.abs().max())
+    x = img.clone()  # untiled, in place
+    ifd.ifd_filter2d(x, dec, angle, scale, out=x)
+    assert float((x - whole).abs().max()) <= 1e-6 * float(whole.abs().max())
+
+
+def test_out_of_any_strides(dec):
+    img = torch.rand(1, 3, 90, 100, generator=torch.Generator().manual_seed(9))
+    angle, scale = maps(1, 90, 100, hi=1.5)
+    whole = ifd.ifd_filter2d(img, dec, angle, scale)
+    for max_memory in (None, 2**19):
+        out = torch.full((1, 90, 100, 3), float("nan")).permute(0, 3, 1, 2)  # channels-last view
+        assert ifd.ifd_filter2d(img, dec, angle, scale, max_memory=max_memory, out=out) is out
+        assert float((out - whole).abs().max()) <= 1e-5 * float(whole.abs().max())
+
+
+def test_out_is_validated(dec):
+    img = torch.rand(1, 1, 40, 40)
+    angle, scale = maps(1, 40, 40)
+    with pytest.raises(TypeError, match="out must be a torch.Tensor"):
+        ifd.ifd_filter2d(img, dec, angle, scale, out=img.numpy())
+    for bad in (torch.empty(1, 1, 40, 41), torch.empty(1, 1, 40, 40, dtype=torch.float64)):
+        with pytest.raises(ValueError, match=r"out must have the image's shape \(1, 1, 40, 40\), dtype torch.float32"):
+            ifd.ifd_filter2d(img, dec, angle, scale, out=bad)
+    wide = torch.rand(1, 1, 40, 41)
+    with pytest.raises(ValueError, match="out shares memory with image but is not image itself"):
+        ifd.ifd_filter2d(wide[..., :40], dec, angle, scale, out=wide[..., 1:])
+    with pytest.raises(ValueError, match="out must not share memory with angle"):
+        ifd.ifd_filter2d(img, dec, angle, scale, out=angle)
+    x = img.clone().requires_grad_()
+    with pytest.raises(ValueError, match="out= does not support automatic differentiation"):
+        ifd.ifd_filter2d(x, dec, angle, scale, out=torch.empty_like(img))
+    with torch.no_grad():  # inference in place is what out= is for
+        y = img.clone()
+        ifd.ifd_filter2d(y, dec, angle, scale, out=y)
+
+
 # ------------------------------------------------------------------ batches
 @pytest.mark.parametrize("backend", ["numba", "torch"])
 def test_sample_result_does_not_depend_on_the_batch(dec, backend):

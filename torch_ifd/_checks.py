@@ -23,6 +23,7 @@ __all__ = [
     "check_real",
     "check_scalar_or_map",
     "check_dtype",
+    "shares_memory",
 ]
 
 
@@ -183,3 +184,25 @@ def check_dtype(dtype: object, name: str = "dtype") -> torch.dtype:
     if dtype not in _FLOATING_DTYPES:
         raise TypeError(f"{name} must be a floating dtype (float16, bfloat16, float32 or float64), got {dtype}")
     return dtype
+
+
+def shares_memory(a: object, b: object) -> bool:
+    """Whether tensors ``a`` and ``b`` may read or write the same bytes (their address ranges
+    intersect; views of one storage, and tensors over one numpy buffer, are both caught).
+
+    ``torch`` has no public overlap test; this one is conservative for strided views that
+    interleave without touching (e.g. the even and odd columns of one array count as shared).
+    """
+    if not (isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor)) or a.numel() == 0 or b.numel() == 0:
+        return False
+    if a.device != b.device or a.device.type == "meta":
+        return False
+
+    def extent(t: torch.Tensor):
+        start = t.data_ptr()
+        last = sum((n - 1) * abs(st) for n, st in zip(t.shape, t.stride()))
+        return start, start + (last + 1) * t.element_size()
+
+    (a0, a1), (b0, b1) = extent(a), extent(b)
+    return a0 < b1 and b0 < a1
+

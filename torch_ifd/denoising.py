@@ -470,7 +470,9 @@ def denoise(
         deterministic for a seed).
     out : Tensor, optional
         Where to write the result: the image's shape, floating or ``uint8``/``uint16`` (rounded,
-        clipped to the full scale), any strides. Default: a new tensor of the image's dtype.
+        clipped to the full scale), any strides. It may be the image itself only when the image
+        is one tile (``tile_size`` None or at least its height and width). Default: a new tensor
+        of the image's dtype.
 
     Returns
     -------
@@ -497,7 +499,7 @@ def denoise(
     >>> denoise((noisy * 255).round().to(torch.uint8), sigma=0.03).dtype
     torch.uint8
     """
-    from ._checks import check_tensor
+    from ._checks import check_tensor, shares_memory
 
     check_tensor(image, "image")
     top = _integer_top(image, "image")
@@ -510,6 +512,10 @@ def denoise(
         tile_size = check_int(tile_size, "tile_size", minimum=64)
     seed = check_int(seed, "seed")
     out_top = top if out is None else _check_out(out, image)
+    if out is not None and tile_size is not None and max(image.shape[-2:]) > tile_size and shares_memory(out, image):
+        raise ValueError(f"out shares memory with image, which is denoised in overlapping tiles of {tile_size} px "
+                         f"(a tile would read pixels its neighbour has already written): pass a separate out, "
+                         f"or tile_size=None")
     if out is None:
         out = torch.empty_like(image, memory_format=torch.contiguous_format)
     noise = _noise_level(image, sigma, top) * strength

@@ -59,8 +59,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from .._backends import check_backend, is_compiling, to_numpy, use_numba
-from .._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor
+from .._backends import check_backend, is_compiling, needs_autograd, to_numpy, use_numba
+from .._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor, shares_memory
 from .._state import StatefulModule, apply_to_container
 from ._lookup_numba import gather_image, gather_points, shift_accumulate
 from .moments import sampled_gaussian_variance
@@ -805,6 +805,7 @@ def ifd_filter2d(
     max_chunk_bytes: int = DEFAULT_CHUNK_BYTES,
     max_memory: Optional[int] = None,
     interpolation: str = "linear",
+    out: Optional[torch.Tensor] = None,
 ) -> torch.Tensor:
     r"""Filter an image with a decomposed filter, transformed differently at every pixel.
 
@@ -832,10 +833,13 @@ def ifd_filter2d(
         (``decompose2d(..., interpolation="quadratic")``) keeps its moments of order <= 2, hence
         its exactness on quadratic images, at every per-pixel angle and scale; it reads 3x the
         texels and holds 3x the stack (see the module notes)
+    out : Tensor, optional; where to write the result: shape (B, C, H, W), the image's dtype and
+        device, any strides. It may be ``image`` itself (filtered in place) but must not otherwise
+        share memory with the image or the maps. Not differentiable (like PyTorch's ``out=``)
 
     Returns
     -------
-    Tensor, shape (B, C, H, W)
+    Tensor, shape (B, C, H, W); ``out`` when given
 
     Notes
     -----
@@ -844,7 +848,11 @@ def ifd_filter2d(
     with a margin of the filter's reach (``k_max max|d_i|`` plus the blur reach of the widest
     slice) over the same scale range as the whole image, and looked up on its own pixels. The
     result equals one pass up to float rounding of the FFTs (about 1e-7 relative in float32);
-    only the inputs, the output and one tile's working memory are held at once.
+    only the inputs, the output and one tile's working memory are held at once. ``out=image``
+    saves the output's memory too: a band of tiles is written back once the next band no longer
+    needs its input, and the rows its halo reads are kept aside (one band and one halo of rows
+    beyond the inputs). A 16384² grayscale image with float32 angle and scale maps (3 GiB of
+    inputs) is filtered in place within 4 GiB.
 
     Batches: samples whose scale maps span different ranges are filtered one by one, each on a
     scale space for its own range, so a sample's result does not depend on the rest of the batch.
@@ -874,26 +882,50 @@ def ifd_filter2d(
     quadratic = check_interpolation(interpolation)
     per_octave = check_int(per_octave, "per_octave", minimum=1, maximum=MAX_PER_OCTAVE)
     max_memory = DEFAULT_MAX_MEMORY if max_memory is None else check_int(max_memory, "max_memory", minimum=1)
+    in_place = out is not None and _check_out(out, image, angle=angle, scale=scale, param=param, weights=weights)
     scale_v = check_scalar_or_map(scale, "scale", _like(image, scale), positive=True)  # its range picks the slices
     if isinstance(scale_v, torch.Tensor) and scale_v.shape[0] > 1 and not is_compiling():
         lo, hi = scale_v.detach().amin((1, 2, 3)), scale_v.detach().amax((1, 2, 3))
         if bool((lo != lo[0]).any() or (hi != hi[0]).any()):
             # samples with different scale ranges get their own scale space, so that a sample's
             # result does not depend on the rest of the batch
-            return torch.cat([
+            parts = [
                 ifd_filter2d(image[b:b + 1], decomposition, _sample(angle, b), scale_v[b:b + 1], _sample(param, b),
                              weights=weights, per_octave=per_octave, backend=backend, max_chunk_bytes=max_chunk_bytes,
-                             max_memory=max_memory, interpolation=interpolation)
+                             max_memory=max_memory, interpolation=interpolation,
+                             out=None if out is None else out[b:b + 1])
                 for b in range(image.shape[0])
-            ])
+            ]
+            return torch.cat(parts) if out is None else out
     scale_range = _scale_range(scale_v)
     plan = None if is_compiling() else _tile_plan(image, decomposition, scale_range, per_octave, max_memory, quadratic)
     if plan is None:
         pre = prefilter_stack(image, decomposition, scale_range, per_octave)
-        return _filter_region(pre, decomposition, angle, scale, param, weights, backend, max_chunk_bytes,
-                              quadratic=quadratic)
+        result = _filter_region(pre, decomposition, angle, scale, param, weights, backend, max_chunk_bytes,
+                                quadratic=quadratic)
+        return result if out is None else out.copy_(result)
     return _filter_tiled(image, decomposition, angle, scale, param, weights, backend, max_chunk_bytes,
-                         scale_range, per_octave, *plan, quadratic=quadratic)
+                         scale_range, per_octave, *plan, quadratic=quadratic, out=out, in_place=in_place)
+
+
+def _check_out(out, image: torch.Tensor, **inputs) -> bool:
+    """Validate ``ifd_filter2d``'s ``out``; True when it is ``image`` itself (filter in place)."""
+    check_tensor(out, "out")
+    if tuple(out.shape) != tuple(image.shape) or out.dtype != image.dtype or out.device != image.device:
+        raise ValueError(f"out must have the image's shape {tuple(image.shape)}, dtype {image.dtype} and device "
+                         f"{image.device}, got shape {tuple(out.shape)}, dtype {out.dtype}, device {out.device}")
+    if needs_autograd([image, out, *inputs.values()]):
+        raise ValueError("out= does not support automatic differentiation (an input requires grad, or out does); "
+                         "call without out=, or under torch.no_grad()")
+    for name, value in inputs.items():
+        if shares_memory(out, value):
+            raise ValueError(f"out must not share memory with {name}: the filter reads it while out is written")
+    if not shares_memory(out, image):
+        return False
+    if out.data_ptr() != image.data_ptr() or out.stride() != image.stride():
+        raise ValueError("out shares memory with image but is not image itself: pass out=image to filter in place, "
+                         "or a tensor of its own")
+    return True
 
 
 def _like(image: torch.Tensor, value) -> torch.Tensor:
@@ -969,24 +1001,42 @@ def _tile_plan(image: torch.Tensor, decomposition, scale_range: Tuple[float, flo
 
 
 def _filter_tiled(image, decomposition, angle, scale, param, weights, backend: str, max_chunk_bytes: int,
-                  scale_range, per_octave: int, tile: int, halo: int, quadratic: bool = False) -> torch.Tensor:
+                  scale_range, per_octave: int, tile: int, halo: int, quadratic: bool = False,
+                  out: Optional[torch.Tensor] = None, in_place: bool = False) -> torch.Tensor:
     """:func:`ifd_filter2d` tile by tile: each tile is prefiltered from a crop with ``halo`` margin over
-    the same scale range as the whole image and looked up on its own pixels only."""
+    the same scale range as the whole image and looked up on its own pixels only.
+
+    In place (``out`` is ``image``), a band of tiles is filtered into a band buffer and written back
+    after its last tile; ``above`` keeps the original rows just above the next band, which its
+    tiles' halos read and which that write-back has overwritten.
+    """
     B, C, H, W = image.shape
-    out = None
+    above = None  # in place: the input rows [y0 - len, y0) before the band above was written back
     for y0 in range(0, H, tile):
+        h = min(tile, H - y0)
+        band = image.new_empty(B, C, h, W) if in_place else None
         for x0 in range(0, W, tile):
-            h, w = min(tile, H - y0), min(tile, W - x0)
+            w = min(tile, W - x0)
             cy, cx = max(0, y0 - halo), max(0, x0 - halo)
-            crop = image[:, :, cy:min(H, y0 + h + halo), cx:min(W, x0 + w + halo)]
+            cx1 = min(W, x0 + w + halo)
+            crop = image[:, :, cy:min(H, y0 + h + halo), cx:cx1]
+            if above is not None:
+                crop = torch.cat([above[:, :, above.shape[2] - (y0 - cy):, cx:cx1], crop[:, :, y0 - cy:]], 2)
             pre = prefilter_stack(crop, decomposition, scale_range, per_octave)
             part = _filter_region(pre, decomposition, _crop(angle, y0, x0, h, w), _crop(scale, y0, x0, h, w),
                                   _crop(param, y0, x0, h, w), weights, backend, max_chunk_bytes,
                                   region=(y0 - cy, x0 - cx, h, w), quadratic=quadratic)
-            del pre
+            del pre, crop
             if out is None:
                 out = part.new_empty(B, C, H, W)
-            out[:, :, y0:y0 + h, x0:x0 + w] = part
+            (band[..., x0:x0 + w] if in_place else out[:, :, y0:y0 + h, x0:x0 + w]).copy_(part)
+        if in_place:
+            keep = min(halo, y0 + h)  # rows above the next band that its halos read
+            if y0 + h < H:
+                own = image[:, :, y0 + max(0, h - keep):y0 + h]
+                above = own.clone() if keep <= h else torch.cat([above[:, :, above.shape[2] - (keep - h):], own], 2)
+            out[:, :, y0:y0 + h] = band
+            del band
     return out
 
 
@@ -1106,15 +1156,18 @@ class IFDFilter2d(StatefulModule):
         angle: ScalarOrMap = 0.0,
         scale: ScalarOrMap = 1.0,
         param: Optional[ScalarOrMap] = None,
+        *,
+        out: Optional[torch.Tensor] = None,
     ) -> torch.Tensor:
-        """Prefilter ``image`` and filter it; see :func:`ifd_filter2d`. Returns (B, C, H, W)."""
+        """Prefilter ``image`` and filter it; see :func:`ifd_filter2d` (``out=image`` filters in
+        place, without autograd). Returns (B, C, H, W)."""
         check_image(image, "image")
         if image.device != self.offsets.device:
             raise ValueError(f"image is on device {image.device} but the layer is on {self.offsets.device}; call layer.to(device)")
         return ifd_filter2d(
             image, self._dec(), angle, scale, param, weights=self.weights,
             per_octave=self.per_octave, backend=self.backend, max_chunk_bytes=self.max_chunk_bytes,
-            max_memory=self.max_memory, interpolation=self.interpolation,
+            max_memory=self.max_memory, interpolation=self.interpolation, out=out,
         )
 
     def prefilter(self, image: torch.Tensor, scale_range: Union[float, Tuple[float, float]] = 1.0) -> PrefilteredStack:
