@@ -3,9 +3,10 @@
 A grayscale image with a per-pixel angle and scale (scales 1..4) is filtered with a 64-term
 decomposition of an 8 x 2 anisotropic Gaussian through :func:`torch_ifd.ifd_filter2d`.
 
-* **ratio** (in this process): the same image filtered in one pass (``max_memory`` unbounded) and
-  tiled (the default bound), interleaved, min of ``--repeats``; prints both wall and CPU times per
-  pixel, their ratio and the max abs difference.
+* **ratio** (in this process): the same image filtered in one pass (``max_memory`` unbounded),
+  tiled (the default bound) and tiled in place (``out=image``, on a copy made outside the timing),
+  interleaved, min of ``--repeats``; prints wall and CPU times per pixel, the ratios to one pass
+  and the max abs differences.
 * **rss** (a fresh subprocess per run): peak resident memory (``getrusage``) of filtering a
   ``--rss-size`` image, next to the memory its inputs and output take by themselves. The maps are
   float16 by default (``--maps-dtype``): at 16384^2 each float32 map is 1 GiB. ``--in-place``
@@ -76,14 +77,17 @@ def child_rss(n: int, maps_dtype: str, in_place: bool = False) -> None:
 def ratio(n: int, repeats: int, max_memory: int) -> None:
     dec = decomposition()
     image, angle, scale = make_inputs(n, torch.float32)
-    runs = {"one pass": dict(max_memory=2**62), "tiled": dict(max_memory=max_memory)}
+    runs = {"one pass": dict(max_memory=2**62), "tiled": dict(max_memory=max_memory),
+            "in place": dict(max_memory=max_memory, in_place=True)}
     ifd.ifd_filter2d(image[..., :64, :64], dec, angle[..., :64, :64], scale[..., :64, :64])  # compile
     best = {k: (float("inf"), float("inf")) for k in runs}
     outs = {}
     for _ in range(repeats):
         for name, kw in runs.items():
+            kw = dict(kw)
+            src = image.clone() if kw.pop("in_place", False) else image  # the copy is not timed
             w, c = time.perf_counter(), time.process_time()
-            outs[name] = ifd.ifd_filter2d(image, dec, angle, scale, **kw)
+            outs[name] = ifd.ifd_filter2d(src, dec, angle, scale, out=src if src is not image else None, **kw)
             w, c = time.perf_counter() - w, time.process_time() - c
             best[name] = (min(best[name][0], w), min(best[name][1], c))
     plan = ifd.planar.filter._tile_plan(image, dec, (float(scale.min()), float(scale.max())), 3, max_memory)
@@ -92,10 +96,10 @@ def ratio(n: int, repeats: int, max_memory: int) -> None:
           f"load average {os.getloadavg()[0]:.1f}")
     for name, (w, c) in best.items():
         print(f"  {name:9s} wall {w:8.2f} s ({w / mpx:.3f} s/Mpx)   cpu {c:8.2f} s")
-    print(f"  tiled / one pass: wall {best['tiled'][0] / best['one pass'][0]:.3f}, "
-          f"cpu {best['tiled'][1] / best['one pass'][1]:.3f}")
-    print(f"  max |tiled - one pass| = {float((outs['tiled'] - outs['one pass']).abs().max()):.3g} "
-          f"(output max {float(outs['one pass'].abs().max()):.3g})")
+    for name in ("tiled", "in place"):
+        print(f"  {name} / one pass: wall {best[name][0] / best['one pass'][0]:.3f}, "
+              f"cpu {best[name][1] / best['one pass'][1]:.3f}; max |{name} - one pass| = "
+              f"{float((outs[name] - outs['one pass']).abs().max()):.3g} (output max {float(outs['one pass'].abs().max()):.3g})")
 
 
 def main() -> None:

@@ -62,7 +62,14 @@ def check_finite(x: torch.Tensor, name: str) -> torch.Tensor:
         return x
     if x.device.type == "meta":
         raise ValueError(f"{name} is on the meta device: it holds no values to check or compute with")
-    if not bool(torch.isfinite(x).all()):
+    if x.is_floating_point() and x.numel():
+        # min and max propagate NaN and reach +-Inf: one pass without temporaries, where
+        # isfinite(x) materialises |x| and two masks (1.8 GB for a 16384^2 float32 map)
+        lo, hi = torch.aminmax(x)
+        finite = bool(torch.isfinite(lo) & torch.isfinite(hi))
+    else:
+        finite = bool(torch.isfinite(x).all())
+    if not finite:
         bad = int((~torch.isfinite(x)).sum())
         raise ValueError(f"{name} must be finite, but {bad} of its {x.numel()} values are NaN or Inf")
     return x
@@ -161,7 +168,7 @@ def check_scalar_or_map(
         if value.device != image.device:
             raise ValueError(f"{name} is on device {value.device} but the input is on {image.device}")
         check_finite(value, name)
-        if positive and not is_compiling() and bool((value <= 0).any()):
+        if positive and not is_compiling() and float(value.min()) <= 0:  # a reduction: no full-size mask
             raise ValueError(f"{name} must be > 0 everywhere, got minimum {float(value.min()):g}")
         return value.to(image.dtype)
     v = check_real(value, name, minimum=0.0 if positive else None, strict_minimum=positive)

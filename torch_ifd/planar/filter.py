@@ -849,10 +849,10 @@ def ifd_filter2d(
     slice) over the same scale range as the whole image, and looked up on its own pixels. The
     result equals one pass up to float rounding of the FFTs (about 1e-7 relative in float32);
     only the inputs, the output and one tile's working memory are held at once. ``out=image``
-    saves the output's memory too: a band of tiles is written back once the next band no longer
-    needs its input, and the rows its halo reads are kept aside (one band and one halo of rows
-    beyond the inputs). A 16384² grayscale image with float32 angle and scale maps (3 GiB of
-    inputs) is filtered in place within 4 GiB.
+    saves the output's memory too: tiles are written as they are done, and the original values
+    that later tiles' margins read are kept aside (a margin of rows across the image and one of
+    columns beside the tile, beyond the inputs). A 16384² grayscale image with float32 angle and
+    scale maps (3 GiB of inputs) is filtered in place within 4 GiB.
 
     Batches: samples whose scale maps span different ranges are filtered one by one, each on a
     scale space for its own range, so a sample's result does not depend on the rest of the batch.
@@ -1006,22 +1006,35 @@ def _filter_tiled(image, decomposition, angle, scale, param, weights, backend: s
     """:func:`ifd_filter2d` tile by tile: each tile is prefiltered from a crop with ``halo`` margin over
     the same scale range as the whole image and looked up on its own pixels only.
 
-    In place (``out`` is ``image``), a band of tiles is filtered into a band buffer and written back
-    after its last tile; ``above`` keeps the original rows just above the next band, which its
-    tiles' halos read and which that write-back has overwritten.
+    In place (``out`` is ``image``), tiles are written as they are done, so a crop's margin above
+    and to the left of its tile may already hold results. The original values there are kept
+    aside: ``above``, the rows just above the band, over the whole width, and ``left``, the
+    columns just left of the tile, over the band's rows; both are taken from each crop (original
+    values) before its tile is written.
     """
     B, C, H, W = image.shape
-    above = None  # in place: the input rows [y0 - len, y0) before the band above was written back
+    above = None  # in place: the original rows [y0 - len, y0), all columns
     for y0 in range(0, H, tile):
         h = min(tile, H - y0)
-        band = image.new_empty(B, C, h, W) if in_place else None
+        keep = min(halo, y0 + h) if in_place and y0 + h < H else 0  # rows above the next band its margins read
+        next_above = image.new_empty(B, C, keep, W) if keep else None
+        left = None  # in place: the original columns [x0 - len, x0) of rows [y0, y0 + h)
         for x0 in range(0, W, tile):
             w = min(tile, W - x0)
             cy, cx = max(0, y0 - halo), max(0, x0 - halo)
-            cx1 = min(W, x0 + w + halo)
-            crop = image[:, :, cy:min(H, y0 + h + halo), cx:cx1]
-            if above is not None:
-                crop = torch.cat([above[:, :, above.shape[2] - (y0 - cy):, cx:cx1], crop[:, :, y0 - cy:]], 2)
+            cy1, cx1 = min(H, y0 + h + halo), min(W, x0 + w + halo)
+            crop = image[:, :, cy:cy1, cx:cx1]
+            if in_place and (above is not None or left is not None):
+                band = image[:, :, y0:y0 + h, x0:cx1]
+                if left is not None:
+                    band = torch.cat([left, band], 3)
+                rows = [band, image[:, :, y0 + h:cy1, cx:cx1]]
+                crop = torch.cat(([above[:, :, :, cx:cx1]] if above is not None else []) + rows, 2)
+            if in_place:  # the originals the next tile and the next band need, before this tile is written
+                kl = min(halo, x0 + w)
+                left = crop[:, :, y0 - cy:y0 - cy + h, x0 + w - kl - cx:x0 + w - cx].clone()
+                if keep:
+                    next_above[..., x0:x0 + w] = crop[:, :, y0 + h - keep - cy:y0 + h - cy, x0 - cx:x0 - cx + w]
             pre = prefilter_stack(crop, decomposition, scale_range, per_octave)
             part = _filter_region(pre, decomposition, _crop(angle, y0, x0, h, w), _crop(scale, y0, x0, h, w),
                                   _crop(param, y0, x0, h, w), weights, backend, max_chunk_bytes,
@@ -1029,14 +1042,8 @@ def _filter_tiled(image, decomposition, angle, scale, param, weights, backend: s
             del pre, crop
             if out is None:
                 out = part.new_empty(B, C, H, W)
-            (band[..., x0:x0 + w] if in_place else out[:, :, y0:y0 + h, x0:x0 + w]).copy_(part)
-        if in_place:
-            keep = min(halo, y0 + h)  # rows above the next band that its halos read
-            if y0 + h < H:
-                own = image[:, :, y0 + max(0, h - keep):y0 + h]
-                above = own.clone() if keep <= h else torch.cat([above[:, :, above.shape[2] - (keep - h):], own], 2)
-            out[:, :, y0:y0 + h] = band
-            del band
+            out[:, :, y0:y0 + h, x0:x0 + w] = part
+        above = next_above
     return out
 
 
