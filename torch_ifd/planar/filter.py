@@ -1067,8 +1067,9 @@ class IFDFilter2d(StatefulModule):
 
     Notes
     -----
-    Calling the layer: ``layer(image, angle=0.0, scale=1.0, param=None)`` with ``image`` ``(B, C, H, W)`` float and
-    ``angle`` (radians), ``scale`` (> 0) and ``param`` each a float or a ``(B, 1, H, W)`` map.
+    Calling the layer: ``layer(image, angle=0.0, scale=1.0, param=None, *, out=None)`` with ``image`` ``(B, C, H, W)``
+    float and ``angle`` (radians), ``scale`` (> 0) and ``param`` each a float or a ``(B, 1, H, W)`` map;
+    ``out=image`` filters in place for inference (see :func:`ifd_filter2d`).
     ``param`` selects the profile of a *family* (:func:`decompose2d_family` with ``P`` members):
     it is a fractional **member index** in ``[0, P - 1]`` (weights interpolated linearly between
     neighbouring members), not a ``[0, 1]`` fraction; a ``0..1`` map only blends the first two
