@@ -14,7 +14,8 @@ decomposition of an 8 x 2 anisotropic Gaussian through :func:`torch_ifd.ifd_filt
   inputs alone are 3 GiB, and a separate output would make it 4).
 
 At 4096^2 and above the default bound gives the tiles of a 16384^2 image (2048 px, halo 236);
-``--max-memory`` picks smaller tiles for a quicker, more pessimistic run (more halo per pixel).
+``--max-memory`` picks smaller tiles for a quicker, more pessimistic run (more halo per pixel); it
+applies to the rss run too, where a smaller bound trades time for headroom.
 
 Run:  python benchmarks/bench_tiling.py [--size 4096] [--repeats 2] [--max-memory BYTES] [--rss-size 16384]
       [--maps-dtype float32] [--in-place] [--skip-ratio] [--skip-rss]
@@ -58,7 +59,7 @@ def peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
 
 
-def child_rss(n: int, maps_dtype: str, in_place: bool = False) -> None:
+def child_rss(n: int, maps_dtype: str, in_place: bool = False, max_memory=None) -> None:
     """Filter an n x n image in this (fresh) process and print a JSON line of memory and time."""
     dtype = getattr(torch, maps_dtype)
     dec = decomposition()
@@ -66,10 +67,11 @@ def child_rss(n: int, maps_dtype: str, in_place: bool = False) -> None:
     image, angle, scale = make_inputs(n, dtype)
     before = peak_rss_mib()
     t = time.perf_counter()
-    out = ifd.ifd_filter2d(image, dec, angle, scale, out=image if in_place else None)
+    out = ifd.ifd_filter2d(image, dec, angle, scale, out=image if in_place else None, max_memory=max_memory)
     wall = time.perf_counter() - t
     data = sum(v.numel() * v.element_size() for v in {id(v): v for v in (image, angle, scale, out)}.values()) / 2**20
-    print(json.dumps({"size": n, "maps_dtype": maps_dtype, "in_place": in_place, "peak_rss_mib": peak_rss_mib(),
+    print(json.dumps({"size": n, "maps_dtype": maps_dtype, "in_place": in_place, "max_memory": max_memory,
+                      "peak_rss_mib": peak_rss_mib(),
                       "rss_before_call_mib": before, "inputs_and_output_mib": data, "wall_s": wall,
                       "finite": bool(torch.isfinite(out).all())}))
 
@@ -107,7 +109,7 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=4096)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--max-memory", type=int, default=None,
-                    help="max_memory (bytes) of the tiled run (default: the library's default bound)")
+                    help="max_memory (bytes) of the tiled and rss runs (default: the library's default bound)")
     ap.add_argument("--rss-size", type=int, default=16384)
     ap.add_argument("--maps-dtype", default="float16", choices=["float16", "bfloat16", "float32"])
     ap.add_argument("--in-place", action="store_true", help="rss run: filter with out=image")
@@ -116,14 +118,16 @@ def main() -> None:
     ap.add_argument("--child-rss", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child_rss:
-        return child_rss(args.child_rss, args.maps_dtype, args.in_place)
+        return child_rss(args.child_rss, args.maps_dtype, args.in_place, args.max_memory)
     if not args.skip_ratio:
         ratio(args.size, args.repeats, args.max_memory or ifd.planar.filter.DEFAULT_MAX_MEMORY)
     if not args.skip_rss:
         proc = subprocess.run([sys.executable, __file__, "--child-rss", str(args.rss_size), "--maps-dtype", args.maps_dtype]
-                              + ["--in-place"] * args.in_place, capture_output=True, text=True, check=True)
+                              + ["--in-place"] * args.in_place
+                              + ([] if args.max_memory is None else ["--max-memory", str(args.max_memory)]),
+                              capture_output=True, text=True, check=True)
         r = json.loads(proc.stdout.strip().splitlines()[-1])
-        print(f"{r['size']} x {r['size']} grayscale, {r['maps_dtype']} maps{', in place' if r['in_place'] else ''}: peak RSS {r['peak_rss_mib']:.0f} MiB "
+        print(f"{r['size']} x {r['size']} grayscale, {r['maps_dtype']} maps{', in place' if r['in_place'] else ''}, max_memory {r['max_memory'] or 'default'}: peak RSS {r['peak_rss_mib']:.0f} MiB "
               f"(inputs and output alone {r['inputs_and_output_mib']:.0f} MiB; RSS before the call "
               f"{r['rss_before_call_mib']:.0f} MiB), {r['wall_s']:.0f} s, finite {r['finite']}; "
               f"load average {os.getloadavg()[0]:.1f}")
