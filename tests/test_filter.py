@@ -107,7 +107,8 @@ def test_family_param_map_matches_brute_force():
     assert psnr(out[0, 0], ref) > 60.0
 
 
-@pytest.mark.parametrize("channels", [1, 2, 3])  # 1 and 2: the block kernel; 3: the point kernel
+@pytest.mark.parametrize("channels", [1, 2, 3, 5])  # 1, 2: the block kernel; 3, 5: the point kernel (5: its
+# channels in two groups, of three and two)
 @pytest.mark.parametrize("interpolation", ["linear", "quadratic"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_numba_and_torch_paths_agree(dtype, interpolation, channels):

@@ -74,13 +74,28 @@ if HAVE_NUMBA:
             iz = J - 2 if J > 1 else 0
         return ix, iy, iz, px - ix, py - iy, z - iz
 
+    @njit(inline="always", fastmath=True)
+    def _mixed_texel(stack, b, iz, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy, quadratic, wz0, wz1, wz2):
+        # channel c of slices iz, iz + 1, iz + 2 weighted wz0, wz1, wz2; the reads of a slice of
+        # weight zero are skipped (a constant scale reads exact levels; linear mixes need only two)
+        v = wz0 * _texel(stack, b, iz, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy, quadratic)
+        if wz1 != 0.0 or wz2 != 0.0:
+            v += wz1 * _texel(stack, b, iz + 1, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy, quadratic)
+        if wz2 != 0.0:
+            v += wz2 * _texel(stack, b, iz + 2, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy, quadratic)
+        return v
+
     @njit(parallel=True, fastmath=True, cache=True)
     def _gather_kernel(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, weights, out, quadratic,
                        slice_var, term_var):
         # stack (B, J, H, W, C) or, quadratic, (B, J, H, W, 3C); cx, cy, ax, ay, zs, param (B, N);
         # weights (P, S); out (B, N, C). slice_var (J,) ascending, term_var (S,): non-empty, three
         # slices are mixed by quadratic (Lagrange) interpolation in the variance at k^2 term_var[i]
-        # instead of two linearly in z
+        # instead of two linearly in z.
+        # The channels are summed in groups of up to three, each channel in a local scalar (in a
+        # register), the terms' positions computed again per group: with the sums in out[b, n, c]
+        # every term stored and reloaded them (out may alias the stack for all numba knows), and
+        # RGB per-pixel filtering was 1.2x-1.35x slower (benchmarks/bench_lookup_kernels.py).
         B, J, H, W, C = stack.shape
         if quadratic:
             C = C // 3
@@ -107,75 +122,70 @@ if HAVE_NUMBA:
                 tp = 0.0
             if tp > 1.0:
                 tp = 1.0
-            for c in range(C):
-                out[b, n, c] = 0.0
-            for i in range(S):
-                w = weights[p0, i] + tp * (weights[p1, i] - weights[p0, i])
-                dx = term_ox[i]
-                dy = term_oy[i]
-                px = _reflect(x0c + a * dx - s_ * dy, W)
-                py = _reflect(y0c + s_ * dx + a * dy, H)
-                z = term_z[i] + zshift
-                if z < 0.0:
-                    z = 0.0
-                if z > J - 1:
-                    z = J - 1.0
-                ix, iy, iz, fx, fy, fz = _cell(px, py, z, W, H, J)
-                wz0 = w * (1.0 - fz)
-                wz1 = w * fz
-                wz2 = 0.0
-                if slice_var.shape[0] > 1:
-                    # the slices whose variances bracket the scaled atom's (start from the pair z picks:
-                    # at most a step or two away), then Lagrange weights in the variance on three
-                    # slices from there (two when the stack has two)
-                    target = (a * a + s_ * s_) * term_var[i]
-                    target = min(max(target, slice_var[0]), slice_var[J - 1])
-                    while iz < J - 2 and target > slice_var[iz + 1]:
-                        iz += 1
-                    while iz > 0 and target < slice_var[iz]:
-                        iz -= 1
-                    if J > 2:
-                        if iz > J - 3:
-                            iz = J - 3
-                        va = slice_var[iz]
-                        vb = slice_var[iz + 1]
-                        vc = slice_var[iz + 2]
-                        wz0 = w * ((target - vb) * (target - vc) / ((va - vb) * (va - vc)))
-                        wz1 = w * ((target - va) * (target - vc) / ((vb - va) * (vb - vc)))
-                        wz2 = w * ((target - va) * (target - vb) / ((vc - va) * (vc - vb)))
-                    else:
-                        t = (target - slice_var[0]) / (slice_var[1] - slice_var[0])
-                        wz0 = w * (1.0 - t)
-                        wz1 = w * t
-                phx = fx * (1.0 - fx)
-                phy = fy * (1.0 - fy)
-                ix1 = ix + 1 if W > 1 else ix
-                iy1 = iy + 1 if H > 1 else iy
-                w00 = (1.0 - fy) * (1.0 - fx)
-                w01 = (1.0 - fy) * fx
-                w10 = fy * (1.0 - fx)
-                w11 = fy * fx
-                if wz2 != 0.0:
-                    for c in range(C):
-                        out[b, n, c] += (
-                            wz0 * _texel(stack, b, iz, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy, quadratic)
-                            + wz1 * _texel(stack, b, iz + 1, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy,
-                                           quadratic)
-                            + wz2 * _texel(stack, b, iz + 2, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy,
-                                           quadratic))
-                elif wz1 != 0.0:
-                    for c in range(C):
-                        out[b, n, c] += (
-                            wz0 * _texel(stack, b, iz, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy, quadratic)
-                            + wz1 * _texel(stack, b, iz + 1, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11, phx, phy,
-                                           quadratic))
-                else:
-                    # one slice (a constant scale: the stack holds exactly the levels; or a scale on a
-                    # slice): skip the reads of the others
-                    for c in range(C):
-                        out[b, n, c] += wz0 * _texel(stack, b, iz, iy, ix, iy1, ix1, c, C, w00, w01, w10, w11,
-                                                     phx, phy, quadratic)
-
+            for c0 in range(0, C, 3):
+                nc = min(C - c0, 3)
+                acc0 = 0.0
+                acc1 = 0.0
+                acc2 = 0.0
+                for i in range(S):
+                    w = weights[p0, i] + tp * (weights[p1, i] - weights[p0, i])
+                    dx = term_ox[i]
+                    dy = term_oy[i]
+                    px = _reflect(x0c + a * dx - s_ * dy, W)
+                    py = _reflect(y0c + s_ * dx + a * dy, H)
+                    z = term_z[i] + zshift
+                    if z < 0.0:
+                        z = 0.0
+                    if z > J - 1:
+                        z = J - 1.0
+                    ix, iy, iz, fx, fy, fz = _cell(px, py, z, W, H, J)
+                    wz0 = w * (1.0 - fz)
+                    wz1 = w * fz
+                    wz2 = 0.0
+                    if slice_var.shape[0] > 1:
+                        # the slices whose variances bracket the scaled atom's (start from the pair z picks:
+                        # at most a step or two away), then Lagrange weights in the variance on three
+                        # slices from there (two when the stack has two)
+                        target = (a * a + s_ * s_) * term_var[i]
+                        target = min(max(target, slice_var[0]), slice_var[J - 1])
+                        while iz < J - 2 and target > slice_var[iz + 1]:
+                            iz += 1
+                        while iz > 0 and target < slice_var[iz]:
+                            iz -= 1
+                        if J > 2:
+                            if iz > J - 3:
+                                iz = J - 3
+                            va = slice_var[iz]
+                            vb = slice_var[iz + 1]
+                            vc = slice_var[iz + 2]
+                            wz0 = w * ((target - vb) * (target - vc) / ((va - vb) * (va - vc)))
+                            wz1 = w * ((target - va) * (target - vc) / ((vb - va) * (vb - vc)))
+                            wz2 = w * ((target - va) * (target - vb) / ((vc - va) * (vc - vb)))
+                        else:
+                            t = (target - slice_var[0]) / (slice_var[1] - slice_var[0])
+                            wz0 = w * (1.0 - t)
+                            wz1 = w * t
+                    phx = fx * (1.0 - fx)
+                    phy = fy * (1.0 - fy)
+                    ix1 = ix + 1 if W > 1 else ix
+                    iy1 = iy + 1 if H > 1 else iy
+                    w00 = (1.0 - fy) * (1.0 - fx)
+                    w01 = (1.0 - fy) * fx
+                    w10 = fy * (1.0 - fx)
+                    w11 = fy * fx
+                    acc0 += _mixed_texel(stack, b, iz, iy, ix, iy1, ix1, c0, C, w00, w01, w10, w11, phx, phy,
+                                         quadratic, wz0, wz1, wz2)
+                    if nc > 1:
+                        acc1 += _mixed_texel(stack, b, iz, iy, ix, iy1, ix1, c0 + 1, C, w00, w01, w10, w11, phx, phy,
+                                             quadratic, wz0, wz1, wz2)
+                    if nc > 2:
+                        acc2 += _mixed_texel(stack, b, iz, iy, ix, iy1, ix1, c0 + 2, C, w00, w01, w10, w11, phx, phy,
+                                             quadratic, wz0, wz1, wz2)
+                out[b, n, c0] = acc0
+                if nc > 1:
+                    out[b, n, c0 + 1] = acc1
+                if nc > 2:
+                    out[b, n, c0 + 2] = acc2
 
     @njit(inline="always")
     def _reflect_index(i, n):
@@ -249,7 +259,7 @@ def gather_points(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, we
     interpolation in the variance (see :func:`torch_ifd.planar.filter.variance_taps`).
     """
     B, J, H, W, C = stack.shape
-    out = np.empty((B, cx.shape[1], C // 3 if quadratic else C), dtype=stack.dtype)  # zeroed per point by the kernel
+    out = np.empty((B, cx.shape[1], C // 3 if quadratic else C), dtype=stack.dtype)  # every value set by the kernel
     if slice_var is None:
         slice_var = term_var = np.zeros(0, dtype=stack.dtype)
     with balanced(B * cx.shape[1]):
