@@ -93,9 +93,11 @@ if HAVE_NUMBA:
         # slices are mixed by quadratic (Lagrange) interpolation in the variance at k^2 term_var[i]
         # instead of two linearly in z.
         # The channels are summed in groups of up to three, each channel in a local scalar (in a
-        # register), the terms' positions computed again per group: with the sums in out[b, n, c]
-        # every term stored and reloaded them (out may alias the stack for all numba knows), and
-        # RGB per-pixel filtering was 1.2x-1.35x slower (benchmarks/bench_lookup_kernels.py).
+        # register), the terms' positions computed again per group. With the sums in out[b, n, c]
+        # (stored and reloaded every term: out may alias the stack for all LLVM knows) RGB per-pixel
+        # filtering was 1.2x-1.45x slower with linear lookups, 1.1x-1.2x with quadratic ones, and
+        # sample_prefiltered's scattered points 1.0x-1.1x (benchmarks/bench_lookup_kernels.py).
+        # Dropping 'reassoc' from fastmath (as the sphere kernels do) measured no faster here.
         B, J, H, W, C = stack.shape
         if quadratic:
             C = C // 3
