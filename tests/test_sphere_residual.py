@@ -4,10 +4,10 @@ import math
 import pytest
 import torch
 
-from torch_ifd.sphere import (GGX, AnisotropicGGX, Lambert, SphericalIFD, envmap_directions, envmap_solid_angles,
-                              shade_reference, sphere_gbuffer)
+from torch_ifd.sphere import (GGX, AnisotropicGGX, Lambert, Phong, SphericalIFD, envmap_directions, envmap_solid_angles,
+                              shade_reference, spherical_ifd, sphere_gbuffer)
 from torch_ifd.sphere.quadrature import hemisphere_quadrature
-from torch_ifd.sphere.residual import detail_correction, residual_detail, supports_detail
+from torch_ifd.sphere.residual import AUTO_RESIDUAL_SAMPLES, detail_correction, residual_detail, supports_detail
 from torch_ifd.sphere.shading import local_frames
 
 
@@ -70,11 +70,13 @@ def test_correction_brings_ifd_to_quadrature(brdf, order):
     gb = sphere_gbuffer(12)
     n, v, t, m = gb["normal"], gb["view"], gb["tangent"], gb["mask"]
     ref = shade_reference(env, n, v, brdf, t, mask=m)
-    plain = SphericalIFD(brdf, order, lights=16, **SMALL).prefilter(env)(n, v, t, mask=m)
+    plain = SphericalIFD(brdf, order, lights=16, residual_samples=0, **SMALL).prefilter(env)(n, v, t, mask=m)
     fixed = SphericalIFD(brdf, order, lights=16, residual_samples=64, **SMALL).prefilter(env)(n, v, t, mask=m)
-    e0, e1 = _rel_rmse(plain, ref, m), _rel_rmse(fixed, ref, m)
+    default = SphericalIFD(brdf, order, lights=16, **SMALL).prefilter(env)(n, v, t, mask=m)  # "auto"
+    e0, e1, e2 = _rel_rmse(plain, ref, m), _rel_rmse(fixed, ref, m), _rel_rmse(default, ref, m)
     assert e0 > 0.02  # the map has detail that order 6 misses
     assert e1 < 0.4 * e0, (e0, e1)
+    assert e2 < 0.4 * e0, (e0, e2)
 
 
 def test_alpha_map_matches_scalar_alpha_and_sums_sample_their_glossy_lobe():
@@ -90,7 +92,7 @@ def test_alpha_map_matches_scalar_alpha_and_sums_sample_their_glossy_lobe():
     # Lambert + GGX: the correction is the GGX lobe's (Lambert is smooth, resolved by the bands)
     both = SphericalIFD(Lambert(0.5) + GGX(0.3), 4, lights=8, residual_samples=16, **SMALL).prefilter(env)
     lam = SphericalIFD(Lambert(0.5), 4, lights=8, **SMALL).prefilter(env)
-    plain = SphericalIFD(GGX(0.3), 4, lights=8, **SMALL).prefilter(env)
+    plain = SphericalIFD(GGX(0.3), 4, lights=8, residual_samples=0, **SMALL).prefilter(env)
     assert torch.allclose(both(n, v, mask=m), lam(n, v, mask=m) + scalar, rtol=1e-6, atol=1e-8)
     assert not torch.allclose(scalar, plain(n, v, mask=m), rtol=1e-4)
 
@@ -125,6 +127,38 @@ def test_bad_options():
         SphericalIFD(Lambert(), 3, residual_samples=8)
     with pytest.raises(ValueError, match="residual_samples"):
         SphericalIFD(GGX(), 3, residual_samples=-1)
+    with pytest.raises(ValueError, match="residual_samples must be 'auto' or an int"):
+        SphericalIFD(GGX(), 3, residual_samples="foo")
+    with pytest.raises(TypeError, match="residual_samples"):
+        SphericalIFD(GGX(), 3, residual_samples=2.5)
+    with pytest.raises(ValueError, match="residual_samples"):
+        spherical_ifd(torch.ones(3, 4, 8), *(torch.ones(1, 3, 1, 1) / 3**0.5,) * 2, GGX(), 2, residual_samples=-3)
+
+
+def test_auto_samples_where_the_correction_applies():
+    def samples(brdf, **kw):
+        return SphericalIFD(brdf, 3, **{"lights": 4, **SMALL, **kw}).residual_samples
+
+    assert samples(GGX(0.3)) == AUTO_RESIDUAL_SAMPLES["GGX"] > 0
+    assert samples(AnisotropicGGX(0.2, 0.5)) == AUTO_RESIDUAL_SAMPLES["AnisotropicGGX"] > 0
+    assert samples(Lambert(0.5) + GGX(0.3)) == AUTO_RESIDUAL_SAMPLES["GGX"]  # the GGX lobe is sampled
+    # no GGX-type lobe (or two: none to sample), no lights, or the exact lookups: off
+    for brdf in (Lambert(), Phong(20), GGX(0.3) + GGX(0.5)):
+        assert samples(brdf) == 0
+    assert samples(GGX(0.3), lights=0) == 0 and samples(GGX(0.3), lookup="sh") == 0
+    # explicit counts are kept as given, 0 included
+    assert samples(GGX(0.3), residual_samples=0) == 0 and samples(GGX(0.3), lights=0, residual_samples=8) == 8
+
+
+def test_auto_samples_shrink_the_auto_light_clusters():
+    # a 128-row map: GGX 0.3 clusters 4 texels without samples and 2 with them (see the test below),
+    # so the default shader's lights are those of light_block=2
+    env = _detailed_map(128)
+    lights = {k: SphericalIFD(GGX(0.3), 2, lights=32, **SMALL, **kw).prefilter(env).environment.light_dirs
+              for k, kw in (("auto", {}), ("2", {"light_block": 2, "residual_samples": 96}),
+                            ("4", {"light_block": 4, "residual_samples": 96}))}
+    assert torch.equal(lights["auto"], lights["2"])
+    assert not torch.equal(lights["auto"], lights["4"])
 
 
 @pytest.mark.parametrize("brdf", [GGX(0.2, (0.9, 0.6, 0.3)), AnisotropicGGX(0.2, 0.5)], ids=["ggx", "aniso"])

@@ -35,7 +35,14 @@ from .._backends import to_numpy
 from .brdf import BRDF, GGX, AnisotropicGGX, SumBRDF, _rgb3
 from .envmap import downsample_envmap, envmap_solid_angles, sh_synthesize
 
-__all__ = ["ResidualDetail", "residual_detail", "detail_correction", "detail_correction_fused", "supports_detail"]
+__all__ = ["ResidualDetail", "residual_detail", "detail_correction", "detail_correction_fused", "supports_detail",
+           "auto_residual_samples", "AUTO_RESIDUAL_SAMPLES"]
+
+#: Directions per pixel that ``SphericalIFD(residual_samples="auto")`` takes, by the type of the sampled
+#: lobe (``benchmarks/bench_sphere.py``, section ``rims``: GGX 0.3 and anisotropic GGX (0.2, 0.5) at
+#: order 12 with 256 lights on the five shipped maps). The anisotropic lobe is stretched along one
+#: axis, so the same lattice covers it more sparsely: it takes more directions for the same error.
+AUTO_RESIDUAL_SAMPLES = {"GGX": 96, "AnisotropicGGX": 128}
 
 
 @dataclass
@@ -90,6 +97,15 @@ def residual_detail(residual: torch.Tensor, sh: torch.Tensor, min_height: int = 
 def supports_detail(brdf: BRDF) -> bool:
     """True when ``brdf`` is a GGX, an anisotropic GGX, or a sum with one GGX-type lobe (the sampled one)."""
     return _glossy_lobe(brdf) is not None
+
+
+def auto_residual_samples(brdf: BRDF) -> int:
+    """The ``residual_samples`` that ``"auto"`` gives ``brdf`` when the correction applies
+    (:data:`AUTO_RESIDUAL_SAMPLES` of its GGX-type lobe; 0 without one, see :func:`supports_detail`)."""
+    lobe = _glossy_lobe(brdf)
+    if lobe is None:
+        return 0
+    return AUTO_RESIDUAL_SAMPLES["AnisotropicGGX" if isinstance(lobe, AnisotropicGGX) else "GGX"]
 
 
 def _glossy_lobe(brdf: BRDF) -> Optional[BRDF]:

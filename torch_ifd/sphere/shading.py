@@ -37,7 +37,8 @@ from .directions import MAX_IFD_ORDER, zh_directions
 from .envmap import check_envmap, clean_envmap, envmap_directions, envmap_solid_angles, sh_project
 from .harmonics import real_sh
 from .lights import extract_lights
-from .residual import ResidualDetail, detail_correction, detail_correction_fused, residual_detail, supports_detail
+from .residual import (ResidualDetail, auto_residual_samples, detail_correction, detail_correction_fused, residual_detail,
+                       supports_detail)
 from .tables import (DEFAULT_TABLE_SCALE, INTERPOLATIONS, WeightTable, band_scale, build_band_atlas, build_weight_table,
                      cached_weight_table)
 
@@ -350,14 +351,17 @@ def shade_prefiltered(
     lookup: str = "table",
     backend: str = "auto",
     chunk: int = 16384,
-    residual_samples: int = 0,
+    residual_samples: Union[int, str] = "auto",
 ) -> torch.Tensor:
     """Outgoing radiance ``(B, 3, H, W)`` of a G-buffer lit by a prefiltered environment (see :class:`SphericalIFD`).
 
     Half/bfloat16 G-buffers are shaded in float32 and the result cast back. ``residual_samples``:
-    directions per pixel of the detail correction (:mod:`.residual`; needs ``env.detail``).
+    directions per pixel of the detail correction (:mod:`.residual`), ``"auto"`` or an int as in
+    :class:`SphericalIFD` (with the lights of ``env``); it applies only where ``env.detail`` is
+    present (``prefilter_environment(..., detail=True)``).
     """
     b = tables.brdf
+    residual_samples = _resolve_residual_samples(residual_samples, b, env.light_dirs.shape[0], lookup)
     _check_gbuffer(normal, view, tangent, mask, need_tangent=not b.isotropic, units=False)
     out_dtype = normal.dtype
     dtype = out_dtype if out_dtype in (torch.float32, torch.float64) else torch.float32
@@ -643,13 +647,19 @@ class SphericalIFD(StatefulModule):
     backend : {"auto", "torch", "numba"}
         ``"torch"``: differentiable ``grid_sample`` path (any device). ``"numba"``: fused CPU kernel
         (no autograd; table lookups only). ``"auto"`` takes the kernel on CPU when no gradient is needed.
-    residual_samples : int
+    residual_samples : int or "auto"
         Directions per pixel of the residual detail correction (:mod:`torch_ifd.sphere.residual`):
         what ``order`` bands miss of the residual map, sampled along the GGX lobe (0: off). It
         removes most of the error of glossy lobes at grazing views and of maps with fine detail
         (measured, GGX 0.3, order 12, 256 lights, forest 128x256: 3.2% -> 0.6% with 96 samples, rims
-        12% -> 1%), deterministic (the same directions for every pixel, no noise). Needs a GGX or
-        AnisotropicGGX lobe (alone or summed with smooth lobes) and a map given to :meth:`prefilter`.
+        12% -> 1%, at about 1.2x the shading time), deterministic (the same directions for every
+        pixel, no noise). Needs a GGX or AnisotropicGGX lobe (alone or summed with smooth lobes) and a
+        map given to :meth:`prefilter` (maps given to :meth:`prefilter_sh` have no residual).
+        ``"auto"`` (default): :data:`~torch_ifd.sphere.residual.AUTO_RESIDUAL_SAMPLES` directions
+        (96 for GGX, 128 for AnisotropicGGX) when the BRDF has such a lobe, ``lights > 0`` and
+        ``lookup="table"``; otherwise 0, so Lambert, Phong, MERL, ``lights=0`` (plain IFD, whose residual
+        still holds the bright sources) and ``lookup="sh"`` shade as without the correction. The
+        attribute holds the resolved count.
 
     Examples
     --------
@@ -693,7 +703,7 @@ class SphericalIFD(StatefulModule):
         slice_nodes: Optional[int] = None,
         light_block: Union[int, str] = "auto",
         interpolation: str = "quadratic",
-        residual_samples: int = 0,
+        residual_samples: Union[int, str] = "auto",
     ):
         super().__init__()
         opts = _check_options(brdf, order, lights, view_samples=view_samples, azimuth_samples=azimuth_samples,
@@ -792,7 +802,7 @@ class SphericalIFD(StatefulModule):
 _DEFAULTS = dict(view_samples=64, azimuth_samples=16, param_samples=16, table_scale=None, lookup="table",
                  interpolation="quadratic",
                  chunk=16384, backend="auto", param_range=None, slice_nodes=None, light_block="auto",
-                 residual_samples=0)
+                 residual_samples="auto")
 
 
 def _check_options(brdf: BRDF, order: int, lights: int, **opts) -> dict:
@@ -808,14 +818,12 @@ def _check_options(brdf: BRDF, order: int, lights: int, **opts) -> dict:
     if o["interpolation"] not in INTERPOLATIONS:
         raise ValueError(f"interpolation must be one of {INTERPOLATIONS}, got {o['interpolation']!r}")
     block = o["light_block"] if o["light_block"] == "auto" else check_int(o["light_block"], "light_block", minimum=1)
-    samples = check_int(o["residual_samples"], "residual_samples", minimum=0)
-    if samples and not supports_detail(brdf):
-        raise ValueError(f"residual_samples > 0 needs a GGX or AnisotropicGGX lobe (alone or in a sum with smooth "
-                         f"lobes), got {brdf!r}; pass residual_samples=0")
+    lights = check_int(lights, "lights", minimum=0)
+    samples = _resolve_residual_samples(o["residual_samples"], brdf, lights, o["lookup"])
     return dict(
         brdf=brdf,
         order=check_int(order, "order", minimum=1, maximum=MAX_IFD_ORDER),
-        lights=check_int(lights, "lights", minimum=0),
+        lights=lights,
         view_samples=check_int(o["view_samples"], "view_samples", minimum=2),
         azimuth_samples=check_int(o["azimuth_samples"], "azimuth_samples", minimum=2),
         param_samples=check_int(o["param_samples"], "param_samples", minimum=2),
@@ -830,6 +838,25 @@ def _check_options(brdf: BRDF, order: int, lights: int, **opts) -> dict:
         slice_nodes=None if o["slice_nodes"] is None else check_int(o["slice_nodes"], "slice_nodes", minimum=4),
         residual_samples=samples,
     )
+
+
+def _resolve_residual_samples(residual_samples, brdf: BRDF, lights: int, lookup: str) -> int:
+    """The directions per pixel of the detail correction that ``residual_samples`` asks for.
+
+    ``"auto"``: :func:`~.residual.auto_residual_samples` of the BRDF where the correction applies and
+    pays: a GGX-type lobe, ``lights > 0`` (without lights the residual keeps the map's bright sources,
+    whose few samples would be noisy, and ``lights=0`` is plain band-limited IFD) and table lookups
+    (``lookup="sh"`` is the exact band-limited check path). Otherwise 0.
+    """
+    if isinstance(residual_samples, str):
+        if residual_samples != "auto":
+            raise ValueError(f"residual_samples must be 'auto' or an int >= 0, got {residual_samples!r}")
+        return auto_residual_samples(brdf) if lights > 0 and lookup == "table" else 0
+    samples = check_int(residual_samples, "residual_samples", minimum=0)
+    if samples and not supports_detail(brdf):
+        raise ValueError(f"residual_samples > 0 needs a GGX or AnisotropicGGX lobe (alone or in a sum with smooth "
+                         f"lobes), got {brdf!r}; pass residual_samples=0")
+    return samples
 
 
 def _check_param_range_arg(param_range, brdf: BRDF) -> Tuple[float, float]:
