@@ -139,9 +139,13 @@ def test_auto_samples_where_the_correction_applies():
     def samples(brdf, **kw):
         return SphericalIFD(brdf, 3, **{"lights": 4, **SMALL, **kw}).residual_samples
 
-    assert samples(GGX(0.3)) == AUTO_RESIDUAL_SAMPLES["GGX"] > 0
-    assert samples(AnisotropicGGX(0.2, 0.5)) == AUTO_RESIDUAL_SAMPLES["AnisotropicGGX"] > 0
-    assert samples(Lambert(0.5) + GGX(0.3)) == AUTO_RESIDUAL_SAMPLES["GGX"]  # the GGX lobe is sampled
+    count, wide = AUTO_RESIDUAL_SAMPLES["GGX"]
+    assert count > 0 and samples(GGX(wide)) == samples(GGX(2 * wide)) == count
+    assert samples(GGX(wide / 2)) == samples(GGX(wide / 4)) == 2 * count  # sharper: more, up to twice
+    assert samples(GGX(wide / 1.5)) == 16 * round(count * 1.5 / 16)
+    count, wide = AUTO_RESIDUAL_SAMPLES["AnisotropicGGX"]
+    assert samples(AnisotropicGGX(wide, 2 * wide)) == samples(AnisotropicGGX(3 * wide, wide)) == count > 0
+    assert samples(Lambert(0.5) + GGX(0.6)) == samples(GGX(0.6))  # the GGX lobe is sampled
     # no GGX-type lobe (or two: none to sample), no lights, or the exact lookups: off
     for brdf in (Lambert(), Phong(20), GGX(0.3) + GGX(0.5)):
         assert samples(brdf) == 0

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .._backends import to_numpy
+from .._backends import balanced, to_numpy
 from .brdf import BRDF, GGX, AnisotropicGGX, SumBRDF, _rgb3
 from .envmap import downsample_envmap, envmap_solid_angles, sh_synthesize
 
@@ -39,11 +39,13 @@ __all__ = ["ResidualDetail", "residual_detail", "detail_correction", "detail_cor
            "auto_residual_samples", "AUTO_RESIDUAL_SAMPLES"]
 
 #: Directions per pixel that ``SphericalIFD(residual_samples="auto")`` takes, by the type of the sampled
-#: lobe (``benchmarks/bench_sphere.py``, section ``rims``: GGX 0.3 and anisotropic GGX (0.2, 0.5) at
-#: order 12 with 256 lights on the five shipped maps). The anisotropic lobe is stretched along one
-#: axis, so the same lattice covers it more sparsely: it takes more directions for the same error.
-AUTO_RESIDUAL_SAMPLES = {"GGX": 96, "AnisotropicGGX": 128}
-
+#: lobe: ``(count, alpha)``, the count for lobes at least as wide as ``alpha`` (GGX ``alpha``; the
+#: smaller of anisotropic GGX's two), scaled by ``alpha / lobe alpha`` up to twice for sharper ones
+#: (:func:`auto_residual_samples`). Measured (``benchmarks/bench_sphere.py``, section ``rims``; order
+#: 12, 256 lights, the five shipped maps): GGX 0.3 with 96 and GGX 0.15 with 192 directions, and
+#: anisotropic GGX (0.2, 0.5) with 128, whose lobe is stretched along one axis so that the same
+#: lattice covers it more sparsely.
+AUTO_RESIDUAL_SAMPLES = {"GGX": (96, 0.3), "AnisotropicGGX": (128, 0.2)}
 
 @dataclass
 class ResidualDetail:
@@ -100,12 +102,24 @@ def supports_detail(brdf: BRDF) -> bool:
 
 
 def auto_residual_samples(brdf: BRDF) -> int:
-    """The ``residual_samples`` that ``"auto"`` gives ``brdf`` when the correction applies
-    (:data:`AUTO_RESIDUAL_SAMPLES` of its GGX-type lobe; 0 without one, see :func:`supports_detail`)."""
+    """The ``residual_samples`` that ``"auto"`` gives ``brdf`` when the correction applies: from
+    :data:`AUTO_RESIDUAL_SAMPLES` and the width of its GGX-type lobe (0 without one, see
+    :func:`supports_detail`).
+
+    >>> from torch_ifd.sphere import GGX, AnisotropicGGX, Lambert
+    >>> auto_residual_samples(GGX(0.3)), auto_residual_samples(GGX(0.15)), auto_residual_samples(GGX(0.6))
+    (96, 192, 96)
+    >>> auto_residual_samples(AnisotropicGGX(0.2, 0.5)), auto_residual_samples(Lambert())
+    (128, 0)
+    """
     lobe = _glossy_lobe(brdf)
     if lobe is None:
         return 0
-    return AUTO_RESIDUAL_SAMPLES["AnisotropicGGX" if isinstance(lobe, AnisotropicGGX) else "GGX"]
+    aniso = isinstance(lobe, AnisotropicGGX)
+    count, wide = AUTO_RESIDUAL_SAMPLES["AnisotropicGGX" if aniso else "GGX"]
+    alpha = min(lobe.alpha_u, lobe.alpha_v) if aniso else lobe.alpha
+    # sharper lobes: more directions (the band-limited part resolves less of them), in steps of 16
+    return 16 * round(count * min(max(wide / alpha, 1.0), 2.0) / 16)
 
 
 def _glossy_lobe(brdf: BRDF) -> Optional[BRDF]:
@@ -245,7 +259,8 @@ def detail_correction_fused(detail: ResidualDetail, brdf: BRDF, samples: int, n:
     u1, u2 = _lattice(samples, torch.float64, "cpu")
     d1, d2 = lattice_disc(u1.numpy(), u2.numpy())
     out = np.zeros((nn_.shape[0], 3), dtype=f64)
-    detail_kernel(nn_, vv, tt, t is not None, to_numpy(ax[:, 0], f64), to_numpy(ay[:, 0], f64),
-                  np.asarray(_rgb3(lobe.f0), dtype=f64), d1, d2, detail.atlas_numpy(),
-                  np.asarray(detail.heights, dtype=np.int64), np.asarray(detail.row0, dtype=np.int64), out)
+    with balanced(nn_.shape[0]):  # dynamic chunks: a thread slowed by other load does not hold up the loop
+        detail_kernel(nn_, vv, tt, t is not None, to_numpy(ax[:, 0], f64), to_numpy(ay[:, 0], f64),
+                      np.asarray(_rgb3(lobe.f0), dtype=f64), d1, d2, detail.atlas_numpy(),
+                      np.asarray(detail.heights, dtype=np.int64), np.asarray(detail.row0, dtype=np.int64), out)
     return torch.from_numpy(out)
