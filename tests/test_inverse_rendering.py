@@ -69,7 +69,9 @@ def test_equals_spherical_ifd_at_the_nodes(scene):
         want = exact(g["normal"], g["view"], mask=g["mask"])
         got = shader(e.sh, e.light_dirs, e.light_power, alpha)
         assert torch.allclose(got, want, rtol=1e-9, atol=1e-9 * float(want.abs().max()))
-        table = SphericalIFD(GGX(alpha, 0.9), 4, lights=3, light_block=1, view_samples=12).prefilter(env)
+        # the transfer is band-limited IFD: compared with SphericalIFD without the residual correction
+        table = SphericalIFD(GGX(alpha, 0.9), 4, lights=3, light_block=1, view_samples=12,
+                             residual_samples=0).prefilter(env)
         assert float((got - table(g["normal"], g["view"], mask=g["mask"])).norm() / want.norm()) < 1e-3
 
 
@@ -77,7 +79,7 @@ def test_between_nodes_close_to_spherical_ifd_and_to_quadrature(scene):
     env, g = scene
     shader = FixedGeometryShader(GGX(0.4, 0.9), g["normal"], g["view"], mask=g["mask"], order=6,
                                  param_range=(0.3, 0.5), param_nodes=3, view_samples=16)
-    ifd = SphericalIFD(GGX(0.35, 0.9), 6, lights=1, light_block=1, view_samples=16).prefilter(env)
+    ifd = SphericalIFD(GGX(0.35, 0.9), 6, lights=1, light_block=1, view_samples=16, residual_samples=0).prefilter(env)
     e = ifd.environment
     got = shader(e.sh, e.light_dirs, e.light_power, 0.35)
     exact = shade_reference(env, g["normal"], g["view"], GGX(0.35, 0.9), mask=g["mask"])

@@ -20,6 +20,12 @@ light directions the SH coefficients and the light powers are the solution of a 
 problem (the last one constrained so that the map is non-negative and the lights emit): variable
 projection (Golub and Pereyra 1973). Only the parameter and the light directions are searched, by a
 greedy placement of the lights, a 1-D search of the parameter and L-BFGS-B on both.
+
+The model is band-limited IFD plus lights, without ``SphericalIFD``'s residual detail correction
+(``residual_samples``, :mod:`.residual`): that correction samples what the bands miss of a given
+map, and the fitted lighting (SH coefficients up to the order, plus point lights) has nothing
+beyond its bands, so the correction of its map is zero; detail of the true map beyond the order
+is what the extra lights capture.
 """
 from __future__ import annotations
 
@@ -91,7 +97,7 @@ class FixedGeometryShader(torch.nn.Module):
     -----
     At a node the result equals ``SphericalIFD(brdf with that parameter, lookup="sh")`` shading
     :class:`~torch_ifd.sphere.PrefilteredEnvironment` ``(sh, light_dirs, light_power)``, and the
-    default table lookups of ``SphericalIFD`` to their interpolation error (about 1e-4); between
+    table lookups of ``SphericalIFD(..., residual_samples=0)`` to their interpolation error (about 1e-4); between
     nodes the SH part is interpolated linearly in the table coordinate of the parameter, as
     ``SphericalIFD``'s parameter table does, and the lights are exact. Building costs one weight
     table (cached on disk like ``SphericalIFD``'s) and ``O(P N^3)`` operations per node; the transfer
