@@ -177,6 +177,10 @@ def test_unreadable_image_fails_but_others_are_processed(tmp_path, capsys):
         (["shade", "courtyard"], ["-o/--output"]),
         (["shade", "courtyard", "-o", "{d}/s.png", "--brdf", "velvet"], ["--brdf", "velvet"]),
         (["shade", "courtyard", "-o", "{d}/s.png", "--order", "0"], ["--order"]),
+        (["shade", "courtyard", "-o", "{d}/s.png", "--residual-samples", "many"], ["--residual-samples", "'many'", "auto"]),
+        (["shade", "courtyard", "-o", "{d}/s.png", "--residual-samples", "-1"], ["--residual-samples", "[0, 4096]"]),
+        (["shade", "courtyard", "-o", "{d}/s.png", "--brdf", "lambert", "--residual-samples", "8"],
+         ["--residual-samples 8", "--brdf lambert"]),
         (["shade", "courtyard", "-o", "{d}/s.gif"], ["must end in .png"]),
         (["shade", "courtyard", "-o", "{d}/in.png"], ["exists", "--overwrite"]),
     ],
@@ -233,6 +237,25 @@ def test_shade_renders_a_sphere(tmp_path, capsys):
     code, _, err = _run(capsys, "shade", tmp_path / "bad.exr", "-o", tmp_path / "b.png")
     assert code == 1
     _one_line_error(err, "cannot read environment map")
+
+
+def test_shade_residual_samples_reach_the_shader(tmp_path, capsys):
+    from torch_ifd.sphere import GGX, SphericalIFD, load_bundled_envmap, sphere_gbuffer
+
+    # a GGX sphere by default ("auto") and with the correction off: each as SphericalIFD renders it
+    args = ("shade", "forest", "--brdf", "ggx", "--order", "4", "--lights", "8", "--size", "12")
+    env = load_bundled_envmap("forest").to(torch.float32)
+    g = sphere_gbuffer(12, eye=(0.0, -1.0, 0.0), dtype=torch.float32)
+    got = {}
+    for flag in ("auto", "0"):
+        out = tmp_path / f"s{flag}.tif"
+        code, _, err = _run(capsys, *args, "-o", out, *(("--residual-samples", flag) if flag != "auto" else ()))
+        assert code == 0, err
+        got[flag] = read_image(out)[0][:, :3]
+        want = SphericalIFD(GGX(0.3, 0.04), 4, 8, residual_samples=0 if flag == "0" else "auto").prefilter(env)
+        want = want(g["normal"], g["view"], g["tangent"], mask=g["mask"]).clamp_min(0)
+        assert torch.allclose(got[flag], want, rtol=1e-4, atol=1e-5), flag
+    assert not torch.allclose(got["auto"], got["0"], rtol=1e-3)
 
 
 def test_help_version_and_module_entry_point(capsys):

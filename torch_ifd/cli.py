@@ -189,6 +189,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--order", type=_number(int, 1, 32), default=12, help="number of SH bands N in [1, 32] (default 12)")
     s.add_argument("--lights", type=_number(int, 0, 65536), default=256,
                    help="brightest texels shaded exactly as point lights, in [0, 65536]; 0 = plain IFD (default 256)")
+    s.add_argument("--residual-samples", type=_auto_or(_number(int, 0, 4096)), default="auto", metavar="{auto,S}",
+                   help="directions per pixel that correct what the SH bands miss of a GGX lobe (grazing views, "
+                        "fine map detail), an integer in [0, 4096] or auto: 96 for --alpha >= 0.3, more for sharper "
+                        "lobes, 0 with --lights 0 (default auto); 0 turns it off")
     s.add_argument("--size", type=_number(int, 1, 8192), default=None,
                    help="output width and height of the sphere in [1, 8192] pixels (default 256)")
     s.add_argument("--normals", metavar="NORMAL_MAP",
@@ -744,6 +748,20 @@ def _cmd_denoise_ranks(args, world) -> int:
 # ------------------------------------------------------------------------------------------------
 
 
+def _auto_or(parse):
+    """An argparse type: the word ``auto`` or what ``parse`` accepts."""
+
+    def parse_or_auto(text: str):
+        if text == "auto":
+            return text
+        try:
+            return parse(text)
+        except argparse.ArgumentTypeError as e:
+            raise argparse.ArgumentTypeError(f"{e} or 'auto'") from None
+
+    return parse_or_auto
+
+
 def _make_brdf(sphere, args):
     if args.brdf == "ggx":
         return sphere.GGX(alpha=args.alpha, f0=args.f0)
@@ -792,6 +810,9 @@ def _cmd_shade(args) -> int:
     from . import sphere
 
     device = args.device or torch.device("cpu")
+    if args.residual_samples not in ("auto", 0) and args.brdf not in ("ggx", "plastic"):
+        raise CLIError(f"--residual-samples {args.residual_samples} needs a GGX lobe (--brdf ggx or plastic), got "
+                       f"--brdf {args.brdf}; leave it at auto or 0")
     maps = _load_normal_maps(args) if args.normals else None  # sizes checked before the map is read
     try:
         with _notes():
@@ -805,7 +826,8 @@ def _cmd_shade(args) -> int:
     brdf = _make_brdf(sphere, args)
     t0 = time.perf_counter()
     with torch.no_grad():
-        shader = sphere.SphericalIFD(brdf, order=args.order, lights=args.lights).to(device)
+        shader = sphere.SphericalIFD(brdf, order=args.order, lights=args.lights,
+                                     residual_samples=args.residual_samples).to(device)
         shader.prefilter(env.to(device=device, dtype=torch.float32))
         g = sphere.sphere_gbuffer(args.size, eye=(0.0, -1.0, 0.0), dtype=torch.float32)
         inside = g["mask"].to(device)
@@ -924,16 +946,17 @@ def _relight_normal_map(args, env, maps, out: Path, device) -> int:
         diffuse_albedo = diffuse_albedo if args.albedo is None else args.albedo
         if args.brdf in ("ggx", "plastic"):
             if alpha is None:
-                specular = shade(sphere.GGX(alpha=args.alpha, f0=args.f0))
+                specular = shade(sphere.GGX(alpha=args.alpha, f0=args.f0), residual_samples=args.residual_samples)
             else:
                 lo, hi = float(alpha.min()), float(alpha.max())
                 if hi - lo < 1e-6 * hi:  # a constant map: one alpha, no parameter table
-                    specular = shade(sphere.GGX(alpha=lo, f0=args.f0))
+                    specular = shade(sphere.GGX(alpha=lo, f0=args.f0), residual_samples=args.residual_samples)
                 else:  # tabulate only the range the map uses, about one node per 15% of alpha
                     nodes = min(16, max(2, math.ceil(math.log(hi / lo) / math.log(1.15)) + 1))
                     specular = shade(sphere.GGX(alpha=math.sqrt(lo * hi), f0=args.f0),
                                      params={"alpha": alpha.to(device=device, dtype=torch.float32)},
-                                     param_range=(lo, hi), param_samples=nodes)
+                                     param_range=(lo, hi), param_samples=nodes,
+                                     residual_samples=args.residual_samples)
             if args.brdf == "plastic":
                 diffuse = shade(sphere.Lambert(albedo=1.0))
                 radiance = specular + diffuse * (diffuse_albedo if albedo is None else albedo)
