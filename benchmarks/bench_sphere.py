@@ -26,8 +26,8 @@ Sections (all printed side by side in one run):
   (256x256 float32 G-buffer): Lambert order 8, GGX 0.3 order 12 and 16, anisotropic GGX (0.2, 0.5)
   order 12, all with lights=256.
 * ``rims``: the residual detail correction (``residual_samples``, :mod:`torch_ifd.sphere.residual`)
-  per shipped map (128x256): GGX 0.3 at orders 12 and 16 and anisotropic GGX (0.2, 0.5) at order 12,
-  lights=256, for 0-192 samples (light clusters of the default size, and of 4 texels for comparison);
+  per shipped map (128x256): GGX 0.3 and 0.15 and anisotropic GGX (0.2, 0.5) at order 12,
+  lights=256, for 0-192 samples and the default ``"auto"`` (the count it resolves to is printed);
   relative RMSE vs quadrature on a 24x24 sphere (all / rims n.v<0.2 / rest), and the shading time
   of each option on a 256x256 float32 sphere (city map, interleaved min of 3, ratio to no samples).
 * ``splitsum``: equal-time comparison with a prefiltered radiance map looked up once along the
@@ -292,7 +292,9 @@ def section_lookups(size=512):
     gn, gv, m = gb["normal"], gb["view"], gb["mask"]
     npx = int(m.sum())
     for order, lights in ((8, 0), (12, 256)):
-        shaders = {i: SphericalIFD(GGX(0.3), order, lights, interpolation=i).prefilter(city) for i in INTERPOLATIONS}
+        # the band lookups only: without the residual detail correction that lights > 0 turns on by default
+        shaders = {i: SphericalIFD(GGX(0.3), order, lights, interpolation=i, residual_samples=0).prefilter(city)
+                   for i in INTERPOLATIONS}
         funcs = {i: (lambda s=s: s(gn, gv, mask=m)) for i, s in shaders.items()}
         if before is not None:
             funcs = {"before": lambda: _with_kernels(before, funcs["linear"]), **funcs}
@@ -352,46 +354,50 @@ def section_table(height=128, size=24, time_size=256, names=None):
                 print(f"{name:>10} {c:>20} {o:5d} {interp:>9} {e[0]:6.2f}% {e[1]:6.2f}% {e[2]:6.2f}% {times[interp]:7.3f}", flush=True)
 
 
-# light_block "auto" clusters 4x4 texels of a 128-row map for these lobes without samples, 2x2 with
-# them; the rows with block 4 show what the smaller clusters gain
-RIM_OPTIONS = [("GGX 0.3", 12, "auto", (0, 32, 64, 96, 128, 192)), ("GGX 0.3", 12, 4, (96,)),
-               ("GGX 0.3", 16, "auto", (0, 32, 64, 96)), ("aniso GGX (0.2,0.5)", 12, "auto", (0, 64, 96, 128))]
+# (BRDF, order, residual_samples) rows; "auto" is the default, resolved per BRDF (printed beside it).
+# Earlier runs (git history of docs/_static/bench_sphere_rims.txt) also covered order 16 and 4-texel
+# light clusters.
+RIM_OPTIONS = [("GGX 0.3", 12, (0, 64, "auto", 128, 192)), ("GGX 0.15", 12, (0, 96, "auto")),
+               ("aniso GGX (0.2,0.5)", 12, (0, 96, "auto", 160, 192))]
 
 
 def section_rims(height=128, size=24, time_size=256, names=None):
-    print(f"\n== rims: residual_samples per map ({height}x{2 * height}) and option, lights=256, rel RMSE vs quadrature "
-          f"on a {size}x{size} sphere (all / rims n.v<0.2 / rest); shading time on {time_size}x{time_size} float32, "
-          f"city, interleaved min of 3, torch threads={torch.get_num_threads()} ==")
-    brdfs = {"GGX 0.3": GGX(0.3), "aniso GGX (0.2,0.5)": AnisotropicGGX(0.2, 0.5)}
-    opts = [(c, o, blk, S) for c, o, blk, samples in RIM_OPTIONS for S in samples]
-    shaders = {k: SphericalIFD(brdfs[k[0]], k[1], 256, light_block=k[2], residual_samples=k[3]) for k in opts}
+    print(f"\n== rims: residual_samples per map ({height}x{2 * height}) and option, lights=256, light_block auto, "
+          f"rel RMSE vs quadrature on a {size}x{size} sphere (all / rims n.v<0.2 / rest); shading time on "
+          f"{time_size}x{time_size} float32, city, interleaved min of 3 per BRDF, ratio to residual_samples=0, "
+          f"torch threads={torch.get_num_threads()}, load average {_load()} ==")
+    brdfs = {"GGX 0.3": GGX(0.3), "GGX 0.15": GGX(0.15), "aniso GGX (0.2,0.5)": AnisotropicGGX(0.2, 0.5)}
+    opts = [(c, o, S) for c, o, samples in RIM_OPTIONS for S in samples]
+    shaders = {k: SphericalIFD(brdfs[k[0]], k[1], 256, residual_samples=k[2]) for k in opts}
     tg = sphere_gbuffer(time_size, dtype=torch.float32)
     city = load_bundled_envmap("city", height, torch.float32)
     times = {}
-    for c, o, blk, _ in RIM_OPTIONS:  # each row of options timed in interleaved rounds, against no samples
-        group = [k for k in opts if k[:3] == (c, o, blk)] + [(c, o, "auto", 0)]
-        pre = {k: SphericalIFD(brdfs[c], o, 256, light_block=k[2], residual_samples=k[3]).prefilter(city) for k in group}
+    for c, o, _ in RIM_OPTIONS:  # each BRDF's options timed in interleaved rounds, against no samples
+        pre = {k: SphericalIFD(brdfs[c], o, 256, residual_samples=k[2]).prefilter(city) for k in opts if k[:2] == (c, o)}
         times.update(_interleaved_min({k: (lambda s=s: s(tg["normal"], tg["view"], tg["tangent"], mask=tg["mask"]))
                                        for k, s in pre.items()}, 3))
     gb = sphere_gbuffer(size)
     n, v, t, m = gb["normal"], gb["view"], gb["tangent"], gb["mask"]
     nv = (n * v).sum(1, keepdim=True)
     rim, rest = m & (nv < 0.2), m & (nv >= 0.2)
-    print(f"{'map':>10} {'BRDF':>20} {'order':>5} {'block':>5} {'samples':>7} {'all':>7} {'rims':>7} {'rest':>7} "
-          f"{'time s':>7} {'x time':>6}")
+    label = {k: (f"auto={shaders[k].residual_samples}" if k[2] == "auto" else str(k[2])) for k in opts}
+    print(f"{'map':>10} {'BRDF':>20} {'order':>5} {'samples':>8} {'all':>7} {'rims':>7} {'rest':>7} {'time s':>7} {'x time':>6}")
     worst = {}
     for name in names or bundled_envmap_names():
         env = load_bundled_envmap(name, height, torch.float64)
         refs = {c: shade_reference(env, n, v, b, t, mask=m) for c, b in brdfs.items()}
         for k in opts:
-            c, o, blk, S = k
+            c, o, S = k
             e = [rel_rmse(shaders[k].prefilter(env)(n, v, t, mask=m), refs[c], r) * 100 for r in (m, rim, rest)]
-            worst[k] = max(worst.get(k, 0.0), e[0])
-            print(f"{name:>10} {c:>20} {o:5d} {str(blk):>5} {S:7d} {e[0]:6.2f}% {e[1]:6.2f}% {e[2]:6.2f}% "
-                  f"{times[k]:7.3f} {times[k] / times[(c, o, 'auto', 0)]:6.2f}", flush=True)
-    print("worst over maps (all pixels):")
-    for (c, o, blk, S), e in worst.items():
-        print(f"  {c:>20} order {o:2d} block {str(blk):>4} samples {S:3d}: {e:.2f}%")
+            w = worst.setdefault(k, [0.0, 0.0])
+            w[0], w[1] = max(w[0], e[0]), max(w[1], e[1])
+            print(f"{name:>10} {c:>20} {o:5d} {label[k]:>8} {e[0]:6.2f}% {e[1]:6.2f}% {e[2]:6.2f}% "
+                  f"{times[k]:7.3f} {times[k] / times[(c, o, 0)]:6.2f}", flush=True)
+    print("worst over maps (all pixels / rims):")
+    for k, (e, er) in worst.items():
+        print(f"  {k[0]:>20} order {k[1]:2d} samples {label[k]:>8}: {e:.2f}% / {er:.2f}%  "
+              f"({times[k] / times[k[:2] + (0,)]:.2f}x time)")
+    print(f"load average after: {_load()}")
 
 
 def section_splitsum(size=512, acc_size=32, height=128):

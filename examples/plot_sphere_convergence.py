@@ -10,7 +10,9 @@ Two things show up. The diffuse lobe is smooth, so a handful of bands is enough 
 classic 9-coefficient irradiance of Ramamoorthi and Hanrahan). The glossy lobe needs more bands;
 the sun of the map is what rings most, which is why the bottom rows split the 64 brightest texels
 off as exact point lights (``lights=64``) and let IFD shade the smooth remainder: the ringing goes
-and the error drops by an order of magnitude at every N.
+and the error drops by an order of magnitude at every N. The panels show the bands alone
+(``residual_samples=0``): ``SphericalIFD``'s default also samples what the bands miss of a glossy
+lobe (``residual_samples="auto"``, see the theory page), which would hide how the bands converge.
 
 The relative RMSE against the ground truth is printed in each panel. Run::
 
@@ -62,7 +64,7 @@ def main():
         ref = refs[key]
         exposure = 1.0 / float(ref[m.expand_as(ref)].mean())
         for c, order in enumerate(orders):
-            out = SphericalIFD(brdf, order, lights).prefilter(env)(gb["normal"], gb["view"], mask=m)
+            out = SphericalIFD(brdf, order, lights, residual_samples=0).prefilter(env)(gb["normal"], gb["view"], mask=m)
             mm = m.expand_as(ref)
             err = float(((out - ref)[mm] ** 2).mean().sqrt() / (ref[mm] ** 2).mean().sqrt())
             axes[r, c].imshow(tonemap(out, exposure))
