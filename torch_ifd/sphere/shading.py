@@ -658,9 +658,9 @@ class SphericalIFD(StatefulModule):
         ``"auto"`` (default): when the BRDF has such a lobe, ``lights > 0`` and ``lookup="table"``,
         96 directions for GGX with ``alpha >= 0.3`` and 128 for AnisotropicGGX with both alphas
         ``>= 0.2``, more for sharper lobes, up to twice that
-        (:func:`~torch_ifd.sphere.residual.auto_residual_samples`); otherwise 0, so Lambert, Phong, MERL, ``lights=0`` (plain IFD, whose residual
-        still holds the bright sources) and ``lookup="sh"`` shade as without the correction. The
-        attribute holds the resolved count.
+        (:func:`~torch_ifd.sphere.residual.auto_residual_samples`); otherwise 0, so that Lambert,
+        Phong, MERL, ``lights=0`` (plain IFD, whose residual still holds the bright sources) and
+        ``lookup="sh"`` shade as without the correction. The attribute holds the resolved count.
 
     Examples
     --------
