@@ -69,11 +69,14 @@ def child_rss(n: int, maps_dtype: str, in_place: bool = False, max_memory=None) 
     t = time.perf_counter()
     out = ifd.ifd_filter2d(image, dec, angle, scale, out=image if in_place else None, max_memory=max_memory)
     wall = time.perf_counter() - t
+    peak = peak_rss_mib()
+    lo, hi = torch.aminmax(out)  # no temporaries (isfinite(out) would take 1.8 GB at 16384^2)
+    finite = bool(torch.isfinite(lo) & torch.isfinite(hi))
     data = sum(v.numel() * v.element_size() for v in {id(v): v for v in (image, angle, scale, out)}.values()) / 2**20
     print(json.dumps({"size": n, "maps_dtype": maps_dtype, "in_place": in_place, "max_memory": max_memory,
-                      "peak_rss_mib": peak_rss_mib(),
+                      "peak_rss_mib": peak,
                       "rss_before_call_mib": before, "inputs_and_output_mib": data, "wall_s": wall,
-                      "finite": bool(torch.isfinite(out).all())}))
+                      "finite": finite, "process_peak_rss_mib": peak_rss_mib()}))
 
 
 def ratio(n: int, repeats: int, max_memory: int) -> None:

@@ -852,7 +852,8 @@ def ifd_filter2d(
     saves the output's memory too: tiles are written as they are done, and the original values
     that later tiles' margins read are kept aside (a margin of rows across the image and one of
     columns beside the tile, beyond the inputs). A 16384² grayscale image with float32 angle and
-    scale maps (3 GiB of inputs) is filtered in place within 4 GiB.
+    scale maps (3 GiB of inputs) filters in place at a peak of 4.0 GiB with the default
+    ``max_memory``, or 3.6 GiB with ``max_memory=2**28`` (13% more CPU time: smaller tiles).
 
     Batches: samples whose scale maps span different ranges are filtered one by one, each on a
     scale space for its own range, so a sample's result does not depend on the rest of the batch.
