@@ -652,7 +652,7 @@ class SphericalIFD(StatefulModule):
         what ``order`` bands miss of the residual map, sampled along the GGX lobe (0: off). It
         removes most of the error of glossy lobes at grazing views and of maps with fine detail
         (measured, GGX 0.3, order 12, 256 lights, forest 128x256: 3.2% -> 0.6% with 96 samples, rims
-        12% -> 1%, at 2.0-2.4x the shading time of 0 samples), deterministic (the same directions for every
+        12% -> 1%, at 2.0-3.0x the shading time of 0 samples), deterministic (the same directions for every
         pixel, no noise). Needs a GGX or AnisotropicGGX lobe (alone or summed with smooth lobes) and a
         map given to :meth:`prefilter` (maps given to :meth:`prefilter_sh` have no residual).
         ``"auto"`` (default): when the BRDF has such a lobe, ``lights > 0`` and ``lookup="table"``,
