@@ -168,7 +168,7 @@ def check_scalar_or_map(
         if value.device != image.device:
             raise ValueError(f"{name} is on device {value.device} but the input is on {image.device}")
         check_finite(value, name)
-        if positive and not is_compiling() and value.numel() and float(value.min()) <= 0:  # no full-size mask
+        if positive and not is_compiling() and value.numel() and float(value.detach().min()) <= 0:  # no full-size mask
             raise ValueError(f"{name} must be > 0 everywhere, got minimum {float(value.min()):g}")
         return value.to(image.dtype)
     v = check_real(value, name, minimum=0.0 if positive else None, strict_minimum=positive)
