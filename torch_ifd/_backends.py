@@ -26,6 +26,7 @@ use the kernels at all, and ``"auto"`` then takes the torch path.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 from typing import Iterable, Optional, Tuple
 
@@ -51,6 +52,7 @@ __all__ = [
     "use_numba",
     "to_numpy",
     "balanced",
+    "tile_order",
 ]
 
 BACKENDS = ("auto", "torch", "numba")
@@ -168,6 +170,22 @@ def balanced(iterations: int):
     chunk = max(1, int(iterations) // (numba.get_num_threads() * CHUNKS_PER_THREAD))
     with numba.parallel_chunksize(chunk):
         yield
+
+
+@functools.lru_cache(maxsize=8)
+def _tile_order_cpu(H: int, W: int, tile: int) -> torch.Tensor:
+    Hp, Wp = -(-H // tile) * tile, -(-W // tile) * tile
+    idx = torch.arange(Hp * Wp).view(Hp // tile, tile, Wp // tile, tile).permute(0, 2, 1, 3).reshape(-1)
+    y, x = idx // Wp, idx % Wp
+    keep = (y < H) & (x < W)  # drop the padding of partial tiles
+    return (y * W + x)[keep]
+
+
+def tile_order(H: int, W: int, device=None, tile: int = 16) -> torch.Tensor:
+    """Permutation of the ``H * W`` row-major pixel indices that visits ``tile x tile`` blocks in
+    turn (row by row inside each): the order in which the kernels visit an image's pixels, so that
+    the texels of neighbouring pixels' lookups stay in cache."""
+    return _tile_order_cpu(H, W, tile).to(device)
 
 
 def to_numpy(t: torch.Tensor, dtype: np.dtype) -> np.ndarray:

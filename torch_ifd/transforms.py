@@ -26,7 +26,6 @@ not copied per worker either.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Optional, Tuple, Union
 
@@ -237,12 +236,6 @@ class PrefilteredLookup:
         if self.prefiltered.stack.device.type == "cpu":
             self.prefiltered.channels_last_numpy()
         return self
-
-    def __getstate__(self) -> dict:
-        state = dict(self.__dict__)
-        # the channels-last copy is a cache: a pickle carries the stack once and the receiver rebuilds it
-        state["prefiltered"] = dataclasses.replace(self.prefiltered, _channels_last=None)
-        return state
 
     def __call__(self, points: torch.Tensor, angle: Union[float, torch.Tensor] = 0.0,
                  scale: Optional[Union[float, torch.Tensor]] = None,

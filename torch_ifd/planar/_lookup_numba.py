@@ -44,6 +44,28 @@ if HAVE_NUMBA:
             p = period - p
         return p
 
+    @njit(inline="always")
+    def _term_cell(x, y, a, s_, dx, dy, z, W, H, J):
+        # the cell of a term's lookup: the offset (dx, dy) turned and scaled by (a, s_) =
+        # k (cos, sin) from pixel (x, y), reflected at the borders; slice coordinate z clamped
+        px = _reflect(x + a * dx - s_ * dy, W)
+        py = _reflect(y + s_ * dx + a * dy, H)
+        return _cell(px, py, min(max(z, 0.0), J - 1.0), W, H, J)
+
+    @njit(inline="always")
+    def _corners(ix, iy, fx, fy, W, H):
+        # the far corner of a cell (itself on a one-pixel axis) and the bilinear weights
+        ix1 = ix + 1 if W > 1 else ix
+        iy1 = iy + 1 if H > 1 else iy
+        return ix1, iy1, (1.0 - fy) * (1.0 - fx), (1.0 - fy) * fx, fy * (1.0 - fx), fy * fx
+
+    @njit(inline="always")
+    def _member(pp, P):
+        # the two family members a fractional member index pp mixes, and the fraction
+        p0 = min(max(int(math.floor(pp)), 0), P - 1)
+        p1 = p0 + 1 if p0 + 1 < P else p0
+        return p0, p1, min(max(pp - p0, 0.0), 1.0)
+
     @njit(inline="always", fastmath=True)
     def _bilinear(stack, b, iz, iy, ix, iy1, ix1, c, w00, w01, w10, w11):
         return (w00 * stack[b, iz, iy, ix, c] + w01 * stack[b, iz, iy, ix1, c]
@@ -112,18 +134,7 @@ if HAVE_NUMBA:
             a = ax[b, n]
             s_ = ay[b, n]
             zshift = zs[b, n]
-            pp = param[b, n]
-            p0 = int(math.floor(pp))
-            if p0 < 0:
-                p0 = 0
-            if p0 > P - 1:
-                p0 = P - 1
-            p1 = p0 + 1 if p0 + 1 < P else p0
-            tp = pp - p0
-            if tp < 0.0:
-                tp = 0.0
-            if tp > 1.0:
-                tp = 1.0
+            p0, p1, tp = _member(param[b, n], P)
             for c0 in range(0, C, 3):
                 nc = min(C - c0, 3)
                 acc0 = 0.0
@@ -131,16 +142,8 @@ if HAVE_NUMBA:
                 acc2 = 0.0
                 for i in range(S):
                     w = weights[p0, i] + tp * (weights[p1, i] - weights[p0, i])
-                    dx = term_ox[i]
-                    dy = term_oy[i]
-                    px = _reflect(x0c + a * dx - s_ * dy, W)
-                    py = _reflect(y0c + s_ * dx + a * dy, H)
-                    z = term_z[i] + zshift
-                    if z < 0.0:
-                        z = 0.0
-                    if z > J - 1:
-                        z = J - 1.0
-                    ix, iy, iz, fx, fy, fz = _cell(px, py, z, W, H, J)
+                    ix, iy, iz, fx, fy, fz = _term_cell(x0c, y0c, a, s_, term_ox[i], term_oy[i], term_z[i] + zshift,
+                                                        W, H, J)
                     wz0 = w * (1.0 - fz)
                     wz1 = w * fz
                     wz2 = 0.0
@@ -169,12 +172,7 @@ if HAVE_NUMBA:
                             wz1 = w * t
                     phx = fx * (1.0 - fx)
                     phy = fy * (1.0 - fy)
-                    ix1 = ix + 1 if W > 1 else ix
-                    iy1 = iy + 1 if H > 1 else iy
-                    w00 = (1.0 - fy) * (1.0 - fx)
-                    w01 = (1.0 - fy) * fx
-                    w10 = fy * (1.0 - fx)
-                    w11 = fy * fx
+                    ix1, iy1, w00, w01, w10, w11 = _corners(ix, iy, fx, fy, W, H)
                     acc0 += _mixed_texel(stack, b, iz, iy, ix, iy1, ix1, c0, C, w00, w01, w10, w11, phx, phy,
                                          quadratic, wz0, wz1, wz2)
                     if nc > 1:
@@ -296,33 +294,20 @@ if HAVE_NUMBA:
                     s_ = ay[min(b, ay.shape[0] - 1), min(y, ay.shape[1] - 1), min(x, ay.shape[2] - 1)]
                     zshift = zs[min(b, zs.shape[0] - 1), min(y, zs.shape[1] - 1), min(x, zs.shape[2] - 1)]
                     pp = param[min(b, param.shape[0] - 1), min(y, param.shape[1] - 1), min(x, param.shape[2] - 1)]
-                    p0 = min(max(int(math.floor(pp)), 0), P - 1)
-                    p1 = p0 + 1 if p0 + 1 < P else p0
-                    tp = min(max(pp - p0, 0.0), 1.0)
+                    p0, p1, tp = _member(pp, P)
                     acc0 = 0.0
                     acc1 = 0.0
                     for i in range(S):
                         wt = weights[p0, i] + tp * (weights[p1, i] - weights[p0, i])
-                        dx = term_ox[i]
-                        dy = term_oy[i]
-                        px = _reflect(ox + x + a * dx - s_ * dy, W)
-                        py = _reflect(oy + y + s_ * dx + a * dy, H)
-                        z = min(max(term_z[i] + zshift, 0.0), J - 1.0)
-                        ix, iy, iz, fx, fy, fz = _cell(px, py, z, W, H, J)
-                        ix1 = ix + 1 if W > 1 else ix
-                        iy1 = iy + 1 if H > 1 else iy
-                        w00 = (1.0 - fy) * (1.0 - fx)
-                        w01 = (1.0 - fy) * fx
-                        w10 = fy * (1.0 - fx)
-                        w11 = fy * fx
+                        ix, iy, iz, fx, fy, fz = _term_cell(ox + x, oy + y, a, s_, term_ox[i], term_oy[i],
+                                                            term_z[i] + zshift, W, H, J)
+                        ix1, iy1, w00, w01, w10, w11 = _corners(ix, iy, fx, fy, W, H)
                         for slice_, wz in ((iz, wt * (1.0 - fz)), (iz + 1 if J > 1 else iz, wt * fz)):
                             if wz == 0.0:  # a constant scale reads exact levels: the upper slice is skipped
                                 continue
-                            acc0 += wz * (w00 * stack[b, slice_, iy, ix, 0] + w01 * stack[b, slice_, iy, ix1, 0]
-                                          + w10 * stack[b, slice_, iy1, ix, 0] + w11 * stack[b, slice_, iy1, ix1, 0])
+                            acc0 += wz * _bilinear(stack, b, slice_, iy, ix, iy1, ix1, 0, w00, w01, w10, w11)
                             if two:
-                                acc1 += wz * (w00 * stack[b, slice_, iy, ix, 1] + w01 * stack[b, slice_, iy, ix1, 1]
-                                              + w10 * stack[b, slice_, iy1, ix, 1] + w11 * stack[b, slice_, iy1, ix1, 1])
+                                acc1 += wz * _bilinear(stack, b, slice_, iy, ix, iy1, ix1, 1, w00, w01, w10, w11)
                     out[b, 0, y, x] = acc0
                     if two:
                         out[b, 1, y, x] = acc1

@@ -50,7 +50,6 @@ the outermost pixel centres, for any reach (images smaller than the filter work)
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from dataclasses import dataclass
 from typing import List, Optional, Tuple, Union
@@ -59,7 +58,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .._backends import check_backend, is_compiling, needs_autograd, to_numpy, use_numba
+from .._backends import check_backend, is_compiling, needs_autograd, tile_order, to_numpy, use_numba
 from .._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor, shares_memory
 from .._state import StatefulModule, apply_to_container
 from ._lookup_numba import gather_image, gather_points, shift_accumulate
@@ -238,13 +237,17 @@ class PrefilteredStack:
     def nbytes(self) -> int:
         return self.stack.numel() * self.stack.element_size()
 
+    #: fields that cache copies of the stack (derived from it, rebuilt on first use)
+    _CACHES = ("_channels_last", "_quadratic_channels_last")
+
+    def with_stack(self, stack: torch.Tensor, **changes) -> "PrefilteredStack":
+        """A copy holding ``stack`` (and the other ``changes``), without the caches of the old stack."""
+        return dataclasses.replace(self, stack=stack, **dict.fromkeys(self._CACHES), **changes)
+
     def __getstate__(self):
-        # the numpy view of the stack is a cache: pickling it (torch.save, deepcopy, DataLoader
+        # the numpy copies of the stack are caches: pickling them (torch.save, deepcopy, DataLoader
         # workers started by spawn) would write a second copy of the stack
-        state = dict(self.__dict__)
-        state["_channels_last"] = None
-        state["_quadratic_channels_last"] = None
-        return state
+        return {**self.__dict__, **dict.fromkeys(self._CACHES)}
 
 
 def _scale_range(scale: ScalarOrMap) -> Tuple[float, float]:
@@ -512,20 +515,6 @@ def _torch_gather(
     return out
 
 
-@functools.lru_cache(maxsize=8)
-def _tile_order_cpu(H: int, W: int, tile: int) -> torch.Tensor:
-    Hp, Wp = -(-H // tile) * tile, -(-W // tile) * tile
-    idx = torch.arange(Hp * Wp).view(Hp // tile, tile, Wp // tile, tile).permute(0, 2, 1, 3).reshape(-1)
-    y, x = idx // Wp, idx % Wp
-    keep = (y < H) & (x < W)  # drop the padding of partial tiles
-    return (y * W + x)[keep]
-
-
-def _tile_order(H: int, W: int, device, tile: int = 16) -> torch.Tensor:
-    """Permutation of the ``H * W`` row-major pixel indices that visits ``tile x tile`` blocks in turn."""
-    return _tile_order_cpu(H, W, tile).to(device)
-
-
 def _term_tables(offsets, term_z, weights, npdt) -> list:
     """The kernels' per-term tables: offsets x, y, slice coordinates, member weights (P, s)."""
     return [to_numpy(t, npdt) for t in (offsets[:, 0], offsets[:, 1], term_z, weights.reshape(-1, weights.shape[-1]))]
@@ -626,7 +615,7 @@ def _lookup(pre: PrefilteredStack, cx, cy, angle, scale, param, terms, backend: 
     # visit pixels in 16 x 16 tiles: the texels of a tile's lookups then stay in L2, where a
     # row-major sweep streams every term's source rows again (measured 1.2x-1.4x faster, most
     # for wide filters whose terms read rows far apart)
-    perm = _tile_order(*tile_hw, stack.device)
+    perm = tile_order(*tile_hw, stack.device)
     sel = [t[:, perm] for t in (cx, cy, ax, ay, zs)] + [None if pmap is None else pmap[:, perm]]
     vals = _numba_gather(pre, *sel, wts, offsets, term_z, quadratic, variances)
     out = torch.empty_like(vals)
@@ -638,7 +627,7 @@ def _compute_stack(pre: PrefilteredStack) -> PrefilteredStack:
     """``pre`` with a float32 stack when it holds half/bfloat16 values (cast per call)."""
     if pre.stack.dtype in _COMPUTE_DTYPES:
         return pre
-    return dataclasses.replace(pre, stack=pre.stack.float(), _channels_last=None, _quadratic_channels_last=None)
+    return pre.with_stack(pre.stack.float())
 
 
 def _output(out: torch.Tensor, pre: PrefilteredStack) -> torch.Tensor:
@@ -1138,10 +1127,9 @@ class IFDFilter2d(StatefulModule):
         elif dataclasses.is_dataclass(dec):
             self.decomposition = apply_to_container(dec, fn, keep_dtype=True)
         if self._pre is not None and self.prefiltered_stack is not None:
-            rest = apply_to_container(dataclasses.replace(self._pre, stack=self.prefiltered_stack[:0]), fn, keep_dtype=True)
+            rest = apply_to_container(self._pre.with_stack(self.prefiltered_stack[:0]), fn, keep_dtype=True)
             out_dtype = None if self.prefiltered_stack.dtype in _COMPUTE_DTYPES else self.prefiltered_stack.dtype
-            self._pre = dataclasses.replace(rest, stack=self.prefiltered_stack, _channels_last=None, _quadratic_channels_last=None,
-                                            output_dtype=out_dtype)
+            self._pre = rest.with_stack(self.prefiltered_stack, output_dtype=out_dtype)
         return self
 
     def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs):
@@ -1197,7 +1185,7 @@ class IFDFilter2d(StatefulModule):
         if self._pre is None or self.prefiltered_stack is None:
             raise RuntimeError("call layer.prefilter(image) before layer.filter(...) or layer.sample(...)")
         if self._pre.stack is not self.prefiltered_stack:  # the buffer was reassigned
-            self._pre = dataclasses.replace(self._pre, stack=self.prefiltered_stack, _channels_last=None, _quadratic_channels_last=None)
+            self._pre = self._pre.with_stack(self.prefiltered_stack)
         return self._pre
 
     def filter(self, angle: ScalarOrMap = 0.0, scale: ScalarOrMap = 1.0, param: Optional[ScalarOrMap] = None) -> torch.Tensor:

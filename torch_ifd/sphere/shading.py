@@ -29,7 +29,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .._backends import balanced, check_backend, is_compiling, to_numpy, use_numba
+from .._backends import balanced, check_backend, is_compiling, tile_order, to_numpy, use_numba
 from .._checks import check_finite, check_image, check_int, check_real, check_scalar_or_map
 from .._state import StatefulModule, apply_to_container
 from .brdf import BRDF
@@ -404,14 +404,8 @@ def _tile_order(B: int, H: int, W: int, device) -> torch.Tensor:
     at 512², order 8, where a scanline's lookups no longer fit the L2 cache). Per-pixel results do
     not depend on the order.
     """
-    T = PIXEL_TILE
-    if H <= T and W <= T:
-        return torch.arange(B * H * W, device=device)
-    hp, wp = -(-H // T) * T, -(-W // T) * T
-    grid = torch.full((B, hp, wp), -1, dtype=torch.long, device=device)
-    grid[:, :H, :W] = torch.arange(B * H * W, device=device).reshape(B, H, W)
-    order = grid.reshape(B, hp // T, T, wp // T, T).permute(0, 1, 3, 2, 4).flatten()
-    return order if (hp, wp) == (H, W) else order[order >= 0]
+    per_image = tile_order(H, W, device, PIXEL_TILE)
+    return (per_image + H * W * torch.arange(B, device=device)[:, None]).flatten()
 
 
 def _shade_chunks(env, tables, n, v, t, p, lookup: str, chunk: int) -> torch.Tensor:
