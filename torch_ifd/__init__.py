@@ -22,7 +22,9 @@ def _public_names() -> dict:
     from .sphere import SphericalIFD, read_envmap, spherical_ifd, write_envmap
     from .decomposition_cache import cached_decomposition
     from .derivatives import eigen2x2, gaussian_kernels1d, hessian, ifd_hessian, structure_tensor
-    from .smoothing import AnisotropicSmoothing, anisotropic_smooth, estimate_noise_sigma
+    from .smoothing import AnisotropicSmoothing, anisotropic_smooth
+    from .noise import NoiseModel, estimate_noise, estimate_noise_sigma
+    from . import noise
     from .denoising import Denoiser, denoise
     from . import distributed, transforms
     from .transforms import DenoiseTransform, IFDTransform, PrefilteredLookup
@@ -33,6 +35,7 @@ def _public_names() -> dict:
                  anisotropic_smooth=anisotropic_smooth, AnisotropicSmoothing=AnisotropicSmoothing,
                  denoise=denoise, Denoiser=Denoiser, derivatives=derivatives, structure_tensor=structure_tensor,
                  eigen2x2=eigen2x2, gaussian_kernels1d=gaussian_kernels1d, estimate_noise_sigma=estimate_noise_sigma,
+                 noise=noise, NoiseModel=NoiseModel, estimate_noise=estimate_noise,
                  cached_decomposition=cached_decomposition, transforms=transforms, distributed=distributed,
                  IFDTransform=IFDTransform, DenoiseTransform=DenoiseTransform, PrefilteredLookup=PrefilteredLookup)
     names["__all__"] = ["__version__", *names]

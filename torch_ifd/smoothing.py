@@ -27,6 +27,7 @@ from torch import nn
 from ._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor
 from ._separable import separable_filter
 from .decomposition_cache import FITTER_VERSIONS, PACKAGED_DECOMPOSITIONS, cached_decomposition, decomposition_file_name
+from .noise import estimate_noise_sigma, haar_diagonal  # noqa: F401 (re-exported: moved to torch_ifd.noise)
 from .derivatives import (eigen2x2, gaussian_average, gaussian_gradient, gaussian_kernels1d, hessian_decomposition_specs,
                           ifd_hessian, structure_tensor)
 
@@ -75,43 +76,6 @@ _GUIDANCE = ("structure", "hessian")
 #: widest along-edge sigma (pixels) anisotropic_smooth accepts: noise levels in the units of an
 #: image scaled far beyond [0, 1] would otherwise ask for filters of millions of pixels
 MAX_SIGMA_ALONG = 1e4
-
-
-# ------------------------------------------------------------------------------------------------
-# noise level
-# ------------------------------------------------------------------------------------------------
-def haar_diagonal(x: torch.Tensor) -> torch.Tensor:
-    """Finest diagonal (HH) orthonormal Haar coefficients of ``(..., 2h, 2w)``: ``(..., h, w)``."""
-    return 0.5 * (x[..., 0::2, 0::2] - x[..., 0::2, 1::2] - x[..., 1::2, 0::2] + x[..., 1::2, 1::2])
-
-
-def estimate_noise_sigma(image: torch.Tensor) -> torch.Tensor:
-    r"""Robust estimate of the standard deviation of additive white Gaussian noise.
-
-    Donoho's median absolute deviation of the finest diagonal (HH) Haar wavelet coefficients,
-    :math:`\hat\sigma = \operatorname{median}|HH| / 0.6745`, per channel, averaged over channels.
-
-    Parameters
-    ----------
-    image : Tensor
-        ``(B, C, H, W)`` floating image with ``H, W >= 2``.
-
-    Returns
-    -------
-    Tensor
-        ``(B,)`` noise sigma in the image's units.
-
-    References
-    ----------
-    D. L. Donoho, I. M. Johnstone, "Ideal spatial adaptation by wavelet shrinkage", Biometrika 81(3), 1994.
-    """
-    check_image(image, "image")
-    H, W = image.shape[-2:]
-    if H < 2 or W < 2:
-        raise ValueError(f"image must be at least 2x2 to estimate its noise, got {H}x{W}")
-    hh = haar_diagonal(image[..., : H // 2 * 2, : W // 2 * 2])
-    mad = hh.abs().flatten(2).median(dim=-1).values  # (B, C)
-    return (mad / 0.6745).mean(dim=1)
 
 
 # ------------------------------------------------------------------------------------------------

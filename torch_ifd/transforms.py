@@ -32,7 +32,7 @@ from typing import Optional, Tuple, Union
 import torch
 
 from ._checks import check_image, check_int, check_real
-from .denoising import Denoiser
+from .denoising import DEFAULT_TILE, Denoiser
 from .planar.filter import DEFAULT_PER_OCTAVE, PrefilteredStack, ifd_filter2d, prefilter_stack, sample_prefiltered
 
 __all__ = ["IFDTransform", "DenoiseTransform", "PrefilteredLookup"]
@@ -159,7 +159,7 @@ class DenoiseTransform:
     torch.Size([1, 48, 48])
     """
 
-    def __init__(self, sigma: Optional[float] = None, strength: float = 1.0, tile_size: Optional[int] = 768,
+    def __init__(self, sigma: Optional[float] = None, strength: float = 1.0, tile_size: Optional[int] = DEFAULT_TILE,
                  seed: int = 0) -> None:
         self.denoiser = Denoiser(sigma=sigma, strength=strength, tile_size=tile_size, seed=seed)
 

@@ -1,0 +1,630 @@
+r"""Noise models estimated from one image: variance by intensity and by spatial frequency, per channel.
+
+Camera noise is not white. It starts as Poisson–Gaussian noise on the raw sensor (variance
+:math:`a x + b`), demosaicking correlates it in space and across colours, the sRGB curve reshapes
+its level against brightness, and JPEG removes much of its high frequencies (4:2:0 subsampling
+leaves chroma noise in blotches). A :class:`NoiseModel` describes such noise, for each channel of
+the space the denoiser works in (for RGB the orthonormal opponent space of
+:func:`torch_ifd.colour.opponent_matrix`: luma and two chroma axes), as
+
+.. math:: \operatorname{Var}[c_k] = \ell_c(\mu)\, \mathrm{psd}_c[k],
+
+the variance of DCT coefficient :math:`k` of an ``8 × 8`` patch of channel :math:`c` whose mean
+intensity is :math:`\mu`: a *noise level function* :math:`\ell_c(\mu)` (the pixel variance, on
+intensity bins, linearly interpolated) times a *relative spectrum* :math:`\mathrm{psd}_c` (the noise
+power spectrum in the DCT basis, mean 1). White Gaussian noise is the special case of a constant
+level and a flat spectrum.
+
+:func:`estimate_noise` measures the model on the low-texture blocks of the image itself (after
+Ponomarenko et al. 2007 and Colom et al. 2015): 8×8 DCT blocks are binned by mean intensity
+(equal-count bins), and in every bin the blocks least textured in luma are taken (a fraction of the
+bin, by the low-frequency luma energy of the block's eight neighbours plus twice its own, which
+keeps the selection from choosing blocks whose own noise happens to be small); the variance of each
+coefficient over those blocks is the estimate. Images too small to hold enough blocks fall back to
+the white estimate of :func:`estimate_noise_sigma` (with a note in :attr:`NoiseModel.note`).
+
+References
+----------
+N. Ponomarenko, V. Lukin, M. Zriakhov, A. Kaarna, J. Astola, "An automatic approach to lossy
+compression of AVIRIS images", IGARSS 2007 (DCT blocks, low-frequency block selection).
+M. Colom, M. Lebrun, A. Buades, J.-M. Morel, "Nonparametric multiscale blind estimation of
+intensity-frequency-dependent noise", IEEE TIP 24(10), 2015. X. Liu, M. Tanaka, M. Okutomi,
+"Single-image noise level estimation for blind denoising", IEEE TIP 22(12), 2013. A. Foi, M. Trimeche,
+V. Katkovnik, K. Egiazarian, "Practical Poissonian-Gaussian noise modeling and fitting for
+single-image raw-data", IEEE TIP 17(10), 2008. D. L. Donoho, I. M. Johnstone, "Ideal spatial
+adaptation by wavelet shrinkage", Biometrika 81(3), 1994.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Optional, Sequence, Tuple, Union
+
+import torch
+import torch.nn.functional as F
+
+from ._checks import check_image, check_int, check_real
+
+__all__ = [
+    "NoiseModel",
+    "NoiseProfileError",
+    "estimate_noise",
+    "estimate_noise_sigma",
+    "haar_diagonal",
+    "channel_noise_sigma",
+    "spectrum_autocovariance",
+    "integer_full_scale",
+    "BLOCK",
+]
+
+#: side of the DCT blocks of the spectrum (the denoiser's patch side)
+BLOCK = 8
+#: file format version of :meth:`NoiseModel.save`
+PROFILE_VERSION = 1
+#: intensity bins of an estimate, and the fewest blocks a bin's selection may hold
+DEFAULT_BINS = 8
+MIN_SELECTED = 16
+#: fraction of each bin's blocks taken as low-texture
+DEFAULT_FRACTION = 0.05
+#: the low-frequency AC coefficients (by i + j) whose luma energy measures a block's texture
+TEXTURE_COEFFICIENTS = 9
+#: weight of a block's own texture beside its neighbours' (see the module docstring)
+SELF_WEIGHT = 2.0
+#: in luma-like planes, the noise of the coefficients with i + j up to this (the texture measure's rings,
+#: whose selection biases them, and below) is extrapolated from the next two rings
+EXTRAPOLATED_RING = 3
+#: at most this many blocks enter an estimate (larger images are sampled on a regular sub-grid)
+MAX_BLOCKS = 1 << 16
+_SPACES = ("opponent", "channels")
+
+
+class NoiseProfileError(ValueError):
+    """A noise profile file that cannot be used (missing, malformed, wrong channels, negative variances)."""
+
+
+# ------------------------------------------------------------------------------------------------
+# white noise: the Haar MAD estimate
+# ------------------------------------------------------------------------------------------------
+def haar_diagonal(x: torch.Tensor) -> torch.Tensor:
+    """Finest diagonal (HH) orthonormal Haar coefficients of ``(..., 2h, 2w)``: ``(..., h, w)``."""
+    return 0.5 * (x[..., 0::2, 0::2] - x[..., 0::2, 1::2] - x[..., 1::2, 0::2] + x[..., 1::2, 1::2])
+
+
+def estimate_noise_sigma(image: torch.Tensor) -> torch.Tensor:
+    r"""Robust estimate of the standard deviation of additive white Gaussian noise.
+
+    Donoho's median absolute deviation of the finest diagonal (HH) Haar wavelet coefficients,
+    :math:`\hat\sigma = \operatorname{median}|HH| / 0.6745`, per channel, averaged over channels.
+    It reads correlated (demosaicked, compressed) noise low: use :func:`estimate_noise` for photos.
+
+    Parameters
+    ----------
+    image : Tensor
+        ``(B, C, H, W)`` floating image with ``H, W >= 2``.
+
+    Returns
+    -------
+    Tensor
+        ``(B,)`` noise sigma in the image's units.
+
+    References
+    ----------
+    D. L. Donoho, I. M. Johnstone, "Ideal spatial adaptation by wavelet shrinkage", Biometrika 81(3), 1994.
+    """
+    return channel_noise_sigma(image).mean(dim=1)
+
+
+def channel_noise_sigma(image: torch.Tensor) -> torch.Tensor:
+    """``(B, C)`` Haar MAD noise sigma of each channel of a ``(B, C, H, W)`` image (see :func:`estimate_noise_sigma`)."""
+    check_image(image, "image")
+    H, W = image.shape[-2:]
+    if H < 2 or W < 2:
+        raise ValueError(f"image must be at least 2x2 to estimate its noise, got {H}x{W}")
+    hh = haar_diagonal(image[..., : H // 2 * 2, : W // 2 * 2])
+    return hh.abs().flatten(2).median(dim=-1).values / 0.6745
+
+
+# ------------------------------------------------------------------------------------------------
+# the model
+# ------------------------------------------------------------------------------------------------
+def _channel_names(channels: int, space: str) -> Tuple[str, ...]:
+    if space == "opponent":
+        return ("luma", "red-blue", "green-magenta")
+    return tuple(f"channel {c}" for c in range(channels))
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    r"""Noise variance of each channel as a function of intensity and of DCT frequency.
+
+    Parameters
+    ----------
+    intensity : Tensor
+        ``(K,)`` increasing intensities (mean of the image's channels, in the image's units) at which
+        the level is given; between them it is interpolated linearly, beyond them held constant.
+    variance : Tensor
+        ``(C, K)`` pixel noise variance of each channel at those intensities (``>= 0``).
+    psd : Tensor
+        ``(C, 8, 8)`` relative noise variance of each orthonormal 8×8 DCT coefficient (``>= 0``,
+        mean 1 per channel; all ones for white noise).
+    space : {'opponent', 'channels'}
+        What the channels are: for ``'opponent'`` (``C = 3``) luma and two chroma axes of an RGB
+        image (:func:`torch_ifd.colour.opponent_matrix`); for ``'channels'`` the image's own.
+    method : str
+        How the model was made (``'estimated'``, ``'white'``, ``'poisson-gaussian'``, ``'profile'``).
+    note : str
+        Why an estimate fell back to a simpler model, or ``''``.
+    blocks : int
+        Blocks an estimate was measured on (0 for given models).
+
+    Examples
+    --------
+    >>> m = NoiseModel.white(0.05, channels=3)
+    >>> [round(s, 3) for s in m.std.tolist()]
+    [0.05, 0.05, 0.05]
+    >>> m.level_map(torch.full((1, 1, 4, 4), 0.5)).shape
+    torch.Size([1, 3, 4, 4])
+    """
+
+    intensity: torch.Tensor
+    variance: torch.Tensor
+    psd: torch.Tensor
+    space: str = "channels"
+    method: str = "estimated"
+    note: str = ""
+    blocks: int = 0
+
+    def __post_init__(self) -> None:
+        _validate(self.intensity, self.variance, self.psd, self.space, "NoiseModel")
+
+    # ---- constructors -------------------------------------------------------------------------
+    @classmethod
+    def white(cls, sigma: Union[float, Sequence[float]], channels: int = 1, note: str = "") -> "NoiseModel":
+        """White Gaussian noise of standard deviation ``sigma`` (one value, or one per channel).
+
+        For ``channels = 3`` the model is in the opponent space, where white RGB noise of one level
+        stays white with the same level."""
+        channels = check_int(channels, "channels", minimum=1)
+        sig = torch.as_tensor(sigma, dtype=torch.float64).reshape(-1)
+        if sig.numel() not in (1, channels) or not bool(torch.isfinite(sig).all()) or bool((sig < 0).any()):
+            raise ValueError(f"sigma must be one finite value >= 0 or {channels} of them, got {sig.tolist()}")
+        var = (sig.expand(channels) ** 2)[:, None].clone()
+        space = "opponent" if channels == 3 else "channels"
+        return cls(torch.zeros(1, dtype=torch.float64), var, torch.ones(channels, BLOCK, BLOCK, dtype=torch.float64),
+                   space=space, method="white", note=note)
+
+    @classmethod
+    def poisson_gaussian(cls, a: Union[float, Sequence[float]], b: Union[float, Sequence[float]], channels: int = 3,
+                         peak: float = 1.0, bins: int = 32) -> "NoiseModel":
+        r"""A camera profile: independent noise of variance :math:`a_c x + b_c` in each image channel.
+
+        ``a`` and ``b`` are one value or one per channel (R, G, B for ``channels = 3``); ``x`` is the
+        intensity, in ``[0, peak]``. The variance is clipped at 0 (Foi et al. 2008). For RGB the
+        opponent variances are :math:`\sum_c M_{jc}^2 (a_c x + b_c)`; the spectrum is flat (noise
+        straight off a sensor, before demosaicking)."""
+        from .colour import opponent_matrix
+
+        channels = check_int(channels, "channels", minimum=1)
+        peak = check_real(peak, "peak", minimum=0.0, strict_minimum=True)
+        coeff = []
+        for name, v in (("a", a), ("b", b)):
+            t = torch.as_tensor(v, dtype=torch.float64).reshape(-1)
+            if t.numel() not in (1, channels) or not bool(torch.isfinite(t).all()):
+                raise ValueError(f"{name} must be one finite value or {channels} of them, got {t.tolist()}")
+            coeff.append(t.expand(channels))
+        x = torch.linspace(0.0, peak, check_int(bins, "bins", minimum=2), dtype=torch.float64)
+        var = (coeff[0][:, None] * x[None] + coeff[1][:, None]).clamp_min(0.0)  # (C, K)
+        space = "channels"
+        if channels == 3:
+            var, space = (opponent_matrix() ** 2) @ var, "opponent"
+        return cls(x, var, torch.ones(channels, BLOCK, BLOCK, dtype=torch.float64), space=space,
+                   method="poisson-gaussian")
+
+    # ---- what it says -------------------------------------------------------------------------
+    @property
+    def channels(self) -> int:
+        return int(self.variance.shape[0])
+
+    @property
+    def std(self) -> torch.Tensor:
+        """``(C,)`` standard deviation of each channel averaged over the intensity bins (float64).
+
+        An estimate's bins hold equal numbers of blocks, so this is the image-wide noise level."""
+        return self.variance.mean(dim=1).sqrt()
+
+    def level_map(self, intensity: torch.Tensor) -> torch.Tensor:
+        r"""``(B, C, H, W)`` pixel noise variance at the intensities of a ``(B, 1, H, W)`` map.
+
+        Linear interpolation of :attr:`variance` in :attr:`intensity`, constant beyond the ends.
+        """
+        x = self.intensity.to(device=intensity.device, dtype=intensity.dtype)
+        var = self.variance.to(device=intensity.device, dtype=intensity.dtype)
+        if x.numel() == 1:
+            return var[:, 0].view(1, -1, 1, 1).expand(intensity.shape[0], -1, *intensity.shape[-2:])
+        t = intensity.clamp(float(x[0]), float(x[-1]))
+        idx = torch.searchsorted(x, t.contiguous()).clamp(1, x.numel() - 1)        # (B, 1, H, W)
+        x0, x1 = x[idx - 1], x[idx]
+        w = ((t - x0) / (x1 - x0)).clamp(0.0, 1.0)
+        lo, hi = var[:, idx - 1], var[:, idx]                                      # (C, B, 1, H, W)
+        return (lo + w * (hi - lo))[:, :, 0].transpose(0, 1)
+
+    def scaled(self, factor: float) -> "NoiseModel":
+        """The model of the image multiplied by ``factor`` (intensities times it, variances times its square)."""
+        factor = check_real(factor, "factor", minimum=0.0, strict_minimum=True)
+        return NoiseModel(self.intensity * factor, self.variance * factor**2, self.psd, self.space, self.method,
+                          self.note, self.blocks)
+
+    def downsampled(self) -> "NoiseModel":
+        r"""The model of the image averaged over 2×2 blocks (the next level of a multiscale denoiser).
+
+        The noise covariance of a 16×16 patch is rebuilt from the spectrum (the stationary
+        autocovariance :math:`r(d)`, :math:`|d_x|, |d_y| \le 7`, of :func:`spectrum_autocovariance`; zero
+        beyond), averaged over 2×2 blocks, :math:`\Sigma_c = A \Sigma A^\top`, and transformed by the
+        8×8 DCT: the diagonal gives the coarse spectrum, its mean the ratio of the coarse to the fine
+        level (1/4 for white noise, more for correlated noise). Intensities are unchanged."""
+        spectra, ratios = zip(*(_box_downsampled_spectrum(self.psd[c]) for c in range(self.channels)))
+        ratio = torch.tensor(ratios, dtype=self.variance.dtype)
+        return NoiseModel(self.intensity, self.variance * ratio[:, None], torch.stack(spectra).to(self.psd.dtype),
+                          self.space, self.method, self.note, self.blocks)
+
+    def __str__(self) -> str:
+        return "\n".join(self.describe())
+
+    def describe(self) -> Tuple[str, ...]:
+        """One line per channel: overall std, the std at the darkest and brightest bins, the spectrum's
+        low/high-frequency ratio (rings i + j <= 2 against i + j >= 8)."""
+        ring = torch.arange(BLOCK)[:, None] + torch.arange(BLOCK)[None]
+        lines = []
+        for c, name in enumerate(_channel_names(self.channels, self.space)):
+            sd = self.variance[c].sqrt()
+            low, high = float(self.psd[c][ring <= 2].mean()), float(self.psd[c][ring >= 8].mean())
+            shape = "white" if self.method == "white" else f"spectrum low/high {low:.2f}/{high:.2f}"
+            curve = "" if sd.numel() == 1 else (f", {float(sd[0]):.4f} at {float(self.intensity[0]):.2f} ... "
+                                                f"{float(sd[-1]):.4f} at {float(self.intensity[-1]):.2f}")
+            lines.append(f"{name}: std {float(self.std[c]):.4f}{curve}, {shape} ({self.method})")
+        return tuple(lines)
+
+    # ---- files --------------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        return {"format": "torch_ifd.NoiseModel", "version": PROFILE_VERSION, "space": self.space,
+                "method": self.method, "note": self.note, "blocks": self.blocks,
+                "intensity": self.intensity.tolist(), "variance": self.variance.tolist(),
+                "psd": self.psd.tolist()}
+
+    def save(self, path: Union[str, os.PathLike]) -> None:
+        """Write the model as JSON (readable with :meth:`load`; ``torch-ifd denoise --noise-profile``)."""
+        Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+
+    @classmethod
+    def load(cls, path: Union[str, os.PathLike], channels: Optional[int] = None) -> "NoiseModel":
+        """Read a model written by :meth:`save`; :class:`NoiseProfileError` names the file and the problem.
+
+        ``channels``, when given, is the channel count the model must have."""
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise NoiseProfileError(f"noise profile '{path}': no such file") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise NoiseProfileError(f"noise profile '{path}': not a JSON noise profile ({e})") from None
+        try:
+            model = _from_dict(data)
+        except (KeyError, TypeError, ValueError) as e:
+            raise NoiseProfileError(f"noise profile '{path}': {e}") from None
+        if channels is not None and model.channels != channels:
+            raise NoiseProfileError(f"noise profile '{path}' describes {model.channels} channel(s), "
+                                    f"but the image has {channels}")
+        return model
+
+
+def spectrum_autocovariance(psd: torch.Tensor) -> torch.Tensor:
+    r"""``(15, 15)`` stationary autocovariance :math:`r(d_y, d_x)`, lags -7..7, of noise whose 8×8 DCT
+    coefficients have variances ``psd`` ``(8, 8)`` (and are uncorrelated): the patch covariance
+    :math:`K^\top \operatorname{diag}(\mathrm{psd}) K`, averaged over the pixel pairs of each lag."""
+    from .shrinkage import dct_matrix
+
+    d = dct_matrix(BLOCK)
+    K = torch.kron(d, d)
+    S = K.T @ torch.diag(psd.reshape(-1).to(torch.float64)) @ K
+    i = torch.arange(BLOCK * BLOCK)
+    lag = ((i // BLOCK)[None] - (i // BLOCK)[:, None] + BLOCK - 1) * (2 * BLOCK - 1) + (i % BLOCK)[None] - (i % BLOCK)[:, None] + BLOCK - 1
+    total = torch.zeros((2 * BLOCK - 1) ** 2, dtype=torch.float64).index_add_(0, lag.flatten(), S.flatten())
+    count = torch.zeros((2 * BLOCK - 1) ** 2, dtype=torch.float64).index_add_(0, lag.flatten(), torch.ones(S.numel(), dtype=torch.float64))
+    return (total / count).view(2 * BLOCK - 1, 2 * BLOCK - 1)
+
+
+@lru_cache(maxsize=1)
+def _box_average_matrix() -> torch.Tensor:
+    """``(64, 256)``: the 8×8 means of the 2×2 blocks of a 16×16 patch (row-major pixels)."""
+    coarse = torch.arange(BLOCK * BLOCK)
+    cy, cx = coarse // BLOCK, coarse % BLOCK
+    A = torch.zeros(BLOCK * BLOCK, 4 * BLOCK * BLOCK, dtype=torch.float64)
+    for a in (0, 1):
+        for b in (0, 1):
+            A[coarse, (2 * cy + a) * 2 * BLOCK + 2 * cx + b] = 0.25
+    return A
+
+
+def _box_downsampled_spectrum(psd: torch.Tensor) -> Tuple[torch.Tensor, float]:
+    """(relative spectrum (8, 8), level ratio) of noise of spectrum ``psd`` averaged over 2×2 blocks."""
+    from .shrinkage import dct_matrix
+
+    r = spectrum_autocovariance(psd)
+    n = 2 * BLOCK
+    i = torch.arange(n * n)
+    dy = (i // n)[None] - (i // n)[:, None]
+    dx = (i % n)[None] - (i % n)[:, None]
+    near = (dy.abs() < BLOCK) & (dx.abs() < BLOCK)
+    fine = torch.where(near, r[(dy + BLOCK - 1).clamp(0, n - 2), (dx + BLOCK - 1).clamp(0, n - 2)],
+                       torch.zeros((), dtype=torch.float64))
+    A = _box_average_matrix()
+    d = dct_matrix(BLOCK)
+    K = torch.kron(d, d)
+    coarse = torch.diagonal(K @ (A @ fine @ A.T) @ K.T).clamp_min(0.0)
+    ratio = float(coarse.mean())
+    return (coarse / ratio).view(BLOCK, BLOCK), ratio
+
+
+def _from_dict(data) -> NoiseModel:
+    if not isinstance(data, dict) or data.get("format") != "torch_ifd.NoiseModel":
+        raise ValueError("not a torch_ifd noise profile (its 'format' is not 'torch_ifd.NoiseModel')")
+    if data.get("version") != PROFILE_VERSION:
+        raise ValueError(f"unsupported version {data.get('version')!r} (this torch_ifd reads {PROFILE_VERSION})")
+    tensors = {}
+    for key in ("intensity", "variance", "psd"):
+        try:
+            tensors[key] = torch.tensor(data[key], dtype=torch.float64)
+        except KeyError:
+            raise ValueError(f"missing field '{key}'") from None
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"field '{key}' is not a rectangular array of numbers") from None
+    return NoiseModel(tensors["intensity"], tensors["variance"], tensors["psd"], space=str(data.get("space")),
+                      method="profile", note=str(data.get("note", "")), blocks=int(data.get("blocks", 0)))
+
+
+def _validate(intensity, variance, psd, space, name: str) -> None:
+    for arg, t in (("intensity", intensity), ("variance", variance), ("psd", psd)):
+        if not isinstance(t, torch.Tensor) or not t.is_floating_point():
+            raise TypeError(f"{name}.{arg} must be a floating tensor, got {type(t).__name__}")
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name}.{arg} must be finite")
+    if intensity.dim() != 1 or intensity.numel() < 1:
+        raise ValueError(f"{name}.intensity must have shape (K,) with K >= 1, got {tuple(intensity.shape)}")
+    if intensity.numel() > 1 and not bool((intensity[1:] > intensity[:-1]).all()):
+        raise ValueError(f"{name}.intensity must be strictly increasing, got {intensity.tolist()}")
+    if variance.dim() != 2 or variance.shape[1] != intensity.numel() or variance.shape[0] < 1:
+        raise ValueError(f"{name}.variance must have shape (C, {intensity.numel()}), got {tuple(variance.shape)}")
+    C = variance.shape[0]
+    if tuple(psd.shape) != (C, BLOCK, BLOCK):
+        raise ValueError(f"{name}.psd must have shape ({C}, {BLOCK}, {BLOCK}), got {tuple(psd.shape)}")
+    if bool((variance < 0).any()) or bool((psd < 0).any()):
+        raise ValueError(f"{name}: variances must be >= 0 (variance min {float(variance.min()):g}, "
+                         f"psd min {float(psd.min()):g})")
+    if space not in _SPACES or (space == "opponent" and C != 3):
+        raise ValueError(f"{name}.space must be 'channels', or 'opponent' with 3 channels; got {space!r} with {C}")
+
+
+# ------------------------------------------------------------------------------------------------
+# estimation
+# ------------------------------------------------------------------------------------------------
+#: integer sample types read as fractions of their full scale
+INTEGER_FULL_SCALES = {torch.uint8: 255.0, torch.uint16: 65535.0}
+
+
+def integer_full_scale(x: torch.Tensor, name: str) -> Optional[float]:
+    """Full-scale value of an integer image (None for a floating one); TypeError for other types."""
+    if x.is_floating_point():
+        return None
+    if x.dtype not in INTEGER_FULL_SCALES:
+        raise TypeError(f"{name} must be a floating, uint8 or uint16 tensor, got dtype {x.dtype}")
+    return INTEGER_FULL_SCALES[x.dtype]
+
+
+@dataclass(frozen=True)
+class _Blocks:
+    """The blocks an estimate is measured on: squared DCT coefficients, mean intensity, texture."""
+
+    power: torch.Tensor      # (C, L, 64) squared coefficients
+    intensity: torch.Tensor  # (L,)
+    texture: torch.Tensor    # (L,)
+
+
+def _dct2(dtype, device) -> torch.Tensor:
+    from .shrinkage import dct_matrix
+
+    d = dct_matrix(BLOCK)
+    return torch.kron(d, d).to(dtype=dtype, device=device)
+
+
+def _texture_order() -> torch.Tensor:
+    """Indices of the AC coefficients that measure texture: the lowest by i + j."""
+    ring = (torch.arange(BLOCK)[:, None] + torch.arange(BLOCK)[None]).flatten()
+    return torch.argsort(ring, stable=True)[1:1 + TEXTURE_COEFFICIENTS]
+
+
+def _band_blocks(planes: torch.Tensor, intensity: torch.Tensor, every: int) -> _Blocks:
+    """Blocks of the stride-8 grid of a band of whole blocks (the first and last block rows and
+    columns only serve as neighbours), each with its neighbours' texture; every ``every``-th block
+    column of the inner rows is kept."""
+    C = planes.shape[0]
+    nh, nw = planes.shape[-2] // BLOCK, planes.shape[-1] // BLOCK
+    K = _dct2(planes.dtype, planes.device)
+    coeff = K @ F.unfold(planes[:, None, : nh * BLOCK, : nw * BLOCK], BLOCK, stride=BLOCK)  # (C, 64, nh*nw)
+    low = coeff[0, _texture_order()]
+    energy = (low * low).sum(0).view(1, 1, nh, nw)
+    ring = F.unfold(F.pad(energy, (1, 1, 1, 1), value=float("inf")), 3).view(9, nh, nw)
+    texture = torch.cat([ring[:4], ring[5:]]).amax(0) + SELF_WEIGHT * energy[0, 0]
+    keep = torch.zeros(nh, nw, dtype=torch.bool, device=planes.device)
+    keep[1:-1, 1:-1:every] = True
+    keep = keep.flatten()
+    mean = F.avg_pool2d(intensity[None, None, : nh * BLOCK, : nw * BLOCK], BLOCK).flatten()
+    power = (coeff * coeff).transpose(1, 2)[:, keep]
+    return _Blocks(power.reshape(C, -1, BLOCK * BLOCK), mean[keep], texture.flatten()[keep])
+
+
+#: block rows read at once when every block row is kept (bounds the estimate's working memory)
+BAND_BLOCK_ROWS = 32
+
+
+def _collect_blocks(read, H: int, W: int) -> Optional[_Blocks]:
+    """Blocks of four interleaved stride-8 grids (offsets 0 and 4 px in each direction).
+
+    ``read(r0, r1)`` returns the ``(C, r1 - r0, W)`` float64 planes and ``(r1 - r0, W)`` intensity of
+    image rows ``[r0, r1)``: images are read in bands of block rows, and large ones only on a
+    regular sub-grid of at most :data:`MAX_BLOCKS` blocks (every ``every``-th block row and column),
+    so the working memory stays small whatever the image size.
+    """
+    total = 4 * max(0, H // BLOCK - 2) * max(0, W // BLOCK - 2)
+    every = max(1, math.ceil(math.sqrt(total / MAX_BLOCKS)))
+    if every == 1:  # at most MAX_BLOCKS / 4 pixels per grid: read the image once for the four grids
+        whole = read(0, H)
+        read = lambda r0, r1: (whole[0][:, r0:r1], whole[1][r0:r1])  # noqa: E731
+    parts = []
+    for oy in (0, 4):
+        for ox in (0, 4):
+            nh, nw = (H - oy) // BLOCK, (W - ox) // BLOCK
+            if nh < 3 or nw < 3:
+                continue
+            inner = list(range(1, nh - 1, every))
+            span = BAND_BLOCK_ROWS if every == 1 else 1
+            for g in range(0, len(inner), span):
+                first, last = inner[g], inner[min(g + span, len(inner)) - 1]
+                planes, intensity = read(oy + (first - 1) * BLOCK, oy + (last + 2) * BLOCK)
+                parts.append(_band_blocks(planes[:, :, ox:], intensity[:, ox:], every))
+    if not parts:
+        return None
+    return _Blocks(torch.cat([b.power for b in parts], 1), torch.cat([b.intensity for b in parts]),
+                   torch.cat([b.texture for b in parts]))
+
+
+def _select(blocks: _Blocks, bins: int, fraction: float):
+    """Per equal-count intensity bin, the mean squared coefficients of its least textured blocks."""
+    L = blocks.intensity.numel()
+    order = torch.argsort(blocks.intensity)
+    C = blocks.power.shape[0]
+    centres = torch.empty(bins, dtype=torch.float64)
+    table = torch.empty(C, bins, BLOCK * BLOCK, dtype=torch.float64)
+    for b in range(bins):
+        members = order[b * L // bins: (b + 1) * L // bins]
+        k = max(MIN_SELECTED, int(round(fraction * members.numel())))
+        pick = members[torch.argsort(blocks.texture[members])[:k]]
+        centres[b] = blocks.intensity[pick].double().mean()
+        table[:, b] = blocks.power[:, pick].double().mean(1)
+    return centres, table
+
+
+def _separable_fit(table: torch.Tensor, centres: torch.Tensor, luma_planes: Sequence[int]):
+    """(intensity, variance (C, K), psd (C, 8, 8)) from the per-bin spectra (C, K, 64).
+
+    Low frequencies cannot be told from texture: in a luma-like plane (``luma_planes``) the
+    coefficients with ``i + j <= EXTRAPOLATED_RING`` are given the mean of the next two rings (camera
+    noise is flat or falling in frequency: demosaicking and compression only remove its high
+    frequencies), and in the other (chroma) planes the DC is the mean of its two neighbours (0, 1)
+    and (1, 0). Bins of equal intensity are merged.
+    """
+    ring = (torch.arange(BLOCK)[:, None] + torch.arange(BLOCK)[None]).flatten()
+    table = table.clone()
+    table[..., 0] = 0.5 * (table[..., 1] + table[..., BLOCK])
+    for c in luma_planes:
+        above = (ring > EXTRAPOLATED_RING) & (ring <= EXTRAPOLATED_RING + 2)
+        table[c][:, ring <= EXTRAPOLATED_RING] = table[c][:, above].mean(-1, keepdim=True)
+    variance = table.mean(-1)                                          # (C, K)
+    rel = table / variance.clamp_min(1e-300)[..., None]
+    psd = rel.mean(1)
+    psd = psd / psd.mean(-1, keepdim=True).clamp_min(1e-300)
+    x, inverse = torch.unique(centres, return_inverse=True)
+    merged = torch.zeros(variance.shape[0], x.numel(), dtype=torch.float64).index_add_(1, inverse, variance)
+    counts = torch.zeros(x.numel(), dtype=torch.float64).index_add_(0, inverse, torch.ones_like(centres))
+    return x, merged / counts, psd.view(-1, BLOCK, BLOCK)
+
+
+def float_band_reader(image: torch.Tensor, top: Optional[float] = None):
+    """``read(r0, r1)`` for :func:`_collect_blocks` over a ``(1, C, H, W)`` image: rows ``[r0, r1)``
+    as floating planes (opponent for ``C = 3``; float64 for float64 images, float32 otherwise) and
+    their mean intensity; integer samples are divided
+    by ``top`` (their full-scale value), band by band."""
+    from .colour import to_opponent
+
+    def read(r0: int, r1: int):
+        band = image[0, :, r0:r1].detach().to(torch.float32 if image.dtype != torch.float64 else torch.float64)
+        if top is not None:
+            band = band / top
+        planes = to_opponent(band[None])[0] if band.shape[0] == 3 else band
+        return planes, band.mean(0)
+
+    return read
+
+
+def estimate_noise(
+    image: torch.Tensor,
+    bins: int = DEFAULT_BINS,
+    fraction: float = DEFAULT_FRACTION,
+) -> NoiseModel:
+    r"""Estimate the noise of one image: level by intensity and spectrum by frequency, per channel.
+
+    Parameters
+    ----------
+    image : Tensor
+        ``(1, C, H, W)`` or ``(C, H, W)`` floating image (any units; the model is in the same
+        units), or ``uint8``/``uint16`` samples, read as fractions of 255/65535 (the model is then in
+        ``[0, 1]`` units), converted band by band. ``C = 3`` is taken as RGB and modelled in the
+        opponent space.
+    bins : int
+        Intensity bins of the noise level function (fewer on small images, at least
+        ``16 / fraction`` blocks each).
+    fraction : float
+        Fraction of each bin's blocks taken as low-texture, in ``(0, 1]``.
+
+    Returns
+    -------
+    NoiseModel
+        ``method='estimated'``; or, for an image with fewer than 64 usable blocks (about 40×40
+        pixels), the white model of :func:`estimate_noise_sigma` per channel, with
+        ``method='white'`` and the reason in ``note``.
+
+    Notes
+    -----
+    Blocks are ``8 × 8`` on four interleaved grids (offsets 0 and 4 px); a block's texture is the
+    energy of its :data:`TEXTURE_COEFFICIENTS` lowest-frequency luma coefficients, taken over its
+    eight neighbours (their maximum) plus :data:`SELF_WEIGHT` times its own, so that the selection
+    is driven mostly by pixels whose noise is independent of the block's. Large images are sampled
+    on a regular sub-grid of at most :data:`MAX_BLOCKS` blocks. See the module docstring.
+
+    Examples
+    --------
+    >>> g = torch.Generator().manual_seed(0)
+    >>> clean = torch.linspace(0.1, 0.9, 128).expand(1, 3, 128, 128)
+    >>> model = estimate_noise(clean + 0.05 * torch.randn(1, 3, 128, 128, generator=g))
+    >>> [round(s, 2) for s in model.std.tolist()]
+    [0.05, 0.05, 0.05]
+    """
+    from ._checks import check_finite, check_tensor
+
+    check_tensor(image, "image")
+    x = image if image.dim() == 4 else image[None]
+    if x.dim() != 4 or x.shape[0] != 1 or min(x.shape) < 1:
+        raise ValueError(f"image must hold one image, shape (1, C, H, W) or (C, H, W), got {tuple(image.shape)}")
+    top = integer_full_scale(x, "image")
+    if top is None:
+        check_finite(x, "image")
+    bins = check_int(bins, "bins", minimum=1)
+    fraction = check_real(fraction, "fraction", minimum=0.0, maximum=1.0, strict_minimum=True)
+    C = x.shape[1]
+    blocks = _collect_blocks(float_band_reader(x, top), *x.shape[-2:])
+    usable = 0 if blocks is None else blocks.intensity.numel()
+    if usable < 4 * MIN_SELECTED:
+        planes = float_band_reader(x, top)(0, x.shape[-2])[0][None]
+        sigma = channel_noise_sigma(planes)[0] if min(x.shape[-2:]) >= 2 else torch.zeros(C)
+        note = (f"{x.shape[-1]}x{x.shape[-2]} px holds {usable} usable 8x8 blocks, too few to estimate a noise "
+                f"model (64 needed): white noise assumed, from the Haar wavelet estimate")
+        return NoiseModel.white(sigma.double().tolist(), channels=C, note=note)
+    bins = max(1, min(bins, int(usable * fraction) // MIN_SELECTED))
+    centres, table = _select(blocks, bins, fraction)
+    luma = (0,) if C == 3 else tuple(range(C))
+    intensity, variance, psd = _separable_fit(table, centres, luma)
+    space = "opponent" if C == 3 else "channels"
+    return NoiseModel(intensity, variance, psd, space=space, method="estimated", blocks=usable)
