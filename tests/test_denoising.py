@@ -29,119 +29,6 @@ def _noisy(clean, sigma, seed=0):
     return clean + sigma * torch.randn(clean.shape, generator=g, dtype=clean.dtype)
 
 
-# ------------------------------------------------------------------------------------------------ colour
-def test_opponent_matrix_is_orthonormal_and_keeps_gray_on_luminance():
-    M = dn.opponent_matrix()
-    assert torch.allclose(M @ M.T, torch.eye(3, dtype=M.dtype), atol=1e-15)
-    gray = torch.full((1, 3, 4, 5), 0.4, dtype=torch.float64)
-    opp = dn.to_opponent(gray)
-    assert torch.allclose(opp[:, 1:], torch.zeros_like(opp[:, 1:]), atol=1e-15)
-    assert torch.allclose(dn.from_opponent(opp), gray, atol=1e-15)
-
-
-# ------------------------------------------------------------------------------------------------ Wiener
-@pytest.mark.parametrize("step", [1, 2, 3])
-def test_wiener_with_exact_pilot_and_no_noise_is_the_identity(step):
-    # all gains are 1 when sigma -> 0: the sliding orthonormal DCT reconstructs every patch exactly
-    y = torch.rand(2, 1, 23, 31, dtype=torch.float64)
-    out, div = dn.wiener_dct(y, y, torch.full((2,), 1e-9, dtype=torch.float64), step=step)
-    assert torch.allclose(out, y, atol=1e-12)
-    assert torch.allclose(div, torch.ones_like(div), atol=1e-9)
-
-
-@pytest.mark.parametrize("step", [1, 2, 3])
-def test_wiener_divergence_equals_the_autograd_jacobian_diagonal(step):
-    # at fixed pilot the filter is linear in y; its exact diagonal from autograd is the oracle
-    torch.manual_seed(0)
-    H = W = 20
-    pilot = _camera(H)
-    y = pilot + 0.05 * torch.randn_like(pilot)
-    sigma = torch.tensor([0.05], dtype=torch.float64)
-    jac = torch.autograd.functional.jacobian(lambda z: dn.wiener_dct(z, pilot, sigma, step=step)[0], y)
-    diag = jac.reshape(H * W, H * W).diagonal().reshape(H, W)
-    _, div = dn.wiener_dct(y, pilot, sigma, step=step)
-    inner = (slice(7, H - 7), slice(7, W - 7))  # reflections into the border padding are neglected there
-    assert torch.allclose(div[0, 0][inner], diag[inner], atol=1e-12)
-
-
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("step", [1, 2, 3, 5])
-def test_wiener_kernel_equals_the_torch_path(dtype, step):
-    # the fused numba kernel (separable transforms, strip-shared passes, rows in disjoint rounds)
-    # against the unfold / (64, 64) matrix / fold path
-    g = torch.Generator().manual_seed(step)
-    y = torch.rand(3, 1, 29, 41, generator=g, dtype=torch.float64)
-    pilot = y + 0.1 * torch.randn(y.shape, generator=g, dtype=torch.float64)
-    sigma = torch.tensor([0.02, 0.1, 0.3], dtype=torch.float64)
-    ref = dn.wiener_dct(y, pilot, sigma, step=step, backend="torch")
-    got = dn.wiener_dct(y.to(dtype), pilot.to(dtype), sigma, step=step, backend="numba")
-    tol = 1e-12 if dtype == torch.float64 else 2e-5
-    for a, b in zip(got, ref):
-        assert a.dtype == dtype and a.shape == b.shape
-        assert float((a.double() - b).abs().max()) < tol
-    with pytest.raises(ValueError, match="gradient"):
-        dn.wiener_dct(y.requires_grad_(), pilot, sigma, backend="numba")
-    with pytest.raises(ValueError, match="8 x 8 patches"):
-        dn.wiener_dct(y.detach(), pilot, sigma, patch=4, backend="numba")
-
-
-def test_wiener_shrinks_noise_toward_the_pilot():
-    clean = _camera(64)
-    noisy = _noisy(clean, 0.1)
-    out, _ = dn.wiener_dct(noisy, clean, torch.tensor([0.1], dtype=torch.float64))
-    assert _psnr(out, clean) > _psnr(noisy, clean) + 8
-
-
-# ------------------------------------------------------------------------------------------------ pilot
-def test_pilot_applies_one_linear_filter_to_image_and_probe():
-    clean = _camera(48).float()
-    noisy = _noisy(clean, 0.08)
-    sigma = torch.tensor([0.08])
-    probe = (torch.randint(0, 2, noisy.shape, generator=torch.Generator().manual_seed(1)) * 2 - 1).float()
-    pilot, fp = dn.steered_pilot(noisy, sigma, probe)
-    _, f_noisy = dn.steered_pilot(noisy, sigma, noisy)  # the image itself as the probe: F y = pilot
-    _, f_mix = dn.steered_pilot(noisy, sigma, 2 * probe - 0.5 * noisy)  # linearity at fixed guidance
-    assert torch.allclose(f_noisy, pilot, atol=1e-6)
-    assert torch.allclose(f_mix, 2 * fp - 0.5 * pilot, atol=1e-5)
-    assert _psnr(pilot, clean) > _psnr(noisy, clean) + 5
-
-
-def test_pilot_keeps_a_constant_image_constant():
-    const = torch.full((1, 1, 40, 40), 0.3)
-    pilot, _ = dn.steered_pilot(const, torch.tensor([0.05]), torch.zeros_like(const))
-    assert torch.allclose(pilot, const, atol=1e-5)
-
-
-# ------------------------------------------------------------------------------------------------ SURE
-def test_sure_blend_with_a_global_window_minimises_sure_over_alpha():
-    # window=None makes alpha one number: it must be the minimiser of the SURE of alpha*a + (1-alpha)*b,
-    # found here by brute-force search over alpha
-    torch.manual_seed(2)
-    clean = _camera(40)
-    sigma = 0.1
-    y = _noisy(clean, sigma)
-    a = torch.from_numpy(gaussian_filter(y[0, 0].numpy(), 1.0, mode="reflect"))[None, None]
-    b = y.clone()
-    div_a = torch.full_like(y, float(gaussian_filter(np.pad([[1.0]], 20), 1.0, mode="constant")[20, 20]))
-    div_b = torch.ones_like(y)
-    out = dn.sure_blend(y, a, div_a, b, div_b, torch.tensor([sigma], dtype=torch.float64), window=None)
-    alphas = torch.linspace(0, 1, 2001, dtype=torch.float64)
-    sure = [float(((t * a + (1 - t) * b - y) ** 2).mean() + 2 * sigma**2 * (t * div_a + (1 - t) * div_b).mean())
-            for t in alphas]
-    best = float(alphas[int(np.argmin(sure))])
-    alpha = float(((out - b) / (a - b))[0, 0, 10, 10])
-    assert abs(alpha - best) < 1e-3
-
-
-def test_sure_blend_prefers_the_better_estimate_locally():
-    clean = _camera(64)
-    sigma = torch.tensor([0.1], dtype=torch.float64)
-    y = _noisy(clean, 0.1)
-    good = clean.clone()
-    out = dn.sure_blend(y, good, torch.zeros_like(y), y, torch.ones_like(y), sigma)
-    assert _psnr(out, clean) > _psnr(y, clean) + 15
-
-
 # ------------------------------------------------------------------------------------------------ denoise
 @pytest.mark.parametrize("make", [_camera, _astronaut])
 def test_denoise_beats_the_best_gaussian_blur(make):
@@ -156,11 +43,15 @@ def test_denoise_beats_the_best_gaussian_blur(make):
 
 
 def test_denoise_estimates_sigma_close_to_given_sigma_result():
-    clean = _astronaut().float()
+    # the estimated model on a 192 px crop; on a smaller, all-texture crop it mistakes texture for
+    # (low-pass) noise, and the white estimate is the one to use there (docs/denoise.rst)
+    clean = _astronaut(192).float()
     noisy = _noisy(clean, 0.08)
-    est = _psnr(ifd.denoise(noisy), clean)
     given = _psnr(ifd.denoise(noisy, sigma=0.08), clean)
-    assert abs(est - given) < 0.5
+    assert abs(_psnr(ifd.denoise(noisy), clean) - given) < 0.5
+    small = _astronaut(80).float()
+    noisy = _noisy(small, 0.08)
+    assert abs(_psnr(ifd.denoise(noisy, noise="white"), small) - _psnr(ifd.denoise(noisy, sigma=0.08), small)) < 0.5
 
 
 def test_strength_moves_the_result_the_way_its_name_says():
@@ -172,9 +63,10 @@ def test_strength_moves_the_result_the_way_its_name_says():
 
 
 def test_clean_image_comes_back_almost_untouched():
-    # a whole photo: on a small textured crop the noise estimate mistakes texture for noise
+    # a whole photo (a film scan: the estimate reads its grain, about 3/255 in luma, as noise and
+    # smooths it slightly; the RMS change stays under 2/255)
     clean = torch.from_numpy(data.astronaut().astype(np.float32) / 255).permute(2, 0, 1)[None]
-    assert _psnr(ifd.denoise(clean), clean) > 45
+    assert _psnr(ifd.denoise(clean), clean) > 42
 
 
 def test_tiling_gives_the_untiled_result():
@@ -239,28 +131,14 @@ def _quantised(x, top=255.0, dtype=torch.uint8):
     return (x.to(torch.float64).clamp(0, 1) * top).round().to(dtype)
 
 
-def test_rademacher_probe_is_a_function_of_the_coordinates():
-    from torch_ifd.denoising import rademacher_probe
-
-    full = rademacher_probe(3, 3, (0, 96), (0, 80))
-    assert full.shape == (3, 1, 96, 80) and bool((full.abs() == 1).all())
-    assert abs(float(full.mean())) < 0.02  # balanced
-    # windows are cut from the same pattern, channels and seeds differ
-    assert torch.equal(rademacher_probe(3, 3, (37, 90), (5, 61)), full[..., 37:90, 5:61])
-    assert float((full[0] == full[1]).float().mean()) < 0.55
-    assert float((rademacher_probe(4, 3, (0, 96), (0, 80)) == full).float().mean()) < 0.55
-    # no visible structure: neighbouring pixels are uncorrelated
-    assert abs(float((full[..., 1:, :] * full[..., :-1, :]).mean())) < 0.03
-    assert abs(float((full[..., :, 1:] * full[..., :, :-1]).mean())) < 0.03
-
-
-def test_integer_noise_estimate_equals_the_floating_one():
-    from torch_ifd.denoising import _noise_level_blocks
-    from torch_ifd.smoothing import estimate_noise_sigma
+def test_integer_white_noise_estimate_equals_the_floating_one():
+    # the integer path converts in blocks of rows; the floating oracle converts the whole image
+    from torch_ifd.noise import estimate_noise_sigma
 
     img = _noisy_uint8(75, 62, 3)
     ref = estimate_noise_sigma(img.to(torch.float32) / 255)
-    assert torch.equal(_noise_level_blocks(img, 255.0, rows=7), ref)  # several blocks, odd sizes
+    got = dn.noise_models(img, noise="white")
+    assert torch.allclose(torch.tensor([float(m.std[0]) for m in got], dtype=torch.float64), ref.double(), rtol=1e-6)
 
 
 @pytest.mark.parametrize("C", [1, 3])
@@ -309,3 +187,83 @@ def test_out_may_be_the_image_only_when_it_is_one_tile():
     x = img.clone()
     assert ifd.denoise(x, sigma=0.1, tile_size=None, out=x) is x
     assert torch.equal(x, ifd.denoise(img, sigma=0.1, tile_size=None))
+
+
+# ------------------------------------------------------------------------------------------------
+# noise models
+# ------------------------------------------------------------------------------------------------
+def test_a_constant_image_stays_constant_under_any_given_noise():
+    # every patch keeps its DC and the scales only exchange low frequencies: nothing moves a constant
+    for value, sigma, strength in ((0.123, 0.2, 1.0), (31 / 255, 0.5, 4.0)):
+        const = torch.full((1, 1, 64, 64), value)
+        assert float((ifd.denoise(const, sigma=sigma, strength=strength) - value).abs().max()) <= 1e-6
+    u8 = torch.full((1, 3, 40, 40), 31, dtype=torch.uint8)
+    assert torch.equal(ifd.denoise(u8, sigma=0.5, strength=4.0), u8)
+
+
+def _correlated_noise(shape, sigma, seed=0):
+    # white noise blurred by a 3x3 binomial kernel: strongly low-pass, like demosaicked noise
+    g = torch.Generator().manual_seed(seed)
+    k = torch.tensor([1.0, 2.0, 1.0])
+    k = (k[:, None] * k[None]) / 16
+    w = torch.randn(shape[0] * shape[1], 1, shape[2] + 2, shape[3] + 2, generator=g)
+    n = torch.nn.functional.conv2d(w, k[None, None]).reshape(shape)
+    return sigma * n / n.std()
+
+
+def test_the_estimated_model_beats_white_noise_on_correlated_noise():
+    clean = _astronaut(160).float()
+    noisy = clean + _correlated_noise(clean.shape, 0.06)
+    auto = _psnr(ifd.denoise(noisy), clean)
+    white = _psnr(ifd.denoise(noisy, noise="white"), clean)
+    assert auto > white + 0.5, (auto, white)
+
+
+def test_given_models_sigma_and_white_agree():
+    from torch_ifd.noise import NoiseModel, estimate_noise_sigma
+
+    noisy = _noisy(_camera(64).float(), 0.08)
+    by_sigma = ifd.denoise(noisy, sigma=0.08)
+    assert torch.equal(by_sigma, ifd.denoise(noisy, noise=NoiseModel.white(0.08)))
+    assert torch.equal(by_sigma, ifd.denoise(noisy, noise=[NoiseModel.white(0.08)]))
+    assert torch.equal(ifd.denoise(noisy, noise="white"), ifd.denoise(noisy, sigma=float(estimate_noise_sigma(noisy))))
+    assert torch.equal(ifd.Denoiser(noise=NoiseModel.white(0.08))(noisy), by_sigma)
+
+
+def test_noise_argument_errors():
+    from torch_ifd.noise import NoiseModel
+
+    img = torch.rand(2, 3, 32, 32)
+    with pytest.raises(ValueError, match="noise must be one of"):
+        ifd.denoise(img, noise="camera")
+    with pytest.raises(ValueError, match="noise describes 1 channel"):
+        ifd.denoise(img, noise=NoiseModel.white(0.1, channels=1))
+    with pytest.raises(TypeError, match="sequence of 2 NoiseModels"):
+        ifd.denoise(img, noise=[NoiseModel.white(0.1, channels=3)])
+    with pytest.raises(ValueError, match="pilot must be one of"):
+        ifd.denoise(img, pilot="nlm")
+
+
+def test_multiscale_removes_noise_coarser_than_a_patch():
+    # a smooth image with strongly correlated noise and its exact model (the DCT variances of the
+    # binomial-filtered noise, as in tests/test_noise.py): three scales do better than one
+    import scipy.fft
+    from torch_ifd import denoising
+    from torch_ifd.noise import NoiseModel
+
+    y, x = torch.meshgrid(torch.arange(256.0, dtype=torch.float64), torch.arange(256.0, dtype=torch.float64), indexing="ij")
+    clean = (0.5 + 0.2 * torch.sin(x / 40) * torch.cos(y / 50))[None, None]
+    h = torch.tensor([[1.0, 2.0, 1.0], [2.0, 4.0, 2.0], [1.0, 2.0, 1.0]], dtype=torch.float64) / 16
+    g = torch.Generator().manual_seed(2)
+    noisy = clean + 0.2 * torch.nn.functional.conv2d(torch.randn(1, 1, 258, 258, generator=g, dtype=torch.float64), h[None, None])
+    acf = torch.nn.functional.conv2d(torch.nn.functional.pad(h[None, None], (2, 2, 2, 2)), h[None, None])[0, 0]
+    idx = torch.arange(64)
+    dy, dx = (idx // 8)[:, None] - (idx // 8)[None], (idx % 8)[:, None] - (idx % 8)[None]
+    S = torch.where((dy.abs() <= 2) & (dx.abs() <= 2), acf[(dy + 2).clamp(0, 4), (dx + 2).clamp(0, 4)],
+                    torch.zeros((), dtype=torch.float64)) * 0.04
+    D = torch.from_numpy(scipy.fft.dct(np.eye(8), norm="ortho", axis=0))
+    exact = torch.diagonal(torch.kron(D, D) @ S @ torch.kron(D, D).T)
+    model = NoiseModel(torch.zeros(1, dtype=torch.float64), exact.mean().view(1, 1), (exact / exact.mean()).view(1, 8, 8))
+    one = denoising._multiscale(noisy, denoising.model_pyramid([model], 1), 1.0)
+    three = denoising._multiscale(noisy, denoising.model_pyramid([model], 3), 1.0)
+    assert _psnr(three, clean) > _psnr(one, clean) + 1.0, (_psnr(three, clean), _psnr(one, clean))

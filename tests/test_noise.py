@@ -169,8 +169,9 @@ def test_signal_dependent_noise_follows_its_level_function():
 
 def test_correlated_noise_spectrum_matches_the_exact_dct_variances():
     # white noise filtered by a known 3x3 kernel h: the exact variance of DCT coefficient k of a patch
-    # is k^T S k with S the patch covariance, S_ij = (h * h~)(i - j); the estimate's spectrum must
-    # follow it where it is measured (luma planes extrapolate rings i + j <= 3, so compare above)
+    # is k^T S k with S the patch covariance, S_ij = (h * h~)(i - j). The estimate must follow it
+    # where it measures (rings i + j >= 4); a luma-like plane's rings <= 3 are documented to take the
+    # mean of rings 4 and 5, so its level is compared with the exact spectrum extrapolated the same way
     h = torch.tensor([[1.0, 2.0, 1.0], [2.0, 4.0, 2.0], [1.0, 2.0, 1.0]], dtype=torch.float64) / 16
     g = torch.Generator().manual_seed(4)
     white = torch.randn(1, 1, 388, 388, generator=g, dtype=torch.float64)
@@ -181,15 +182,17 @@ def test_correlated_noise_spectrum_matches_the_exact_dct_variances():
     dy = (idx // 8)[:, None] - (idx // 8)[None]
     dx = (idx % 8)[:, None] - (idx % 8)[None]
     inside = (dy.abs() <= 2) & (dx.abs() <= 2)
-    S = torch.where(inside, acf[(dy + 2).clamp(0, 4), (dx + 2).clamp(0, 4)], torch.zeros(())) * 0.01
+    S = torch.where(inside, acf[(dy + 2).clamp(0, 4), (dx + 2).clamp(0, 4)], torch.zeros((), dtype=torch.float64)) * 0.01
     D = torch.from_numpy(scipy.fft.dct(np.eye(8), norm="ortho", axis=0))
     K = torch.kron(D, D)
     exact = torch.diagonal(K @ S @ K.T).view(8, 8)
+    ring = _ring()
+    documented = torch.where(ring <= 3, exact[(ring >= 4) & (ring <= 5)].mean(), exact)
     level = float(m.variance[0].mean())
-    measured = _ring() >= 4
-    ratio = (m.psd[0] * level / exact)[measured]
-    assert abs(level / float(exact.mean()) - 1) < 0.15
-    assert float(ratio.median()) == pytest.approx(1.0, abs=0.15)
+    assert abs(level / float(documented.mean()) - 1) < 0.15
+    measured = ring >= 4
+    assert float((m.psd[0] * level / exact)[measured].median()) == pytest.approx(1.0, abs=0.15)
+    assert float(m.std[0]) < float(exact.mean()) ** 0.5  # the documented bias: low-pass luma noise reads low
 
 
 def test_integer_samples_give_the_floating_estimate():

@@ -95,7 +95,7 @@ if HAVE_NUMBA:
                             g = 1.0
                         elif wiener:
                             power = cq[k, l, col] * cq[k, l, col]
-                            g = power / (power + v)
+                            g = power / max(power + v, 1e-30)
                         else:
                             g = 1.0 if cy[k, l, col] * cy[k, l, col] > lam2 * v else 0.0
                         cy[k, l, col] *= g

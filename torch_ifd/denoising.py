@@ -57,6 +57,8 @@ MIN_SCALE_SIDE = 64
 #: and patch levels (7 px) read the noisy image; the tiles' halo is the reach of all scales
 SCALE_REACH = 24
 TILE_HALO = SCALE_REACH * (2**SCALES - 1) + 2**SCALES
+#: smallest noise variance a patch is given (image units squared)
+MIN_LEVEL = 1e-12
 #: first steps of the denoiser
 PILOTS = ("dct", "ifd")
 #: what ``noise`` may name
@@ -138,7 +140,8 @@ def _levels(models: Sequence[NoiseModel], estimate: torch.Tensor, strength: floa
     B, C, h, w = estimate.shape
     intensity = estimate.mean(dim=1, keepdim=True)
     level = torch.cat([m.level_map(intensity[b:b + 1]) for b, m in enumerate(models)])
-    return (level * strength**2).reshape(B * C, 1, h, w)
+    # a floor keeps the gains defined where a model says "no noise" (a clean image's flat blocks)
+    return (level * strength**2).clamp_min(MIN_LEVEL).reshape(B * C, 1, h, w)
 
 
 def _shrink_window(x: torch.Tensor, models: Sequence[NoiseModel], strength: float) -> torch.Tensor:

@@ -18,9 +18,13 @@ level and a flat spectrum.
 :func:`estimate_noise` measures the model on the low-texture blocks of the image itself (after
 Ponomarenko et al. 2007 and Colom et al. 2015): 8×8 DCT blocks are binned by mean intensity
 (equal-count bins), and in every bin the blocks least textured in luma are taken (a fraction of the
-bin, by the low-frequency luma energy of the block's eight neighbours plus twice its own, which
-keeps the selection from choosing blocks whose own noise happens to be small); the variance of each
-coefficient over those blocks is the estimate. Images too small to hold enough blocks fall back to
+bin, by their low-frequency luma energy); the mean square of each
+coefficient over those blocks is the estimate. Taking the blocks whose own low frequencies are
+weakest biases those frequencies' estimates low; in luma they are replaced by the next ones (camera
+noise is flat at low frequencies: demosaicking and compression remove its high ones), in chroma (not
+used to choose the blocks) they are kept. Luma noise much stronger at its lowest frequencies than at
+``i + j = 4, 5`` (noise blurred after it was added) is therefore read low.
+Images too small to hold enough blocks fall back to
 the white estimate of :func:`estimate_noise_sigma` (with a note in :attr:`NoiseModel.note`).
 
 References
@@ -72,8 +76,6 @@ MIN_SELECTED = 16
 DEFAULT_FRACTION = 0.05
 #: the low-frequency AC coefficients (by i + j) whose luma energy measures a block's texture
 TEXTURE_COEFFICIENTS = 9
-#: weight of a block's own texture beside its neighbours' (see the module docstring)
-SELF_WEIGHT = 2.0
 #: in luma-like planes, the noise of the coefficients with i + j up to this (the texture measure's rings,
 #: whose selection biases them, and below) is extrapolated from the next two rings
 EXTRAPOLATED_RING = 3
@@ -447,23 +449,19 @@ def _texture_order() -> torch.Tensor:
 
 
 def _band_blocks(planes: torch.Tensor, intensity: torch.Tensor, every: int) -> _Blocks:
-    """Blocks of the stride-8 grid of a band of whole blocks (the first and last block rows and
-    columns only serve as neighbours), each with its neighbours' texture; every ``every``-th block
-    column of the inner rows is kept."""
+    """Blocks of the stride-8 grid of a band of whole blocks; every ``every``-th block column is kept."""
     C = planes.shape[0]
     nh, nw = planes.shape[-2] // BLOCK, planes.shape[-1] // BLOCK
     K = _dct2(planes.dtype, planes.device)
-    coeff = K @ F.unfold(planes[:, None, : nh * BLOCK, : nw * BLOCK], BLOCK, stride=BLOCK)  # (C, 64, nh*nw)
-    low = coeff[0, _texture_order()]
-    energy = (low * low).sum(0).view(1, 1, nh, nw)
-    ring = F.unfold(F.pad(energy, (1, 1, 1, 1), value=float("inf")), 3).view(9, nh, nw)
-    texture = torch.cat([ring[:4], ring[5:]]).amax(0) + SELF_WEIGHT * energy[0, 0]
+    cut = (slice(None), slice(None), slice(0, nh * BLOCK), slice(0, nw * BLOCK, None))
+    coeff = K @ F.unfold(planes[:, None][cut], BLOCK, stride=BLOCK)            # (C, 64, nh * nw)
     keep = torch.zeros(nh, nw, dtype=torch.bool, device=planes.device)
-    keep[1:-1, 1:-1:every] = True
+    keep[:, ::every] = True
     keep = keep.flatten()
-    mean = F.avg_pool2d(intensity[None, None, : nh * BLOCK, : nw * BLOCK], BLOCK).flatten()
     power = (coeff * coeff).transpose(1, 2)[:, keep]
-    return _Blocks(power.reshape(C, -1, BLOCK * BLOCK), mean[keep], texture.flatten()[keep])
+    texture = power[0][:, _texture_order()].sum(-1)
+    mean = F.avg_pool2d(intensity[None, None, : nh * BLOCK, : nw * BLOCK], BLOCK).flatten()
+    return _Blocks(power.reshape(C, -1, BLOCK * BLOCK), mean[keep], texture)
 
 
 #: block rows read at once when every block row is kept (bounds the estimate's working memory)
@@ -473,12 +471,12 @@ BAND_BLOCK_ROWS = 32
 def _collect_blocks(read, H: int, W: int) -> Optional[_Blocks]:
     """Blocks of four interleaved stride-8 grids (offsets 0 and 4 px in each direction).
 
-    ``read(r0, r1)`` returns the ``(C, r1 - r0, W)`` float64 planes and ``(r1 - r0, W)`` intensity of
-    image rows ``[r0, r1)``: images are read in bands of block rows, and large ones only on a
+    ``read(r0, r1)`` returns the ``(C, r1 - r0, W)`` floating planes and ``(r1 - r0, W)`` intensity
+    of image rows ``[r0, r1)``: images are read in bands of block rows, and large ones only on a
     regular sub-grid of at most :data:`MAX_BLOCKS` blocks (every ``every``-th block row and column),
     so the working memory stays small whatever the image size.
     """
-    total = 4 * max(0, H // BLOCK - 2) * max(0, W // BLOCK - 2)
+    total = 4 * (H // BLOCK) * (W // BLOCK)
     every = max(1, math.ceil(math.sqrt(total / MAX_BLOCKS)))
     if every == 1:  # at most MAX_BLOCKS / 4 pixels per grid: read the image once for the four grids
         whole = read(0, H)
@@ -487,14 +485,15 @@ def _collect_blocks(read, H: int, W: int) -> Optional[_Blocks]:
     for oy in (0, 4):
         for ox in (0, 4):
             nh, nw = (H - oy) // BLOCK, (W - ox) // BLOCK
-            if nh < 3 or nw < 3:
-                continue
-            inner = list(range(1, nh - 1, every))
             span = BAND_BLOCK_ROWS if every == 1 else 1
-            for g in range(0, len(inner), span):
-                first, last = inner[g], inner[min(g + span, len(inner)) - 1]
-                planes, intensity = read(oy + (first - 1) * BLOCK, oy + (last + 2) * BLOCK)
-                parts.append(_band_blocks(planes[:, :, ox:], intensity[:, ox:], every))
+            for first in range(0, nh, span * every):
+                rows = range(first, min(nh, first + span * every), every)
+                if every == 1:
+                    planes, intensity = read(oy + first * BLOCK, oy + (rows[-1] + 1) * BLOCK)
+                else:
+                    planes, intensity = read(oy + first * BLOCK, oy + (first + 1) * BLOCK)
+                if nw >= 1:
+                    parts.append(_band_blocks(planes[:, :, ox:], intensity[:, ox:], every))
     if not parts:
         return None
     return _Blocks(torch.cat([b.power for b in parts], 1), torch.cat([b.intensity for b in parts]),
@@ -502,7 +501,10 @@ def _collect_blocks(read, H: int, W: int) -> Optional[_Blocks]:
 
 
 def _select(blocks: _Blocks, bins: int, fraction: float):
-    """Per equal-count intensity bin, the mean squared coefficients of its least textured blocks."""
+    """Per equal-count intensity bin, the mean squared coefficients of its least textured blocks.
+
+    (Choosing a chroma plane's blocks by its own mid-frequency energy as well, to drop colour edges,
+    read camera chroma noise low: the blocks whose chroma JPEG zeroed are the ones chosen.)"""
     L = blocks.intensity.numel()
     order = torch.argsort(blocks.intensity)
     C = blocks.power.shape[0]
@@ -522,8 +524,8 @@ def _separable_fit(table: torch.Tensor, centres: torch.Tensor, luma_planes: Sequ
 
     Low frequencies cannot be told from texture: in a luma-like plane (``luma_planes``) the
     coefficients with ``i + j <= EXTRAPOLATED_RING`` are given the mean of the next two rings (camera
-    noise is flat or falling in frequency: demosaicking and compression only remove its high
-    frequencies), and in the other (chroma) planes the DC is the mean of its two neighbours (0, 1)
+    noise is flat at low frequencies: demosaicking and compression remove its high ones), and in the
+    other (chroma) planes the DC is the mean of its two neighbours (0, 1)
     and (1, 0). Bins of equal intensity are merged.
     """
     ring = (torch.arange(BLOCK)[:, None] + torch.arange(BLOCK)[None]).flatten()
@@ -589,10 +591,8 @@ def estimate_noise(
     Notes
     -----
     Blocks are ``8 × 8`` on four interleaved grids (offsets 0 and 4 px); a block's texture is the
-    energy of its :data:`TEXTURE_COEFFICIENTS` lowest-frequency luma coefficients, taken over its
-    eight neighbours (their maximum) plus :data:`SELF_WEIGHT` times its own, so that the selection
-    is driven mostly by pixels whose noise is independent of the block's. Large images are sampled
-    on a regular sub-grid of at most :data:`MAX_BLOCKS` blocks. See the module docstring.
+    energy of its :data:`TEXTURE_COEFFICIENTS` lowest-frequency luma coefficients. Large images are
+    sampled on a regular sub-grid of at most :data:`MAX_BLOCKS` blocks. See the module docstring.
 
     Examples
     --------

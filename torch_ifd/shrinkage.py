@@ -190,7 +190,7 @@ def _shrink_torch(yp, qp, psd, plevel, step: int, threshold: float, divergence: 
     else:
         guide = K @ F.unfold(qp, n, stride=step)
         power = guide * guide
-        gain = power / (power + var)
+        gain = power / (power + var).clamp_min(1e-30)
     gain = torch.cat([torch.ones_like(gain[:, :1]), gain[:, 1:]], dim=1)   # the DC is kept
     weight = 1.0 / (gain * gain * var).sum(dim=1, keepdim=True).clamp_min(1e-30)  # (N, 1, L)
     numerator = F.fold(K.T @ (gain * coeffs) * weight, size, n, stride=step)
