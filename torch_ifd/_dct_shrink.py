@@ -42,6 +42,60 @@ PATCH = 8
 if HAVE_NUMBA:
     from numba import njit, prange
 
+    @njit(fastmath=True, cache=True)
+    def _forward(plane, y0, d, step, cols, out):
+        # out[k, l, col] = the DCT coefficient (k, l) of patch (y0, col * step) of ``plane``:
+        # the strip's vertical transforms V = D S (n x Wp), regrouped per patch so that the
+        # horizontal transforms' innermost loop runs over the row's patches (contiguous)
+        n = PATCH
+        Wp = plane.shape[1]
+        v = np.zeros((n, Wp), dtype=plane.dtype)
+        for i in range(n):
+            for k in range(n):
+                dki = d[k, i]
+                for x in range(Wp):
+                    v[k, x] += dki * plane[y0 + i, x]
+        s = np.empty((n, n, cols), dtype=plane.dtype)
+        for k in range(n):
+            for j in range(n):
+                for col in range(cols):
+                    s[k, j, col] = v[k, col * step + j]
+        for k in range(n):
+            for l in range(n):
+                for col in range(cols):
+                    out[k, l, col] = 0.0
+                for j in range(n):
+                    a = d[l, j]
+                    for col in range(cols):
+                        out[k, l, col] += a * s[k, j, col]
+
+    @njit(fastmath=True, cache=True)
+    def _inverse_add(coeff, d, step, y0, cols, weight, acc):
+        # acc[y0:y0+n, :] += the weighted patches D^T (coeff) D of the row, summed into the strip
+        # first (D^T is every patch's left factor), then its vertical half once per strip
+        n = PATCH
+        Wp = acc.shape[1]
+        s = np.empty((n, n, cols), dtype=coeff.dtype)
+        for k in range(n):
+            for j in range(n):
+                for col in range(cols):
+                    s[k, j, col] = 0.0
+                for l in range(n):
+                    a = d[l, j]
+                    for col in range(cols):
+                        s[k, j, col] += a * coeff[k, l, col]
+        v = np.zeros((n, Wp), dtype=coeff.dtype)
+        for col in range(cols):
+            w = weight[col]
+            for k in range(n):
+                for j in range(n):
+                    v[k, col * step + j] += w * s[k, j, col]
+        for i in range(n):
+            for k in range(n):
+                dki = d[k, i]
+                for x in range(Wp):
+                    acc[y0 + i, x] += dki * v[k, x]
+
     @njit(parallel=True, fastmath=True, cache=True)
     def _shrink_rows(noisy, guide, psd, level, lam2, wiener, centre, d, d2, step, first, stride, num, cen, den):
         # noisy, guide, num, den (N, Hp, Wp); cen (N, Hp, Wp) when centre else unused; psd (N, n, n);
@@ -57,90 +111,47 @@ if HAVE_NUMBA:
             p = job // mine
             r = first + (job - p * mine) * stride
             y0 = r * step
-            # (1) vertical transforms of the strip, V = D S (n x Wp), shared by the row's patches
-            vy = np.zeros((n, Wp), dtype=noisy.dtype)
-            vq = np.zeros((n, Wp), dtype=noisy.dtype)
-            for i in range(n):
-                for k in range(n):
-                    dki = d[k, i]
-                    for x in range(Wp):
-                        vy[k, x] += dki * noisy[p, y0 + i, x]
-                if wiener:
-                    for k in range(n):
-                        dki = d[k, i]
-                        for x in range(Wp):
-                            vq[k, x] += dki * guide[p, y0 + i, x]
-            # (2) horizontal transforms of each patch, C = V[:, x0:x0+n] D^T: coefficients [k, l, patch]
-            cy = np.zeros((n, n, cols), dtype=noisy.dtype)
-            cq = np.zeros((n, n, cols), dtype=noisy.dtype)
-            for k in range(n):
-                for l in range(n):
-                    for j in range(n):
-                        a = d[l, j]
-                        for col in range(cols):
-                            cy[k, l, col] += a * vy[k, col * step + j]
-                    if wiener:
-                        for j in range(n):
-                            a = d[l, j]
-                            for col in range(cols):
-                                cq[k, l, col] += a * vq[k, col * step + j]
-            # (3) gains (cq is reused for them) and the patches' aggregation weights
+            cy = np.empty((n, n, cols), dtype=noisy.dtype)
+            gain = np.empty((n, n, cols), dtype=noisy.dtype)
+            _forward(noisy[p], y0, d, step, cols, cy)
+            lv = level[p, r]
             energy = np.zeros(cols, dtype=noisy.dtype)
+            if wiener:
+                _forward(guide[p], y0, d, step, cols, gain)
+                for k in range(n):
+                    for l in range(n):
+                        s = psd[p, k, l]
+                        for col in range(cols):
+                            v = s * lv[col]
+                            power = gain[k, l, col] * gain[k, l, col]
+                            g = power / max(power + v, 1e-30)
+                            gain[k, l, col] = g
+            else:
+                for k in range(n):
+                    for l in range(n):
+                        s = psd[p, k, l] * lam2
+                        for col in range(cols):
+                            c = cy[k, l, col]
+                            gain[k, l, col] = 1.0 if c * c > s * lv[col] else 0.0
+            for col in range(cols):
+                gain[0, 0, col] = 1.0  # the DC is kept
             for k in range(n):
                 for l in range(n):
                     s = psd[p, k, l]
                     for col in range(cols):
-                        v = s * level[p, r, col]
-                        if k == 0 and l == 0:
-                            g = 1.0
-                        elif wiener:
-                            power = cq[k, l, col] * cq[k, l, col]
-                            g = power / max(power + v, 1e-30)
-                        else:
-                            g = 1.0 if cy[k, l, col] * cy[k, l, col] > lam2 * v else 0.0
+                        g = gain[k, l, col]
+                        energy[col] += g * g * s * lv[col]
                         cy[k, l, col] *= g
-                        cq[k, l, col] = g
-                        energy[col] += g * g * v
             for col in range(cols):
-                energy[col] = 1.0 / max(energy[col], 1e-30)
-            for k in range(n):
-                for l in range(n):
-                    for col in range(cols):
-                        cy[k, l, col] *= energy[col]
-                        cq[k, l, col] *= energy[col]
-            # (4) horizontal half of the inverse, (w g C) D, and of the divergence, (w g) (D o D),
-            # summed into the strip; (5) the vertical half once per strip
-            for k in range(n):
-                for x in range(Wp):
-                    vy[k, x] = 0.0
-                    vq[k, x] = 0.0
-            wsum = np.zeros(Wp, dtype=noisy.dtype)
+                energy[col] = 1.0 / max(energy[col], 1e-30)   # the patch's aggregation weight
+            _inverse_add(cy, d, step, y0, cols, energy, num[p])
+            if centre:
+                _inverse_add(gain, d2, step, y0, cols, energy, cen[p])
             for col in range(cols):
                 for j in range(n):
-                    wsum[col * step + j] += energy[col]
-            for k in range(n):
-                for j in range(n):
-                    for l in range(n):
-                        a = d[l, j]
-                        for col in range(cols):
-                            vy[k, col * step + j] += a * cy[k, l, col]
-                    if centre:
-                        for l in range(n):
-                            b = d2[l, j]
-                            for col in range(cols):
-                                vq[k, col * step + j] += b * cq[k, l, col]
-            for i in range(n):
-                for k in range(n):
-                    dki = d[k, i]
-                    for x in range(Wp):
-                        num[p, y0 + i, x] += dki * vy[k, x]
-                if centre:
-                    for k in range(n):
-                        d2ki = d2[k, i]
-                        for x in range(Wp):
-                            cen[p, y0 + i, x] += d2ki * vq[k, x]
-                for x in range(Wp):
-                    den[p, y0 + i, x] += wsum[x]
+                    x = col * step + j
+                    for i in range(n):
+                        den[p, y0 + i, x] += energy[col]
 
 
 def shrink_accumulate(noisy: np.ndarray, guide: np.ndarray, psd: np.ndarray, level: np.ndarray, dct: np.ndarray,
