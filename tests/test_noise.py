@@ -197,9 +197,10 @@ def test_correlated_noise_spectrum_matches_the_exact_dct_variances():
 
 def test_integer_samples_give_the_floating_estimate():
     g = torch.Generator().manual_seed(5)
-    img = ((_smooth(96, 112, 3) + 0.05 * torch.randn(1, 3, 96, 112, generator=g, dtype=torch.float64)).clamp(0, 1)
+    img = ((_smooth(144, 160, 3) + 0.05 * torch.randn(1, 3, 144, 160, generator=g, dtype=torch.float64)).clamp(0, 1)
            * 255).round().to(torch.uint8)
     a, b = estimate_noise(img), estimate_noise(img.to(torch.float32) / 255)
+    assert a.method == b.method == "estimated"
     assert torch.allclose(a.variance, b.variance, rtol=1e-6) and torch.allclose(a.psd, b.psd, rtol=1e-6)
 
 
@@ -208,7 +209,11 @@ def test_small_images_fall_back_to_white_with_a_note():
     x = 0.5 + 0.1 * torch.randn(1, 3, 16, 16, generator=g)
     m = estimate_noise(x)
     assert m.method == "white" and "too few" in m.note and "16x16" in m.note
-    assert torch.allclose(m.std.float(), channel_noise_sigma(torch.einsum("ij,bjhw->bihw", opponent_matrix(torch.float32), x))[0])
+    haar = channel_noise_sigma(torch.einsum("ij,bjhw->bihw", opponent_matrix(torch.float32), x))[0]
+    assert torch.allclose(m.std.float(), haar)
+    # 1023 blocks still fall back, 1024 do not (four interleaved grids on a 136 x 136 image: 1089)
+    assert estimate_noise(0.5 + 0.1 * torch.randn(1, 1, 136, 136, generator=g)).method == "estimated"
+    assert estimate_noise(0.5 + 0.1 * torch.randn(1, 1, 120, 120, generator=g)).method == "white"
 
 
 def test_large_images_are_sampled():

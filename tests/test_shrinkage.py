@@ -42,6 +42,22 @@ def test_kernel_equals_the_torch_path(dtype, step, wiener):
             assert float((a.double() - b).abs().max()) < tol
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("wiener", [False, True])
+def test_serial_build_equals_the_parallel_kernel_bit_for_bit(dtype, wiener):
+    # forked DataLoader workers run the serial build (torch_ifd._backends.use_serial_numba)
+    from torch_ifd._dct_shrink import shrink_accumulate
+
+    g = np.random.default_rng(3)
+    y, guide = g.random((2, 47, 63)).astype(dtype), g.random((2, 47, 63)).astype(dtype)
+    psd, level = (g.random((2, 8, 8)) + 0.5).astype(dtype), (0.05 * g.random((2, 20, 28))).astype(dtype)
+    d = dct_matrix(8).numpy()
+    runs = [shrink_accumulate(y, guide, psd, level, d, 2, threshold=2.7, wiener=wiener, centre=True, parallel=p)
+            for p in (True, False)]
+    for a, b in zip(*runs):
+        assert np.array_equal(a, b)
+
+
 def _oracle(y, guide, psd, level, threshold):
     # step 8 on a reflect-padded plane: every pixel lies in exactly one patch, so the result is each
     # patch shrunk on its own (scipy's DCT, the rules of the module docstring)

@@ -121,6 +121,22 @@ def _set_threads() -> None:
         numba.set_num_threads(n)
 
 
+def use_serial_numba(backend: str, device: torch.device, dtype: torch.dtype, tensors: Iterable[object] = (),
+                     unsupported: Optional[str] = None) -> bool:
+    """Whether a call that :func:`use_numba` declined may run a kernel's serial build instead.
+
+    True only in a process forked after its parent started numba's OpenMP pool (the one reason
+    :func:`numba_usable` gives that a serial kernel does not share: serial code starts no threads),
+    with every other condition of :func:`use_numba` met. Kernels whose result must not depend on the
+    process (the denoiser's hard thresholding: a float-rounding difference flips a coefficient)
+    take it, so a ``DataLoader`` worker returns the parent's values bit for bit.
+    """
+    if backend == "torch" or not HAVE_NUMBA or not _FORK_STATE["inherited_omp"] or is_compiling():
+        return False
+    return (unsupported is None and device.type == "cpu" and dtype in KERNEL_DTYPES
+            and not needs_autograd(tensors))
+
+
 def use_numba(backend: str, device: torch.device, dtype: torch.dtype, tensors: Iterable[object] = (),
               unsupported: Optional[str] = None) -> bool:
     """Decide the backend of one call (see module docstring); raises when ``backend="numba"`` cannot run.

@@ -29,6 +29,7 @@ dynamically (:func:`torch_ifd._backends.balanced`). Forward only: the differenti
 from __future__ import annotations
 
 import math
+import types
 
 import numpy as np
 
@@ -154,8 +155,24 @@ if HAVE_NUMBA:
                         den[p, y0 + i, x] += energy[col]
 
 
+    def _renamed(function, name):
+        # numba's on-disk cache is keyed by the function's qualified name and bytecode, not by
+        # ``parallel``: a serial build of the same function under the same name would load the
+        # threaded one from the cache
+        code = function.__code__.replace(co_name=name)
+        copy = types.FunctionType(code, function.__globals__, name, function.__defaults__, function.__closure__)
+        copy.__qualname__ = name
+        return copy
+
+    # the same loops compiled without threads, for processes that cannot start numba's pool
+    # (:func:`torch_ifd._backends.use_serial_numba`); rows of a round are disjoint, so the result is
+    # the parallel build's bit for bit
+    _shrink_rows_serial = njit(fastmath=True, cache=True)(_renamed(_shrink_rows.py_func, "_shrink_rows_serial"))
+
+
 def shrink_accumulate(noisy: np.ndarray, guide: np.ndarray, psd: np.ndarray, level: np.ndarray, dct: np.ndarray,
-                      step: int, *, threshold: float = 0.0, wiener: bool = True, centre: bool = False):
+                      step: int, *, threshold: float = 0.0, wiener: bool = True, centre: bool = False,
+                      parallel: bool = True):
     r"""Aggregated shrunk patches of padded planes: ``(numerator, centre, denominator)``.
 
     Parameters
@@ -179,6 +196,8 @@ def shrink_accumulate(noisy: np.ndarray, guide: np.ndarray, psd: np.ndarray, lev
         Wiener gains from ``guide`` (True) or hard thresholding (False).
     centre : bool
         Also accumulate the divergence weights :math:`\sum_P w_P [(D\circ D)^\top g_P (D\circ D)]`.
+    parallel : bool
+        Run on numba's threads (True) or in the calling thread (the serial build; same result).
 
     Returns
     -------
@@ -196,8 +215,11 @@ def shrink_accumulate(noisy: np.ndarray, guide: np.ndarray, psd: np.ndarray, lev
     d = np.ascontiguousarray(dct, dtype=noisy.dtype)
     psd = np.ascontiguousarray(psd, dtype=noisy.dtype)
     level = np.ascontiguousarray(level, dtype=noisy.dtype)
+    args = (float(threshold) ** 2, bool(wiener), bool(centre), d, d * d, step)
     for first in range(min(stride, rows)):
+        if not parallel:
+            _shrink_rows_serial(noisy, guide, psd, level, *args, first, stride, num, cen, den)
+            continue
         with balanced(N * ((rows - first + stride - 1) // stride)):
-            _shrink_rows(noisy, guide, psd, level, float(threshold) ** 2, bool(wiener), bool(centre), d, d * d,
-                         step, first, stride, num, cen, den)
+            _shrink_rows(noisy, guide, psd, level, *args, first, stride, num, cen, den)
     return num, (cen if centre else None), den

@@ -79,6 +79,9 @@ TEXTURE_COEFFICIENTS = 9
 #: in luma-like planes, the noise of the coefficients with i + j up to this (the texture measure's rings,
 #: whose selection biases them, and below) is extrapolated from the next two rings
 EXTRAPOLATED_RING = 3
+#: fewer blocks than this (four interleaved grids: about 128 x 128 px) and the estimate falls back to white
+#: noise (docs/denoise.rst: on 64-1024 blocks the model mistook texture for noise on small photos)
+MIN_MODEL_BLOCKS = 1024
 #: at most this many blocks enter an estimate (larger images are sampled on a regular sub-grid)
 MAX_BLOCKS = 1 << 16
 _SPACES = ("opponent", "channels")
@@ -544,6 +547,18 @@ def _separable_fit(table: torch.Tensor, centres: torch.Tensor, luma_planes: Sequ
     return x, merged / counts, psd.view(-1, BLOCK, BLOCK)
 
 
+def _fallback(x: torch.Tensor, top: Optional[float], usable: int) -> NoiseModel:
+    """The white model of an image too small to estimate a model from: the Haar wavelet estimate per
+    channel (on a few hundred blocks the low-texture selection picks texture, and the spectrum it
+    reads destroys small photos; the Haar estimate's worst case is a light over-smoothing)."""
+    C = x.shape[1]
+    planes, _ = float_band_reader(x, top)(0, x.shape[-2])
+    sigma = channel_noise_sigma(planes[None])[0] if min(x.shape[-2:]) >= 2 else torch.zeros(C)
+    note = (f"{x.shape[-1]}x{x.shape[-2]} px holds {usable} 8x8 blocks, too few to estimate a noise model "
+            f"({MIN_MODEL_BLOCKS} needed, about 128x128 px): white noise assumed, from the Haar wavelet estimate")
+    return NoiseModel.white(sigma.double().tolist(), channels=C, note=note)
+
+
 def float_band_reader(image: torch.Tensor, top: Optional[float] = None):
     """``read(r0, r1)`` for :func:`_collect_blocks` over a ``(1, C, H, W)`` image: rows ``[r0, r1)``
     as floating planes (opponent for ``C = 3``; float64 for float64 images, float32 otherwise) and
@@ -584,9 +599,9 @@ def estimate_noise(
     Returns
     -------
     NoiseModel
-        ``method='estimated'``; or, for an image with fewer than 64 usable blocks (about 40×40
-        pixels), the white model of :func:`estimate_noise_sigma` per channel, with
-        ``method='white'`` and the reason in ``note``.
+        ``method='estimated'``; or, for an image with fewer than :data:`MIN_MODEL_BLOCKS` blocks
+        (about 128×128 pixels), the white model of :func:`estimate_noise_sigma` per channel, with
+        ``method='white'`` and the reason in ``note``: on so few blocks texture reads as noise.
 
     Notes
     -----
@@ -616,12 +631,8 @@ def estimate_noise(
     C = x.shape[1]
     blocks = _collect_blocks(float_band_reader(x, top), *x.shape[-2:])
     usable = 0 if blocks is None else blocks.intensity.numel()
-    if usable < 4 * MIN_SELECTED:
-        planes = float_band_reader(x, top)(0, x.shape[-2])[0][None]
-        sigma = channel_noise_sigma(planes)[0] if min(x.shape[-2:]) >= 2 else torch.zeros(C)
-        note = (f"{x.shape[-1]}x{x.shape[-2]} px holds {usable} usable 8x8 blocks, too few to estimate a noise "
-                f"model (64 needed): white noise assumed, from the Haar wavelet estimate")
-        return NoiseModel.white(sigma.double().tolist(), channels=C, note=note)
+    if usable < MIN_MODEL_BLOCKS:
+        return _fallback(x, top, usable)
     bins = max(1, min(bins, int(usable * fraction) // MIN_SELECTED))
     centres, table = _select(blocks, bins, fraction)
     luma = (0,) if C == 3 else tuple(range(C))

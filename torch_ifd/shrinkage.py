@@ -152,7 +152,7 @@ def dct_shrink(
     >>> bool(((final - 0.5).std() < 0.5 * (y - 0.5).std()).item())
     True
     """
-    from ._backends import check_backend, to_numpy, use_numba
+    from ._backends import check_backend, to_numpy, use_numba, use_serial_numba
     from ._dct_shrink import PATCH as KERNEL_PATCH, shrink_accumulate
 
     backend = check_backend(backend)
@@ -166,11 +166,15 @@ def dct_shrink(
     psd = psd.to(device=noisy.device, dtype=noisy.dtype)
     tensors = [t for t in (noisy, guide, psd, level) if t is not None]
     unsupported = None if n == KERNEL_PATCH else f"the kernel is compiled for {KERNEL_PATCH} x {KERNEL_PATCH} patches"
-    if use_numba(backend, noisy.device, noisy.dtype, tensors, unsupported=unsupported):
+    parallel = use_numba(backend, noisy.device, noisy.dtype, tensors, unsupported=unsupported)
+    # a forked worker that cannot start numba's threads runs the serial build rather than the torch
+    # twin: hard thresholding turns a rounding difference into a flipped coefficient
+    if parallel or use_serial_numba(backend, noisy.device, noisy.dtype, tensors, unsupported=unsupported):
         npdt = np.float32 if noisy.dtype == torch.float32 else np.float64
         numerator, centre, denominator = shrink_accumulate(
             to_numpy(yp[:, 0], npdt), to_numpy(qp[:, 0], npdt), to_numpy(psd, npdt), to_numpy(plevel[:, 0], npdt),
-            dct_matrix(n).numpy(), step, threshold=threshold, wiener=guide is not None, centre=divergence)
+            dct_matrix(n).numpy(), step, threshold=threshold, wiener=guide is not None, centre=divergence,
+            parallel=parallel)
         num, den = torch.from_numpy(numerator)[:, None], torch.from_numpy(denominator)[:, None]
         div = (torch.from_numpy(centre)[:, None] / den)[crop] if divergence else None
         return (num / den)[crop], div
