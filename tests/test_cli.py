@@ -8,6 +8,10 @@ import torch
 from torch_ifd.cli import main
 from torch_ifd.io import read_image, write_image
 
+#: the test images (48 x 40) are below the noise model's minimum size, and each would get a note
+#: saying so (test_noise_model_options): batch tests that count stderr lines use the white model
+WHITE = ("--noise", "white")
+
 
 def _img(C=3, H=40, W=48, seed=0, noise=0.08):
     g = torch.Generator().manual_seed(seed)
@@ -70,14 +74,14 @@ def test_folder_and_many_files_with_progress(tmp_path, capsys):
     write_image(folder / "a.png", _img(seed=1))
     write_image(folder / "b.jpg", _img(seed=2))
     (folder / "notes.txt").write_text("not an image")
-    code, out, err = _run(capsys, "denoise", folder, "-o", tmp_path / "clean")
+    code, out, err = _run(capsys, "denoise", *WHITE, folder, "-o", tmp_path / "clean")
     assert code == 0, err
     assert sorted(p.name for p in (tmp_path / "clean").iterdir()) == ["a.png", "b.jpg"]
     assert "denoised 2 of 2" in out
     assert "\r" not in err and "it/s" not in err and "image/s" not in err  # stderr is no terminal here: no bar
     _one_line_note(err, "skipped 1 entry", "1 not a PNG/JPEG/TIFF")
     other = write_image(tmp_path / "c.png", _img(seed=3))
-    code, _, err = _run(capsys, "denoise", other, folder / "a.png", "-o", tmp_path / "clean2", "-q")
+    code, _, err = _run(capsys, "denoise", *WHITE, other, folder / "a.png", "-o", tmp_path / "clean2", "-q")
     assert code == 0, err
     assert sorted(p.name for p in (tmp_path / "clean2").iterdir()) == ["a.png", "c.png"]
 
@@ -146,7 +150,7 @@ def test_unreadable_image_fails_but_others_are_processed(tmp_path, capsys):
     folder.mkdir()
     write_image(folder / "good.png", _img())
     (folder / "bad.png").write_bytes(b"garbage, not a png")
-    code, _, err = _run(capsys, "denoise", folder, "-o", tmp_path / "out", "-q")
+    code, _, err = _run(capsys, "denoise", *WHITE, folder, "-o", tmp_path / "out", "-q")
     assert code == 1
     _one_line_error(err, "bad.png", "cannot read image", "nothing written for it")
     assert (tmp_path / "out" / "good.png").is_file() and not (tmp_path / "out" / "bad.png").exists()
@@ -279,7 +283,7 @@ from photo_corpus import make_corpus  # noqa: E402
 def test_odd_photo_corpus_round_trips_through_denoise(tmp_path, capsys):
     src = tmp_path / "corpus"
     expect = make_corpus(src)
-    code, out, err = _run(capsys, "denoise", src, "-o", tmp_path / "out", "-q")
+    code, out, err = _run(capsys, "denoise", *WHITE, src, "-o", tmp_path / "out", "-q")
     assert code == 1  # the broken files failed, all others were written
     errors = [l for l in err.splitlines() if l.startswith("torch-ifd: error: ")]
     notes = [l for l in err.splitlines() if l.startswith("torch-ifd: note: ")]
@@ -362,11 +366,11 @@ def test_recursive_keeps_the_tree_and_skips_are_summarised(tmp_path, capsys):
     write_image(src / "sub" / "deeper" / "low.tif", _img(C=1, seed=2), bit_depth=16)
     (src / "sub" / "readme.md").write_text("x")
     (src / ".hidden.png").write_bytes(b"")
-    code, _, err = _run(capsys, "denoise", src, "-o", tmp_path / "flat", "-q")
+    code, _, err = _run(capsys, "denoise", *WHITE, src, "-o", tmp_path / "flat", "-q")
     assert code == 0, err
     assert [p.name for p in (tmp_path / "flat").iterdir()] == ["top.png"]
     _one_line_note(err, "skipped 2 entries", "1 hidden", "1 sub-folder (use --recursive)")
-    code, _, err = _run(capsys, "denoise", src, "-o", tmp_path / "tree", "-q", "--recursive")
+    code, _, err = _run(capsys, "denoise", *WHITE, src, "-o", tmp_path / "tree", "-q", "--recursive")
     assert code == 0, err
     got = sorted(str(p.relative_to(tmp_path / "tree")) for p in (tmp_path / "tree").rglob("*") if p.is_file())
     assert got == ["sub/deeper/low.tif", "sub/mid.png", "top.png"]
@@ -431,7 +435,7 @@ def test_forged_header_is_one_error_and_the_batch_goes_on(tmp_path, capsys):
     (src / "a_bomb.png").write_bytes(forged_png(20000, 20000))
     (src / "b_bomb.tif").write_bytes(forged_tiff(100000, 100000))
     write_image(src / "c_good.png", _img())
-    code, _, err = _run(capsys, "denoise", src, "-o", tmp_path / "out", "-q")
+    code, _, err = _run(capsys, "denoise", *WHITE, src, "-o", tmp_path / "out", "-q")
     assert code == 1
     lines = err.splitlines()
     assert len(lines) == 2 and all("over the limit" in l and "--max-megapixels" in l for l in lines), err
@@ -529,13 +533,82 @@ def test_batch_overlapping_reads_and_writes_gives_each_image_its_own_result(tmp_
         write_image(folder / name, im)
     for read_ahead in (cli.READ_AHEAD_SAMPLES, 0):  # threads overlapping, and one image at a time
         monkeypatch.setattr(cli, "READ_AHEAD_SAMPLES", read_ahead)
-        code, _, err = _run(capsys, "denoise", folder, "-o", tmp_path / "out", "-q", "--overwrite")
+        code, _, err = _run(capsys, "denoise", *WHITE, folder, "-o", tmp_path / "out", "-q", "--overwrite")
         assert code == 1
         errors = err.strip().splitlines()
         assert len(errors) == 1 and "2.png" in errors[0] and "nothing written" in errors[0], err
         assert not (tmp_path / "out" / "2.png").exists()
         for name in ("0.png", "1.png", "3.png"):
             x, _ = read_image(folder / name)
-            ref = (torch_ifd.denoise(x).double().clamp(0, 1) * 255).round() / 255
+            ref = (torch_ifd.denoise(x, noise="white").double().clamp(0, 1) * 255).round() / 255
             got, _ = read_image(tmp_path / "out" / name, dtype=torch.float64)
             assert torch.equal(got, ref), (name, read_ahead)
+
+
+# ------------------------------------------------------------------------------------------------ noise model
+def _camera_like(H=144, W=160, seed=0):
+    # large enough for a noise model (>= 1024 blocks); noise that grows with brightness
+    clean = _img(H=H, W=W, noise=0.0)
+    g = torch.Generator().manual_seed(seed)
+    return (clean + (0.01 + 0.05 * clean) * torch.randn(clean.shape, generator=g)).clamp(0, 1)
+
+
+def test_noise_model_options(tmp_path, capsys):
+    import json
+
+    from torch_ifd import denoise
+    from torch_ifd.noise import NoiseModel, estimate_noise
+
+    src = write_image(tmp_path / "cam.png", _camera_like())
+    image, _ = read_image(src)
+    # --print-noise: one line per opponent channel, the estimate's own description
+    code, out, err = _run(capsys, "denoise", src, "-o", tmp_path / "a.png", "-q", "--print-noise",
+                          "--save-noise", tmp_path / "cam.json")
+    assert code == 0, err
+    lines = [l for l in out.splitlines() if "noise" in l]
+    model = estimate_noise(image)
+    assert lines == [f"{src}: noise {l}" for l in model.describe()] and len(lines) == 3
+    # --save-noise writes the model (read back equal), and refuses to replace it
+    saved = NoiseModel.load(tmp_path / "cam.json")
+    assert torch.allclose(saved.variance, model.variance) and torch.allclose(saved.psd, model.psd)
+    code, _, err = _run(capsys, "denoise", src, "-o", tmp_path / "b.png", "--save-noise", tmp_path / "cam.json")
+    assert code == 2
+    _one_line_error(err, "--save-noise", "exists", "--overwrite")
+    # --noise-profile gives the result of denoise(noise=model); auto (default) that of denoise()
+    code, _, err = _run(capsys, "denoise", src, "-o", tmp_path / "p.png", "-q", "--noise-profile", tmp_path / "cam.json")
+    assert code == 0, err
+    expected = write_image(tmp_path / "ref.png", denoise(image, noise=saved))
+    assert torch.equal(read_image(tmp_path / "p.png")[0], read_image(expected)[0])
+    for mode, kwargs in (("auto", {}), ("white", {"noise": "white"}), ("0.03", {"sigma": 0.03})):
+        code, _, err = _run(capsys, "denoise", src, "-o", tmp_path / f"{mode}.png", "-q", "--noise", mode)
+        assert code == 0, err
+        expected = write_image(tmp_path / f"ref_{mode}.png", denoise(image, **kwargs))
+        assert torch.equal(read_image(tmp_path / f"{mode}.png")[0], read_image(expected)[0]), mode
+    # a small image: one note naming the file, and the white estimate
+    small = write_image(tmp_path / "small.png", _img())
+    code, _, err = _run(capsys, "denoise", small, "-o", tmp_path / "s.png", "-q")
+    assert code == 0, err
+    _one_line_note(err, "small.png", "too small", "white noise")
+    # bad profiles: one line naming the file, exit 2, before any image is read
+    bad = {"missing.json": None, "broken.json": "{not json", "negative.json": "neg", "list.json": "[1, 2]"}
+    data = json.loads((tmp_path / "cam.json").read_text())
+    data["variance"][0][0] = -1.0
+    for name, text in bad.items():
+        if text == "neg":
+            text = json.dumps(data)
+        if text is not None:
+            (tmp_path / name).write_text(text)
+        code, _, err = _run(capsys, "denoise", src, "-o", tmp_path / "x.png", "--noise-profile", tmp_path / name)
+        assert code == 2, (name, err)
+        _one_line_error(err, "noise profile", name)
+    assert not (tmp_path / "x.png").exists()
+    # the wrong channel count: that file fails, naming the profile
+    gray = write_image(tmp_path / "gray.png", _img(C=1))
+    code, _, err = _run(capsys, "denoise", gray, "-o", tmp_path / "g.png", "--noise-profile", tmp_path / "cam.json")
+    assert code == 1
+    _one_line_error(err, "cam.json", "3 channel(s)", "gray.png")
+    # usage errors
+    for argv in (("--noise", "loud"), ("--noise", "0.7"), ("--save-noise", tmp_path / "two.json", small)):
+        code, _, err = _run(capsys, "denoise", src, "-o", tmp_path / "u", *argv)
+        assert code == 2, (argv, err)
+        assert err.count("error:") == 1

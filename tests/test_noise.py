@@ -208,7 +208,7 @@ def test_small_images_fall_back_to_white_with_a_note():
     g = torch.Generator().manual_seed(6)
     x = 0.5 + 0.1 * torch.randn(1, 3, 16, 16, generator=g)
     m = estimate_noise(x)
-    assert m.method == "white" and "too few" in m.note and "16x16" in m.note
+    assert m.method == "white" and "too small" in m.note and "16x16" in m.note
     haar = channel_noise_sigma(torch.einsum("ij,bjhw->bihw", opponent_matrix(torch.float32), x))[0]
     assert torch.allclose(m.std.float(), haar)
     # 1023 blocks still fall back, 1024 do not (four interleaved grids on a 136 x 136 image: 1089)

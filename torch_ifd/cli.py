@@ -103,6 +103,16 @@ def _exposure(text: str):
     return v
 
 
+def _noise_mode(text: str):
+    """``--noise``: 'auto', 'white' or a white standard deviation in (0, 0.5]."""
+    if text in ("auto", "white"):
+        return text
+    try:
+        return _number(float, 0.0, 0.5, low_open=True)(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected 'auto', 'white' or a number in (0, 0.5], got {text!r}") from None
+
+
 def _device(text: str):
     import torch
 
@@ -148,9 +158,18 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--strength", type=_number(float, 0.0, 4.0), default=1.0,
                    help="multiplier of the noise level the denoiser assumes, in [0, 4]: larger removes more noise "
                         "and more fine detail, smaller keeps both, 0 leaves the image unchanged (default 1)")
-    d.add_argument("--noise", type=_number(float, 0.0, 0.5, low_open=True), default=None, metavar="SIGMA",
-                   help="noise standard deviation in (0, 0.5], image values in [0, 1]: larger smooths more "
-                        "(default: estimated per image)")
+    d.add_argument("--noise", type=_noise_mode, default="auto", metavar="{auto,white,SIGMA}",
+                   help="the noise model: 'auto' estimates per image its level by brightness and its spectrum "
+                        "(camera noise; default), 'white' one level per image, SIGMA in (0, 0.5] a given white "
+                        "standard deviation (image values in [0, 1])")
+    d.add_argument("--noise-profile", metavar="FILE",
+                   help="a saved noise model (--save-noise, or torch_ifd.NoiseModel.save) used for every image; "
+                        "overrides --noise")
+    d.add_argument("--print-noise", action="store_true",
+                   help="print each image's noise model, one line per channel (std, by brightness, spectrum)")
+    d.add_argument("--save-noise", metavar="FILE",
+                   help="save the noise model of the one INPUT image as JSON, for --noise-profile on other photos "
+                        "of the same camera and ISO")
     d.add_argument("--demo-noise", type=_number(float, 0.0, 0.5, low_open=True), default=0.1, metavar="SIGMA",
                    help="noise in (0, 0.5] added to the bundled image when no INPUT is given (default 0.1)")
     # ---- end of denoiser options ----
@@ -368,12 +387,65 @@ def _notes():
 # ------------------------------------------------------------------------------------------------
 
 
-def _smooth(image, args, mask=None):
+def _noise_arguments(image, args, src: str = "") -> dict:
+    """The noise arguments of :func:`torch_ifd.denoise` for ``image`` (``(1, C, H, W)``, float in
+    [0, 1] or integer samples): ``--noise-profile``, a given ``--noise SIGMA``, or the mode; the model
+    is estimated here (and passed on, so it is estimated once) so that a note can name the file and
+    ``--print-noise`` / ``--save-noise`` can use it."""
+    from .denoising import noise_models
+
+    model = getattr(args, "noise_model", None)
+    if model is not None and model.channels != image.shape[1]:
+        raise ValueError(f"noise profile '{args.noise_profile}' describes {model.channels} channel(s), "
+                         f"but {src or 'the image'} has {image.shape[1]}")
+    if model is None and isinstance(args.noise, float):
+        return {"sigma": args.noise}
+    if model is None and args.noise == "white" and not (args.print_noise or args.save_noise):
+        return {"noise": "white"}
+    if model is None:  # estimated here, so that a fallback note names the file
+        model = noise_models(image, noise=args.noise)[0]
+    if model.method == "white" and model.note and args.noise == "auto":  # the estimate fell back
+        print(f"{PROG}: note: {src or 'image'}: {model.note}", file=sys.stderr)
+    if args.print_noise:
+        for line in model.describe():
+            print(f"{src or 'image'}: noise {line}")
+    if args.save_noise:
+        model.save(args.save_noise)
+    return {"noise": model}
+
+
+def _smooth(image, args, mask=None, src: str = ""):
     """THE call of the denoiser on a loaded (1, C, H, W) image in [0, 1]; every denoise path goes here."""
     from .denoising import denoise
 
-    out = denoise(image, sigma=args.noise, strength=args.strength)
+    out = denoise(image, strength=args.strength, **_noise_arguments(image, args, src))
     return out if mask is None else image + mask * (out - image)
+
+
+def _load_noise_profile(args) -> None:
+    """Read ``--noise-profile`` into ``args.noise_model`` (None without one), before anything is planned."""
+    from .noise import NoiseModel, NoiseProfileError
+
+    args.noise_model = None
+    if args.noise_profile is None:
+        return
+    if args.save_noise is not None:
+        raise CLIError("--save-noise and --noise-profile exclude each other (the profile is not estimated)")
+    try:
+        args.noise_model = NoiseModel.load(args.noise_profile)
+    except NoiseProfileError as e:
+        raise CLIError(str(e)) from None
+
+
+def _check_save_noise(args, n_inputs: int) -> None:
+    if args.save_noise is None:
+        return
+    if n_inputs != 1:
+        raise CLIError(f"--save-noise saves the model of one INPUT image, got {n_inputs}")
+    if not args.save_noise or Path(args.save_noise).is_dir():
+        raise CLIError(f"--save-noise: expected a file name, got {args.save_noise!r}")
+    if Path(args.save_noise).exists() and not args.overwrite:
+        raise CLIError(f"--save-noise: '{args.save_noise}' exists; pass --overwrite to replace it")
 
 
 def _max_pixels(args) -> int:
@@ -456,9 +528,9 @@ def _denoise_array(src: Path, dst: Path, arr, info, args, mask, device):
     result = target if device.type == "cpu" else torch.empty(target.shape, dtype=target.dtype, device=device)
     with torch.no_grad():
         if mask is None:
-            denoise(image, sigma=args.noise, strength=args.strength, out=result)
+            denoise(image, strength=args.strength, out=result, **_noise_arguments(image, args, str(src)))
         else:
-            _store(result, (...,), _smooth(as_float(image), args, mask=mask), out_top)
+            _store(result, (...,), _smooth(as_float(image), args, mask=mask, src=str(src)), out_top)
     if result is not target:
         target.copy_(result)
     return out
@@ -636,8 +708,12 @@ def _cmd_denoise(args) -> int:
     if not args.inputs:
         if args.mask:
             raise CLIError("--mask needs INPUT images")
+        _load_noise_profile(args)
+        _check_save_noise(args, 1)
         return _cmd_denoise_demo(args)
+    _load_noise_profile(args)
     pairs, folder_mode = _plan_denoise(args)
+    _check_save_noise(args, len(pairs))
 
     import torch
 
@@ -704,6 +780,8 @@ def _cmd_denoise_ranks(args, world) -> int:
         _set_threads(args, world)
         if args.mask:
             raise CLIError("--mask needs INPUT images")
+        _load_noise_profile(args)
+        _check_save_noise(args, 1)
         return _cmd_denoise_demo(args)  # one image: rank 0 alone
     _set_threads(args, world)
     device = _rank_device(args.device, world)
@@ -712,7 +790,9 @@ def _cmd_denoise_ranks(args, world) -> int:
         mask = None
         if world.rank == 0:  # one rank checks the file system, so ranks do not race each other's outputs
             try:
+                _load_noise_profile(args)
                 pairs, folder_mode = _plan_denoise(args)
+                _check_save_noise(args, len(pairs))
                 mask = _load_mask(args.mask, args, device) if args.mask else None
                 plan = (pairs, folder_mode, [_header_cost(src) for src, _ in pairs], None)
             except CLIError as e:
@@ -724,8 +804,10 @@ def _cmd_denoise_ranks(args, world) -> int:
             if world.rank == 0:
                 raise CLIError(*error)
             return error[1]
-        if args.mask and world.rank != 0:
-            mask = _load_mask(args.mask, args, device)
+        if world.rank != 0:
+            _load_noise_profile(args)  # rank 0 checked the options
+            if args.mask:
+                mask = _load_mask(args.mask, args, device)
         t0 = time.perf_counter()
         mine = [pairs[i] for i in distributed.split_by_cost(costs, world.size)[world.rank]]
         failed = _denoise_pairs(mine, args, mask, device, who=f"rank {world.rank}")

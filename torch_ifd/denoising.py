@@ -27,6 +27,7 @@ blind denoising", IEEE TIP 24(10), 2015.
 from __future__ import annotations
 
 import math
+import warnings
 from typing import List, Optional, Sequence, Union
 
 import torch
@@ -35,7 +36,7 @@ from torch import nn
 
 from ._checks import check_image, check_int, check_real
 from .colour import from_opponent, opponent_matrix, to_opponent
-from .noise import NoiseModel, integer_full_scale
+from .noise import NoiseModel, NoiseNotice, integer_full_scale
 from .shrinkage import HARD_THRESHOLD, PATCH, dct_shrink
 from .steered import STEERED_HALO, rademacher_probe, steered_denoise, steered_pilot, sure_blend, wiener_dct
 
@@ -351,6 +352,10 @@ def denoise(
                          f"(a tile would read pixels its neighbour has already written): pass a separate out, "
                          f"or tile_size=None")
     models = noise_models(image, sigma, noise)
+    if sigma is None and noise == "auto":
+        for b, m in enumerate(models):
+            if m.method == "white" and m.note:  # the estimate fell back (torch_ifd.noise.estimate_noise)
+                warnings.warn(NoiseNotice(m.note if len(models) == 1 else f"image {b}: {m.note}"), stacklevel=2)
     if out is None:
         out = torch.empty_like(image, memory_format=torch.contiguous_format)
     if strength == 0.0 or not any(bool((m.variance > 0).any()) for m in models):

@@ -87,6 +87,11 @@ MAX_BLOCKS = 1 << 16
 _SPACES = ("opponent", "channels")
 
 
+class NoiseNotice(UserWarning):
+    """A noise model that is not what was asked for: an image too small to estimate a model from,
+    which gets the white estimate instead (the reason is the model's ``note``)."""
+
+
 class NoiseProfileError(ValueError):
     """A noise profile file that cannot be used (missing, malformed, wrong channels, negative variances)."""
 
@@ -554,8 +559,8 @@ def _fallback(x: torch.Tensor, top: Optional[float], usable: int) -> NoiseModel:
     C = x.shape[1]
     planes, _ = float_band_reader(x, top)(0, x.shape[-2])
     sigma = channel_noise_sigma(planes[None])[0] if min(x.shape[-2:]) >= 2 else torch.zeros(C)
-    note = (f"{x.shape[-1]}x{x.shape[-2]} px holds {usable} 8x8 blocks, too few to estimate a noise model "
-            f"({MIN_MODEL_BLOCKS} needed, about 128x128 px): white noise assumed, from the Haar wavelet estimate")
+    note = (f"{x.shape[-1]}x{x.shape[-2]} px is too small to estimate a noise model from ({usable} of "
+            f"{MIN_MODEL_BLOCKS} 8x8 blocks, about 128x128 px): white noise assumed (Haar wavelet estimate)")
     return NoiseModel.white(sigma.double().tolist(), channels=C, note=note)
 
 
