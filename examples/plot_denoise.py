@@ -1,15 +1,14 @@
 """Denoising photos: ``torch_ifd.denoise`` next to NL-means and BM3D, on a face, a flat sky and thin struts.
 
-``torch_ifd.denoise`` estimates the noise level, smooths each opponent-colour channel with an
-IFD-steered anisotropic Gaussian (the pilot, 16 lookups per pixel), refines it with a sliding-DCT
-empirical Wiener filter guided by the pilot, and blends the two per pixel where Stein's unbiased
-risk estimate says each is better. Three crops of scikit-image photographs with noise sigma 0.1,
-stored as 8-bit as a user would have them, show the three artifacts a denoiser is judged by:
+``torch_ifd.denoise`` estimates a noise model from the photo (level by brightness, spectrum by DCT
+frequency, per opponent-colour channel), hard-thresholds and then Wiener-filters sliding 8x8 DCT
+patches with it, on three scales. Three crops of scikit-image photographs with white noise sigma
+0.1, stored as 8-bit as a user would have them, show the three artifacts a denoiser is judged by:
 texture on a face (astronaut), colour blotches on a flat area (the rocket's sky), and thin lines
-(the camera tripod). Columns: noisy, ours, NL-means at its best ``h`` (scikit-image,
+(the camera tripod). Columns: noisy, ours (blind), NL-means at its best ``h`` (scikit-image,
 ``fast_mode``, patch 5, distance 6, ``h`` in {0.6, 0.8, 1.0} x sigma chosen with the clean crop),
 BM3D (only where the optional ``bm3d`` package is installed; it is never a dependency), clean.
-PSNR is over the crop. Run ``python examples/plot_denoise.py``.
+PSNR is over the crop. Camera noise: ``plot_camera_noise.py``. Run ``python examples/plot_denoise.py``.
 """
 import argparse
 import math
