@@ -95,7 +95,7 @@ def ratio(n: int, repeats: int, max_memory: int) -> None:
             outs[name] = ifd.ifd_filter2d(src, dec, angle, scale, out=src if src is not image else None, **kw)
             w, c = time.perf_counter() - w, time.process_time() - c
             best[name] = (min(best[name][0], w), min(best[name][1], c))
-    plan = ifd.planar.filter._tile_plan(image, dec, (float(scale.min()), float(scale.max())), 3, max_memory)
+    plan = ifd.planar._plan.tile_plan(image, dec, (float(scale.min()), float(scale.max())), 3, max_memory)
     mpx = n * n / 1e6
     print(f"{n} x {n} grayscale, 64 terms, per-pixel angle and scale 1..4; tile, halo = {plan}; "
           f"load average {os.getloadavg()[0]:.1f}")

@@ -18,6 +18,8 @@ import torch
 
 import torch_ifd as ifd
 import torch_ifd.planar.filter as filt
+from torch_ifd.planar._plan import pass_bytes, tile_plan
+from torch_ifd.planar.stack import stack_sigmas
 from torch_ifd.planar.prefilter import stack_alignment, stack_reach
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,10 +71,10 @@ def test_tiled_quadratic_lookups_equal_one_pass(dec, monkeypatch):
     assert float((tiled - whole).abs().max()) <= 1e-5 * float(whole.abs().max())
     # the plan counts the curvature planes: a quadratic pass tiles where a linear one just fits
     H, W = 150, 187
-    sigmas = filt._stack_sigmas(dec.level_sigmas, 0.5, 1.5, 3)[0]
-    need = filt._pass_bytes(H, W, 2, len(sigmas), int(5.0 * max(sigmas)) + 1, 4)
-    assert filt._tile_plan(img, dec, (0.5, 1.5), 3, need) is None
-    assert filt._tile_plan(img, dec, (0.5, 1.5), 3, need, quadratic=True) is not None
+    sigmas = stack_sigmas(dec.level_sigmas, 0.5, 1.5, 3)[0]
+    need = pass_bytes(H, W, 2, len(sigmas), int(5.0 * max(sigmas)) + 1, 4)
+    assert tile_plan(img, dec, (0.5, 1.5), 3, need) is None
+    assert tile_plan(img, dec, (0.5, 1.5), 3, need, quadratic=True) is not None
 
 
 def test_tiled_equals_one_pass_constant_transform_and_module(dec):
@@ -88,7 +90,7 @@ def test_tiled_wide_slices_align_with_decimated_grids(monkeypatch):
     dec = ifd.decompose2d(ifd.anisotropic_gaussian(3.0, 3.0), terms=4)
     img = torch.rand(1, 1, 200, 720, generator=torch.Generator().manual_seed(3))
     angle, scale = maps(1, 200, 720, lo=2.0, hi=5.0)
-    sigmas = filt._stack_sigmas(dec.level_sigmas, float(scale.min()), float(scale.max()), 3)[0]
+    sigmas = stack_sigmas(dec.level_sigmas, float(scale.min()), float(scale.max()), 3)[0]
     assert stack_alignment(sigmas) >= 4 and stack_reach(sigmas) > 5 * max(sigmas)
     whole = ifd.ifd_filter2d(img, dec, angle, scale)
     calls = count_passes(monkeypatch)
@@ -145,7 +147,7 @@ def test_in_place_tiled_equals_one_pass(dec, channels, monkeypatch):
     img = torch.rand(1, channels, 150, 187, generator=torch.Generator().manual_seed(7))
     angle, scale = maps(1, 150, 187, hi=2.5)
     whole = ifd.ifd_filter2d(img, dec, angle, scale)
-    tile, halo = filt._tile_plan(img, dec, (float(scale.min()), float(scale.max())), 3, 2**20)
+    tile, halo = tile_plan(img, dec, (float(scale.min()), float(scale.max())), 3, 2**20)
     assert halo > tile
     calls = count_passes(monkeypatch)
     x = img.clone()

@@ -5,6 +5,11 @@ modules (prefiltered stacks, weight tables, band atlases) are dataclasses holdin
 modules route ``_apply`` through :func:`apply_to_container` for them. Tables that were computed in
 float64 stay float64 under ``.half()`` / ``.float()`` (they are small and are cast at use); only
 their device follows.
+
+A container's *cache* fields (numpy copies of its tensors, derived on first use) are declared once,
+with :func:`cache_field`; :func:`apply_to_container`, :func:`without_caches` and pickling
+(:class:`DropsCachesOnPickle`) all read that mark, so a moved, replaced or pickled container never
+carries a stale or duplicate copy.
 """
 from __future__ import annotations
 
@@ -14,9 +19,37 @@ from typing import Callable, Optional, Sequence
 import torch
 from torch import nn
 
-__all__ = ["apply_to_container", "StatefulModule"]
+__all__ = ["apply_to_container", "cache_field", "cache_fields", "without_caches", "DropsCachesOnPickle",
+           "StatefulModule"]
 
 TensorFn = Callable[[torch.Tensor], torch.Tensor]
+
+
+#: the metadata key that marks a dataclass field as a cache
+CACHE = "cache"
+
+
+def cache_field():
+    """A dataclass field that caches a copy derived from the container's tensors (None until first use)."""
+    return dataclasses.field(default=None, repr=False, compare=False, metadata={CACHE: True})
+
+
+def cache_fields(obj) -> tuple:
+    """Names of the fields of the dataclass ``obj`` marked by :func:`cache_field`."""
+    return tuple(f.name for f in dataclasses.fields(obj) if f.metadata.get(CACHE))
+
+
+def without_caches(obj, **changes):
+    """A copy of the dataclass ``obj`` with ``changes`` and every cache field reset (None)."""
+    return dataclasses.replace(obj, **{**dict.fromkeys(cache_fields(obj)), **changes})
+
+
+class DropsCachesOnPickle:
+    """Mixin for dataclasses: pickling (``torch.save``, ``deepcopy``, DataLoader workers started by
+    spawn) leaves the cache fields out; they would write a second copy of the tensors."""
+
+    def __getstate__(self):
+        return {**self.__dict__, **dict.fromkeys(cache_fields(self))}
 
 
 def _device_only(fn: TensorFn, t: torch.Tensor) -> torch.Tensor:
@@ -39,8 +72,8 @@ def _apply_value(value, fn: TensorFn, keep_dtype: bool):
 
 def apply_to_container(obj, fn: TensorFn, keep_dtype: bool = False):
     """A copy of the dataclass ``obj`` with ``fn`` applied to every tensor in it (or only its device)."""
-    # fields named with a leading underscore are caches (numpy copies): reset to their default
-    changes = {f.name: f.default if f.name.startswith("_") else _apply_value(getattr(obj, f.name), fn, keep_dtype)
+    # cache fields (numpy copies) are reset: they would hold the values of before the move
+    changes = {f.name: None if f.metadata.get(CACHE) else _apply_value(getattr(obj, f.name), fn, keep_dtype)
                for f in dataclasses.fields(obj)}
     return dataclasses.replace(obj, **changes)
 

@@ -20,12 +20,9 @@ __all__ = [
     "cached_decomposition",
 ]
 
-#: the version field of the specs, per fitter; bump it when a fitter's output changes (and refit
-#: the packaged files with ``python -m torch_ifd.smoothing``)
-#: (``decompose2d/2``: moment-constrained debiasing, ``torch_ifd.planar.decompose.FITTER_VERSION``)
-FITTER_VERSIONS = {"decompose2d": "decompose2d/2", "decompose2d_family": "decompose2d_family/1"}
+from .planar.decomposition import FITTER_VERSIONS  # the version field of the specs, per fitter (one source)
 
-#: decompositions shipped with the package (rebuilt with ``python -m torch_ifd.smoothing``)
+#: decompositions shipped with the package (rebuilt with ``python tools/build_decompositions.py``)
 PACKAGED_DECOMPOSITIONS = Path(__file__).parent / "data" / "decompositions"
 
 

@@ -97,13 +97,13 @@ def spatial_scale(kernel: torch.Tensor) -> float:
 # spectral moment sees their high-frequency weighting and reports sigma/sqrt(3) (first derivative) or
 # sigma/sqrt(5) (second), finer than the atoms they are best built from, unless the detail comes
 # from the Gaussian profile across (a derivative along the long axis). decompose2d therefore fits
-# signed kernels with both anchors (1x and _SIGNED_FACTOR x) and keeps the better fit. Measured on
+# signed kernels with both anchors (1x and SIGNED_FACTOR x) and keeps the better fit. Measured on
 # Gaussian derivatives (64 terms, image domain): the 1.4x anchor gains 5-15 dB where it wins
 # (e.g. yy of 4x2 px: 55 -> 65 dB, y of 8x2: 56 -> 67 dB).
-_SIGNED_FACTOR = 1.4
+SIGNED_FACTOR = 1.4
 
 
-def _signed(kernel: torch.Tensor) -> bool:
+def is_signed(kernel: torch.Tensor) -> bool:
     """Whether a kernel has significant negative lobes (a derivative-like, band-pass filter)."""
     return bool(kernel.min() < -1e-3 * kernel.abs().max())
 
@@ -126,7 +126,7 @@ def choose_level_sigmas(
     if levels is not None and not isinstance(levels, int):
         return sorted((float(s) for s in levels), reverse=True)
     stack = kernel if kernel.dim() == 3 else kernel[None]
-    finest = min(max(min_sigma, signed_factor * detail_scale(k) if _signed(k) else detail_scale(k)) for k in stack)
+    finest = min(max(min_sigma, signed_factor * detail_scale(k) if is_signed(k) else detail_scale(k)) for k in stack)
     cap = max(2.0 * finest, 0.5 * max(spatial_scale(k) for k in stack))
     sig = [finest]
     if isinstance(levels, int):

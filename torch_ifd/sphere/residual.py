@@ -32,6 +32,7 @@ import torch
 import torch.nn.functional as F
 
 from .._backends import balanced, to_numpy
+from .._state import DropsCachesOnPickle, cache_field
 from .brdf import BRDF, GGX, AnisotropicGGX, SumBRDF, _rgb3
 from .envmap import downsample_envmap, envmap_solid_angles, sh_synthesize
 
@@ -48,7 +49,7 @@ __all__ = ["ResidualDetail", "residual_detail", "detail_correction", "detail_cor
 AUTO_RESIDUAL_SAMPLES = {"GGX": (96, 0.3), "AnisotropicGGX": (128, 0.2)}
 
 @dataclass
-class ResidualDetail:
+class ResidualDetail(DropsCachesOnPickle):
     """Mip pyramid of the detail map ``H = R - R_N`` packed in one atlas (float64).
 
     Attributes
@@ -63,7 +64,7 @@ class ResidualDetail:
     atlas: torch.Tensor
     heights: List[int]
     row0: List[int]
-    _numpy: Optional[np.ndarray] = None  # channels-last float64 copy for the kernel
+    _numpy: Optional[np.ndarray] = cache_field()  # channels-last float64 copy for the kernel
 
     def atlas_numpy(self) -> np.ndarray:
         """``(Ha, Wa, 3)`` float64 (the kernel's layout)."""

@@ -31,7 +31,7 @@ import torch.nn.functional as F
 
 from .._backends import balanced, check_backend, is_compiling, tile_order, to_numpy, use_numba
 from .._checks import check_finite, check_image, check_int, check_real, check_scalar_or_map
-from .._state import StatefulModule, apply_to_container
+from .._state import DropsCachesOnPickle, StatefulModule, apply_to_container, cache_field, without_caches
 from .brdf import BRDF
 from .directions import MAX_IFD_ORDER, zh_directions
 from .envmap import check_envmap, clean_envmap, envmap_directions, envmap_solid_angles, sh_project
@@ -146,7 +146,7 @@ def local_frames(n: torch.Tensor, v: torch.Tensor, t: Optional[torch.Tensor]):
 
 # ---------------------------------------------------------------------------------------------- containers
 @dataclass
-class PrefilteredEnvironment:
+class PrefilteredEnvironment(DropsCachesOnPickle):
     """An environment map ready for shading (all float64; moves with ``SphericalIFD.to``).
 
     Attributes
@@ -170,7 +170,7 @@ class PrefilteredEnvironment:
     row0: Optional[List[int]] = None
     interpolation: str = "linear"
     derivatives: Optional[torch.Tensor] = None
-    _numpy: Optional[np.ndarray] = None  # channels-last float64 copy of atlas and derivatives for the kernel
+    _numpy: Optional[np.ndarray] = cache_field()  # channels-last float64 copy of atlas and derivatives for the kernel
     detail: Optional[ResidualDetail] = None
 
     def texel_geometry(self, band_of: torch.Tensor) -> torch.Tensor:
@@ -426,21 +426,13 @@ def _detail_chunks(env, brdf, n, v, t, p, samples: int, chunk: int) -> torch.Ten
     return torch.cat(pieces) if pieces else n.new_zeros(0, 3)
 
 
-def _weight_table_numpy(wt: WeightTable, order: int) -> np.ndarray:
-    """``(P, A, V, C, N**2)`` float64 copy of a weight table for the kernel (cached on the table)."""
-    if wt._numpy is None:
-        C, S = wt.channels, order**2
-        wt._numpy = to_numpy(wt.table.reshape(C, S, *wt.table.shape[1:]).permute(2, 3, 4, 0, 1), np.float64)
-    return wt._numpy
-
-
 def _shade_numba(env: PrefilteredEnvironment, tables: ShadingTables, n, v, t, p) -> torch.Tensor:
     """The fused CPU kernels (one compiled float64 signature; the caller casts back)."""
     from ._shade_numba import MODEL_CODES, PIXEL_BLOCK, lights_kernel, shade_kernel
 
     f64 = np.float64
     wt = tables.views if p is None else tables.params
-    weights = _weight_table_numpy(wt, tables.order)
+    weights = wt.kernel_table()
     nn_, vv = to_numpy(n, f64), to_numpy(v, f64)
     tt = nn_ if t is None else to_numpy(t, f64)
     pc = np.zeros(1, dtype=f64) if p is None else to_numpy(_param_coord(p, tables) * (weights.shape[0] - 1), f64)
@@ -718,7 +710,7 @@ class SphericalIFD(StatefulModule):
         self._env: Optional[PrefilteredEnvironment] = None
 
     def _after_apply(self) -> None:
-        self._wt = dataclasses.replace(self._wt, table=self.weights, _numpy=None)
+        self._wt = without_caches(self._wt, table=self.weights)
         self.brdf = self.brdf.to_device(self.weights.device)  # e.g. a MERL table
 
     # ------------------------------------------------------------------ prefilter

@@ -25,6 +25,8 @@ from typing import List, Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
+from .._backends import to_numpy
+from .._state import DropsCachesOnPickle, cache_field
 from .brdf import BRDF
 from .directions import sh_to_ifd_weights
 from .quadrature import hemisphere_directions, hemisphere_nodes, lobe_phi_nodes, lobe_theta_nodes
@@ -222,7 +224,7 @@ def _uniform_slices(brdf: BRDF, order: int, views: torch.Tensor, param: Optional
 
 
 @dataclass
-class WeightTable:
+class WeightTable(DropsCachesOnPickle):
     """IFD weights tabulated over view elevation [, azimuth] [, parameter].
 
     ``table`` has shape ``(C * order**2, P, A, V)`` (float64): C BRDF channels, ``P`` parameter
@@ -236,7 +238,14 @@ class WeightTable:
     theta_max: float
     param_values: Optional[torch.Tensor]
     param_log: bool
-    _numpy: Optional[np.ndarray] = None  # the kernel's copy (see shading._weight_table_numpy)
+    _numpy: Optional[np.ndarray] = cache_field()  # the kernel's copy (see kernel_table)
+
+    def kernel_table(self) -> np.ndarray:
+        """The table in the shading kernel's layout, ``(P, A, V, C, order**2)`` float64 (cached)."""
+        if self._numpy is None:
+            C, S = self.channels, self.order**2
+            self._numpy = to_numpy(self.table.reshape(C, S, *self.table.shape[1:]).permute(2, 3, 4, 0, 1), np.float64)
+        return self._numpy
 
 
 def build_weight_table(
