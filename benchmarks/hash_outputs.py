@@ -7,7 +7,8 @@ thread) but reach every path: the shift, numba (block and point) and torch looku
 quadratic interpolation, scale spaces, families, tiling, in-place filtering, half-precision
 inputs, point sampling, decomposition fitting; spherical shading with the numba kernel and the
 torch path, lights, per-pixel parameters, anisotropic lobes, residual samples and brute-force
-quadrature; anisotropic smoothing (structure and Hessian guidance, tiled); the IFD Hessian.
+quadrature; inverse rendering (fit_lighting); anisotropic smoothing (structure and Hessian
+guidance, tiled); the IFD Hessian.
 
 One thread (``torch.set_num_threads(1)``, numba likewise) so reductions run in one order.
 
@@ -141,6 +142,19 @@ def sphere_cases(out: dict) -> None:
     out["shade/env_grad"] = digest([y, grad_env.grad])
 
 
+def inverse_cases(out: dict) -> None:
+    env = sphere.load_bundled_envmap("city", height=16, dtype=torch.float64)
+    gb = sphere.sphere_gbuffer(12, dtype=torch.float64)
+    shader = sphere.FixedGeometryShader(sphere.GGX(0.3, 0.9), gb["normal"], gb["view"], mask=gb["mask"], order=3,
+                                        param_range=(0.2, 0.5), param_nodes=2, view_samples=8)
+    target = ifd.SphericalIFD(sphere.GGX(0.3, 0.9), 3, lights=2, view_samples=8, residual_samples=0).prefilter(env)
+    images = target(gb["normal"], gb["view"], mask=gb["mask"])
+    fit = sphere.fit_lighting(shader, images, lights=2, steps=3, candidates=4)
+    out["inverse/fit_lighting"] = digest([fit.sh, fit.light_dirs, fit.light_power, fit.param, fit.losses, fit.stages])
+    out["inverse/unconstrained"] = digest(sphere.fit_lighting(shader, images, lights=1, steps=0, candidates=4,
+                                                              positive=False).sh)
+
+
 def smoothing_cases(out: dict) -> None:
     g = torch.Generator().manual_seed(1)
     clean = torch.linspace(0, 1, 64).view(1, 1, 1, 64).expand(1, 3, 64, 64).contiguous()
@@ -167,7 +181,7 @@ def main() -> int:
     torch.set_num_threads(1)
     out: dict = {}
     t0 = time.perf_counter()
-    for cases in (planar_cases, sphere_cases, smoothing_cases):
+    for cases in (planar_cases, sphere_cases, inverse_cases, smoothing_cases):
         cases(out)
     print(f"{len(out)} outputs hashed in {time.perf_counter() - t0:.1f} s")
     if args.save:

@@ -175,6 +175,29 @@ def test_function_length_and_parameters():
     assert not too_many, f"functions with more than {MAX_POSITIONAL} positional parameters: {too_many}"
 
 
+def _setup_arguments() -> dict:
+    import runpy
+    import unittest.mock
+
+    import setuptools
+
+    captured = {}
+    with unittest.mock.patch.object(setuptools, "setup", lambda **kw: captured.update(kw)):
+        runpy.run_path(str(PACKAGE.parent / "setup.py"))
+    return captured
+
+
+def test_dev_extra_installs_every_optional_dependency():
+    """The README's test set-up (``-e ".[dev]"``) installs what every optional part needs, and ``all``
+    is the union of the parts' extras."""
+    extras = _setup_arguments()["extras_require"]
+    parts = [name for name in extras if name not in ("all", "dev", "docs")]
+    assert {"exr", "tiff", "inverse", "cli"} <= set(parts)
+    union = {req for name in parts for req in extras[name]}
+    assert set(extras["all"]) == union
+    assert union <= set(extras["dev"])
+
+
 def test_the_walk_sees_a_private_import(tmp_path):
     """The checker itself: a module that imports another's private name is found."""
     source = "from .other import _hidden, visible\n"

@@ -53,6 +53,7 @@ __all__ = [
     "to_numpy",
     "balanced",
     "tile_order",
+    "require",
 ]
 
 BACKENDS = ("auto", "torch", "numba")
@@ -186,6 +187,17 @@ def tile_order(H: int, W: int, device=None, tile: int = 16) -> torch.Tensor:
     turn (row by row inside each): the order in which the kernels visit an image's pixels, so that
     the texels of neighbouring pixels' lookups stay in cache."""
     return _tile_order_cpu(H, W, tile).to(device)
+
+
+def require(module: str, extra: str, purpose: str):
+    """Import the optional dependency ``module``, or raise ``ImportError`` naming the extra that installs it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as err:
+        raise ImportError(f"{purpose} needs the optional dependency {module!r}: pip install 'torch-ifd[{extra}]' "
+                          f"(or 'torch-ifd[all]')") from err
 
 
 def to_numpy(t: torch.Tensor, dtype: np.dtype) -> np.ndarray:

@@ -25,11 +25,13 @@ import torch
 from torch import nn
 
 from ._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor
+from ._kernels1d import reflect_or_replicate
 from ._separable import separable_filter
-from .decomposition_cache import FITTER_VERSIONS, PACKAGED_DECOMPOSITIONS, cached_decomposition, decomposition_file_name
+from ._tiling import Tile, cut_to_window
+from ._tiling import map_tiles as tiled
+from .decomposition_cache import FITTER_VERSIONS, cached_decomposition
 from .noise import estimate_noise_sigma, haar_diagonal  # noqa: F401 (re-exported: moved to torch_ifd.noise)
-from .derivatives import (eigen2x2, gaussian_average, gaussian_gradient, gaussian_kernels1d, hessian_decomposition_specs,
-                          ifd_hessian, structure_tensor)
+from .derivatives import eigen2x2, gaussian_average, gaussian_gradient, gaussian_kernels1d, ifd_hessian, structure_tensor
 
 __all__ = [
     "anisotropic_smooth",
@@ -88,11 +90,13 @@ def _family_kernels():
     return [anisotropic_gaussian(FAMILY_SIGMA, FAMILY_SIGMA / a, size=size) for a in ASPECTS]
 
 
-def _family_spec(terms: int) -> tuple:
+def family_spec(terms: int) -> tuple:
+    """The spec (definition and fitter version) that identifies the cached family of ``terms`` terms."""
     return (FAMILY_SIGMA, ASPECTS, FAMILY_LEVELS, int(terms), FITTER_VERSIONS["decompose2d_family"])
 
 
-def _fit_family(terms: int):
+def fit_family(terms: int):
+    """Fit the family of :func:`smoothing_family` (seconds; :func:`smoothing_family` caches it)."""
     from .planar import decompose2d_family
 
     # a blur: only its sum is constrained (moments=0), the packaged fit's definition
@@ -119,7 +123,7 @@ def smoothing_family(terms: int = 24):
         ``is_family=True`` with ``len(ASPECTS)`` members.
     """
     terms = check_int(terms, "terms", minimum=1)
-    return cached_decomposition(_family_spec(terms), lambda: _fit_family(terms), "smoothing_family")
+    return cached_decomposition(family_spec(terms), lambda: fit_family(terms), "smoothing_family")
 
 
 def _unit_sum(dec):
@@ -210,7 +214,7 @@ def _structure_guidance(image, var, derivative_sigma: float, integration_sigma: 
     """(direction along edges, edge energy E_1, texture E_2) from the structure tensor, ``(B, H, W)`` each."""
     g0, g1, _ = gaussian_kernels1d(derivative_sigma)
     J = structure_tensor(image, sigma=derivative_sigma, rho=integration_sigma,
-                         border_type=_border(image, 4 * max(derivative_sigma, integration_sigma)))[:, 0]
+                         border_type=reflect_or_replicate(image, 4 * max(derivative_sigma, integration_sigma)))[:, 0]
     lam1, lam2, theta = eigen2x2(J)
     # E[fx^2] of white noise after the derivative filter, summed over channels
     nu = float((g1**2).sum() * (g0**2).sum()) * image.shape[1]
@@ -236,11 +240,6 @@ def _hessian_guidance(image, var, hessian_sigma: ScalarOrMap):
 # ------------------------------------------------------------------------------------------------
 # the smoother
 # ------------------------------------------------------------------------------------------------
-def _border(image: torch.Tensor, radius: float) -> str:
-    """'reflect' borders, or 'replicate' for images too small to mirror a kernel of this radius."""
-    return "reflect" if min(image.shape[-2:]) > math.ceil(radius) else "replicate"
-
-
 def _check_guidance(guidance: str) -> str:
     if guidance not in _GUIDANCE:
         raise ValueError(f"guidance must be one of {_GUIDANCE}, got {guidance!r}")
@@ -252,8 +251,8 @@ def base_sigma(noise: torch.Tensor) -> torch.Tensor:
     return BASE_SIGMA * (noise.clamp_min(1e-4) / 0.05) ** NOISE_EXPONENT
 
 
-def _smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale, extra=None):
-    """One smoothing pass. ``extra`` ``(B, E, H, W)``, optional, is filtered by the same linear filter
+def smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale, extra=None):
+    """One smoothing pass of :func:`anisotropic_smooth` (``noise`` ``(B,)``, ``scale`` a float or map). ``extra`` ``(B, E, H, W)``, optional, is filtered by the same linear filter
     (the guidance comes from ``image`` alone); the result then has ``C + E`` channels."""
     hessian_sigma = 2.0 * scale if guidance == "hessian" else 2.0
     angle, aspect, weight = smoothing_guidance(image, noise, strength, guidance, hessian_sigma=hessian_sigma)
@@ -277,7 +276,7 @@ def _smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale
         # the scale), weighted by how little structure the first estimate has left there
         wide = _wide_blur(image, layer, k_eff * FLAT_SCALE)
         trace = _gradient_energy(out[:, :C], FLAT_DERIVATIVE_SIGMA, FLAT_RHO,
-                                 _border(image, DERIVATIVE_REACH * FLAT_RHO))
+                                 reflect_or_replicate(image, DERIVATIVE_REACH * FLAT_RHO))
         g0, g1, _ = gaussian_kernels1d(FLAT_DERIVATIVE_SIGMA)
         nu = float((g1**2).sum() * (g0**2).sum()) * C
         energy = trace / (nu * noise.view(-1, 1, 1, 1).to(image.dtype) ** 2)
@@ -297,7 +296,7 @@ def _wide_blur(image: torch.Tensor, layer, scale: ScalarOrMap) -> torch.Tensor:
         return layer(image, angle=0.0, scale=scale, param=0.0)
     g, _, _ = gaussian_kernels1d(FAMILY_SIGMA * scale, 4.0, dtype=image.dtype)
     g = g.to(image.device)
-    return separable_filter(image, g, g, border_type=_border(image, 4 * FAMILY_SIGMA * scale))
+    return separable_filter(image, g, g, border_type=reflect_or_replicate(image, 4 * FAMILY_SIGMA * scale))
 
 
 def _gradient_energy(image: torch.Tensor, sigma: float, rho: float, border_type: str) -> torch.Tensor:
@@ -310,31 +309,20 @@ def _gradient_energy(image: torch.Tensor, sigma: float, rho: float, border_type:
     return gaussian_average((fx * fx + fy * fy).sum(dim=1, keepdim=True), rho, 4.0, border_type)
 
 
-def _tiles(n: int, tile: int, halo: int):
-    """(start, stop) of the core of each tile and of its haloed read window along one axis."""
-    out = []
-    for a in range(0, n, tile):
-        b = min(a + tile, n)
-        out.append((a, b, max(0, a - halo), min(n, b + halo)))
-    return out
-
-
 def map_tiles(fn, image: torch.Tensor, maps: tuple, tile: int, halo: int) -> torch.Tensor:
     """``fn(image_window, *map_windows)`` over overlapping tiles, cores assembled into one image.
 
     ``maps`` are tensors with the image's ``(H, W)`` as their last dimensions (cut like the image) or
     anything else (passed unchanged). ``fn`` must return the window's shape. With ``halo`` at least
-    the reach of ``fn``, the result equals ``fn(image, *maps)`` up to rounding.
+    the reach of ``fn``, the result equals ``fn(image, *maps)`` up to rounding
+    (:func:`torch_ifd._tiling.map_tiles`).
     """
-    H, W = image.shape[-2:]
-    out = torch.empty_like(image)
-    for r0, r1, rr0, rr1 in _tiles(H, tile, halo):
-        for c0, c1, cc0, cc1 in _tiles(W, tile, halo):
-            window = (..., slice(rr0, rr1), slice(cc0, cc1))
-            cut = [m[window] if isinstance(m, torch.Tensor) and m.shape[-2:] == (H, W) else m for m in maps]
-            res = fn(image[window], *cut)
-            out[..., r0:r1, c0:c1] = res[..., r0 - rr0:r1 - rr0, c0 - cc0:c1 - cc0]
-    return out
+    shape = tuple(image.shape[-2:])
+
+    def core(window: torch.Tensor, t: Tile) -> torch.Tensor:
+        return fn(window, *(cut_to_window(m, t, shape) for m in maps))[t.core_in_window]
+
+    return tiled(core, image, tile, halo)
 
 
 def anisotropic_smooth(
@@ -343,6 +331,7 @@ def anisotropic_smooth(
     strength: float = 1.0,
     passes: int = 1,
     mask: Optional[torch.Tensor] = None,
+    *,
     noise_sigma: Optional[Union[float, torch.Tensor]] = None,
     guidance: str = "structure",
     terms: int = 24,
@@ -478,11 +467,16 @@ def _noise_levels(noise_sigma, image: torch.Tensor, name: str = "noise_sigma", a
 
 
 def _smooth_tiled(image, noise, scale, strength, guidance, terms, per_pixel_scale, tile_size):
+    """One pass of :func:`smooth_once`, in overlapping tiles of ``tile_size`` when the image is larger."""
     B, C, H, W = image.shape
     if tile_size is None or (H <= tile_size and W <= tile_size):
-        return _smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale)
+        return smooth_once(image, noise, scale, strength, guidance, terms, per_pixel_scale)
     kmax = float(base_sigma(noise).max()) / FAMILY_SIGMA * (float(scale.max()) if per_pixel_scale else float(scale))
-    return _smooth_tiles(image, noise, scale, strength, guidance, terms, per_pixel_scale, tile_size, _halo(terms, kmax))
+
+    def once(tile, sc):
+        return smooth_once(tile, noise, sc, strength, guidance, terms, per_pixel_scale)
+
+    return map_tiles(once, image, (scale,), tile_size, _halo(terms, kmax))
 
 
 def _halo(terms: int, kmax: float) -> int:
@@ -490,13 +484,6 @@ def _halo(terms: int, kmax: float) -> int:
     guide = INTEGRATION_REACH * GUIDE_INTEGRATION_SIGMA + DERIVATIVE_REACH * GUIDE_DERIVATIVE_SIGMA
     flat = DERIVATIVE_REACH * FLAT_RHO + DERIVATIVE_REACH * FLAT_DERIVATIVE_SIGMA
     return int(math.ceil(smoothing_family(terms).reach * kmax * FLAT_SCALE + guide + flat)) + 2
-
-
-def _smooth_tiles(image, noise, scale, strength, guidance, terms, per_pixel_scale, tile_size, halo):
-    def once(tile, sc):
-        return _smooth_once(tile, noise, sc, strength, guidance, terms, per_pixel_scale)
-
-    return map_tiles(once, image, (scale,), tile_size, halo)
 
 
 class AnisotropicSmoothing(nn.Module):
@@ -548,24 +535,5 @@ class AnisotropicSmoothing(nn.Module):
                 f"noise_sigma={self.noise_sigma}")
 
 
-def build_packaged_decompositions(terms: int = 24, hessian_terms: int = 64) -> list:
-    """Fit the default smoothing family and Hessian filters and store them with the package.
-
-    Run ``python -m torch_ifd.smoothing`` after changing their definitions (the file names hash
-    the definitions, so stale files are simply ignored).
-    """
-    jobs = [(_family_spec(terms), lambda: _fit_family(terms), "smoothing_family")]
-    jobs += [(spec, fit, "hessian") for spec, fit in hessian_decomposition_specs(hessian_terms)]
-    PACKAGED_DECOMPOSITIONS.mkdir(parents=True, exist_ok=True)
-    written = []
-    for spec, fit, prefix in jobs:
-        path = PACKAGED_DECOMPOSITIONS / decomposition_file_name(prefix, spec)
-        if not path.is_file():
-            fit().save(path)
-        written.append(path)
-    return written
-
-
-if __name__ == "__main__":  # pragma: no cover - maintenance entry point
-    for p in build_packaged_decompositions():
-        print(p)
+# the name the steered denoiser imports (owned elsewhere, to be moved to smooth_once)
+_smooth_once = smooth_once

@@ -115,7 +115,7 @@ def _prox(x: torch.Tensor, threshold: torch.Tensor, group: bool) -> torch.Tensor
     return group_soft_threshold(x, threshold) if group else soft_threshold(x, threshold)
 
 
-def _solve_stage(A, AT, y, lam, x, weights, group, tol, max_iter, alpha_max, memory=5, sigma=1e-5):
+def _solve_stage(A, AT, y, lam, x, *, weights, group, tol, max_iter, alpha_max, memory=5, sigma=1e-5):
     """One SpaRSA run at fixed ``lam`` from the warm start ``x``; returns (x, Ax, its, gap, objective)."""
     Ax = A(x)
     r = Ax - y
@@ -161,6 +161,7 @@ def sparsa(
     AT: Operator,
     y: torch.Tensor,
     lam: float,
+    *,
     x0: Optional[torch.Tensor] = None,
     penalty_weights: Optional[torch.Tensor] = None,
     group: bool = False,
@@ -225,9 +226,9 @@ def sparsa(
     total = 0
     for i, stage_lam in enumerate(stages):
         last = i == len(stages) - 1
-        x, its, gap, obj, ok = _solve_stage(
-            A, AT, y, stage_lam, x, weights, group, tol if last else max(tol, 1e-3), max_iter, lipschitz
-        )
+        x, its, gap, obj, ok = _solve_stage(A, AT, y, stage_lam, x, weights=weights, group=group,
+                                            tol=tol if last else max(tol, 1e-3), max_iter=max_iter,
+                                            alpha_max=lipschitz)
         total += its
     return SparsaResult(x, obj, gap, total, ok)
 

@@ -25,6 +25,7 @@ import torch
 
 from .._backends import check_backend, is_compiling, tile_order, to_numpy, use_numba
 from .._checks import check_scalar_or_map, check_tensor
+from .._tiling import chunks
 from ._lookup_numba import gather_image, gather_points, shift_accumulate
 from .moments import sampled_gaussian_variance
 from .prefilter import reflect_pad, reflect_range
@@ -364,8 +365,7 @@ def torch_gather(pre: PrefilteredStack, frames: PointFrames, terms: LookupTerms,
         p0 = p0.long()
         p1 = (p0 + 1).clamp(max=P - 1)
     out = None
-    for start in range(0, S, chunk):
-        sl = slice(start, min(S, start + chunk))
+    for sl in chunks(S, chunk):
         vals = _read_chunk(stack, frames, terms, sl, C, quadratic)
         if pmap is None:
             part = torch.einsum("bctn,t->bcn", vals, weights[sl].to(dt))

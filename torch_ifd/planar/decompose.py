@@ -53,6 +53,7 @@ members form one group), so all members share **one** support and weights interp
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from numbers import Integral
 from typing import Optional, Sequence
 
@@ -306,14 +307,31 @@ class _FewThreads:
         return False
 
 
-def _build(targets: torch.Tensor, *args, **kwargs):
+@dataclass(frozen=True)
+class _FitSettings:
+    """The validated settings of one fit (see :func:`decompose2d`); ``moments`` is None (unconstrained)
+    or ``(order, transforms)`` for the final debias, ``group`` the group lasso of families."""
+
+    terms: int
+    tol: Optional[float]
+    levels: object
+    spacing: float
+    min_sigma: float
+    prune: float
+    moments: Optional[tuple]
+    group: bool
+    ridge: float
+    refine: bool = True
+
+
+def _build(targets: torch.Tensor, settings: _FitSettings):
     # The fit is linear in the kernel: it runs on the kernel scaled by a power of two (exact) to a
     # maximum in [1, 2), so kernels of 1e-200 or 1e200 neither underflow nor overflow the products
     # (the steps' thresholds are all relative, so nothing else changes), and the weights get the
     # scale back.
     exponent = math.frexp(float(targets.abs().max()))[1] - 1
     with _FewThreads():
-        W, *rest = _build_impl(torch.ldexp(targets, torch.tensor(-exponent, dtype=torch.float64)), *args, **kwargs)
+        W, *rest = _build_impl(torch.ldexp(targets, torch.tensor(-exponent, dtype=torch.float64)), settings)
     W = torch.ldexp(W, torch.tensor(exponent, dtype=torch.float64))
     if not bool(torch.isfinite(W).all()):
         raise ValueError(
@@ -322,9 +340,9 @@ def _build(targets: torch.Tensor, *args, **kwargs):
     return (W, *rest)
 
 
-def _build_impl(targets: torch.Tensor, terms, tol, levels, spacing, min_sigma, prune, moments, group, ridge,
-                refine=True):
+def _build_impl(targets: torch.Tensor, settings: _FitSettings):
     """Shared driver: targets (P, Ky, Kx) float64 -> (weights, offsets, levels, level sigmas, errors)."""
+    levels, min_sigma = settings.levels, settings.min_sigma
     candidates = [choose_level_sigmas(targets, levels, min_sigma)]
     if levels is None and any(is_signed(t) for t in targets):
         other = choose_level_sigmas(targets, levels, min_sigma, signed_factor=SIGNED_FACTOR)
@@ -332,17 +350,15 @@ def _build_impl(targets: torch.Tensor, terms, tol, levels, spacing, min_sigma, p
             candidates.append(other)
     best = None
     for sigmas in candidates:
-        result = _fit_on_levels(targets, sigmas, terms, tol, spacing, prune, moments, group, ridge, refine)
+        result = _fit_on_levels(targets, sigmas, settings)
         if best is None or float(result[-1].max()) < float(best[-1].max()):
             best = result
     return best
 
 
-def _fit_on_levels(targets, sigmas, terms, tol, spacing, prune, moments, group, ridge, refine):
-    """Fit on a dictionary with the given level sigmas (coarse to fine).
-
-    ``moments`` is ``None`` (unconstrained) or ``(order, transforms)`` for the final debias.
-    """
+def _fit_on_levels(targets, sigmas, settings: _FitSettings):
+    """Fit on a dictionary with the given level sigmas (coarse to fine)."""
+    spacing, prune, moments, ridge = settings.spacing, settings.prune, settings.moments, settings.ridge
     P, Ky, Kx = targets.shape
     merged = targets.abs().amax(dim=0)
     ex, ey = energy_extent(merged, 1e-6)
@@ -371,8 +387,8 @@ def _fit_on_levels(targets, sigmas, terms, tol, spacing, prune, moments, group, 
 
         def constraint(support):
             return sums[support], target_sums
-    fitter = _Fitter(D, Yq, group=group, constraint=constraint, ridge=ridge)
-    support, W, err = _fit(fitter, terms, tol, refine=refine)
+    fitter = _Fitter(D, Yq, group=settings.group, constraint=constraint, ridge=ridge)
+    support, W, err = _fit(fitter, settings.terms, settings.tol, refine=settings.refine)
     offsets = D.offsets[support] * q
     lev = D.levels[support]
     # final debias on the full-resolution grid (honest error, exact moment constraints)
@@ -458,8 +474,8 @@ def decompose2d(
     terms, tol, spacing, min_sigma, prune, ridge = _check_common(terms, tol, spacing, min_sigma, prune, ridge)
     levels = _check_levels(levels)
     constraint = _check_moments(preserve_sum, moments, moment_transforms, interpolation)
-    W, offsets, lev, sig, err = _build(g[None], terms, tol, levels, spacing, min_sigma, prune, constraint,
-                                       group=False, ridge=ridge)
+    W, offsets, lev, sig, err = _build(g[None], _FitSettings(terms, tol, levels, spacing, min_sigma, prune, constraint,
+                                                             group=False, ridge=ridge))
     return Decomposition2d(W[0], offsets, lev, sig, float(err[0]), g, is_family=False)
 
 
@@ -515,6 +531,6 @@ def decompose2d_family(
     terms, tol, spacing, min_sigma, prune, ridge = _check_common(terms, tol, spacing, min_sigma, prune, ridge)
     levels = _check_levels(levels)
     constraint = _check_moments(preserve_sum, moments, moment_transforms, interpolation)
-    W, offsets, lev, sig, err = _build(targets, terms, tol, levels, spacing, min_sigma, prune, constraint,
-                                       group=True, ridge=ridge)
+    W, offsets, lev, sig, err = _build(targets, _FitSettings(terms, tol, levels, spacing, min_sigma, prune, constraint,
+                                                             group=True, ridge=ridge))
     return Decomposition2d(W, offsets, lev, sig, err, targets, is_family=True)

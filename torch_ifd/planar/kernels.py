@@ -2,10 +2,10 @@
 
 Every kernel is returned as an odd-sized ``(K, K)`` tensor indexed ``[row = y, col = x]`` with its centre
 at ``(K // 2, K // 2)``; pixel centres sit at integer coordinates, ``x`` runs along columns and ``y``
-down the rows (DESIGN.md §3). ``sigma_u`` is the extent along the filter's ``+x`` axis, ``sigma_v``
-along ``+y``; the optional ``angle`` (radians) rotates the filter's ``+x`` axis toward ``+y`` exactly
-as the ``angle`` of :func:`torch_ifd.planar.ifd_filter2d` does, so ``anisotropic_gaussian(su, sv,
-angle=a)`` is the oracle for filtering with ``anisotropic_gaussian(su, sv)`` at angle ``a``.
+down the rows (see the Conventions page, ``docs/conventions.rst``). ``sigma_u`` is the extent along
+the filter's ``+x`` axis, ``sigma_v`` along ``+y``; the optional ``angle`` (radians) rotates the
+filter's ``+x`` axis toward ``+y`` exactly as the ``angle`` of :func:`torch_ifd.planar.ifd_filter2d`
+does, so ``anisotropic_gaussian(su, sv, angle=a)`` is the oracle for filtering with ``anisotropic_gaussian(su, sv)`` at angle ``a``.
 
 How each kernel is computed:
 

@@ -33,6 +33,7 @@ import torch
 
 from .._backends import is_compiling
 from .._checks import check_image, check_real
+from .._kernels1d import PREFILTER_TRUNCATE, gaussian_kernel1d  # gaussian_kernel1d: public here too
 from .._separable import separable_filter
 
 __all__ = [
@@ -49,7 +50,7 @@ __all__ = [
 ]
 
 #: Gaussian kernels are truncated at ``TRUNCATE * sigma`` (tail mass per axis below 6e-7).
-TRUNCATE = 5.0
+TRUNCATE = PREFILTER_TRUNCATE
 #: Below this sigma (pixels) the separable spatial path is used, above it the FFT path. With the
 #: numba separable kernel (torch_ifd._separable) a 512^2 or 900^2 slice up to sigma 4 took 3-4x less
 #: time than one inverse FFT of the padded image (measured in one run, 1 thread).
@@ -58,20 +59,6 @@ FFT_MIN_SIGMA = 4.0
 #: of two) and upsampled bilinearly; with at least 6 coarse samples per sigma the upsampling error is
 #: below -77 dB on natural images (measured on skimage's camera), far under the fitting error.
 DECIMATE_MIN_SIGMA_EFF = 6.0
-
-
-def gaussian_kernel1d(sigma: float, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
-    r"""Sampled, unit-sum 1D Gaussian of standard deviation ``sigma`` pixels.
-
-    Returns a tensor of length ``2 r + 1`` with ``r = ceil(TRUNCATE * sigma)``; ``sigma = 0``
-    gives the identity ``[1]``.
-    """
-    if sigma <= 0:
-        return torch.ones(1, dtype=dtype, device=device)
-    radius = max(1, int(math.ceil(TRUNCATE * sigma)))
-    x = torch.arange(-radius, radius + 1, dtype=torch.float64)
-    k = torch.exp(-0.5 * (x / sigma) ** 2)
-    return (k / k.sum()).to(dtype=dtype, device=device)
 
 
 def reflect_indices(n: int, pad: int, device=None) -> torch.Tensor:

@@ -25,6 +25,7 @@ from .harmonics import real_sh
 from .lights import extract_lights
 from .merl import MERL, read_merl, write_merl
 from .shading import (
+    ShadingOptions,
     PrefilteredEnvironment,
     ShadingTables,
     SphericalIFD,
@@ -65,6 +66,7 @@ __all__ = [
     "write_merl",
     "extract_lights",
     "SphericalIFD",
+    "ShadingOptions",
     "spherical_ifd",
     "shade_reference",
     "PrefilteredEnvironment",

@@ -13,7 +13,7 @@ import math
 import numba
 import numpy as np
 
-from ._shade_numba import _local_frame
+from ._shade_numba import local_frame
 
 
 @numba.njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
@@ -31,7 +31,7 @@ def detail_kernel(n, v, t, aniso, alpha_x, alpha_y, f0, d1, d2, atlas, heights, 
     texel0 = (math.pi / h0) ** 2
     two_pi = 2.0 * math.pi
     for p in numba.prange(P):
-        nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz = _local_frame(p, n, v, t, aniso)
+        nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz = local_frame(p, n, v, t, aniso)
         if oz <= 0.0:
             continue
         qx = alpha_x[p] if alpha_x.shape[0] > 1 else alpha_x[0]

@@ -43,7 +43,7 @@ def shade_kernel(n, v, t, aniso, pcoord, dirs, band_of, dir_of, sy, oy, sx, ox, 
 
 
 @numba.njit(inline="always", error_model="numpy")
-def _local_frame(p, n, v, t, aniso):
+def local_frame(p, n, v, t, aniso):
     """Shading frame of pixel ``p``: normal, tangent ``a`` (from ``t``, else from the view),
     bitangent ``b = n x a``, and the view's local ``(x, y)`` and ``n . v``. For anisotropic BRDFs
     the frame is flipped so the view lies in the first quadrant (the tables cover only that)."""
@@ -81,7 +81,7 @@ def _shade_pixel(p, n, v, t, aniso, pcoord, dirs, dir_of, sy, oy, sx, ox, atlas,
     S = dir_of.shape[0]
     NP, NA, NV, C = weights.shape[0], weights.shape[1], weights.shape[2], weights.shape[3]
     two_pi = 2.0 * math.pi
-    nx, ny, nz, ax, ay, az, bx, by, bz, wx, wy, vn = _local_frame(p, n, v, t, aniso)
+    nx, ny, nz, ax, ay, az, bx, by, bz, wx, wy, vn = local_frame(p, n, v, t, aniso)
     if vn <= 0.0:
         out[p, 0] = 0.0
         out[p, 1] = 0.0
@@ -261,7 +261,7 @@ def lights_kernel(n, v, t, aniso, pcoord, has_param, ldirs, lpow, code, color, a
     the pixel) are computed once per pixel, not once per light."""
     P = n.shape[0]
     for p in numba.prange(P):
-        nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz = _local_frame(p, n, v, t, aniso)
+        nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz = local_frame(p, n, v, t, aniso)
         if oz <= 0.0:
             continue
         q1 = a1

@@ -43,7 +43,7 @@ def _color(value: ColorLike, name: str, maximum: Optional[float] = None) -> Tupl
     return (check_real(value, name, minimum=0.0, maximum=maximum),)
 
 
-def _rgb3(c: Tuple[float, ...]) -> Tuple[float, float, float]:
+def rgb3(c: Tuple[float, ...]) -> Tuple[float, float, float]:
     return tuple(c) * 3 if len(c) == 1 else tuple(c)  # type: ignore[return-value]
 
 
@@ -171,7 +171,7 @@ class Lambert(BRDF):
         self.channels = len(self.albedo)
 
     def fused_lights(self):
-        return "lambert", _rgb3(self.albedo), 0.0, 0.0
+        return "lambert", rgb3(self.albedo), 0.0, 0.0
 
     def _eval(self, wi, wo, param):
         shape = torch.broadcast_shapes(wi.shape[:-1], wo.shape[:-1])
@@ -200,7 +200,7 @@ class Phong(BRDF):
         return self.exponent
 
     def fused_lights(self):
-        return "phong", _rgb3(self.albedo), self.exponent, 0.0
+        return "phong", rgb3(self.albedo), self.exponent, 0.0
 
     def lobe_width(self, param=None):
         n = self.exponent if param is None else param
@@ -262,7 +262,7 @@ class GGX(BRDF):
         return self.alpha
 
     def fused_lights(self):
-        return "ggx", _rgb3(self.f0), self.alpha, 0.0
+        return "ggx", rgb3(self.f0), self.alpha, 0.0
 
     def lobe_width(self, param=None):
         return self.alpha if param is None else float(param)
@@ -307,7 +307,7 @@ class AnisotropicGGX(BRDF):
         return self.alpha_v
 
     def fused_lights(self):
-        return "aniso_ggx", _rgb3(self.f0), self.alpha_u, self.alpha_v
+        return "aniso_ggx", rgb3(self.f0), self.alpha_u, self.alpha_v
 
     def lobe_width(self, param=None):
         av = self.alpha_v if param is None else float(param)

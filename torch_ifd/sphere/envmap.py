@@ -1,7 +1,7 @@
 """Equirectangular (lat-long) environment maps: I/O, geometry, exact SH projection, resampling.
 
-Convention (``DESIGN.md`` §3): a map is a ``(3, H, W)`` tensor with ``W = 2H``; pixel ``(i, j)`` is
-centred on polar angle :math:`\\theta = \\pi(i+\\tfrac12)/H` from +z and azimuth
+Convention (the Conventions page, ``docs/conventions.rst``): a map is a ``(3, H, W)`` tensor with
+``W = 2H``; pixel ``(i, j)`` is centred on polar angle :math:`\\theta = \\pi(i+\\tfrac12)/H` from +z and azimuth
 :math:`\\phi = 2\\pi(j+\\tfrac12)/W`, direction :math:`(\\sin\\theta\\cos\\phi, \\sin\\theta\\sin\\phi, \\cos\\theta)`;
 row 0 is the zenith. A map is treated as *piecewise constant* over its pixels: pixel ``(i, j)`` covers
 :math:`\\theta\\in[\\pi i/H, \\pi(i+1)/H]`, :math:`\\phi\\in[2\\pi j/W, 2\\pi(j+1)/W]`, with solid angle
@@ -25,6 +25,7 @@ from typing import List, Optional, Tuple, Union
 import numpy as np
 import torch
 
+from .._backends import require
 from .._checks import check_dtype, check_finite, check_floating, check_int, check_tensor
 from .quadrature import row_nodes
 from .harmonics import sh_latitude_basis, sh_longitude_basis, sh_longitude_integrals, sh_project_grid, sh_synthesize_grid
@@ -143,7 +144,7 @@ _EXR_LINES_PER_CHUNK = {"NO": 1, "RLE": 1, "ZIPS": 1, "ZIP": 16, "PIZ": 32, "PXR
 
 
 def _exr_header_check(p: Path, max_pixels: Optional[int]) -> None:
-    import OpenEXR
+    OpenEXR = require("OpenEXR", "exr", "reading .exr maps")
 
     with OpenEXR.File(str(p), header_only=True) as f:
         header = f.header()  # valid while the file is open
@@ -158,7 +159,7 @@ def _exr_header_check(p: Path, max_pixels: Optional[int]) -> None:
 
 
 def _read_exr(p: Path, max_pixels: Optional[int] = DEFAULT_MAX_PIXELS) -> np.ndarray:
-    import OpenEXR
+    OpenEXR = require("OpenEXR", "exr", "reading .exr maps")
 
     try:
         _exr_header_check(p, max_pixels)
@@ -197,7 +198,7 @@ _HDR_RESOLUTION = re.compile(rb"\n([-+][XY]) +(\d+) +([-+][XY]) +(\d+)[ \t\r]*\n
 
 
 def _read_hdr(p: Path, max_pixels: Optional[int] = DEFAULT_MAX_PIXELS) -> np.ndarray:
-    import imagecodecs
+    imagecodecs = require("imagecodecs", "exr", "reading Radiance .hdr maps")
 
     with open(p, "rb") as f:
         head = f.read(65536)
@@ -230,13 +231,13 @@ def write_envmap(path: PathLike, env: torch.Tensor) -> None:
     arr = np.ascontiguousarray(env.detach().cpu().to(torch.float32).numpy().transpose(1, 2, 0))
     ext = p.suffix.lower()
     if ext == ".exr":
-        import OpenEXR
+        OpenEXR = require("OpenEXR", "exr", "writing .exr maps")
 
         header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
         with OpenEXR.File(header, {"RGB": arr}) as f:
             f.write(str(p))
     elif ext == ".hdr":
-        import imagecodecs
+        imagecodecs = require("imagecodecs", "exr", "writing Radiance .hdr maps")
 
         p.write_bytes(imagecodecs.rgbe_encode(np.maximum(arr, 0.0)))
     else:

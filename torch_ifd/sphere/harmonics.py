@@ -1,7 +1,7 @@
 """Real orthonormal spherical harmonics (SH) evaluated with a stable recurrence.
 
-Convention (``DESIGN.md`` §3): real SH indexed ``(l, m)``, ``m = -l..l``, flattened as
-``k = l*l + l + m``; the sign convention is the one of the Wikipedia table of real spherical
+Convention (the Conventions page, ``docs/conventions.rst``): real SH indexed ``(l, m)``,
+``m = -l..l``, flattened as ``k = l*l + l + m``; the sign convention is the one of the Wikipedia table of real spherical
 harmonics, i.e. :math:`y_1^{-1} \\propto y`, :math:`y_1^0 \\propto z`, :math:`y_1^1 \\propto x`
 (no Condon–Shortley phase in the real functions):
 
@@ -77,7 +77,7 @@ def legendre_q(z: torch.Tensor, order: int) -> List[List[torch.Tensor]]:
     return q
 
 
-def _azimuthal(x: torch.Tensor, y: torch.Tensor, order: int) -> Tuple[List[torch.Tensor], List[torch.Tensor]]:
+def sh_azimuthal(x: torch.Tensor, y: torch.Tensor, order: int) -> Tuple[List[torch.Tensor], List[torch.Tensor]]:
     """``C_m + i S_m = (x + i y)^m`` for ``0 <= m < order`` (no trigonometry)."""
     c = [torch.ones_like(x)]
     s = [torch.zeros_like(x)]
@@ -117,7 +117,7 @@ def real_sh(directions: torch.Tensor, order: int) -> torch.Tensor:
     order = check_int(order, "order", minimum=1)
     x, y, z = directions.unbind(-1)
     q = legendre_q(z, order)
-    c, s = _azimuthal(x, y, order)
+    c, s = sh_azimuthal(x, y, order)
     out: List[torch.Tensor] = [None] * (order * order)  # type: ignore[list-item]
     sqrt2 = math.sqrt(2.0)
     for l in range(order):

@@ -33,7 +33,7 @@ import torch.nn.functional as F
 
 from .._backends import balanced, to_numpy
 from .._state import DropsCachesOnPickle, cache_field
-from .brdf import BRDF, GGX, AnisotropicGGX, SumBRDF, _rgb3
+from .brdf import BRDF, GGX, AnisotropicGGX, SumBRDF, rgb3
 from .envmap import downsample_envmap, envmap_solid_angles, sh_synthesize
 
 __all__ = ["ResidualDetail", "residual_detail", "detail_correction", "detail_correction_fused", "supports_detail",
@@ -262,6 +262,6 @@ def detail_correction_fused(detail: ResidualDetail, brdf: BRDF, samples: int, n:
     out = np.zeros((nn_.shape[0], 3), dtype=f64)
     with balanced(nn_.shape[0]):  # dynamic chunks: a thread slowed by other load does not hold up the loop
         detail_kernel(nn_, vv, tt, t is not None, to_numpy(ax[:, 0], f64), to_numpy(ay[:, 0], f64),
-                      np.asarray(_rgb3(lobe.f0), dtype=f64), d1, d2, detail.atlas_numpy(),
+                      np.asarray(rgb3(lobe.f0), dtype=f64), d1, d2, detail.atlas_numpy(),
                       np.asarray(detail.heights, dtype=np.int64), np.asarray(detail.row0, dtype=np.int64), out)
     return torch.from_numpy(out)

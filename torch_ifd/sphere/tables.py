@@ -30,7 +30,7 @@ from .._state import DropsCachesOnPickle, cache_field
 from .brdf import BRDF
 from .directions import sh_to_ifd_weights
 from .quadrature import hemisphere_directions, hemisphere_nodes, lobe_phi_nodes, lobe_theta_nodes
-from .harmonics import _azimuthal as sh_azimuthal
+from .harmonics import sh_azimuthal
 from .harmonics import sh_latitude_basis, sh_longitude_basis, sh_project_grid, sh_synthesize_grid
 
 __all__ = [
