@@ -92,8 +92,8 @@ def _code_lines(source: str, node: ast.AST) -> int:
     body = getattr(node, "body", [])
     for inner in ast.walk(node):
         b = getattr(inner, "body", None)
-        if isinstance(b, list) and b and isinstance(b[0], ast.Expr) and isinstance(getattr(b[0], "value", None), ast.Constant) \
-                and isinstance(b[0].value.value, str):
+        first = b[0] if isinstance(b, list) and b else None
+        if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant) and isinstance(first.value.value, str):
             doc_lines.update(range(b[0].lineno - node.lineno, b[0].end_lineno - node.lineno + 1))
     del body
     code = set()

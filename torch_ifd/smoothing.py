@@ -31,7 +31,8 @@ from ._tiling import Tile, cut_to_window
 from ._tiling import map_tiles as tiled
 from .decomposition_cache import FITTER_VERSIONS, cached_decomposition
 from .noise import estimate_noise_sigma, haar_diagonal  # noqa: F401 (re-exported: moved to torch_ifd.noise)
-from .derivatives import eigen2x2, gaussian_average, gaussian_gradient, gaussian_kernels1d, ifd_hessian, structure_tensor
+from .derivatives import (eigen2x2, gaussian_average, gaussian_gradient, gaussian_kernels1d, ifd_hessian,
+                          structure_tensor)
 
 __all__ = [
     "anisotropic_smooth",

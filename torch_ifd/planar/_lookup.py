@@ -382,7 +382,8 @@ def torch_gather(pre: PrefilteredStack, frames: PointFrames, terms: LookupTerms,
 def _term_tables(terms: LookupTerms, npdt) -> list:
     """The kernels' per-term tables: offsets x, y, slice coordinates, member weights (P, s)."""
     w = terms.weights
-    return [to_numpy(t, npdt) for t in (terms.offsets[:, 0], terms.offsets[:, 1], terms.term_z, w.reshape(-1, w.shape[-1]))]
+    tables = (terms.offsets[:, 0], terms.offsets[:, 1], terms.term_z, w.reshape(-1, w.shape[-1]))
+    return [to_numpy(t, npdt) for t in tables]
 
 
 def _numba_gather_block(pre: PrefilteredStack, frames: PointFrames, terms: LookupTerms, transform: Transform, *,
@@ -406,7 +407,9 @@ def _numba_gather_block(pre: PrefilteredStack, frames: PointFrames, terms: Looku
     return torch.from_numpy(out).reshape(out.shape[0], out.shape[1], h * w).to(pre.stack.device)  # (B, C, N)
 
 
-def _numba_gather(pre: PrefilteredStack, frames: PointFrames, terms: LookupTerms, quadratic: bool = False) -> torch.Tensor:
+def _numba_gather(pre: PrefilteredStack, frames: PointFrames, terms: LookupTerms,
+                  quadratic: bool = False) -> torch.Tensor:
+    """:func:`~torch_ifd.planar._lookup_numba.gather_points` on arbitrary points -> (B, C, N)."""
     stack_np = pre.channels_last_numpy(quadratic)
     npdt = stack_np.dtype
     B = stack_np.shape[0]

@@ -54,7 +54,8 @@ def tile_plan(image: torch.Tensor, decomposition, scale_range: Tuple[float, floa
     reach = int(math.ceil(kmax * float(offsets.detach().double().norm(dim=1).max()) if offsets.numel() else 0)) + 2
     halo = -(-(reach + stack_reach(sigmas)) // align) * align
 
-    def fits(n: int) -> bool:  # the largest tile (a multiple of align) whose crop fits; the halo's share shrinks as tiles grow
+    # the largest tile (a multiple of align) whose crop fits; the halo's share shrinks as tiles grow
+    def fits(n: int) -> bool:
         return pass_bytes(n, n, B * C, J, fft_pad, esize, copies) <= max_memory
 
     tile = largest_tile(fits, halo, align, max(H, W))

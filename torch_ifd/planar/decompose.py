@@ -67,7 +67,8 @@ from .dictionary import SIGNED_FACTOR, GaussianDictionary, choose_level_sigmas, 
 from .kernels import check_kernel
 from .moments import check_moment_transforms, moment_rows
 
-__all__ = ["Decomposition2d", "decompose2d", "decompose2d_family", "FITTER_VERSION"]  # the type is re-exported from .decomposition
+# Decomposition2d and FITTER_VERSION are defined in .decomposition and re-exported here
+__all__ = ["Decomposition2d", "decompose2d", "decompose2d_family", "FITTER_VERSION"]
 
 _DEFAULT_TRANSFORMS = ((0.0, 1.0),)  # default moment_transforms: the canonical frame
 

@@ -17,8 +17,8 @@ import torch
 
 from .._checks import check_int, check_real
 
-__all__ = ["Decomposition2d", "INTERPOLATIONS", "check_interpolation", "FITTER_VERSION", "FITTER_VERSIONS", "SAVE_FORMAT", "SAVE_VERSION",
-           "ATOM_FOOTPRINT"]
+__all__ = ["Decomposition2d", "INTERPOLATIONS", "check_interpolation", "FITTER_VERSION", "FITTER_VERSIONS",
+           "SAVE_FORMAT", "SAVE_VERSION", "ATOM_FOOTPRINT"]
 
 #: Version of the fitting procedure; cached or packaged decompositions hash it into their file
 #: names (:data:`torch_ifd.decomposition_cache.FITTER_VERSIONS`), so a change of the fitter never

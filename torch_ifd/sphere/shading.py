@@ -213,8 +213,8 @@ class SphericalIFD(StatefulModule):
         what ``order`` bands miss of the residual map, sampled along the GGX lobe (0: off). It
         removes most of the error of glossy lobes at grazing views and of maps with fine detail, at a
         few times the shading time of 0 samples (measured: ``docs/measurements.rst``), deterministic
-        (the same directions for every pixel, no noise). Needs a GGX or AnisotropicGGX lobe (alone or summed with smooth lobes) and a
-        map given to :meth:`prefilter` (maps given to :meth:`prefilter_sh` have no residual).
+        (the same directions for every pixel, no noise). Needs a GGX or AnisotropicGGX lobe (alone
+        or summed with smooth lobes) and a map given to :meth:`prefilter` (maps given to :meth:`prefilter_sh` have no residual).
         ``"auto"`` (default): when the BRDF has such a lobe, ``lights > 0`` and ``lookup="table"``,
         96 directions for GGX with ``alpha >= 0.3`` and 128 for AnisotropicGGX with both alphas
         ``>= 0.2``, more for sharper lobes, up to twice that
