@@ -32,7 +32,8 @@ import torch
 import torch.nn.functional as F
 
 from .._backends import balanced, to_numpy
-from .brdf import BRDF, GGX, AnisotropicGGX, SumBRDF, _rgb3
+from .._state import DropsCachesOnPickle, cache_field
+from .brdf import BRDF, GGX, AnisotropicGGX, SumBRDF, rgb3
 from .envmap import downsample_envmap, envmap_solid_angles, sh_synthesize
 
 __all__ = ["ResidualDetail", "residual_detail", "detail_correction", "detail_correction_fused", "supports_detail",
@@ -48,7 +49,7 @@ __all__ = ["ResidualDetail", "residual_detail", "detail_correction", "detail_cor
 AUTO_RESIDUAL_SAMPLES = {"GGX": (96, 0.3), "AnisotropicGGX": (128, 0.2)}
 
 @dataclass
-class ResidualDetail:
+class ResidualDetail(DropsCachesOnPickle):
     """Mip pyramid of the detail map ``H = R - R_N`` packed in one atlas (float64).
 
     Attributes
@@ -63,7 +64,7 @@ class ResidualDetail:
     atlas: torch.Tensor
     heights: List[int]
     row0: List[int]
-    _numpy: Optional[np.ndarray] = None  # channels-last float64 copy for the kernel
+    _numpy: Optional[np.ndarray] = cache_field()  # channels-last float64 copy for the kernel
 
     def atlas_numpy(self) -> np.ndarray:
         """``(Ha, Wa, 3)`` float64 (the kernel's layout)."""
@@ -261,6 +262,6 @@ def detail_correction_fused(detail: ResidualDetail, brdf: BRDF, samples: int, n:
     out = np.zeros((nn_.shape[0], 3), dtype=f64)
     with balanced(nn_.shape[0]):  # dynamic chunks: a thread slowed by other load does not hold up the loop
         detail_kernel(nn_, vv, tt, t is not None, to_numpy(ax[:, 0], f64), to_numpy(ay[:, 0], f64),
-                      np.asarray(_rgb3(lobe.f0), dtype=f64), d1, d2, detail.atlas_numpy(),
+                      np.asarray(rgb3(lobe.f0), dtype=f64), d1, d2, detail.atlas_numpy(),
                       np.asarray(detail.heights, dtype=np.int64), np.asarray(detail.row0, dtype=np.int64), out)
     return torch.from_numpy(out)
