@@ -33,7 +33,6 @@ PRIVATE_IMPORTS_ALLOWED = {
     ("cli.py", "denoising", "_integer_top"),
     ("cli.py", "denoising", "_store"),
     ("cli.py", "io", "_BIT_DEPTHS"),
-    ("steered.py", "smoothing", "_smooth_once"),
 }
 
 # owned elsewhere, to be fixed: modules over MAX_MODULE_LINES

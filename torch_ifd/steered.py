@@ -105,14 +105,14 @@ def steered_pilot(noisy: torch.Tensor, sigma: torch.Tensor, probe: torch.Tensor,
     pilot, filtered_probe : Tensor
         ``(N, 1, H, W)`` :math:`F y` and :math:`F b`.
     """
-    from .smoothing import _smooth_once
+    from .smoothing import smooth_once
 
     sigma = sigma.to(noisy.dtype)
     pilot, filtered = torch.empty_like(noisy), torch.empty_like(noisy)
     # planes of one noise level share one filter scale (the constant-scale path of the smoother)
     for level in torch.unique(sigma):
         sel = (sigma == level).nonzero().flatten()
-        out = _smooth_once(noisy[sel], sigma[sel], 1.0, 1.0, "structure", terms, per_pixel_scale=False, extra=probe[sel])
+        out = smooth_once(noisy[sel], sigma[sel], 1.0, 1.0, "structure", terms, per_pixel_scale=False, extra=probe[sel])
         pilot[sel], filtered[sel] = out[:, :1], out[:, 1:]
     return pilot, filtered
 
