@@ -34,7 +34,10 @@ setup(
         "tqdm>=4.60",
     ],
     extras_require={
-        "dev": ["pytest>=7", "pytest-xdist>=3", "hypothesis>=6.100", "scikit-learn>=1.2", "matplotlib>=3.6"],
+        "dev": ["pytest>=7", "pytest-xdist>=3", "hypothesis>=6.100", "scikit-learn>=1.2", "matplotlib>=3.6",
+                "colour-demosaicing>=0.2.4", "opencv-python-headless>=4.8"],
+        # the simulated camera pipeline (torch_ifd.camera): Bayer demosaicking
+        "camera": ["colour-demosaicing>=0.2.4"],
         "docs": ["sphinx>=7", "numpydoc>=1.6", "matplotlib>=3.6", "sphinx-mathjax-offline>=0.0.2"],
     },
     entry_points={"console_scripts": ["torch-ifd=torch_ifd.cli:main"]},
