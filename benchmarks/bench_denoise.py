@@ -437,5 +437,332 @@ def summary(rows, levels, with_bm3d):
     print(line)
 
 
+# ==================================================================================== camera pipeline
+# ``--camera``: photos as a camera delivers them (torch_ifd.camera), not white noise. See docs/camera.rst.
+CAMERA_TUNING = ("astronaut", "chelsea")
+CAMERA_HELD_OUT = ("coffee", "rocket", "motorcycle", "immunohistochemistry")  # never tuned on
+CAMERA_ISO = ("low", "mid", "high")
+CAMERA_VARIANTS = {
+    "malvar-q92": dict(noise="camera", demosaic="malvar", jpeg_quality=92),   # the main one
+    "bilinear": dict(noise="camera", demosaic="bilinear", jpeg_quality=92),
+    "q80": dict(noise="camera", demosaic="malvar", jpeg_quality=80),
+    "no-jpeg": dict(noise="camera", demosaic="malvar", jpeg_quality=None),
+    "white": dict(noise="white", jpeg_quality=None),                           # control: white noise, 8-bit PNG
+}
+CACHE = Path(__file__).resolve().parent / ".cache"
+#: coarse grids, then a finer one around the best coarse value (coarse-to-fine)
+NLM_FACTORS = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5)     # h / estimate_sigma
+NLM_FINE = 0.25
+CV_H = (3, 6, 9, 12, 15, 18, 21, 24)                   # h = hColor
+CV_FINE = (1, 2)
+BM3D_ROUNDS = ((1.5,), (1.0, 2.0))                      # sigma / true residual std; then outwards by 0.5 while it gains
+
+
+def camera_image(name):
+    """A clean sRGB skimage photograph as ``(H, W, 3)`` uint8."""
+    return data.stereo_motorcycle()[0] if name == "motorcycle" else getattr(data, name)()
+
+
+def camera_cases(variant, names):
+    """The simulated pairs: every image at every ISO level, seeded by image and level."""
+    from torch_ifd.camera import residual_noise_stats, simulate_camera
+    import hashlib
+
+    cases = []
+    for name in names:
+        i = (CAMERA_TUNING + CAMERA_HELD_OUT).index(name)
+        for j, iso in enumerate(CAMERA_ISO):
+            ref, noisy = simulate_camera(camera_image(name), iso=iso, seed=100 * i + j, **CAMERA_VARIANTS[variant])
+            noisy8 = (noisy[0] * 255).round().byte().permute(1, 2, 0).numpy()
+            clean = ref[0].double().permute(1, 2, 0).numpy()
+            x = noisy8.astype(np.float64) / 255
+            digest = hashlib.sha1(noisy8.tobytes() + (ref[0] * 255).round().byte().numpy().tobytes()).hexdigest()[:12]
+            cases.append(dict(name=name, iso=iso, clean=clean, noisy=x, noisy8=noisy8, tensor=noisy,
+                              key=f"{variant}/{name}_{iso}_{digest}", held_out=name in CAMERA_HELD_OUT,
+                              true_std=residual_noise_stats(noisy, ref).numpy(),
+                              rgb_std=float(np.sqrt(((x - clean) ** 2).mean())),
+                              sigma_hat=float(np.mean(estimate_sigma(x, channel_axis=-1)))))
+    return cases
+
+
+class PeerCache:
+    """PSNR of a peer at one parameter on one case, on disk: ``.cache/<variant>/<case>_<hash>/<peer>_<param>.json``.
+
+    The hash is that of the noisy and reference 8-bit images, so a changed simulator never reads
+    stale results. ``compute=False`` (``--cached-peers``) never runs a peer: missing entries are None.
+    """
+
+    def __init__(self, compute=True):
+        self.compute = compute
+        self.computed = 0
+
+    def get(self, case, peer, param, fn):
+        import json
+
+        path = CACHE / case["key"] / f"{peer}_{param:g}.json"
+        if path.is_file():
+            return json.loads(path.read_text())["psnr"]
+        if not self.compute:
+            return None
+        t0 = time.perf_counter()
+        value = psnr(case["clean"], fn(case, param))
+        seconds = time.perf_counter() - t0
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({"psnr": value, "seconds": seconds, "param": param}))
+        tmp.replace(path)  # atomic: a concurrent run never reads half a file
+        self.computed += 1
+        return value
+
+
+def peer_nlm(c, factor):
+    s = c["sigma_hat"]
+    return denoise_nl_means(c["noisy"], h=factor * s, sigma=s, fast_mode=True, patch_size=5, patch_distance=6,
+                            channel_axis=-1)
+
+
+def peer_opencv(c, h):
+    import cv2
+
+    bgr = np.ascontiguousarray(c["noisy8"][..., ::-1])
+    out = cv2.fastNlMeansDenoisingColored(bgr, None, float(h), float(h), 7, 21)
+    return out[..., ::-1].astype(np.float64) / 255
+
+
+def peer_bm3d(c, factor):
+    return _bm3d.bm3d_rgb(c["noisy"], factor * c["rgb_std"])
+
+
+def search(cache, c, peer, fn, coarse, fine, lo, hi):
+    """Best (psnr, param) of a peer: the coarse grid, then ``best +- fine`` steps within [lo, hi]."""
+    scores = {p: cache.get(c, peer, p, fn) for p in coarse}
+    known = {p: v for p, v in scores.items() if v is not None}
+    if not known:
+        return None
+    best = max(known, key=known.get)
+    for step in fine:
+        for p in (best - step, best + step):
+            if lo <= p <= hi and p not in known:
+                v = cache.get(c, peer, p, fn)
+                if v is not None:
+                    known[p] = v
+    best = max(known, key=known.get)
+    return known[best], best
+
+
+def search_bm3d(cache, c, rounds=None):
+    """BM3D's best multiple of the true residual std: 1.5, then 1.0 and 2.0, then outwards while it gains."""
+    known = {}
+    rounds = BM3D_ROUNDS if rounds is None else rounds
+    for r in rounds:
+        for f in r:
+            v = cache.get(c, "bm3d", f, peer_bm3d)
+            if v is not None:
+                known[f] = v
+    if not known:
+        return None
+    if len(rounds) == len(BM3D_ROUNDS):
+        while True:  # extend outwards while an end is the best
+            best = max(known, key=known.get)
+            nxt = best - 0.5 if best == min(known) else best + 0.5 if best == max(known) else None
+            if nxt is None or nxt <= 0 or nxt > 4 or len(known) < 3:
+                break
+            v = cache.get(c, "bm3d", nxt, peer_bm3d)
+            if v is None:
+                break
+            known[nxt] = v
+    best = max(known, key=known.get)
+    return known[best], best, len(known)
+
+
+def run_ours(c, kwargs, threads):
+    with torch.no_grad():
+        t0 = time.perf_counter()
+        out = torch_ifd.denoise(c["tensor"] if not kwargs.get("_uint8") else
+                                torch.from_numpy(c["noisy8"]).permute(2, 0, 1)[None],
+                                **{k: v for k, v in kwargs.items() if not k.startswith("_")})
+        seconds = time.perf_counter() - t0
+    out = out.float() / 255 if out.dtype == torch.uint8 else out
+    return psnr(c["clean"], out[0].double().permute(1, 2, 0).numpy()), seconds
+
+
+class Tee:
+    """Print to stdout and keep every line, for ``--record``."""
+
+    def __init__(self):
+        self.lines = []
+
+    def __call__(self, text=""):
+        print(text, flush=True)
+        self.lines.append(text)
+
+
+def camera_main(args):
+    import json
+
+    out = Tee()
+    names = args.images.split(",") if args.images else CAMERA_TUNING + CAMERA_HELD_OUT
+    peers = [p for p in ("nlm", "opencv") if p not in (args.no_peers or "").split(",")]
+    if args.bm3d:
+        if _bm3d is None:
+            raise SystemExit("--bm3d: the bm3d package is not installed")
+        peers.append("bm3d")
+    kwargs = json.loads(args.ours_kwargs) if args.ours_kwargs else {}
+    torch.set_num_threads(args.threads)
+    cache = PeerCache(compute=not args.cached_peers)
+    from torch_ifd.noise import estimate_noise
+
+    for variant in args.variant.split(","):
+        cases = camera_cases(variant, names)
+        if args.peers_only:  # fill the cache (BM3D by rounds: every case's 1.5 first)
+            for r in (range(len(BM3D_ROUNDS)) if "bm3d" in peers else []):
+                for c in cases:
+                    search_bm3d(cache, c, BM3D_ROUNDS[:r + 1])
+                    print(f"bm3d round {r} {c['key']} done", flush=True)
+            for c in cases:
+                camera_peers(cache, c, peers)
+            continue
+        out(f"camera pipeline, variant {variant} ({CAMERA_VARIANTS[variant]}); torch {torch.__version__}, "
+            f"{torch.get_num_threads()} torch threads, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}; "
+            f"ours = torch_ifd.denoise(noisy{', ' + json.dumps(kwargs) if kwargs else ''}) blind")
+        out(f"tuning images: {', '.join(CAMERA_TUNING)}; held out (never tuned on): {', '.join(CAMERA_HELD_OUT)}")
+        run_ours(cases[0], kwargs, args.threads)  # warm-up (numba JIT)
+        rows = []
+        for c in cases:
+            row = dict(name=c["name"], iso=c["iso"], held_out=c["held_out"], noisy=psnr(c["clean"], c["noisy"]))
+            row["ours"], row["ours_s"] = run_ours(c, kwargs, args.threads)
+            row.update(camera_peers(cache, c, peers))
+            est = estimate_noise(c["tensor"]).std.numpy()
+            row["ratio"] = est / c["true_std"]
+            rows.append(row)
+        camera_report(out, rows, peers)
+        if args.record:
+            Path(args.record).write_text("\n".join(out.lines) + "\n")
+    if args.folder_timing:
+        camera_folder_timing(out, names, args)
+        if args.record:
+            Path(args.record).write_text("\n".join(out.lines) + "\n")
+
+
+def camera_peers(cache, c, peers):
+    row = {}
+    if "nlm" in peers:
+        row["nlm"] = search(cache, c, "nlm", peer_nlm, NLM_FACTORS, (NLM_FINE,), NLM_FINE, 3.5)
+    if "opencv" in peers:
+        row["opencv"] = search(cache, c, "opencv", peer_opencv, CV_H, CV_FINE, 3, 24)
+    if "bm3d" in peers:
+        row["bm3d"] = search_bm3d(cache, c)
+    return row
+
+
+def camera_report(out, rows, peers):
+    def peer(r, p):
+        return r.get(p)[0] if r.get(p) else float("nan")
+
+    def best_nl(r):
+        return max(peer(r, "nlm"), peer(r, "opencv"))
+
+    out("\nper case: PSNR dB against the reference (the pipeline without noise); peers at their best setting "
+        "(NLM: h / estimate_sigma; OpenCV: h = hColor; BM3D: sigma / true RGB residual std, [settings tried])")
+    head = "| image | set | ISO | noisy | ours | " + " | ".join(
+        {"nlm": "NLM-best (h/σ̂)", "opencv": "OpenCV-best (h)", "bm3d": "BM3D-best (σ/σ_true)"}[p] for p in peers)
+    head += " | ours − max(NLM, CV) |" + (" ours − BM3D |" if "bm3d" in peers else "")
+    out(head + " est/true std (luma, rb, gm) | ours s |")
+    out("|" + "---|" * (head.count("|") + 1))
+    for r in rows:
+        cells = [r["name"], "held-out" if r["held_out"] else "tuning", r["iso"], f"{r['noisy']:.2f}", f"{r['ours']:.2f}"]
+        for p in peers:
+            v = r.get(p)
+            cells.append("-" if not v else f"{v[0]:.2f} ({v[1]:g}{f', [{v[2]}]' if p == 'bm3d' else ''})")
+        cells.append(f"{r['ours'] - best_nl(r):+.2f}")
+        if "bm3d" in peers:
+            cells.append(f"{r['ours'] - peer(r, 'bm3d'):+.2f}")
+        cells.append(" ".join(f"{x:.2f}" for x in r["ratio"]))
+        cells.append(f"{r['ours_s']:.2f}")
+        out("| " + " | ".join(cells) + " |")
+
+    out("\nmeans (PSNR dB)")
+    cols = ["noisy", "ours"] + peers
+    out("| cases | n | " + " | ".join(cols) + " | ours − max(NLM, CV) mean / worst |"
+        + (" ours − BM3D mean / worst |" if "bm3d" in peers else ""))
+    out("|" + "---|" * (len(cols) + 3 + ("bm3d" in peers)))
+    groups = []
+    for held, label in ((True, "held-out"), (False, "tuning"), (None, "all")):
+        for iso in CAMERA_ISO + (None,):
+            sel = [r for r in rows if (held is None or r["held_out"] == held) and (iso is None or r["iso"] == iso)]
+            if sel:
+                groups.append((f"{label}, {iso or 'all ISO'}", sel))
+    for label, sel in groups:
+        vals = [np.mean([peer(r, c) if c in peers else r[c] for r in sel]) for c in cols]
+        d_nl = [r["ours"] - best_nl(r) for r in sel]
+        line = f"| {label} | {len(sel)} | " + " | ".join(f"{v:.2f}" for v in vals) + f" | {np.mean(d_nl):+.2f} / {min(d_nl):+.2f} |"
+        if "bm3d" in peers:
+            d_b = [r["ours"] - peer(r, "bm3d") for r in sel]
+            line += f" {np.mean(d_b):+.2f} / {min(d_b):+.2f} |"
+        out(line)
+
+    ratios = np.array([r["ratio"] for r in rows])  # (cases, 3)
+    within = np.abs(ratios - 1) <= 0.15
+    out("\nnoise estimate: torch_ifd.noise.estimate_noise(noisy).std (the variance averaged over its "
+        "equal-count intensity bins) / the true residual std, per opponent channel")
+    for k, ch in enumerate(("luma", "red-blue", "green-magenta")):
+        out(f"  {ch:>13}: ratio {ratios[:, k].min():.2f}–{ratios[:, k].max():.2f} (median {np.median(ratios[:, k]):.2f}), "
+            f"within 15%: {int(within[:, k].sum())}/{len(rows)}")
+    out(f"  all channels: within 15% in {int(within.sum())}/{within.size}; "
+        f"held-out {int(within[[r['held_out'] for r in rows]].sum())}/{3 * sum(r['held_out'] for r in rows)}")
+
+
+OPENCV_SCRIPT = r"""
+import sys, pathlib, cv2
+src, dst = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2]); dst.mkdir(exist_ok=True)
+for f in sorted(src.glob('*.png')):
+    img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+    cv2.imwrite(str(dst / f.name), cv2.fastNlMeansDenoisingColored(img, None, 10, 10, 7, 21))
+"""
+
+
+def camera_folder_timing(out, names, args, repeats=2):
+    """Wall time from process start (start-up, reading, writing included) on the folder of noisy PNGs."""
+    folder = Path(tempfile.mkdtemp(prefix="camera_pngs_"))
+    for c in camera_cases(args.variant.split(",")[0], names):
+        Image.fromarray(c["noisy8"]).save(folder / f"{c['name']}_{c['iso']}.png")
+    work = Path(tempfile.mkdtemp(prefix="camera_timing_"))
+    script = work / "opencv_denoise_folder.py"
+    script.write_text(OPENCV_SCRIPT)
+    cli = Path(sys.executable).parent / "torch-ifd"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))  # this checkout's torch_ifd, not the installed one
+    best = {"torch-ifd": float("inf"), "opencv": float("inf")}
+    for k in range(repeats):  # interleaved
+        best["torch-ifd"] = min(best["torch-ifd"], time_command(
+            [str(cli), "denoise", str(folder), "-o", str(work / f"ours{k}"), "-q"], env=env))
+        best["opencv"] = min(best["opencv"], time_command(
+            [sys.executable, str(script), str(folder), str(work / f"cv{k}")], env=env))
+    n = len(list(folder.glob("*.png")))
+    out(f"\nfolder of {n} noisy PNGs ({args.variant.split(',')[0]}), wall time from process start incl. reading and "
+        f"writing, min of {repeats} interleaved, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs "
+        f"(shared machine): `torch-ifd denoise FOLDER -o OUT` {best['torch-ifd']:.2f} s, OpenCV script "
+        f"(fastNlMeansDenoisingColored h = hColor = 10) {best['opencv']:.2f} s, "
+        f"ratio torch-ifd / OpenCV {best['torch-ifd'] / best['opencv']:.2f}")
+
+
 if __name__ == "__main__":
-    main()
+    if "--camera" in sys.argv[1:]:
+        ap = argparse.ArgumentParser(description="camera-pipeline denoising benchmark (torch_ifd.camera)")
+        ap.add_argument("--camera", action="store_true", help="this mode")
+        ap.add_argument("--variant", default="malvar-q92",
+                        help=f"comma-separated, of {', '.join(CAMERA_VARIANTS)} (default malvar-q92)")
+        ap.add_argument("--images", default=None, help="comma-separated names (default: the 6 photos)")
+        ap.add_argument("--bm3d", action="store_true", help="also BM3D (slow: minutes per case and setting)")
+        ap.add_argument("--no-peers", default=None, help="comma-separated peers to leave out: nlm,opencv")
+        ap.add_argument("--cached-peers", action="store_true",
+                        help="never run a peer: take its results from benchmarks/.cache only ('-' where missing)")
+        ap.add_argument("--peers-only", action="store_true", help="only fill the peer cache (no ours, no table)")
+        ap.add_argument("--ours-kwargs", default=None, help='JSON keyword arguments of torch_ifd.denoise, e.g. '
+                        '\'{"strength": 1.5}\'; {"_uint8": true} passes the uint8 image')
+        ap.add_argument("--threads", type=int, default=torch.get_num_threads(), help="torch threads for ours")
+        ap.add_argument("--record", metavar="FILE", default=None, help="also write the printed tables to FILE")
+        ap.add_argument("--folder-timing", action="store_true",
+                        help="time `torch-ifd denoise FOLDER` against an OpenCV script on the noisy PNGs")
+        camera_main(ap.parse_args())
+    else:
+        main()
