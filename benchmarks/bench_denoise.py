@@ -621,6 +621,7 @@ def camera_main(args):
                     print(f"bm3d round {r} {c['key']} done", flush=True)
             for c in cases:
                 camera_peers(cache, c, peers)
+                print(f"peers {', '.join(peers)} {c['key']} done", flush=True)
             continue
         out(f"camera pipeline, variant {variant} ({CAMERA_VARIANTS[variant]}); torch {torch.__version__}, "
             f"{torch.get_num_threads()} torch threads, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}; "
@@ -635,6 +636,8 @@ def camera_main(args):
             est = estimate_noise(c["tensor"]).std.numpy()
             row["ratio"] = est / c["true_std"]
             rows.append(row)
+            print(f"  {c['key']}: noisy {row['noisy']:.2f}, ours {row['ours']:.2f}, "
+                  + ", ".join(f"{p} {row[p][0]:.2f}" for p in peers if row.get(p)), file=sys.stderr, flush=True)
         camera_report(out, rows, peers)
         if args.record:
             Path(args.record).write_text("\n".join(out.lines) + "\n")
