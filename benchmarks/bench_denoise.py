@@ -662,8 +662,9 @@ def camera_report(out, rows, peers):
     def peer(r, p):
         return r.get(p)[0] if r.get(p) else float("nan")
 
-    def best_nl(r):
-        return max(peer(r, "nlm"), peer(r, "opencv"))
+    def best_nl(r):  # NaN unless every NL-means peer asked for has a result
+        vals = [peer(r, p) for p in ("nlm", "opencv") if p in peers]
+        return max(vals) if vals and all(np.isfinite(vals)) else float("nan")
 
     out("\nper case: PSNR dB against the reference (the pipeline without noise); peers at their best setting "
         "(NLM: h / estimate_sigma; OpenCV: h = hColor; BM3D: sigma / true RGB residual std, [settings tried])")
@@ -695,14 +696,26 @@ def camera_report(out, rows, peers):
             sel = [r for r in rows if (held is None or r["held_out"] == held) and (iso is None or r["iso"] == iso)]
             if sel:
                 groups.append((f"{label}, {iso or 'all ISO'}", sel))
+    partial = []
+
+    def mean(values, signed=False):
+        """Mean (and worst) over the cases with a value; '*' where some case's peer result is missing."""
+        v = np.array(values, dtype=np.float64)
+        ok = v[np.isfinite(v)]
+        if not ok.size:
+            return "-"
+        star = "*" if ok.size < v.size else ""
+        partial.append(bool(star))
+        return (f"{ok.mean():+.2f} / {ok.min():+.2f}" if signed else f"{ok.mean():.2f}") + star
+
     for label, sel in groups:
-        vals = [np.mean([peer(r, c) if c in peers else r[c] for r in sel]) for c in cols]
-        d_nl = [r["ours"] - best_nl(r) for r in sel]
-        line = f"| {label} | {len(sel)} | " + " | ".join(f"{v:.2f}" for v in vals) + f" | {np.mean(d_nl):+.2f} / {min(d_nl):+.2f} |"
+        vals = [mean([peer(r, c) if c in peers else r[c] for r in sel]) for c in cols]
+        line = f"| {label} | {len(sel)} | " + " | ".join(vals) + f" | {mean([r['ours'] - best_nl(r) for r in sel], True)} |"
         if "bm3d" in peers:
-            d_b = [r["ours"] - peer(r, "bm3d") for r in sel]
-            line += f" {np.mean(d_b):+.2f} / {min(d_b):+.2f} |"
+            line += f" {mean([r['ours'] - peer(r, 'bm3d') for r in sel], True)} |"
         out(line)
+    if any(partial):
+        out("  * over the cases whose peer results are in the cache only (the others show '-' above)")
 
     ratios = np.array([r["ratio"] for r in rows])  # (cases, 3)
     within = np.abs(ratios - 1) <= 0.15
