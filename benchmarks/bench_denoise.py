@@ -455,6 +455,7 @@ NLM_FACTORS = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5)     # h / estimate_sigma
 NLM_FINE = 0.25
 CV_H = (3, 6, 9, 12, 15, 18, 21, 24)                   # h = hColor
 CV_FINE = (1, 2)
+CV_START = {"low": 6, "mid": 9, "high": 15}            # where the climb on CV_H starts
 BM3D_ROUNDS = ((1.5,), (1.0, 2.0))                      # sigma / true residual std; then outwards by 0.5 while it gains
 
 
@@ -496,13 +497,13 @@ class PeerCache:
         self.compute = compute
         self.computed = 0
 
-    def get(self, case, peer, param, fn):
+    def get(self, case, peer, param, fn, compute=True):
         import json
 
         path = CACHE / case["key"] / f"{peer}_{param:g}.json"
         if path.is_file():
             return json.loads(path.read_text())["psnr"]
-        if not self.compute:
+        if not (self.compute and compute):
             return None
         t0 = time.perf_counter()
         value = psnr(case["clean"], fn(case, param))
@@ -533,10 +534,24 @@ def peer_bm3d(c, factor):
     return _bm3d.bm3d_rgb(c["noisy"], factor * c["rgb_std"])
 
 
-def search(cache, c, peer, fn, coarse, fine, lo, hi):
-    """Best (psnr, param) of a peer: the coarse grid, then ``best +- fine`` steps within [lo, hi]."""
-    scores = {p: cache.get(c, peer, p, fn) for p in coarse}
-    known = {p: v for p, v in scores.items() if v is not None}
+def search(cache, c, peer, fn, coarse, fine, lo, hi, start):
+    """Best (psnr, param) of a peer: its best on the coarse grid, then ``best +- fine`` steps within [lo, hi].
+
+    The coarse grid is climbed from ``start`` (a grid value) to a local maximum, so a unimodal PSNR
+    curve needs only a few runs; values already cached anywhere on the grid count too (a grid run
+    in full gives its true maximum).
+    """
+    known = {p: v for p in coarse if (v := cache.get(c, peer, p, fn, compute=False)) is not None}
+    if cache.compute:
+        i = coarse.index(start) if not known else coarse.index(max(known, key=known.get))
+        while True:
+            for j in (i - 1, i, i + 1):
+                if 0 <= j < len(coarse) and coarse[j] not in known:
+                    known[coarse[j]] = cache.get(c, peer, coarse[j], fn)
+            j = max((j for j in (i - 1, i, i + 1) if 0 <= j < len(coarse)), key=lambda j: known[coarse[j]])
+            if j == i:
+                break
+            i = j
     if not known:
         return None
     best = max(known, key=known.get)
@@ -650,9 +665,9 @@ def camera_main(args):
 def camera_peers(cache, c, peers):
     row = {}
     if "nlm" in peers:
-        row["nlm"] = search(cache, c, "nlm", peer_nlm, NLM_FACTORS, (NLM_FINE,), NLM_FINE, 3.5)
+        row["nlm"] = search(cache, c, "nlm", peer_nlm, NLM_FACTORS, (NLM_FINE,), NLM_FINE, 3.5, start=1.0)
     if "opencv" in peers:
-        row["opencv"] = search(cache, c, "opencv", peer_opencv, CV_H, CV_FINE, 3, 24)
+        row["opencv"] = search(cache, c, "opencv", peer_opencv, CV_H, CV_FINE, 3, 24, start=CV_START[c["iso"]])
     if "bm3d" in peers:
         row["bm3d"] = search_bm3d(cache, c)
     return row
