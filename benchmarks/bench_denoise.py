@@ -639,10 +639,11 @@ def camera_main(args):
                 print(f"peers {', '.join(peers)} {c['key']} done", flush=True)
             continue
         out(f"camera pipeline, variant {variant} ({CAMERA_VARIANTS[variant]}); torch {torch.__version__}, "
-            f"{torch.get_num_threads()} torch threads, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}; "
+            f"{args.threads} torch threads, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}; "
             f"ours = torch_ifd.denoise(noisy{', ' + json.dumps(kwargs) if kwargs else ''}) blind")
         out(f"tuning images: {', '.join(CAMERA_TUNING)}; held out (never tuned on): {', '.join(CAMERA_HELD_OUT)}")
         run_ours(cases[0], kwargs, args.threads)  # warm-up (numba JIT)
+        torch.set_num_threads(args.threads)  # again: the first call (numba's thread pool starting) resets it
         rows = []
         for c in cases:
             row = dict(name=c["name"], iso=c["iso"], held_out=c["held_out"], noisy=psnr(c["clean"], c["noisy"]))
@@ -653,7 +654,8 @@ def camera_main(args):
             rows.append(row)
             print(f"  {c['key']}: noisy {row['noisy']:.2f}, ours {row['ours']:.2f}, "
                   + ", ".join(f"{p} {row[p][0]:.2f}" for p in peers if row.get(p)), file=sys.stderr, flush=True)
-        camera_report(out, rows, peers)
+        shown = [p for p in peers if p != "bm3d" or any(r.get("bm3d") for r in rows)]  # no BM3D run: no column
+        camera_report(out, rows, shown)
         if args.record:
             Path(args.record).write_text("\n".join(out.lines) + "\n")
     if args.folder_timing:
@@ -671,6 +673,10 @@ def camera_peers(cache, c, peers):
     if "bm3d" in peers:
         row["bm3d"] = search_bm3d(cache, c)
     return row
+
+
+def signed(x):
+    return f"{x:+.2f}" if np.isfinite(x) else "-"
 
 
 def camera_report(out, rows, peers):
@@ -693,9 +699,9 @@ def camera_report(out, rows, peers):
         for p in peers:
             v = r.get(p)
             cells.append("-" if not v else f"{v[0]:.2f} ({v[1]:g}{f', [{v[2]}]' if p == 'bm3d' else ''})")
-        cells.append(f"{r['ours'] - best_nl(r):+.2f}")
+        cells.append(signed(r['ours'] - best_nl(r)))
         if "bm3d" in peers:
-            cells.append(f"{r['ours'] - peer(r, 'bm3d'):+.2f}")
+            cells.append(signed(r['ours'] - peer(r, 'bm3d')))
         cells.append(" ".join(f"{x:.2f}" for x in r["ratio"]))
         cells.append(f"{r['ours_s']:.2f}")
         out("| " + " | ".join(cells) + " |")
