@@ -14,8 +14,10 @@ EXTRAS = {
     "exr": ["OpenEXR>=3.2", "imagecodecs>=2023.1"],
     "tiff": ["tifffile>=2023.1"],
     "inverse": ["scipy>=1.10"],
+    # the simulated camera pipeline (torch_ifd.camera): Bayer demosaicking
+    "camera": ["colour-demosaicing>=0.2.4"],
 }
-EXTRAS["cli"] = ["tqdm>=4.60", "scikit-image>=0.21"] + EXTRAS["exr"] + EXTRAS["tiff"]
+EXTRAS["cli"] = ["tqdm>=4.60"] + EXTRAS["exr"] + EXTRAS["tiff"]
 ALL = sorted({req for reqs in EXTRAS.values() for req in reqs})
 
 setup(
@@ -35,6 +37,7 @@ setup(
     install_requires=[
         "torch>=2.1",
         "kornia>=0.7",
+        "scikit-image>=0.21",  # the core's image toolkit (and the command line's demo image)
         "numpy>=1.23",
         "numba>=0.59",
         "Pillow>=10.1",  # photos: EXIF orientation, ICC, CMYK/palette; labelled figures (ImageFont size)
@@ -45,9 +48,10 @@ setup(
         "tiff": EXTRAS["tiff"],
         "inverse": EXTRAS["inverse"],
         "cli": EXTRAS["cli"],
+        "camera": EXTRAS["camera"],
         "all": ALL,
         "dev": ALL + ["pytest>=7", "pytest-xdist>=3", "hypothesis>=6.100", "scikit-learn>=1.2", "matplotlib>=3.6",
-                      "scipy>=1.10", "scikit-image>=0.21", "imageio>=2.30"],
+                      "scipy>=1.10", "imageio>=2.30", "opencv-python-headless>=4.8"],  # OpenCV: a benchmark peer
         "docs": ["sphinx>=7", "numpydoc>=1.6", "matplotlib>=3.6", "sphinx-mathjax-offline>=0.0.2"],
     },
     entry_points={"console_scripts": ["torch-ifd=torch_ifd.cli:main"]},
