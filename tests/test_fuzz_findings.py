@@ -383,3 +383,70 @@ def test_ifd_hessian_sigma_range(sigma):
         ifd.ifd_hessian(x, sigma=sigma)
     with pytest.raises(ValueError, match="^sigma must be"):
         ifd.ifd_hessian(x, sigma=torch.full((1, 1, 12, 12), sigma, dtype=torch.float64))
+
+
+# ================================================================================================
+# issue 21, "hostile input, round two": signals, link cycles, half precision, odd scales, metadata
+# ================================================================================================
+_SIGNAL_SCRIPT = textwrap.dedent(
+    """
+    import os, random, signal, sys, time
+    from pathlib import Path
+    import numpy as np
+    from torch_ifd.cli import main
+    from torch_ifd.io import read_image_array, write_image_array
+
+    root, trials = Path(sys.argv[1]), int(sys.argv[2])
+    src = root / "in"
+    src.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(16):  # 16-bit PNGs: pypng writes them slowly, a large share of the batch
+        write_image_array(src / f"im{i}.png", rng.integers(20000, 40000, (32, 32, 3), dtype=np.uint16))
+
+    def run(name, delay=None, sig=None):
+        # torch is imported but has computed nothing: forked children start the batch at once
+        out = root / name
+        pid = os.fork()
+        if pid == 0:
+            os._exit(main(["denoise", str(src), "-o", str(out), "-q", "--threads", "1"]))
+        t = time.perf_counter()
+        if sig is not None:
+            time.sleep(delay)
+            os.kill(pid, sig)
+        _, status = os.waitpid(pid, 0)
+        code = os.WEXITSTATUS(status) if os.WIFEXITED(status) else -os.WTERMSIG(status)
+        hidden = sorted(p.name for p in out.glob(".*")) if out.exists() else []
+        return code, hidden, time.perf_counter() - t
+
+    run("warm")  # numba's on-disk cache
+    code, _, seconds = run("timed")
+    assert code == 0, code
+    random.seed(2026)
+    for k in range(trials):
+        sig = (signal.SIGTERM, signal.SIGHUP)[k % 2]
+        code, hidden, _ = run(f"out{k}", random.uniform(0.0, 0.9 * seconds), sig)
+        for f in sorted((root / f"out{k}").glob("*.png")) if (root / f"out{k}").exists() else []:
+            read_image_array(f)  # every image written is whole
+        print(sig.name, code, "|".join(hidden) or "-")
+    """
+)
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs fork()")
+def test_sigterm_and_sighup_during_a_batch_leave_no_temporary_file(tmp_path):
+    """Finding 1: SIGTERM/SIGHUP killed the batch at once, leaving '.im1.lmwsr4mb.png' beside the
+    outputs (TERM 2 of 8 runs, HUP 1 of 4). Now they unwind like Ctrl-C: 20 signals at random
+    moments of a 16-file batch, every run exits 128 + the signal's number (or 0 when it had already
+    finished) and leaves no hidden file."""
+    import os
+
+    out = subprocess.run([sys.executable, "-c", _SIGNAL_SCRIPT, str(tmp_path), "20"], capture_output=True, text=True,
+                         timeout=300, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert out.returncode == 0, out.stderr[-3000:]
+    rows = [line.split() for line in out.stdout.splitlines()]
+    assert len(rows) == 20, out.stdout
+    expected = {"SIGTERM": 128 + 15, "SIGHUP": 128 + 1}
+    for name, code, hidden in rows:
+        assert hidden == "-", rows
+        assert int(code) in (0, expected[name]), rows
+    assert sum(int(code) != 0 for _, code, _ in rows) >= 10, rows  # most signals came mid-batch

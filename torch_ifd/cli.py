@@ -312,6 +312,8 @@ def _prepare_folders(pairs: List[Tuple[Path, Path]], create: bool) -> None:
     """
     import tempfile
 
+    from .io import signals_held
+
     created: List[Path] = []
     try:
         for folder in sorted({dst.parent for _, dst in pairs}):
@@ -325,9 +327,10 @@ def _prepare_folders(pairs: List[Tuple[Path, Path]], create: bool) -> None:
                     raise CLIError(f"cannot create output folder '{folder}': {e.strerror or e}") from None
                 created.extend(reversed(missing))
             try:
-                fd, probe = tempfile.mkstemp(prefix=".torch-ifd-probe.", dir=folder)
-                os.close(fd)
-                os.unlink(probe)
+                with signals_held():  # no signal between creating the probe and removing it
+                    fd, probe = tempfile.mkstemp(prefix=".torch-ifd-probe.", dir=folder)
+                    os.close(fd)
+                    os.unlink(probe)
             except OSError as e:
                 target = next(dst for _, dst in pairs if dst.parent == folder)
                 raise CLIError(f"cannot write '{target}': output folder '{folder}' is not writable ({e.strerror or e})") from None
@@ -1008,21 +1011,71 @@ def _sleeping_threads() -> None:
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised in the main thread like SIGINT's ``KeyboardInterrupt``."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+#: signals that end a run as Ctrl-C does; the default action of SIGTERM and SIGHUP kills the process
+#: at once, leaving the temporary file of an image being written in the output folder
+_TERMINATING = ("SIGTERM", "SIGHUP")
+
+
+@contextmanager
+def _signals_interrupt():
+    """Turn SIGTERM and SIGHUP into :class:`Terminated` for the duration of a run, then restore them.
+
+    The exception unwinds like ``KeyboardInterrupt``: the atomic writes remove their temporary
+    files and the writing thread finishes (or cleans up) the image it holds before the exit.
+    Handlers set by an embedding program (anything but the default) are left alone.
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def raise_terminated(signum, frame):
+        raise Terminated(signum)
+
+    saved = {}
+    for name in _TERMINATING:
+        signum = getattr(signal, name, None)
+        if signum is not None and signal.getsignal(signum) == signal.SIG_DFL:
+            saved[signum] = signal.signal(signum, raise_terminated)
+    try:
+        yield
+    finally:
+        for signum, handler in saved.items():
+            signal.signal(signum, handler)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Run the command line; returns the exit status (0 ok, 1 processing failed, 2 usage error)."""
+    """Run the command line; returns the exit status (0 ok, 1 processing failed, 2 usage error,
+    130 Ctrl-C, 128 + the signal's number for SIGTERM (143) and SIGHUP (129))."""
     _sleeping_threads()
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
-        if getattr(args, "run", None) is None:
-            parser.print_help()
-            return EXIT_USAGE
-        return args.run(args)
+        with _signals_interrupt():
+            args = parser.parse_args(argv)
+            if getattr(args, "run", None) is None:
+                parser.print_help()
+                return EXIT_USAGE
+            return args.run(args)
     except CLIError as e:
         _print_error(str(e))
         return e.code
     except SystemExit as e:  # --help / --version
         return int(e.code or 0)
+    except Terminated as e:
+        import signal
+
+        _print_error(f"terminated ({signal.Signals(e.signum).name})")
+        return 128 + e.signum
     except KeyboardInterrupt:
         _print_error("interrupted")
         return 130

@@ -42,6 +42,7 @@ import tempfile
 import threading
 import warnings
 import zlib
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple, Union
@@ -584,6 +585,28 @@ def _umask() -> int:
     return mask
 
 
+@contextmanager
+def signals_held():
+    """Hold back SIGINT, SIGTERM and SIGHUP (POSIX) while the block runs; they arrive right after it.
+
+    Python runs signal handlers between bytecodes of the main thread, so the ``KeyboardInterrupt``
+    of Ctrl-C (or the command line's SIGTERM/SIGHUP handler) could come between creating a
+    temporary file and remembering its name, where no clean-up can find it.
+    """
+    import signal
+
+    block = getattr(signal, "pthread_sigmask", None)
+    if block is None or threading.current_thread() is not threading.main_thread():
+        yield  # other threads never run Python signal handlers
+        return
+    held = {getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n)}
+    previous = block(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        block(signal.SIG_SETMASK, previous)
+
+
 def _temp_prefix(path: Path) -> str:
     """A hidden temporary name beside ``path`` that stays within the file system's name limit."""
     try:
@@ -700,24 +723,25 @@ def _write_file(path: Path, fmt: str, arr: np.ndarray, bit_depth: int, overwrite
         raise ValueError("JPEG cannot store an alpha channel; write a .png or .tif instead, or drop the alpha")
     if not path.parent.is_dir():
         raise FileNotFoundError(f"output folder does not exist: '{path.parent}'")
-    if not overwrite and path.exists():
+    if not overwrite and os.path.lexists(path):  # a dangling symbolic link is an existing output too
         raise FileExistsError(f"output exists: '{path}' (pass overwrite=True to replace it)")
     meta = _metadata_for(fmt, bit_depth, info, path)
+    tmp = None
     try:
-        fd, tmp_name = tempfile.mkstemp(prefix=_temp_prefix(path), suffix=path.suffix, dir=path.parent)
-    except OSError as e:
-        raise OSError(f"cannot write '{path}': {e.strerror or e}") from None
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
+        with signals_held():  # the temporary file exists only once its name is known to the clean-up
+            fd, tmp_name = tempfile.mkstemp(prefix=_temp_prefix(path), suffix=path.suffix, dir=path.parent)
+            tmp = Path(tmp_name)
+        os.close(fd)
         _write_array(tmp, arr, fmt, bit_depth, quality, meta)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files; give the usual permissions
         os.replace(tmp, path)
     except OSError as e:
-        tmp.unlink(missing_ok=True)
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
         raise OSError(f"cannot write '{path}': {e.strerror or e}") from None
-    except BaseException:
-        tmp.unlink(missing_ok=True)
+    except BaseException:  # KeyboardInterrupt, the command line's SIGTERM/SIGHUP, a codec's error
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
         raise
     return path
 
