@@ -450,3 +450,132 @@ def test_sigterm_and_sighup_during_a_batch_leave_no_temporary_file(tmp_path):
         assert hidden == "-", rows
         assert int(code) in (0, expected[name]), rows
     assert sum(int(code) != 0 for _, code, _ in rows) >= 10, rows  # most signals came mid-batch
+
+
+def _cli(capsys, *argv):
+    from torch_ifd.cli import main
+
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _small_png(path, value=100, side=32, channels=3):
+    from torch_ifd.io import write_image_array
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(value)
+    arr = np.clip(value + rng.normal(0, 8, (side, side, channels)), 0, 255).astype(np.uint8)
+    return write_image_array(path, arr)
+
+
+def test_recursive_walk_skips_symlink_cycles_with_a_note(tmp_path, capsys):
+    """Finding 2: two links to '..' made `denoise in -o out -r` walk an exponential tree (killed at
+    60 s, 583 MiB, nothing said); one loop walked 40 levels deep. Folders are now recognised by
+    device and inode: each link back is skipped with a note naming it, in well under 5 s."""
+    import os
+
+    _small_png(tmp_path / "in" / "a.png")
+    _small_png(tmp_path / "in" / "sub" / "b.png")
+    os.symlink("..", tmp_path / "in" / "sub" / "up1")
+    os.symlink("..", tmp_path / "in" / "sub" / "up2")
+    os.symlink("../..", tmp_path / "in" / "sub" / "root")  # a link out of the tree: walked once, like any folder
+    fast = ("-q", "--noise", "0.05", "--strength", "0")  # the walk and the files, not the denoiser, are timed
+    _small_png(tmp_path / "warm" / "a.png")
+    assert _cli(capsys, "denoise", tmp_path / "warm", "-o", tmp_path / "warm_out", *fast)[0] == 0  # imports
+    t = time.perf_counter()
+    code, _, err = _cli(capsys, "denoise", tmp_path / "in", "-o", tmp_path / "out", "-r", *fast)
+    seconds = time.perf_counter() - t
+    assert code == 0, err
+    assert seconds < 5.0, seconds
+    out = sorted(str(p.relative_to(tmp_path / "out")) for p in (tmp_path / "out").rglob("*.png"))
+    assert out == ["a.png", "sub/b.png", "sub/root/warm/a.png", "sub/root/warm_out/a.png"], out
+    notes = [line for line in err.splitlines() if "note:" in line]
+    for name in ("up1", "up2"):
+        assert any(f"sub/{name}'" in n and "a cycle" in n for n in notes), err
+    assert any("sub/root/in'" in n and "a cycle" in n for n in notes), err  # root reaches 'in' again
+
+
+def test_links_that_lead_nowhere_are_named_and_fail_the_run(tmp_path, capsys):
+    """Finding 14: a dangling link, a link loop and a '/dev/zero' link named x.png were counted as
+    "not a PNG/JPEG/TIFF" without a name, exit 0. Each is now named on an error line, the other
+    images are still denoised, exit 1."""
+    import os
+
+    _small_png(tmp_path / "in" / "a.png")
+    os.symlink(tmp_path / "nowhere.png", tmp_path / "in" / "dangling.png")
+    os.symlink("loop.png", tmp_path / "in" / "loop.png")
+    os.symlink("/dev/zero", tmp_path / "in" / "zero.png")
+    code, _, err = _cli(capsys, "denoise", tmp_path / "in", "-o", tmp_path / "out", "-q")
+    assert code == 1, err
+    assert (tmp_path / "out" / "a.png").is_file()
+    errors = [line for line in err.splitlines() if line.startswith("torch-ifd: error:")]
+    assert len(errors) == 3, err
+    assert any("dangling.png" in e and "No such file" in e for e in errors), err
+    assert any("loop.png" in e and "loop of links" in e for e in errors), err
+    assert any("zero.png" in e and "character device" in e for e in errors), err
+
+
+def test_a_dangling_symlink_output_counts_as_existing(tmp_path, capsys):
+    """Finding 14: an output that is a dangling symbolic link was replaced without --overwrite."""
+    import os
+
+    src = _small_png(tmp_path / "a.png")
+    os.symlink(tmp_path / "gone.png", tmp_path / "out.png")
+    code, _, err = _cli(capsys, "denoise", src, "-o", tmp_path / "out.png", "-q")
+    assert code == 2 and "exists" in err and "--overwrite" in err, err
+    assert os.path.islink(tmp_path / "out.png")
+    from torch_ifd.io import write_image
+
+    with pytest.raises(FileExistsError, match="output exists"):  # the library's own check too
+        write_image(tmp_path / "out.png", torch.zeros(1, 8, 8), overwrite=False)
+    code, _, err = _cli(capsys, "denoise", src, "-o", tmp_path / "out.png", "-q", "--overwrite")
+    assert code == 0 and not os.path.islink(tmp_path / "out.png"), err
+
+
+def test_an_output_folder_inside_the_input_folder_is_left_out_of_the_walk(tmp_path, capsys):
+    """Finding 11: `denoise in -o in/out -r` twice: the second run found in/out/a.png as an input
+    and refused ("would overwrite the input"), with or without --overwrite, exit 2."""
+    _small_png(tmp_path / "in" / "a.png")
+    for extra in ((), ("--overwrite",)):
+        code, _, err = _cli(capsys, "denoise", tmp_path / "in", "-o", tmp_path / "in" / "out", "-r", "-q", *extra)
+        assert code == 0, err
+    assert "it is the output folder" in err
+    assert sorted(p.name for p in (tmp_path / "in" / "out").iterdir()) == ["a.png"]
+    code, _, err = _cli(capsys, "denoise", tmp_path / "in", "-o", tmp_path / "in" / "out", "-r", "-q")
+    assert code == 2 and "exists" in err, err  # the real output is still protected
+
+
+def test_unreadable_folders_are_skipped_with_a_note_and_exit_1(tmp_path, capsys, monkeypatch):
+    """Finding 18: an input folder of mode 0311, or a locked sub-folder with -r, gave a raw
+    "[Errno 13] Permission denied", exit 1, and the locked sub-folder aborted the batch. Now the
+    folder is named, the rest is denoised, exit 1 (a bad file's status). Listing is refused by
+    patching (the tests may run as root, whom mode bits do not stop)."""
+    from pathlib import Path
+
+    _small_png(tmp_path / "in" / "a.png")
+    _small_png(tmp_path / "in" / "locked" / "b.png")
+    real_iterdir = Path.iterdir
+
+    def iterdir(self):
+        if self.name in ("locked", "top"):
+            raise PermissionError(13, "Permission denied", str(self))
+        return real_iterdir(self)
+
+    monkeypatch.setattr(Path, "iterdir", iterdir)
+    code, _, err = _cli(capsys, "denoise", tmp_path / "in", "-o", tmp_path / "out", "-r", "-q")
+    assert code == 1, err
+    assert (tmp_path / "out" / "a.png").is_file()
+    errors = [line for line in err.splitlines() if "error:" in line]
+    assert len(errors) == 1 and "cannot list folder" in errors[0] and "locked" in errors[0], err
+    (tmp_path / "top").mkdir()
+    code, _, err = _cli(capsys, "denoise", tmp_path / "top", "-o", tmp_path / "out2", "-q")
+    assert code == 1, err
+    _one_line(err, "cannot list folder", "top", "Permission denied")
+
+
+def _one_line(err, *needles):
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    for n in needles:
+        assert n in lines[0], (n, err)

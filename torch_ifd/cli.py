@@ -27,12 +27,15 @@ modules are imported inside the commands.
 from __future__ import annotations
 
 import argparse
+import errno
 import math
 import os
+import stat
 import sys
 import time
 import warnings
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
@@ -223,33 +226,121 @@ def _is_image_path(path: Path) -> bool:
     return path.suffix.lower() in _IMAGE_EXTENSIONS
 
 
-def _scan_folder(root: Path, recursive: bool, skipped: Dict[str, int]) -> List[Path]:
-    """Images under ``root`` (sorted); counts what is skipped, by reason, into ``skipped``."""
+@dataclass
+class _Scan:
+    """What a walk of the input folders found besides images.
+
+    ``skipped`` counts entries left out on purpose, by reason (one note); ``notes`` are one line
+    each (link cycles, the output folder); ``problems`` name entries that should have been
+    readable images or folders and are not (broken links, unreadable folders, devices): they are
+    printed as errors and make the exit status 1, like an image that fails.
+    """
+
+    skipped: Dict[str, int] = field(default_factory=dict)
+    notes: List[str] = field(default_factory=list)
+    problems: List[str] = field(default_factory=list)
+    visited: set = field(default_factory=set)  # (st_dev, st_ino) of every folder walked
+    exclude: Optional[Tuple[int, int]] = None  # the output folder, when it already exists
+
+    def skip(self, why: str) -> None:
+        self.skipped[why] = self.skipped.get(why, 0) + 1
+
+
+def _folder_key(st: os.stat_result) -> Tuple[int, int]:
+    return st.st_dev, st.st_ino
+
+
+def _link_problem(q: Path) -> Optional[str]:
+    """Why the symbolic link ``q`` leads nowhere (dangling, a loop of links), or None."""
+    try:
+        q.stat()
+    except OSError as e:
+        target = os.readlink(q) if q.is_symlink() else "?"
+        what = "a loop of links" if e.errno == errno.ELOOP else (e.strerror or str(e))
+        return f"broken symbolic link '{q}' -> '{target}' ({what}); skipped"
+    return None
+
+
+def _scan_folder(root: Path, recursive: bool, scan: _Scan, ancestors: Tuple[Path, ...] = ()) -> List[Path]:
+    """Images under ``root`` (sorted); what is not an image goes into ``scan``.
+
+    Every folder is walked once, recognised by device and inode: a symbolic link back to a folder
+    being walked (a cycle) or to one already walked is skipped with a note, so links cannot make
+    the walk endless or exponential.
+    """
+    try:
+        entries = sorted(root.iterdir())
+    except OSError as e:
+        scan.problems.append(f"cannot list folder '{root}': {e.strerror or e}; skipped")
+        return []
     found: List[Path] = []
-    for q in sorted(root.iterdir()):
+    for q in entries:
         if q.name.startswith("."):
-            skipped["hidden"] = skipped.get("hidden", 0) + 1
-        elif q.is_dir():
-            if recursive:
-                found.extend(_scan_folder(q, recursive, skipped))
+            scan.skip("hidden")
+            continue
+        problem = _link_problem(q) if q.is_symlink() else None
+        if problem is not None:
+            scan.problems.append(problem)
+            continue
+        try:
+            st = q.stat()
+        except OSError as e:  # vanished, or unreadable metadata
+            scan.problems.append(f"cannot read '{q}': {e.strerror or e}; skipped")
+            continue
+        if stat.S_ISDIR(st.st_mode):
+            key = _folder_key(st)
+            if key == scan.exclude:
+                scan.notes.append(f"skipped '{q}': it is the output folder")
+            elif not recursive:
+                scan.skip("sub-folder (use --recursive)")
+            elif key in scan.visited:
+                cycle = next((a for a in ancestors + (root,) if _folder_key(a.stat()) == key), None)
+                scan.notes.append(f"skipped '{q}': " + (f"a link back to '{cycle}' (a cycle)" if cycle is not None
+                                                        else "a second path to a folder already walked"))
             else:
-                skipped["sub-folder (use --recursive)"] = skipped.get("sub-folder (use --recursive)", 0) + 1
-        elif q.is_file() and _is_image_path(q):
-            found.append(q)
+                scan.visited.add(key)
+                found.extend(_scan_folder(q, recursive, scan, ancestors + (root,)))
+        elif not _is_image_path(q):
+            scan.skip("not a PNG/JPEG/TIFF")
+        elif not stat.S_ISREG(st.st_mode):
+            scan.problems.append(f"'{q}' is not a regular file ({_file_kind(st.st_mode)}); skipped")
         else:
-            skipped["not a PNG/JPEG/TIFF"] = skipped.get("not a PNG/JPEG/TIFF", 0) + 1
+            found.append(q)
     return found
 
 
-def _collect_inputs(items: Sequence[str], recursive: bool) -> Tuple[List[Tuple[Path, Path]], Dict[str, int]]:
-    """``(file, path relative to its output folder)`` for every input, and the skipped counts."""
+def _file_kind(mode: int) -> str:
+    for test, kind in ((stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISFIFO, "a named pipe"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return kind
+    return "not a regular file"
+
+
+def _collect_inputs(items: Sequence[str], recursive: bool, output: Optional[str] = None
+                    ) -> Tuple[List[Tuple[Path, Path]], _Scan]:
+    """``(file, path relative to its output folder)`` for every input, and what the folder walk found.
+
+    The output folder, when it exists inside an input folder, is left out of the walk.
+    """
     files: List[Tuple[Path, Path]] = []
-    skipped: Dict[str, int] = {}
+    scan = _Scan()
+    if output:
+        try:
+            st = os.stat(output)
+            scan.exclude = _folder_key(st) if stat.S_ISDIR(st.st_mode) else None
+        except OSError:
+            pass
     for item in items:
         p = Path(item)
+        if p.is_symlink() and _link_problem(p):
+            raise CLIError(_link_problem(p).replace("; skipped", ""))
         if p.is_dir():
-            found = _scan_folder(p, recursive, skipped)
+            scan.visited.add(_folder_key(p.stat()))
+            found = _scan_folder(p, recursive, scan)
             if not found:
+                if scan.problems:  # nothing readable: say why, as a failure (exit 1)
+                    raise CLIError(f"folder '{p}' holds no readable images: {scan.problems[-1]}", code=EXIT_FAILED)
                 raise CLIError(f"folder '{p}' holds no images ({', '.join(_IMAGE_EXTENSIONS)})"
                                + ("" if recursive else "; use --recursive for sub-folders"))
             files.extend((f, f.relative_to(p)) for f in found)
@@ -268,7 +359,7 @@ def _collect_inputs(items: Sequence[str], recursive: bool) -> Tuple[List[Tuple[P
         if key not in seen:
             seen.add(key)
             unique.append((f, rel))
-    return unique, skipped
+    return unique, scan
 
 
 def _plan_outputs(inputs: List[Tuple[Path, Path]], output: Optional[str], folder_mode: bool, overwrite: bool,
@@ -299,8 +390,9 @@ def _plan_outputs(inputs: List[Tuple[Path, Path]], output: Optional[str], folder
         targets.add(key)
         if dst.exists() and dst.is_dir():
             raise CLIError(f"output '{dst}' is a folder")
-        if dst.exists() and not overwrite:
-            raise CLIError(f"output '{dst}' exists; pass --overwrite to replace it")
+        if os.path.lexists(dst) and not overwrite:  # a symbolic link, even a dangling one, exists
+            raise CLIError(f"output '{dst}' exists{' (a symbolic link)' if dst.is_symlink() else ''}; "
+                           f"pass --overwrite to replace it")
     return pairs
 
 
@@ -488,7 +580,7 @@ def _cmd_denoise_demo(args) -> int:
     out = Path(args.output) if args.output else Path("torch_ifd_denoise_demo.png")
     if out.suffix.lower() not in (".png", ".tif", ".tiff"):
         raise CLIError(f"-o: demo output '{out}' must end in .png or .tif")
-    if out.exists() and not args.overwrite:
+    if os.path.lexists(out) and not args.overwrite:
         raise CLIError(f"output '{out}' exists; pass --overwrite to replace it")
     _prepare_folders([(out, out)], create=False)
     import torch
@@ -527,22 +619,28 @@ def _skipped_line(skipped: Dict[str, int]) -> str:
     return f"{PROG}: note: skipped {total} entr{'y' if total == 1 else 'ies'} in input folders: {reasons}"
 
 
-def _plan_denoise(args) -> Tuple[List[Tuple[Path, Path]], bool]:
-    """The ``(input, output)`` pairs of ``denoise INPUT ...`` and whether OUT is a folder, every check done.
+def _plan_denoise(args) -> Tuple[List[Tuple[Path, Path]], bool, int]:
+    """The ``(input, output)`` pairs of ``denoise INPUT ...``, whether OUT is a folder, and the number
+    of unreadable folder entries (broken links, unreadable folders: each counts as a failed file),
+    every check done.
 
-    Creates the output folders (folder mode) and prints the note about skipped folder entries.
-    Raises :class:`CLIError` before any image is processed.
+    Creates the output folders (folder mode), prints the notes about skipped folder entries and
+    one error line per unreadable entry. Raises :class:`CLIError` before any image is processed.
     """
-    inputs, skipped = _collect_inputs(args.inputs, args.recursive)
+    inputs, scan = _collect_inputs(args.inputs, args.recursive, args.output)
     folder_mode = len(inputs) > 1 or any(Path(i).is_dir() for i in args.inputs)
     if args.mask and not Path(args.mask).is_file():
         raise CLIError(f"--mask: no such mask file: '{args.mask}'")
     pairs = _plan_outputs(inputs, args.output, folder_mode, args.overwrite, protected=[args.mask] if args.mask else [])
     folder_mode = folder_mode or pairs[0][1] != Path(args.output)
     _prepare_folders(pairs, create=folder_mode)
-    if skipped:
-        print(_skipped_line(skipped), file=sys.stderr)
-    return pairs, folder_mode
+    for note in scan.notes:
+        print(f"{PROG}: note: {note}", file=sys.stderr)
+    if scan.skipped:
+        print(_skipped_line(scan.skipped), file=sys.stderr)
+    for problem in scan.problems:
+        _print_error(problem)
+    return pairs, folder_mode, len(scan.problems)
 
 
 def _denoise_pairs(pairs: List[Tuple[Path, Path]], args, mask, device, who: str = "") -> List[Path]:
@@ -605,12 +703,14 @@ def _denoise_pairs(pairs: List[Tuple[Path, Path]], args, mask, device, who: str 
     return failed
 
 
-def _summary_line(total: int, failed: int, seconds: float, where: Path) -> str:
+def _summary_line(total: int, failed: int, seconds: float, where: Path, unreadable: int = 0) -> str:
     done = total - failed
     line = f"denoised {done} of {total} image(s) in {seconds:.2f} s"
     line += f" -> {where}" if done else "; nothing was written"
     if failed and done:
         line += f"; {failed} failed (see above), nothing written for them"
+    if unreadable:
+        line += f"; {unreadable} folder entr{'y' if unreadable == 1 else 'ies'} could not be read (see above)"
     return line
 
 
@@ -640,7 +740,7 @@ def _cmd_denoise(args) -> int:
         if args.mask:
             raise CLIError("--mask needs INPUT images")
         return _cmd_denoise_demo(args)
-    pairs, folder_mode = _plan_denoise(args)
+    pairs, folder_mode, unreadable = _plan_denoise(args)
 
     import torch
 
@@ -650,8 +750,8 @@ def _cmd_denoise(args) -> int:
     failed = _denoise_pairs(pairs, args, mask, device)
     if not args.quiet:
         print(_summary_line(len(pairs), len(failed), time.perf_counter() - t0,
-                            pairs[0][1].parent if folder_mode else pairs[0][1]))
-    return EXIT_FAILED if failed else EXIT_OK
+                            pairs[0][1].parent if folder_mode else pairs[0][1], unreadable))
+    return EXIT_FAILED if failed or unreadable else EXIT_OK
 
 
 def _header_cost(path: Path) -> int:
@@ -711,18 +811,18 @@ def _cmd_denoise_ranks(args, world) -> int:
     _set_threads(args, world)
     device = _rank_device(args.device, world)
     with distributed.process_group(world, device):
-        plan = (None, None, None, None)
+        plan = (None, None, None, None, 0)
         mask = None
         if world.rank == 0:  # one rank checks the file system, so ranks do not race each other's outputs
             try:
-                pairs, folder_mode = _plan_denoise(args)
+                pairs, folder_mode, unreadable = _plan_denoise(args)
                 mask = _load_mask(args.mask, args, device) if args.mask else None
-                plan = (pairs, folder_mode, [_header_cost(src) for src, _ in pairs], None)
+                plan = (pairs, folder_mode, [_header_cost(src) for src, _ in pairs], None, unreadable)
             except CLIError as e:
-                plan = (None, None, None, (str(e), e.code))
+                plan = (None, None, None, (str(e), e.code), 0)
             except (ValueError, OSError) as e:  # as main() reports them, but the other ranks must hear of it
-                plan = (None, None, None, (str(e), EXIT_FAILED))
-        pairs, folder_mode, costs, error = distributed.broadcast_object(plan)
+                plan = (None, None, None, (str(e), EXIT_FAILED), 0)
+        pairs, folder_mode, costs, error, unreadable = distributed.broadcast_object(plan)
         if error is not None:
             if world.rank == 0:
                 raise CLIError(*error)
@@ -739,11 +839,12 @@ def _cmd_denoise_ranks(args, world) -> int:
         return EXIT_OK
     n_failed = sum(r[1] for r in reports)
     if not args.quiet:
-        line = _summary_line(len(pairs), n_failed, seconds, pairs[0][1].parent if folder_mode else pairs[0][1])
+        line = _summary_line(len(pairs), n_failed, seconds, pairs[0][1].parent if folder_mode else pairs[0][1],
+                             unreadable)
         shares = " + ".join(str(r[0]) for r in reports)
         busy = " + ".join(f"{r[2]:.2f}" for r in reports)
         print(f"{line} ({world.size} processes: {shares} images, busy {busy} s)")
-    return EXIT_FAILED if n_failed else EXIT_OK
+    return EXIT_FAILED if n_failed or unreadable else EXIT_OK
 
 
 # ------------------------------------------------------------------------------------------------
@@ -804,7 +905,7 @@ def _cmd_shade(args) -> int:
     for flag, image in _normal_inputs(args):
         if out.resolve() == Path(image).resolve():
             raise CLIError(f"output '{out}' would overwrite the input {flag} '{image}'; choose another output")
-    if out.exists() and not args.overwrite:
+    if os.path.lexists(out) and not args.overwrite:
         raise CLIError(f"output '{out}' exists; pass --overwrite to replace it")
     _prepare_folders([(env_path, out)], create=False)
 
