@@ -579,3 +579,53 @@ def _one_line(err, *needles):
     assert len(lines) == 1, err
     for n in needles:
         assert n in lines[0], (n, err)
+
+
+def test_two_runs_creating_one_output_folder_do_not_collide(tmp_path, capsys, monkeypatch):
+    """Finding 12: `denoise A -o new/deep` and `denoise B -o new/deep` at once: one failed with
+    "cannot create output folder ...: File exists", exit 2 (1 of 6 pairs). The race is replayed:
+    the other run creates the folder between this run's look and its mkdir."""
+    from pathlib import Path
+
+    src = _small_png(tmp_path / "in" / "a.png")
+    target = tmp_path / "new" / "deep"
+    real_is_dir = Path.is_dir
+    raced = []
+
+    def is_dir(self):
+        if self == target and not raced:  # this run looks: nothing there yet; the other run wins the race
+            raced.append(True)
+            target.mkdir(parents=True)
+            return False
+        return real_is_dir(self)
+
+    monkeypatch.setattr(Path, "is_dir", is_dir)
+    code, _, err = _cli(capsys, "denoise", tmp_path / "in", "-o", target, "-q", "--noise", "0.05")
+    assert raced and code == 0, err
+    assert (target / "a.png").is_file() and src.is_file()
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["denoise", "", "-o", "{tmp}/out"], "argument INPUT: expected a path, got an empty string"),
+    (["denoise", "{tmp}/a.png", "-o", ""], "argument -o/--output: expected a path, got an empty string"),
+    (["denoise", "{tmp}/a.png", "-o", "{tmp}/b.png", "--mask", ""], "argument --mask: expected a path"),
+    (["shade", "", "-o", "{tmp}/s.png"], "argument ENVMAP: expected a path"),
+    (["shade", "studio", "-o", "{tmp}/s.png", "--normals", ""], "argument --normals: expected a path"),
+    (["denoise", "{tmp}/a.png", "-o", "{tmp}/b.png", "--device", "meta"], "device 'meta' is not supported"),
+    (["denoise", "{tmp}/a.png", "-o", "{tmp}/b.png", "--device", "xla"], "device 'xla' is not supported"),
+    (["denoise", "{tmp}/a.png", "-o", "{tmp}/b.png", "--max-megapixels", "1e303"], "--max-megapixels: expected a number in (0, 1e+06]"),
+    (["denoise", "{tmp}/a.png", "-o", "{tmp}/b.png", "--mask", "{tmp}/a.png", "--max-megapixels", "1e303"], "--max-megapixels"),
+    (["shade", "studio", "-o", "{tmp}/s.png", "--exposure", "2000"], "number of stops in [-100, 100], got '2000'"),
+])
+def test_bad_paths_devices_and_ranges_are_usage_errors_at_parse_time(tmp_path, capsys, argv, needle):
+    """Findings 9, 10, 13, 17: an empty INPUT processed the current folder, `-o ""` wrote into it
+    and `--mask ""` was ignored; `--device meta`/`xla` were accepted, then every file failed;
+    `--max-megapixels 1e303` failed every file with an OverflowError (a traceback with --mask);
+    `shade --exposure 2000` raised an OverflowError after rendering. All are exit 2 at parse time,
+    before any file is read or written."""
+    _small_png(tmp_path / "a.png")
+    before = sorted(p.name for p in tmp_path.iterdir())
+    code, out, err = _cli(capsys, *[a.format(tmp=tmp_path) for a in argv])
+    assert code == 2, err
+    _one_line(err, "torch-ifd: error:", needle)
+    assert sorted(p.name for p in tmp_path.iterdir()) == before

@@ -43,6 +43,8 @@ PROG = "torch-ifd"
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 #: kept equal to torch_ifd.io.DEFAULT_MAX_PIXELS (a test checks it) without importing torch here
 DEFAULT_MAX_PIXELS = 2**28
+#: the largest --max-megapixels: a 10^6-megapixel image (one terapixel) is beyond any decoder here
+MAX_MEGAPIXELS = 1e6
 _IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")  # == torch_ifd.io.SUPPORTED_EXTENSIONS
 
 
@@ -94,6 +96,10 @@ def _number(kind, low=None, high=None, low_open=False):
     return parse
 
 
+#: the exposure range of ``shade --exposure``: 2**100 takes a float32 radiance of 1e-30 to white
+MAX_EXPOSURE_STOPS = 100.0
+
+
 def _exposure(text: str):
     if text == "auto":
         return "auto"
@@ -101,9 +107,17 @@ def _exposure(text: str):
         v = float(text)
     except ValueError:
         v = math.nan
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"expected 'auto' or a finite number of stops, got {text!r}")
+    if not (math.isfinite(v) and abs(v) <= MAX_EXPOSURE_STOPS):
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a number of stops in [-{MAX_EXPOSURE_STOPS:g}, "
+                                         f"{MAX_EXPOSURE_STOPS:g}], got {text!r}")
     return v
+
+
+def _path(text: str) -> str:
+    """An argparse type: a non-empty path (an empty one would mean the current folder)."""
+    if not text:
+        raise argparse.ArgumentTypeError("expected a path, got an empty string")
+    return text
 
 
 def _device(text: str):
@@ -113,6 +127,8 @@ def _device(text: str):
         dev = torch.device(text)
     except (RuntimeError, ValueError):
         raise argparse.ArgumentTypeError(f"not a torch device: {text!r} (e.g. cpu, cuda, cuda:1)") from None
+    if dev.type not in ("cpu", "cuda", "mps"):  # meta holds no data; xla, hpu ... are not supported here
+        raise argparse.ArgumentTypeError(f"device {text!r} is not supported: use cpu, cuda, cuda:N or mps")
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise argparse.ArgumentTypeError(f"device {text!r} requested but CUDA is not available here")
     if dev.type == "mps" and not (hasattr(torch.backends, "mps") and torch.backends.mps.is_available()):
@@ -139,14 +155,16 @@ def build_parser() -> argparse.ArgumentParser:
             "noise and write a before/after figure."
         ),
     )
-    d.add_argument("inputs", nargs="*", metavar="INPUT", help="image files and/or folders of images")
-    d.add_argument("-o", "--output", metavar="OUT",
+    d.add_argument("inputs", nargs="*", type=_path, metavar="INPUT", help="image files and/or folders of images")
+    d.add_argument("-o", "--output", type=_path, metavar="OUT",
                    help="output file (one input file), or folder: several inputs, a folder input, or OUT ending in '/'")
     d.add_argument("-r", "--recursive", action="store_true",
                    help="also denoise images in sub-folders of folder inputs, keeping the tree under OUT")
-    d.add_argument("--mask", metavar="MASK", help="gray image: filter only where it is bright (same size as inputs)")
-    d.add_argument("--max-megapixels", type=_number(float, 0, low_open=True), default=DEFAULT_MAX_PIXELS / 1e6,
-                   metavar="MP", help=f"refuse images whose header declares more pixels (default {DEFAULT_MAX_PIXELS / 1e6:.0f})")
+    d.add_argument("--mask", type=_path, metavar="MASK", help="gray image: filter only where it is bright (same size as inputs)")
+    d.add_argument("--max-megapixels", type=_number(float, 0, MAX_MEGAPIXELS, low_open=True),
+                   default=DEFAULT_MAX_PIXELS / 1e6, metavar="MP",
+                   help=f"refuse images whose header declares more pixels, in (0, {MAX_MEGAPIXELS:g}] "
+                        f"(default {DEFAULT_MAX_PIXELS / 1e6:.0f})")
     # ---- denoiser options: passed on by _smooth() only (they follow the denoiser's own API) ----
     d.add_argument("--strength", type=_number(float, 0.0, 4.0), default=1.0,
                    help="multiplier of the noise level the denoiser assumes, in [0, 4]: larger removes more noise "
@@ -176,9 +194,9 @@ def build_parser() -> argparse.ArgumentParser:
             "tone mapped (exposure, then gamma 2.2); TIFF keeps float radiance."
         ),
     )
-    s.add_argument("envmap", metavar="ENVMAP",
+    s.add_argument("envmap", type=_path, metavar="ENVMAP",
                    help="equirectangular .exr/.hdr map (2:1), or a bundled map: city, courtyard, forest, interior, studio")
-    s.add_argument("-o", "--output", metavar="OUT", required=True, help="output image (.png/.jpg 8-bit tone-mapped, .tif float)")
+    s.add_argument("-o", "--output", type=_path, metavar="OUT", required=True, help="output image (.png/.jpg 8-bit tone-mapped, .tif float)")
     s.add_argument("--brdf", choices=("plastic", "ggx", "lambert", "phong"), default="plastic",
                    help="material: plastic = lambert + ggx (default), ggx = specular only, lambert = diffuse only, phong")
     s.add_argument("--albedo", type=_number(float, 0.0, 1.0), default=None,
@@ -198,14 +216,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "lobes, 0 with --lights 0 (default auto); 0 turns it off")
     s.add_argument("--size", type=_number(int, 1, 8192), default=None,
                    help="output width and height of the sphere in [1, 8192] pixels (default 256)")
-    s.add_argument("--normals", metavar="NORMAL_MAP",
+    s.add_argument("--normals", type=_path, metavar="NORMAL_MAP",
                    help="relight this tangent-space normal map (PNG/JPEG/TIFF, 8/16-bit or float) seen straight on, "
                         "instead of a sphere; the output has its size")
     s.add_argument("--normal-convention", choices=("opengl", "directx"), default="opengl",
                    help="green channel of --normals: opengl = +Y up (Blender, glTF; default), directx = +Y down (Unreal)")
-    s.add_argument("--albedo-map", metavar="IMAGE",
+    s.add_argument("--albedo-map", type=_path, metavar="IMAGE",
                    help="with --normals: diffuse colour image of the same size (8/16-bit sRGB, float TIFF linear)")
-    s.add_argument("--roughness-map", metavar="IMAGE",
+    s.add_argument("--roughness-map", type=_path, metavar="IMAGE",
                    help="with --normals: gray roughness image r in [0, 1] of the same size; GGX alpha = r**2, "
                         "raised to 0.1 where lower")
     s.add_argument("--exposure", type=_exposure, default="auto", metavar="STOPS",
@@ -413,8 +431,8 @@ def _prepare_folders(pairs: List[Tuple[Path, Path]], create: bool) -> None:
                 if not create:
                     raise CLIError(f"output folder does not exist: '{folder}' (for '{pairs[0][1]}')")
                 missing = [p for p in [folder, *folder.parents] if not p.exists()]
-                try:
-                    folder.mkdir(parents=True)
+                try:  # another run may create the same folders meanwhile: that is no error
+                    folder.mkdir(parents=True, exist_ok=True)
                 except OSError as e:
                     raise CLIError(f"cannot create output folder '{folder}': {e.strerror or e}") from None
                 created.extend(reversed(missing))
