@@ -615,7 +615,7 @@ def test_two_runs_creating_one_output_folder_do_not_collide(tmp_path, capsys, mo
     (["denoise", "{tmp}/a.png", "-o", "{tmp}/b.png", "--device", "xla"], "device 'xla' is not supported"),
     (["denoise", "{tmp}/a.png", "-o", "{tmp}/b.png", "--max-megapixels", "1e303"], "--max-megapixels: expected a number in (0, 1e+06]"),
     (["denoise", "{tmp}/a.png", "-o", "{tmp}/b.png", "--mask", "{tmp}/a.png", "--max-megapixels", "1e303"], "--max-megapixels"),
-    (["shade", "studio", "-o", "{tmp}/s.png", "--exposure", "2000"], "number of stops in [-100, 100], got '2000'"),
+    (["shade", "studio", "-o", "{tmp}/s.png", "--exposure", "2000"], "finite number of stops in [-100, 100], got '2000'"),
 ])
 def test_bad_paths_devices_and_ranges_are_usage_errors_at_parse_time(tmp_path, capsys, argv, needle):
     """Findings 9, 10, 13, 17: an empty INPUT processed the current folder, `-o ""` wrote into it

@@ -24,6 +24,7 @@ __all__ = [
     "check_scalar_or_map",
     "check_dtype",
     "shares_memory",
+    "check_writable_out",
 ]
 
 
@@ -213,3 +214,18 @@ def shares_memory(a: object, b: object) -> bool:
     (a0, a1), (b0, b1) = extent(a), extent(b)
     return a0 < b1 and b0 < a1
 
+
+
+def check_writable_out(out: object, name: str = "out") -> torch.Tensor:
+    """Validate a tensor a result is written into: a tensor that needs no gradient and whose elements
+    are distinct memory (not an ``expand``-ed view with stride 0), so the write cannot fail, or
+    silently sum, after all the work."""
+    check_tensor(out, name)
+    if out.requires_grad:
+        raise ValueError(f"{name} must not require grad (a result is written into it in place), got a tensor "
+                         f"with requires_grad=True; pass {name}.detach() or leave {name} out to get a differentiable result")
+    if any(stride == 0 and size > 1 for size, stride in zip(out.shape, out.stride())):
+        raise ValueError(f"{name} must not be an expanded view (stride 0 along a dimension of size > 1: its elements "
+                         f"share memory), got shape {tuple(out.shape)} with strides {tuple(out.stride())}; "
+                         f"pass a tensor of its own, e.g. {name}.clone()")
+    return out

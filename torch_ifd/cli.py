@@ -108,7 +108,7 @@ def _exposure(text: str):
     except ValueError:
         v = math.nan
     if not (math.isfinite(v) and abs(v) <= MAX_EXPOSURE_STOPS):
-        raise argparse.ArgumentTypeError(f"expected 'auto' or a number of stops in [-{MAX_EXPOSURE_STOPS:g}, "
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a finite number of stops in [-{MAX_EXPOSURE_STOPS:g}, "
                                          f"{MAX_EXPOSURE_STOPS:g}], got {text!r}")
     return v
 

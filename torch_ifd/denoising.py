@@ -337,7 +337,13 @@ def denoise(
     torch.uint8
     """
     from ._checks import shares_memory
+    from ._units import unit_denoise_call
 
+    unit = unit_denoise_call(image, sigma, noise, out)  # other units or dtypes: denoised in [0, 1]-like float32/64
+    if unit is not None:
+        if out is not None:
+            _check_out(out, image)
+        return unit.finish(denoise(unit.image, unit.sigma, strength, tile_size, seed, noise=unit.noise, pilot=pilot))
     top = _check_image(image)
     strength = check_real(strength, "strength", minimum=0.0, maximum=MAX_STRENGTH)
     if tile_size is not None:
