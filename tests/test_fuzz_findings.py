@@ -613,7 +613,7 @@ def test_two_runs_creating_one_output_folder_do_not_collide(tmp_path, capsys, mo
     (["shade", "studio", "-o", "{tmp}/s.png", "--normals", ""], "argument --normals: expected a path"),
     (["denoise", "{tmp}/a.png", "-o", "{tmp}/b.png", "--device", "meta"], "device 'meta' is not supported"),
     (["denoise", "{tmp}/a.png", "-o", "{tmp}/b.png", "--device", "xla"], "device 'xla' is not supported"),
-    (["denoise", "{tmp}/a.png", "-o", "{tmp}/b.png", "--max-megapixels", "1e303"], "--max-megapixels: expected a number in (0, 1e+06]"),
+    (["denoise", "{tmp}/a.png", "-o", "{tmp}/b.png", "--max-megapixels", "1e303"], "--max-megapixels: expected a number > 0 and <= 1e+06"),
     (["denoise", "{tmp}/a.png", "-o", "{tmp}/b.png", "--mask", "{tmp}/a.png", "--max-megapixels", "1e303"], "--max-megapixels"),
     (["shade", "studio", "-o", "{tmp}/s.png", "--exposure", "2000"], "finite number of stops in [-100, 100], got '2000'"),
 ])
@@ -629,3 +629,87 @@ def test_bad_paths_devices_and_ranges_are_usage_errors_at_parse_time(tmp_path, c
     assert code == 2, err
     _one_line(err, "torch-ifd: error:", needle)
     assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+# ------------------------------------------------------------------------------------------------
+# the denoiser: dtypes, scales, out=
+# ------------------------------------------------------------------------------------------------
+def _noisy_camera(side=64, sigma=0.05, seed=0):
+    from skimage import data
+
+    step = 512 // side
+    clean = torch.from_numpy(data.camera()[::step, ::step].astype(np.float64) / 255)[None, None]
+    g = torch.Generator().manual_seed(seed)
+    return clean, clean + sigma * torch.randn(clean.shape, generator=g, dtype=torch.float64)
+
+
+def test_denoise_in_float16_is_finite_and_matches_float32():
+    """Finding 3: ifd.denoise(x.half()) gave 4935 of 12288 values NaN/Inf; with sigma=0.05 it was
+    finite but up to 0.13 off float32. Half and bfloat16 images are now denoised in float32 and
+    cast back: the oracle is the float32 denoiser on the same (rounded) values, rounded alike."""
+    g = torch.Generator().manual_seed(0)
+    x = (0.5 + 0.1 * torch.randn(1, 3, 64, 64, generator=g)).clamp(0, 1)
+    for dtype in (torch.float16, torch.bfloat16):
+        low = x.to(dtype)
+        for kwargs in ({}, {"sigma": 0.05}):
+            out = ifd.denoise(low, **kwargs)
+            assert out.dtype == dtype and bool(torch.isfinite(out).all())
+            ref = ifd.denoise(low.float(), **kwargs).to(dtype)
+            assert torch.equal(out, ref), float((out.float() - ref.float()).abs().max())
+
+
+def test_denoise_is_scale_equivariant():
+    """Finding 4: denoise(noisy * s) / s gave 22.4 dB at s = 1e-6 and 9.4 dB at 1e-8 (33.8 dB at
+    unit scale), 22.5 dB at 1e12, took 52 s at 1e17 and raised errors naming internal arguments at
+    >= 1e19 (a float TIFF near 1e30 failed in the CLI). Images are now denoised in units of a power
+    of two of their robust scale: the result equals the unit-scale one to rounding, in float32 and
+    float64, with sigma estimated or given."""
+    clean, noisy = _noisy_camera()
+    for dtype, scales in ((torch.float64, (1e-8, 1e17, 1e30)), (torch.float32, (1e-6, 1e12, 1e19, 1e30))):
+        x = noisy.to(dtype)
+        for kwargs in ({}, {"sigma": 0.05}):
+            ref = ifd.denoise(x, **kwargs)
+            for scale in scales:
+                given = {k: v * scale for k, v in kwargs.items()}
+                t = time.perf_counter()
+                out = ifd.denoise(x * scale, **given)
+                assert time.perf_counter() - t < 30
+                assert out.dtype == dtype and bool(torch.isfinite(out).all())
+                err = float(((out / scale).double() - ref.double()).abs().max() / ref.abs().max())
+                assert err < 1e-5, (dtype, scale, kwargs, err)
+
+
+def test_a_given_noise_model_is_scaled_with_the_image():
+    """Finding 4 with noise=NoiseModel: the model is taken in the image's units and scaled with it
+    (NoiseModel.scaled); the oracle is the unit-scale call with the unit-scale model."""
+    from torch_ifd.noise import estimate_noise
+
+    _, noisy = _noisy_camera()
+    model = estimate_noise(noisy)
+    ref = ifd.denoise(noisy, noise=model)
+    s = 2.0**-30 * 3.0
+    out = ifd.denoise(noisy * s, noise=model.scaled(s))
+    assert float((out / s - ref).abs().max() / ref.abs().max()) < 1e-9
+
+
+def test_denoise_out_must_be_writable_before_any_work(monkeypatch):
+    """Finding 16: an expanded (stride-0) out= raised a torch RuntimeError after all the work, and an
+    out= that requires grad raised "a leaf Variable that requires grad...". Both are ValueErrors
+    naming out, raised before the noise is even estimated."""
+    import torch_ifd.denoising as denoising
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("work started")
+
+    monkeypatch.setattr(denoising, "noise_models", no_work)
+    x = _rand(1, 1, 32, 32, dtype=torch.float32)
+    with pytest.raises(ValueError, match="^out must not be an expanded view"):
+        ifd.denoise(x, out=torch.zeros(1, 1, 1, 32).expand(1, 1, 32, 32))
+    with pytest.raises(ValueError, match="^out must not require grad"):
+        ifd.denoise(x, out=torch.zeros(1, 1, 32, 32, requires_grad=True))
+    with pytest.raises(ValueError, match="^out must have the image's shape"):  # checked before any work on a rescaled image
+        ifd.denoise(x * 1e9, out=torch.zeros(1, 1, 32, 31))
+    monkeypatch.undo()
+    out = torch.zeros(1, 1, 32, 32)
+    assert ifd.denoise(x * 1e9, sigma=0.05e9, out=out) is out
+    assert torch.allclose(out / 1e9, ifd.denoise(x, sigma=0.05), rtol=1e-5, atol=1e-6)

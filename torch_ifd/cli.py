@@ -113,6 +113,14 @@ def _exposure(text: str):
     return v
 
 
+def _megapixels(text: str) -> float:
+    """``--max-megapixels``: a number > 0 and at most :data:`MAX_MEGAPIXELS` (beyond, pixel counts overflow)."""
+    v = _number(float, 0, low_open=True)(text)
+    if v > MAX_MEGAPIXELS:
+        raise argparse.ArgumentTypeError(f"expected a number > 0 and <= {MAX_MEGAPIXELS:g}, got {text!r}")
+    return v
+
+
 def _path(text: str) -> str:
     """An argparse type: a non-empty path (an empty one would mean the current folder)."""
     if not text:
@@ -161,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("-r", "--recursive", action="store_true",
                    help="also denoise images in sub-folders of folder inputs, keeping the tree under OUT")
     d.add_argument("--mask", type=_path, metavar="MASK", help="gray image: filter only where it is bright (same size as inputs)")
-    d.add_argument("--max-megapixels", type=_number(float, 0, MAX_MEGAPIXELS, low_open=True),
+    d.add_argument("--max-megapixels", type=_megapixels,
                    default=DEFAULT_MAX_PIXELS / 1e6, metavar="MP",
                    help=f"refuse images whose header declares more pixels, in (0, {MAX_MEGAPIXELS:g}] "
                         f"(default {DEFAULT_MAX_PIXELS / 1e6:.0f})")
