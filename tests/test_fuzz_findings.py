@@ -713,3 +713,69 @@ def test_denoise_out_must_be_writable_before_any_work(monkeypatch):
     out = torch.zeros(1, 1, 32, 32)
     assert ifd.denoise(x * 1e9, sigma=0.05e9, out=out) is out
     assert torch.allclose(out / 1e9, ifd.denoise(x, sigma=0.05), rtol=1e-5, atol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------------
+# files: metadata, names, sizes
+# ------------------------------------------------------------------------------------------------
+_GARBAGE_EXIF = b"Exif\x00\x00" + bytes(range(7, 90))
+#: a well-formed EXIF block whose orientation is stored as ASCII text ("x")
+_TEXT_ORIENTATION_EXIF = (b"Exif\x00\x00II*\x00" + (8).to_bytes(4, "little") + (1).to_bytes(2, "little")
+                          + (0x0112).to_bytes(2, "little") + (2).to_bytes(2, "little") + (2).to_bytes(4, "little")
+                          + b"x\x00\x00\x00" + (0).to_bytes(4, "little"))
+
+
+@pytest.mark.parametrize("name,save", [
+    ("dpi.jpg", {"exif": _GARBAGE_EXIF, "dpi": (72, 72)}),
+    ("nodpi.jpg", {"exif": _GARBAGE_EXIF}),
+    ("garbage.png", {"exif": _GARBAGE_EXIF}),
+    ("text_orientation.jpg", {"exif": _TEXT_ORIENTATION_EXIF}),
+])
+def test_bad_exif_is_dropped_with_a_note_and_never_written(tmp_path, name, save):
+    """Finding 5: garbage after 'Exif\\0\\0' made a JPEG with JFIF dpi, or a PNG, unreadable
+    ("SyntaxError: not a TIFF file"); an orientation stored as text raised "invalid literal for
+    int()"; a JPEG without dpi read, but its output kept the garbage and could not be read back
+    (10 of 10). The oracle for the pixels is Pillow's own decoding without the EXIF block."""
+    from PIL import Image
+
+    from torch_ifd.io import ImageNotice, read_image_array, write_image_array
+
+    arr = np.random.default_rng(0).integers(0, 256, (24, 32, 3)).astype(np.uint8)
+    Image.fromarray(arr).save(tmp_path / name, **save)
+    with pytest.warns(ImageNotice, match="dropped an unreadable EXIF block|invalid EXIF orientation 'x'"):
+        got, info = read_image_array(tmp_path / name)
+    assert info.orientation == 1
+    with Image.open(tmp_path / name) as im:
+        assert np.array_equal(got, np.asarray(im.convert("RGB")))
+    out = write_image_array(tmp_path / f"out_{name}", got, info=info)
+    back, back_info = read_image_array(out)  # readable, and with no garbage in it
+    assert back.shape == got.shape
+    if "garbage" in name or "dpi" in name:
+        assert info.exif is None and back_info.exif is None
+    with Image.open(out) as im:
+        im.getexif()  # parses
+
+
+def test_an_info_with_garbage_exif_is_not_written(tmp_path):
+    """Finding 5, the writing side: an ImageInfo built by hand with garbage EXIF."""
+    from torch_ifd.io import ImageInfo, ImageNotice, read_image_array, write_image_array
+
+    info = ImageInfo(bit_depth=8, channels=3, format="jpeg", exif=_GARBAGE_EXIF)
+    with pytest.warns(ImageNotice, match="does not parse"):
+        out = write_image_array(tmp_path / "o.jpg", np.zeros((8, 8, 3), np.uint8), info=info)
+    assert read_image_array(out)[1].exif is None
+
+
+def test_a_file_name_that_is_not_utf8_is_denoised(tmp_path, capsys):
+    """Finding 6: b'bad\\xff.png' failed with "UnicodeEncodeError ... surrogates not allowed": the
+    temporary name's length was measured with str.encode. The oracle: the file system's own bytes."""
+    import os
+
+    name = os.fsdecode(b"bad\xff.png")
+    src = _small_png(tmp_path / "in" / name)
+    code, _, err = _cli(capsys, "denoise", tmp_path / "in", "-o", tmp_path / "out", "-q", "--noise", "0.05")
+    assert code == 0, err
+    assert os.listdir(os.fsencode(tmp_path / "out")) == [b"bad\xff.png"]
+    code, _, err = _cli(capsys, "denoise", src, "-o", tmp_path / os.fsdecode(b"o\xfe.png"), "-q", "--noise", "0.05")
+    assert code == 0, err
+    assert (tmp_path / os.fsdecode(b"o\xfe.png")).is_file()

@@ -198,17 +198,39 @@ def _pil_open(path: Path, max_pixels: Optional[int]):
 
 
 def _exif_of(im, path: Path) -> Tuple[Optional[bytes], int]:
-    """The EXIF bytes (orientation reset to 1 if it is not) and the orientation found."""
+    """The EXIF bytes (orientation reset to 1 if it is not) and the orientation found.
+
+    A block that does not parse (garbage after ``Exif\\0\\0``, a broken TIFF header) is dropped
+    with a notice, never copied to the output, where it would make the written file unreadable.
+    An orientation that is not an integer in 1..8 (e.g. stored as text) is ignored and reset to 1.
+    """
+    from PIL import Image
+
     raw = im.info.get("exif")
-    exif = im.getexif()
-    orientation = int(exif.get(_ORIENTATION_TAG, 1) or 1)
+    try:
+        exif = im.getexif()
+        if raw:
+            Image.Exif().load(bytes(raw))  # the block that would be copied must parse on its own
+    except Exception as e:  # noqa: BLE001 - Pillow raises SyntaxError, struct.error, ValueError ...
+        _notice(path, f"dropped an unreadable EXIF block ({type(e).__name__}: {' '.join(str(e).split()[:8])}); "
+                      "the output has no EXIF")
+        return None, 1
+    value = exif.get(_ORIENTATION_TAG, 1)
+    try:
+        orientation = int(value or 1)
+    except (TypeError, ValueError):
+        orientation = 0
     if orientation not in range(1, 9):
-        _notice(path, f"ignored an invalid EXIF orientation {orientation}")
-        orientation = 1
+        _notice(path, f"ignored an invalid EXIF orientation {value!r}")
+        orientation = 0
     if orientation != 1:
         exif[_ORIENTATION_TAG] = 1
-        raw = exif.tobytes()
-    return (bytes(raw) if raw else None), orientation
+        try:
+            raw = exif.tobytes()
+        except Exception as e:  # noqa: BLE001 - a tag Pillow cannot write back
+            _notice(path, f"dropped the EXIF block: it cannot be rewritten with orientation 1 ({type(e).__name__})")
+            raw = None
+    return (bytes(raw) if raw else None), max(orientation, 1)
 
 
 def _text_of(im) -> Tuple[Tuple[str, str], ...]:
@@ -520,9 +542,22 @@ def _metadata_for(fmt: str, bit_depth: int, info: Optional[ImageInfo], path: Pat
     if fmt == "tiff" and info.exif:
         dropped.append("EXIF")
         meta["exif"] = None
+    if meta["exif"] and not _exif_parses(meta["exif"]):
+        _notice(path, "the EXIF block of info does not parse and was not written (it would make the file unreadable)")
+        meta["exif"] = None
     if dropped:
         _notice(path, f"{' and '.join(dropped)} cannot be stored in {fmt.upper()} and were not written")
     return {k: v for k, v in meta.items() if v}
+
+
+def _exif_parses(raw: bytes) -> bool:
+    from PIL import Image
+
+    try:
+        Image.Exif().load(bytes(raw))
+    except Exception:  # noqa: BLE001 - SyntaxError, struct.error, ValueError ...
+        return False
+    return True
 
 
 def _png_chunks(meta: Dict[str, object]) -> List[Tuple[bytes, bytes]]:
@@ -613,9 +648,9 @@ def _temp_prefix(path: Path) -> str:
         name_max = os.pathconf(path.parent, "PC_NAME_MAX")
     except (OSError, ValueError, AttributeError):
         name_max = 255
-    room = name_max - len(path.suffix.encode()) - 8 - 2  # mkstemp adds 8 random characters, we add 2 dots
+    room = name_max - len(os.fsencode(path.suffix)) - 8 - 2  # mkstemp adds 8 random characters, we add 2 dots
     stem = path.stem
-    while len(stem.encode()) > room:
+    while len(os.fsencode(stem)) > room:  # the bytes the file system stores (any name, even not UTF-8)
         stem = stem[:-1]
     return f".{stem}."
 
