@@ -779,3 +779,45 @@ def test_a_file_name_that_is_not_utf8_is_denoised(tmp_path, capsys):
     code, _, err = _cli(capsys, "denoise", src, "-o", tmp_path / os.fsdecode(b"o\xfe.png"), "-q", "--noise", "0.05")
     assert code == 0, err
     assert (tmp_path / os.fsdecode(b"o\xfe.png")).is_file()
+
+
+def test_a_float64_tiff_decodes_within_its_float32_size(tmp_path):
+    """Finding 7: an 8192² float64 RGBA zlib TIFF (a 2.1 MiB file) peaked at 3.35 GiB: the float64
+    page, then its float32 copy. It is now converted strip by strip: at 1024² the peak is about the
+    float32 result (16 MiB), not 48 MiB. The oracle is tifffile's own float64 decoding."""
+    import tracemalloc
+
+    import tifffile
+
+    from torch_ifd.io import read_image_array
+
+    rows = np.linspace(0, 1, 1024)
+    tifffile.imwrite(tmp_path / "f64.tif", np.broadcast_to(rows[:, None, None], (1024, 1024, 4)).astype(np.float64),
+                     compression="zlib", rowsperstrip=64, photometric="rgb", extrasamples=("unassalpha",))
+    assert (tmp_path / "f64.tif").stat().st_size < 2**20
+    tracemalloc.start()
+    try:
+        arr, info = read_image_array(tmp_path / "f64.tif")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert info.bit_depth == 32 and arr.dtype == np.float32 and arr.shape == (1024, 1024, 4)
+    assert np.array_equal(arr, tifffile.imread(tmp_path / "f64.tif").astype(np.float32))
+    assert peak < 24 * 2**20, peak / 2**20
+
+
+def test_decoded_bytes_not_megapixels_alone_are_bounded(tmp_path):
+    """Finding 7: about 13 GiB was reachable under the default 268-MP limit (4 float64 samples a
+    pixel). Decoding is now bounded by max_pixels x 8 bytes as well (a 16-bit RGBA image at the
+    pixel limit): the same 20x40 pixels pass in 8-bit RGBA (3.2 kB) and fail in float32 RGBA
+    (12.8 kB) under max_pixels=1000 (8 kB), before any decoding."""
+    import tifffile
+
+    from torch_ifd.io import ImageReadError, read_image_array
+
+    tifffile.imwrite(tmp_path / "u8.tif", np.zeros((20, 40, 4), np.uint8), photometric="rgb", extrasamples=("unassalpha",))
+    tifffile.imwrite(tmp_path / "f32.tif", np.zeros((20, 40, 4), np.float32), photometric="rgb", extrasamples=("unassalpha",))
+    assert read_image_array(tmp_path / "u8.tif", max_pixels=1000)[0].shape == (20, 40, 4)
+    with pytest.raises(ImageReadError, match=r"f32.tif.*decoding needs .* 40x20 pixels x 4 samples x 4 bytes"):
+        read_image_array(tmp_path / "f32.tif", max_pixels=1000)
+    assert read_image_array(tmp_path / "f32.tif", max_pixels=None)[0].shape == (20, 40, 4)

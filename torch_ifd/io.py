@@ -341,17 +341,59 @@ def _tiff_dpi(page) -> Optional[Tuple[float, float]]:
     return (value("XResolution") * per_inch, value("YResolution") * per_inch)
 
 
+#: decoded bytes a file may cost per pixel of ``max_pixels``: a 16-bit RGBA image, the largest 8/16-bit
+#: layout, fits at the pixel limit; float TIFFs count 4 bytes a sample (float64 is converted strip by strip)
+DECODED_BYTES_PER_PIXEL = 8
+
+
+def _check_decoded_bytes(page, max_pixels: Optional[int]) -> None:
+    """Refuse a TIFF page whose decoded samples would exceed ``max_pixels * DECODED_BYTES_PER_PIXEL``
+    bytes: a pixel limit alone lets 4 float64 samples a pixel (or hundreds of extra samples) cost
+    far more than an ordinary photo, from a tiny compressed file."""
+    if max_pixels is None:
+        return
+    samples = int(page.imagewidth) * int(page.imagelength) * int(page.imagedepth) * int(page.samplesperpixel)
+    itemsize = 4 if page.dtype == np.float64 else np.dtype(page.dtype).itemsize
+    budget = max_pixels * DECODED_BYTES_PER_PIXEL
+    if samples * itemsize > budget:
+        raise ImageReadError(
+            f"decoding needs {_bytes_text(samples * itemsize)} ({page.imagewidth}x{page.imagelength} pixels x "
+            f"{page.samplesperpixel} samples x {itemsize} bytes), over the limit of {_bytes_text(budget)} "
+            f"({DECODED_BYTES_PER_PIXEL} bytes x max_pixels; raise max_pixels / --max-megapixels to read it)")
+
+
+def _bytes_text(n: int) -> str:
+    return f"{n / 2**20:,.0f} MiB" if n >= 2**20 else f"{n:,} bytes"
+
+
+def _tiff_as_float32(page) -> np.ndarray:
+    """A float64 TIFF page as ``(H, W, S)`` float32, converted one strip or tile at a time."""
+    H, W, S = int(page.imagelength), int(page.imagewidth), int(page.samplesperpixel)
+    out = np.zeros((H, W, S), dtype=np.float32)
+    for segment, (s, _, h, w, _), _ in page.segments():
+        if segment is None:  # a missing strip reads as zeros, as tifffile's own asarray fills it
+            continue
+        block = segment[0]
+        rows, cols = min(block.shape[0], H - h), min(block.shape[1], W - w)
+        out[h:h + rows, w:w + cols, s:s + block.shape[-1]] = block[:rows, :cols]
+    return out
+
+
 def _read_tiff(path: Path, max_pixels: Optional[int]):
     import tifffile
 
     with tifffile.TiffFile(str(path)) as tif:
         page = tif.pages.first
         _check_size(int(page.imagewidth), int(page.imagelength), max_pixels)
+        _check_decoded_bytes(page, max_pixels)
         if len(tif.pages) > 1:
             _notice(path, f"TIFF holds {len(tif.pages)} pages; only the first is read")
-        arr = page.asarray()
-        photometric = int(page.photometric)
         axes = page.axes
+        if page.dtype == np.float64 and int(page.imagedepth) == 1:
+            arr, axes = _tiff_as_float32(page), "YXS"  # strip by strip: no float64 copy of the image
+        else:
+            arr = page.asarray()
+        photometric = int(page.photometric)
         tags = page.tags
         icc = bytes(tags["InterColorProfile"].value) if "InterColorProfile" in tags else None
         orientation = int(tags["Orientation"].value) if "Orientation" in tags else 1
