@@ -818,6 +818,6 @@ def test_decoded_bytes_not_megapixels_alone_are_bounded(tmp_path):
     tifffile.imwrite(tmp_path / "u8.tif", np.zeros((20, 40, 4), np.uint8), photometric="rgb", extrasamples=("unassalpha",))
     tifffile.imwrite(tmp_path / "f32.tif", np.zeros((20, 40, 4), np.float32), photometric="rgb", extrasamples=("unassalpha",))
     assert read_image_array(tmp_path / "u8.tif", max_pixels=1000)[0].shape == (20, 40, 4)
-    with pytest.raises(ImageReadError, match=r"f32.tif.*decoding needs .* 40x20 pixels x 4 samples x 4 bytes"):
+    with pytest.raises(ImageReadError, match=r"f32.tif.*decoding needs 12,800 bytes \(40x20 pixels x 4 samples x 4 bytes\), over the limit of 8,000"):
         read_image_array(tmp_path / "f32.tif", max_pixels=1000)
     assert read_image_array(tmp_path / "f32.tif", max_pixels=None)[0].shape == (20, 40, 4)
