@@ -821,3 +821,42 @@ def test_decoded_bytes_not_megapixels_alone_are_bounded(tmp_path):
     with pytest.raises(ImageReadError, match=r"f32.tif.*decoding needs 12,800 bytes \(40x20 pixels x 4 samples x 4 bytes\), over the limit of 8,000"):
         read_image_array(tmp_path / "f32.tif", max_pixels=1000)
     assert read_image_array(tmp_path / "f32.tif", max_pixels=None)[0].shape == (20, 40, 4)
+
+
+def test_an_animated_png_is_read_as_its_first_frame_with_a_note(tmp_path):
+    """Finding 15: a 3-frame animated PNG became frame 1 with no note (a multi-page TIFF gets one).
+    The oracle is Pillow's first frame."""
+    from PIL import Image
+
+    from torch_ifd.io import ImageNotice, read_image_array
+
+    frames = [Image.fromarray(np.full((16, 16, 3), v, np.uint8)) for v in (10, 120, 240)]
+    frames[0].save(tmp_path / "anim.png", save_all=True, append_images=frames[1:])
+    with pytest.warns(ImageNotice, match="anim.png: PNG holds 3 frames; only the first is read"):
+        arr, _ = read_image_array(tmp_path / "anim.png")
+    assert np.array_equal(arr, np.asarray(frames[0]))
+
+
+@pytest.mark.parametrize("bits", [8, 16])
+def test_a_png_with_a_large_icc_profile_is_read_and_kept(tmp_path, bits):
+    """Finding 22: a PNG with an 8 or 40 MiB ICC profile was refused (Pillow's MAX_TEXT_CHUNK, 1 MiB);
+    the same profile in TIFF or JPEG was accepted. It is now read (up to 64 MiB) and written back."""
+    import os
+
+    from torch_ifd.io import read_image_array, write_image_array
+
+    icc = os.urandom(8 * 2**20)
+    arr = np.random.default_rng(0).integers(0, 2**bits, (16, 16, 3)).astype(np.uint8 if bits == 8 else np.uint16)
+    write_image_array(tmp_path / "in.png", arr)  # then the profile is added by Pillow, as a camera app would
+    from PIL import Image
+
+    if bits == 8:
+        Image.fromarray(arr).save(tmp_path / "in.png", icc_profile=icc)
+    else:
+        from torch_ifd.io import ImageInfo
+
+        write_image_array(tmp_path / "in.png", arr, info=ImageInfo(bit_depth=16, channels=3, format="png", icc_profile=icc))
+    got, info = read_image_array(tmp_path / "in.png")
+    assert np.array_equal(got, arr) and info.icc_profile == icc
+    write_image_array(tmp_path / "out.png", got, info=info)
+    assert read_image_array(tmp_path / "out.png")[1].icc_profile == icc

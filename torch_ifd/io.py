@@ -176,24 +176,35 @@ def _orient(arr: np.ndarray, orientation: int) -> np.ndarray:
 
 
 _PIL_LOCK = threading.Lock()
+#: the largest PNG ICC profile read (decompressed); Pillow's own limit, 1 MiB, refused the file
+MAX_PNG_PROFILE_BYTES = 64 * 2**20
 
 
 def _pil_open(path: Path, max_pixels: Optional[int]):
     """Open with Pillow and check the declared size; Pillow's own bomb limit is replaced by ours."""
     from PIL import Image
 
+    from PIL import PngImagePlugin
+
     with _PIL_LOCK, warnings.catch_warnings():
         warnings.simplefilter("ignore", Image.DecompressionBombWarning)
         saved, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
+        # a PNG's ICC profile (read here, before the pixels) may be as large as a TIFF's or a JPEG's
+        saved_chunk = PngImagePlugin.MAX_TEXT_CHUNK
+        PngImagePlugin.MAX_TEXT_CHUNK = max(saved_chunk, MAX_PNG_PROFILE_BYTES)
         try:
             im = Image.open(path)
         finally:
             Image.MAX_IMAGE_PIXELS = saved
+            PngImagePlugin.MAX_TEXT_CHUNK = saved_chunk
     try:
         _check_size(im.width, im.height, max_pixels)
     except ImageReadError:
         im.close()
         raise
+    frames = getattr(im, "n_frames", 1)
+    if frames > 1:  # an animated PNG (APNG), a multi-picture JPEG (MPO)
+        _notice(path, f"{im.format} holds {frames} frames; only the first is read")
     return im
 
 
