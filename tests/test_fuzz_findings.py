@@ -860,3 +860,51 @@ def test_a_png_with_a_large_icc_profile_is_read_and_kept(tmp_path, bits):
     assert np.array_equal(got, arr) and info.icc_profile == icc
     write_image_array(tmp_path / "out.png", got, info=info)
     assert read_image_array(tmp_path / "out.png")[1].icc_profile == icc
+
+
+def _tiff_with_a_broken_tag(path):
+    """A small RGB TIFF whose BitsPerSample entry (tag 258) has an invalid data type: tifffile logs it
+    and reads on."""
+    import struct
+
+    import tifffile
+
+    tifffile.imwrite(path, np.zeros((16, 16, 3), np.uint8), photometric="rgb")
+    data = bytearray(path.read_bytes())
+    ifd = struct.unpack_from("<I", data, 4)[0]
+    for k in range(struct.unpack_from("<H", data, ifd)[0]):
+        entry = ifd + 2 + 12 * k
+        if struct.unpack_from("<H", data, entry)[0] == 258:
+            struct.pack_into("<H", data, entry + 2, 255)
+    path.write_bytes(bytes(data))
+    return path
+
+
+def test_decoder_warnings_become_one_note_per_file(tmp_path, capsys, caplog):
+    """Finding 8: a folder of header-flipped TIFFs, or of JPEGs with bad EXIF tags, printed about 40
+    tifffile log lines that did not name the file, each twice (pre-pass and read), one glued to a
+    torch-ifd error line; Pillow's UserWarnings came out raw, two lines each. Now each file gets one
+    note naming it, and nothing reaches the logging system or stderr unprefixed."""
+    import logging
+    import struct
+
+    from PIL import Image
+
+    caplog.set_level(logging.DEBUG)
+    folder = tmp_path / "in"
+    folder.mkdir()
+    for i in range(3):
+        _tiff_with_a_broken_tag(folder / f"t{i}.tif")
+    tiff = (b"II*\x00" + struct.pack("<I", 8) + struct.pack("<H", 1) + struct.pack("<HHII", 0x010F, 2, 1000, 26)
+            + struct.pack("<I", 0))  # Make: 1000 bytes beyond the block's end
+    Image.fromarray(np.full((16, 16, 3), 100, np.uint8)).save(folder / "j.jpg", exif=b"Exif\x00\x00" + tiff)
+    code, _, err = _cli(capsys, "denoise", folder, "-o", tmp_path / "out", "-q", "--noise", "0.05")
+    assert code == 0, err
+    assert not [r for r in caplog.records if r.name.startswith("tifffile")], caplog.text
+    lines = err.splitlines()
+    assert all(line.startswith("torch-ifd: ") for line in lines), err
+    for name in ("t0.tif", "t1.tif", "t2.tif"):
+        damage = [line for line in lines if f"note: {name}: the decoder reported" in line]
+        assert len(damage) == 1 and "invalid data type" in damage[0], err
+    jpeg = [line for line in lines if "j.jpg" in line]
+    assert len(jpeg) == 1 and "Skipping tag 271" in jpeg[0], err

@@ -468,15 +468,18 @@ def _notes():
     The notices may come from the batch's reading and writing threads: the handler is installed
     (and removed) on the main thread, around the whole batch, and only called from the others.
     """
-    from .io import ImageNotice
+    from .io import ImageNotice, path_being_read
 
     with warnings.catch_warnings():
         warnings.simplefilter("always", ImageNotice)
         show_other = warnings.showwarning
 
         def show(message, category, filename, lineno, file=None, line=None):
+            reading = path_being_read()  # a decoder's (Pillow's) own warning, on the thread reading a file
             if issubclass(category, ImageNotice):
                 print(f"{PROG}: note: {' '.join(str(message).split())}", file=sys.stderr)
+            elif reading is not None and issubclass(category, UserWarning):
+                print(f"{PROG}: note: {reading.name}: {' '.join(str(message).split())}", file=sys.stderr)
             else:
                 show_other(message, category, filename, lineno, file, line)
 
@@ -785,8 +788,10 @@ def _header_cost(path: Path) -> int:
 
     Colour images are denoised on 3 planes, gray on 1; alpha is copied, not denoised.
     """
+    from .io import logged_by
+
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), logged_by("tifffile"):  # the read says it, once, naming the file
             warnings.simplefilter("ignore")  # e.g. Pillow's DecompressionBombWarning: read_image decides
             if path.suffix.lower() in (".tif", ".tiff"):
                 import tifffile

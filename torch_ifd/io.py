@@ -36,6 +36,7 @@ over the target with :func:`os.replace`, so a crash never leaves a half-written 
 from __future__ import annotations
 
 import io as _bytes_io
+import logging
 import os
 import struct
 import tempfile
@@ -145,6 +146,51 @@ def _notice(path: Path, message: str) -> None:
     warnings.warn(f"{path.name}: {message}", ImageNotice, stacklevel=3)
 
 
+_READING = threading.local()
+
+
+def path_being_read() -> Optional[Path]:
+    """The file :func:`read_image_array` is reading on this thread (None outside a read): lets a
+    warning handler name the file a decoder's own warning (Pillow's ``UserWarning``) is about."""
+    return getattr(_READING, "path", None)
+
+
+class _ThreadRecords(logging.Filter):
+    """Holds back the records this thread logs to one logger, keeping their messages."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.thread = threading.get_ident()
+        self.messages: List[str] = []
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.thread != self.thread:
+            return True
+        self.messages.append(" ".join(record.getMessage().split()))
+        return False
+
+
+@contextmanager
+def logged_by(name: str = "tifffile"):
+    """Collect (and hold back) what this thread logs to logger ``name`` in the block: yields the
+    list of messages. tifffile logs damaged tags without naming the file, one line each."""
+    logger = logging.getLogger(name)
+    records = _ThreadRecords()
+    logger.addFilter(records)
+    try:
+        yield records.messages
+    finally:
+        logger.removeFilter(records)
+
+
+def _decoder_notice(path: Path, messages: List[str]) -> None:
+    """One notice for all the lines a decoder logged about ``path``."""
+    if messages:
+        unique = list(dict.fromkeys(messages))
+        more = f" (and {len(unique) - 1} more)" if len(unique) > 1 else ""
+        _notice(path, f"the decoder reported damage it read past: {unique[0]}{more}")
+
+
 # ------------------------------------------------------------------------------------------------
 # reading
 # ------------------------------------------------------------------------------------------------
@@ -219,9 +265,11 @@ def _exif_of(im, path: Path) -> Tuple[Optional[bytes], int]:
 
     raw = im.info.get("exif")
     try:
-        exif = im.getexif()
-        if raw:
-            Image.Exif().load(bytes(raw))  # the block that would be copied must parse on its own
+        if raw:  # the block that would be copied must parse on its own (parsed once: one warning at most)
+            exif = Image.Exif()
+            exif.load(bytes(raw))
+        else:  # no EXIF block: the orientation may still come from XMP
+            exif = im.getexif()
     except Exception as e:  # noqa: BLE001 - Pillow raises SyntaxError, struct.error, ValueError ...
         _notice(path, f"dropped an unreadable EXIF block ({type(e).__name__}: {' '.join(str(e).split()[:8])}); "
                       "the output has no EXIF")
@@ -472,18 +520,23 @@ def read_image_array(path: PathLike, max_pixels: Optional[int] = DEFAULT_MAX_PIX
     fmt = _format_of(path)
     if not path.is_file():
         raise FileNotFoundError(f"no such image file: '{path}'")
+    _READING.path = path
     try:
-        if fmt == "tiff":
-            arr, meta = _read_tiff(path, max_pixels)
-        elif fmt == "png" and _png_bit_depth(path) == 16:
-            arr, meta = _read_png16(path, max_pixels)
-        else:
-            arr, meta = _read_pillow(path, max_pixels, fmt)
+        with logged_by("tifffile") as logged:
+            if fmt == "tiff":
+                arr, meta = _read_tiff(path, max_pixels)
+            elif fmt == "png" and _png_bit_depth(path) == 16:
+                arr, meta = _read_png16(path, max_pixels)
+            else:
+                arr, meta = _read_pillow(path, max_pixels, fmt)
+        _decoder_notice(path, logged)
     except ImageReadError as e:
         raise ImageReadError(f"cannot read image '{path}': {e}") from None
     except (MemoryError, Exception) as e:  # noqa: B014 - decoders raise many types (OSError, png.Error, ...)
         # one message for every decoder failure, naming the file, so a batch can go on with the next
         raise ImageReadError(f"cannot read image '{path}': {type(e).__name__}: {e}") from None
+    finally:
+        _READING.path = None
     arr = np.asarray(arr)
     if arr.ndim == 2:
         arr = arr[..., None]
@@ -604,13 +657,11 @@ def _metadata_for(fmt: str, bit_depth: int, info: Optional[ImageInfo], path: Pat
 
 
 def _exif_parses(raw: bytes) -> bool:
-    from PIL import Image
-
-    try:
-        Image.Exif().load(bytes(raw))
-    except Exception:  # noqa: BLE001 - SyntaxError, struct.error, ValueError ...
-        return False
-    return True
+    """Whether an EXIF block starts as one must (a TIFF header after the optional ``Exif\\0\\0``):
+    readers refuse a file whose block does not. A header check, silent and thread-safe, where a
+    full parse would warn about each damaged tag again."""
+    head = bytes(raw[6:14]) if bytes(raw[:6]) == b"Exif\x00\x00" else bytes(raw[:8])
+    return len(head) == 8 and head[:4] in (b"II*\x00", b"MM\x00*")
 
 
 def _png_chunks(meta: Dict[str, object]) -> List[Tuple[bytes, bytes]]:
