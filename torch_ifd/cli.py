@@ -473,13 +473,17 @@ def _notes():
     with warnings.catch_warnings():
         warnings.simplefilter("always", ImageNotice)
         show_other = warnings.showwarning
+        decoder_notes = set()
 
         def show(message, category, filename, lineno, file=None, line=None):
             reading = path_being_read()  # a decoder's (Pillow's) own warning, on the thread reading a file
             if issubclass(category, ImageNotice):
                 print(f"{PROG}: note: {' '.join(str(message).split())}", file=sys.stderr)
             elif reading is not None and issubclass(category, UserWarning):
-                print(f"{PROG}: note: {reading.name}: {' '.join(str(message).split())}", file=sys.stderr)
+                text = f"{PROG}: note: {reading.name}: {' '.join(str(message).split())}"
+                if (reading, text) not in decoder_notes:  # Pillow parses an EXIF block up to twice
+                    decoder_notes.add((reading, text))
+                    print(text, file=sys.stderr)
             else:
                 show_other(message, category, filename, lineno, file, line)
 
