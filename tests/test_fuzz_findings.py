@@ -908,3 +908,41 @@ def test_decoder_warnings_become_one_note_per_file(tmp_path, capsys, caplog):
         assert len(damage) == 1 and "invalid data type" in damage[0], err
     jpeg = [line for line in lines if "j.jpg" in line]
     assert len(jpeg) == 1 and "Skipping tag 271" in jpeg[0], err
+
+
+def test_nan_weights_nan_points_and_huge_scales_are_named_before_any_work(gauss_dec, monkeypatch):
+    """Finding 16: weights= holding NaN, and sample() at NaN points, returned NaN; a scale >= 1e20
+    (a float, a map, prefilter_stack's range, IFDTransform's range) raised an OverflowError or
+    "INDICES element is out of DATA bounds" after seconds of work. Each is now a ValueError naming
+    the argument, before any blur (gaussian_stack is replaced by a trap)."""
+    import torch_ifd.planar.filter as planar_filter
+
+    x = _rand(1, 1, 16, 16)
+    layer = ifd.IFDFilter2d(gauss_dec)
+    layer.prefilter(x)
+    pre = ifd.prefilter_stack(x, gauss_dec)
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("work started")
+
+    monkeypatch.setattr(planar_filter, "gaussian_stack", no_work)
+    bad = gauss_dec.weights.clone()
+    bad.view(-1)[0] = float("nan")
+    with pytest.raises(ValueError, match="^weights must be finite"):
+        ifd.ifd_filter2d(x, gauss_dec, weights=bad)
+    with pytest.raises(ValueError, match="^weights must be finite"):
+        planar_filter.sample_prefiltered(pre, gauss_dec, torch.tensor([[[3.0, 4.0]]], dtype=torch.float64), weights=bad)
+    with pytest.raises(ValueError, match="^points must be finite"):
+        layer.sample(torch.tensor([[[float("nan"), 4.0]]], dtype=torch.float64))
+    for call, name in ((lambda: ifd.ifd_filter2d(x, gauss_dec, scale=1e20), "scale"),
+                       (lambda: ifd.ifd_filter2d(x, gauss_dec, scale=torch.full((1, 1, 16, 16), 1e20, dtype=torch.float64)), "scale"),
+                       (lambda: ifd.prefilter_stack(x, gauss_dec, (1.0, 1e20)), "scale_range"),
+                       (lambda: ifd.IFDTransform(gauss_dec, scale=(1.0, 1e30)), "scale")):
+        t = time.perf_counter()
+        with pytest.raises(ValueError, match=f"^{name} must be <= 1e\\+15"):
+            call()
+        assert time.perf_counter() - t < 1.0
+    monkeypatch.undo()
+    # the bound itself is served: a filter 1e15 times its size averages the whole (edge-padded) image
+    out = ifd.ifd_filter2d(x, gauss_dec, scale=1e15)
+    assert bool(torch.isfinite(out).all())

@@ -25,7 +25,14 @@ __all__ = [
     "check_dtype",
     "shares_memory",
     "check_writable_out",
+    "check_filter_scale",
+    "MAX_FILTER_SCALE",
 ]
+
+#: the largest filter ``scale`` (a multiplier of the filter's lengths): a filter 1e15 times its
+#: canonical size is far wider than any image, and beyond about 1e20 the scale space's sizes and
+#: slice indices no longer fit integers
+MAX_FILTER_SCALE = 1e15
 
 
 def _describe(x: object) -> str:
@@ -229,3 +236,20 @@ def check_writable_out(out: object, name: str = "out") -> torch.Tensor:
                          f"share memory), got shape {tuple(out.shape)} with strides {tuple(out.stride())}; "
                          f"pass a tensor of its own, e.g. {name}.clone()")
     return out
+
+
+def check_filter_scale(scale: object, name: str = "scale") -> object:
+    """Raise ``ValueError`` when a filter scale (a float, a ``(min, max)`` pair or a map, already
+    checked finite and positive) exceeds :data:`MAX_FILTER_SCALE`; returns ``scale``."""
+    if is_compiling():
+        return scale
+    if isinstance(scale, torch.Tensor):
+        top = float(scale.detach().max()) if scale.numel() else 0.0
+    elif isinstance(scale, (tuple, list)):
+        top = max(float(v) for v in scale) if scale else 0.0
+    else:
+        top = float(scale)
+    if top > MAX_FILTER_SCALE:
+        raise ValueError(f"{name} must be <= {MAX_FILTER_SCALE:g} (a filter that many times its own size is wider "
+                         f"than any image; larger scales overflow the scale space), got {top:g}")
+    return scale

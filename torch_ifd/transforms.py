@@ -31,7 +31,7 @@ from typing import Optional, Tuple, Union
 
 import torch
 
-from ._checks import check_image, check_int, check_real
+from ._checks import check_filter_scale, check_image, check_int, check_real
 from .denoising import DEFAULT_TILE, Denoiser
 from .planar.filter import DEFAULT_PER_OCTAVE, PrefilteredStack, ifd_filter2d, prefilter_stack, sample_prefiltered
 
@@ -113,7 +113,7 @@ class IFDTransform:
 
         self.decomposition = decomposition
         self.angle = _check_range(angle, "angle")
-        self.scale = _check_range(scale, "scale", positive=True)
+        self.scale = check_filter_scale(_check_range(scale, "scale", positive=True), "scale")
         self.param = _check_range(param, "param", optional=True)
         self.per_octave = check_int(per_octave, "per_octave", minimum=1)
         self.backend = check_backend(backend)

@@ -59,7 +59,8 @@ import torch
 from torch import nn
 
 from .._backends import check_backend, is_compiling, needs_autograd, tile_order, to_numpy, use_numba
-from .._checks import check_image, check_int, check_real, check_scalar_or_map, check_tensor, shares_memory
+from .._checks import (check_filter_scale, check_finite, check_image, check_int, check_real, check_scalar_or_map,
+                       check_tensor, shares_memory)
 from .._state import StatefulModule, apply_to_container
 from ._lookup_numba import gather_image, gather_points, shift_accumulate
 from .moments import sampled_gaussian_variance
@@ -294,6 +295,7 @@ def prefilter_stack(
             raise ValueError(f"scale_range must be (min, max) with min <= max, got {scale_range!r}")
     else:
         kmin = kmax = check_real(scale_range, "scale_range", minimum=0.0, strict_minimum=True)
+    check_filter_scale(kmax, "scale_range")
     sigmas, offsets, scale_ref = _stack_sigmas(level_sigmas, kmin, kmax, per_octave)
     return PrefilteredStack(gaussian_stack(image, sigmas), sigmas, offsets, float(per_octave), scale_ref, kmin, kmax,
                             output_dtype=out_dtype)
@@ -571,6 +573,7 @@ def _check_weights(weights, decomposition_weights: torch.Tensor) -> torch.Tensor
             f"weights must have the shape of decomposition.weights {tuple(decomposition_weights.shape)} "
             f"(one weight per term, per family member), got shape {tuple(weights.shape)}"
         )
+    check_finite(weights, "weights")
     return weights
 
 
@@ -720,6 +723,7 @@ def _check_points(points, B: int, device) -> torch.Tensor:
         raise ValueError(f"points must have shape ({B}, P, 2) holding (x, y) pixels, got {tuple(points.shape)}")
     if points.device != device:
         raise ValueError(f"points is on device {points.device} but the prefiltered image is on {device}")
+    check_finite(points, "points")
     return points
 
 
@@ -874,6 +878,9 @@ def ifd_filter2d(
     max_memory = DEFAULT_MAX_MEMORY if max_memory is None else check_int(max_memory, "max_memory", minimum=1)
     in_place = out is not None and _check_out(out, image, angle=angle, scale=scale, param=param, weights=weights)
     scale_v = check_scalar_or_map(scale, "scale", _like(image, scale), positive=True)  # its range picks the slices
+    check_filter_scale(scale_v, "scale")
+    if weights is not None:  # before the prefiltering, not in the lookups after it
+        _check_weights(weights, decomposition.weights)
     if isinstance(scale_v, torch.Tensor) and scale_v.shape[0] > 1 and not is_compiling():
         lo, hi = scale_v.detach().amin((1, 2, 3)), scale_v.detach().amax((1, 2, 3))
         if bool((lo != lo[0]).any() or (hi != hi[0]).any()):
