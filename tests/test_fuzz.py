@@ -306,6 +306,40 @@ def test_anisotropic_smooth_contract(data):
 
 
 # ------------------------------------------------------------------------------------------------
+# the denoiser across dtypes and value scales (issue 21, findings 3 and 4)
+# ------------------------------------------------------------------------------------------------
+_ULP = {torch.float16: 2.0**-10, torch.bfloat16: 2.0**-7, torch.float32: 2.0**-23, torch.float64: 2.0**-52}
+
+
+@fuzz(8)
+@given(dtype=st.sampled_from([torch.float16, torch.bfloat16, torch.float32, torch.float64]),
+       exponent=st.floats(-8.0, 8.0), channels=st.sampled_from([1, 3]), given_sigma=st.booleans(),
+       seed=st.integers(0, 2**16))
+def test_denoise_across_dtypes_and_scales(dtype, exponent, channels, given_sigma, seed):
+    """``denoise(v)`` for a 32x32 image stored in ``dtype`` at scale ``s = 10**exponent``: finite, and
+    ``denoise(v) / s`` equal to the float64 denoiser on the unit-scale values ``v / s`` (the oracle)
+    to 1e-4 relative, or to one rounding of ``dtype``; or a clear error naming the image (e.g. a
+    float16 image scaled past 65504 is infinite)."""
+    s = 10.0**exponent
+    g = torch.Generator().manual_seed(seed)
+    y, x = torch.meshgrid(torch.linspace(0, 1, 32, dtype=torch.float64), torch.linspace(0, 1, 32, dtype=torch.float64),
+                          indexing="ij")
+    clean = (0.3 + 0.4 * (x > 0.5) + 0.1 * torch.sin(9 * y)).expand(1, channels, 32, 32)
+    v = ((clean + 0.05 * torch.randn(clean.shape, generator=g, dtype=torch.float64)) * s).to(dtype)
+    sigma = 0.05 * s if given_sigma else None
+    out = contract(lambda: ifd.denoise(v, sigma=sigma, tile_size=None), "image", "sigma")
+    if out is None:
+        assert not bool(torch.isfinite(v).all()) or (sigma is not None and sigma > 0 and not math.isfinite(sigma))
+        return
+    assert out.dtype == dtype and out.shape == v.shape and bool(torch.isfinite(out).all())
+    unit = v.to(torch.float64) / s
+    ref = ifd.denoise(unit, sigma=None if sigma is None else 0.05, tile_size=None)
+    top = float(ref.abs().max())
+    err = float((out.to(torch.float64) / s - ref).abs().max())
+    assert err <= max(1e-4, 2 * _ULP[dtype]) * top, (err / top, dtype, s)
+
+
+# ------------------------------------------------------------------------------------------------
 # invariants on random valid input
 # ------------------------------------------------------------------------------------------------
 @st.composite
