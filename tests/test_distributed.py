@@ -296,3 +296,26 @@ def test_modules_train_under_ddp_like_one_process_on_both_shares(tmp_path):
         for p0, p1, p in zip(r0["final"], r1["final"], reference):
             assert torch.equal(p0, p1), name  # the ranks stay in step bit for bit
             torch.testing.assert_close(p0, p, rtol=1e-9, atol=1e-12)
+
+
+def test_torchrun_outcome_is_what_the_docs_say(tmp_path):
+    """Issue 21, finding 19: under torchrun a failed file or a usage error ends in torchrun's own
+    ChildFailedError report and exit status 1 (torchrun's, not the workers'). The workers' part, as
+    docs/distributed.rst describes it: one error line, rank 0's summary, rank 0 exiting 1 for a
+    failed file (the other rank 0, after rank 0 has its report), every rank exiting 2 for a usage error."""
+    import re
+
+    folder = tmp_path / "in"
+    folder.mkdir()
+    write_image(folder / "a.png", _photo(0, 3, 24, 24))
+    (folder / "bad.png").write_bytes(b"not a png")
+    res = _torchrun("denoise", folder, "-o", tmp_path / "out", "--noise", "0.05")
+    assert res.returncode == 1, res.stderr
+    assert re.findall(r"^\s*exitcode\s*:\s*(-?\d+)", res.stderr, re.M) == ["1"], res.stderr
+    errors = [line for line in res.stderr.splitlines() if line.startswith("torch-ifd: error:")]
+    assert len(errors) == 1 and "bad.png" in errors[0], res.stderr
+    assert "denoised 1 of 2 image(s)" in res.stdout, res.stdout
+    res = _torchrun("denoise", folder, "-o", tmp_path / "out", "--noise", "0.05")  # out/a.png exists now
+    assert sorted(re.findall(r"^\s*exitcode\s*:\s*(-?\d+)", res.stderr, re.M)) == ["2", "2"], res.stderr
+    errors = [line for line in res.stderr.splitlines() if line.startswith("torch-ifd: error:")]
+    assert len(errors) == 1 and "exists; pass --overwrite" in errors[0], res.stderr

@@ -871,6 +871,8 @@ def _cmd_denoise_ranks(args, world) -> int:
         reports = distributed.gather_objects(report)
         seconds = time.perf_counter() - t0
     if world.rank != 0:
+        # rank 0 alone carries the status: a rank exiting non-zero first would make torchrun stop
+        # rank 0 (SIGTERM) before its summary is out
         return EXIT_OK
     n_failed = sum(r[1] for r in reports)
     if not args.quiet:
