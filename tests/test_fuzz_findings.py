@@ -946,3 +946,58 @@ def test_nan_weights_nan_points_and_huge_scales_are_named_before_any_work(gauss_
     # the bound itself is served: a filter 1e15 times its size averages the whole (edge-padded) image
     out = ifd.ifd_filter2d(x, gauss_dec, scale=1e15)
     assert bool(torch.isfinite(out).all())
+
+
+# ------------------------------------------------------------------------------------------------
+# thread counts (finding 21)
+# ------------------------------------------------------------------------------------------------
+_THREADS_SCRIPT = textwrap.dedent(
+    """
+    import sys, torch, numpy as np
+    import torch_ifd as ifd
+    torch.set_num_threads(int(sys.argv[2]))
+    g = torch.Generator().manual_seed(1)
+    y, x = torch.meshgrid(torch.linspace(0, 1, 128), torch.linspace(0, 1, 192), indexing="ij")
+    clean = torch.stack([0.3 + 0.4 * (x > 0.5), 0.5 + 0.2 * torch.sin(12 * y), 0.2 + 0.5 * x])[None]
+    noisy = clean + 0.05 * torch.randn(clean.shape, generator=g)
+    out = ifd.denoise(noisy, tile_size=None)
+    gray = ifd.denoise(noisy[:, :1], tile_size=None)
+    np.save(sys.argv[1], np.concatenate([out.numpy(), gray.numpy()], axis=1))
+    print(torch.get_num_threads())
+    """
+)
+
+
+def _denoise_in_a_process(tmp_path, numba_threads, torch_threads):
+    import os
+
+    path = tmp_path / f"n{numba_threads}_t{torch_threads}.npy"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "NUMBA_NUM_THREADS": str(numba_threads)}
+    res = subprocess.run([sys.executable, "-c", _THREADS_SCRIPT, str(path), str(torch_threads)], capture_output=True,
+                         text=True, timeout=600, cwd=ROOT, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return np.load(path), int(res.stdout.split()[-1])
+
+
+def test_numba_threads_neither_change_the_result_nor_torchs_threads(tmp_path):
+    """Finding 21: NUMBA_NUM_THREADS 1 vs 2 changed float32 results by 1 ulp. Measured here: with
+    torch at 1 thread, the first numba kernel started numba's OpenMP pool, which reset the OpenMP
+    thread count torch shares to NUMBA_NUM_THREADS (torch.get_num_threads() went 1 -> 2, undoing
+    --threads and torchrun's per-rank share), and a torch op whose float32 rounding depends on the
+    thread count (denoising._double's bilinear F.interpolate) then ran on 2 threads. torch's count is
+    now restored (torch_ifd._backends): NUMBA_NUM_THREADS 1 and 2 give the same bits."""
+    one, threads_one = _denoise_in_a_process(tmp_path, 1, 1)
+    two, threads_two = _denoise_in_a_process(tmp_path, 2, 1)
+    assert threads_one == threads_two == 1
+    assert np.array_equal(one, two), (int((one != two).sum()), float(np.abs(one - two).max()))
+
+
+def test_torch_thread_count_changes_the_result_by_a_few_ulp_at_most(tmp_path):
+    """Finding 21, the bound: torch's float32 bilinear upsampling (F.interpolate, denoising._double)
+    rounds differently on 1 and 2 threads, by one ulp on RGB planes; after the coarse-to-fine sums
+    the result moves by at most a few ulp (measured 3.6e-7 on values about 1). Gray images are not
+    affected. The bound is what is tested; a thread-independent upsampling would make it 0."""
+    one, _ = _denoise_in_a_process(tmp_path, 1, 1)
+    two, _ = _denoise_in_a_process(tmp_path, 1, 2)
+    assert float(np.abs(one - two).max()) <= 8 * np.finfo(np.float32).eps
+    assert np.array_equal(one[:, 3:], two[:, 3:])  # gray: bit for bit

@@ -116,9 +116,12 @@ def numba_usable() -> Tuple[bool, str]:
 
 
 def _set_threads() -> None:
-    n = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
-    if numba.get_num_threads() != n:
+    torch_threads = torch.get_num_threads()
+    n = max(1, min(torch_threads, numba.config.NUMBA_NUM_THREADS))
+    if numba.get_num_threads() != n:  # the first call starts numba's OpenMP pool ...
         numba.set_num_threads(n)
+    if torch.get_num_threads() != torch_threads:  # ... which resets the OpenMP thread count torch shares
+        torch.set_num_threads(torch_threads)
 
 
 def use_numba(backend: str, device: torch.device, dtype: torch.dtype, tensors: Iterable[object] = (),
