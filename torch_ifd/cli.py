@@ -14,8 +14,9 @@ Safety rules: an input (images and ``--mask``) is never overwritten; every value
 and every output (existence, folder writable) is checked before any image is processed; outputs
 are written atomically (temporary file + rename); an existing output is refused unless
 ``--overwrite``. Errors are one line on stderr naming the argument or file; a file that fails is
-reported and the batch goes on. Exit status 0 = success, 1 = some image failed to process,
-2 = bad command line or files.
+reported and the batch goes on. Exit status 0 = success, 1 = some image (or folder entry) failed
+to process, 2 = bad command line or files, 128 + N on signal N (130 Ctrl-C, 143 SIGTERM, 129
+SIGHUP: each unwinds like Ctrl-C, so no temporary file is left).
 
 Under ``torchrun`` (``torchrun --nproc-per-node N -m torch_ifd denoise FOLDER -o OUT``), ``denoise``
 splits its images across the processes, balanced by pixels x colour planes; rank 0 checks the files
@@ -37,7 +38,7 @@ import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Set, Tuple
 
 PROG = "torch-ifd"
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
@@ -265,7 +266,7 @@ class _Scan:
     skipped: Dict[str, int] = field(default_factory=dict)
     notes: List[str] = field(default_factory=list)
     problems: List[str] = field(default_factory=list)
-    visited: set = field(default_factory=set)  # (st_dev, st_ino) of every folder walked
+    visited: Set[Tuple[int, int]] = field(default_factory=set)  # (st_dev, st_ino) of every folder walked
     exclude: Optional[Tuple[int, int]] = None  # the output folder, when it already exists
 
     def skip(self, why: str) -> None:
@@ -359,8 +360,9 @@ def _collect_inputs(items: Sequence[str], recursive: bool, output: Optional[str]
             pass
     for item in items:
         p = Path(item)
-        if p.is_symlink() and _link_problem(p):
-            raise CLIError(_link_problem(p).replace("; skipped", ""))
+        problem = _link_problem(p) if p.is_symlink() else None
+        if problem is not None:
+            raise CLIError(problem.replace("; skipped", ""))
         if p.is_dir():
             scan.visited.add(_folder_key(p.stat()))
             found = _scan_folder(p, recursive, scan)
