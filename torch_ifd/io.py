@@ -268,9 +268,9 @@ def _exif_of(im, path: Path) -> Tuple[Optional[bytes], int]:
         if raw:  # the block that would be copied must parse on its own (parsed once: one warning at most)
             exif = Image.Exif()
             exif.load(bytes(raw))
-        else:  # no EXIF block: the orientation may still come from XMP
+        else:  # no EXIF block yet: Pillow may read one after the pixels (an OSError there is the file's)
             exif = im.getexif()
-    except Exception as e:  # noqa: BLE001 - Pillow raises SyntaxError, struct.error, ValueError ...
+    except (SyntaxError, ValueError, TypeError, KeyError, IndexError, struct.error) as e:
         _notice(path, f"dropped an unreadable EXIF block ({type(e).__name__}: {' '.join(str(e).split()[:8])}); "
                       "the output has no EXIF")
         return None, 1
