@@ -14,8 +14,9 @@ Safety rules: an input (images and ``--mask``) is never overwritten; every value
 and every output (existence, folder writable) is checked before any image is processed; outputs
 are written atomically (temporary file + rename); an existing output is refused unless
 ``--overwrite``. Errors are one line on stderr naming the argument or file; a file that fails is
-reported and the batch goes on. Exit status 0 = success, 1 = some image failed to process,
-2 = bad command line or files.
+reported and the batch goes on. Exit status 0 = success, 1 = some image (or folder entry) failed
+to process, 2 = bad command line or files, 128 + N on signal N (130 Ctrl-C, 143 SIGTERM, 129
+SIGHUP: each unwinds like Ctrl-C, so no temporary file is left).
 
 Under ``torchrun`` (``torchrun --nproc-per-node N -m torch_ifd denoise FOLDER -o OUT``), ``denoise``
 splits its images across the processes, balanced by pixels x colour planes; rank 0 checks the files
@@ -27,19 +28,24 @@ modules are imported inside the commands.
 from __future__ import annotations
 
 import argparse
+import errno
 import math
 import os
+import stat
 import sys
 import time
 import warnings
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Set, Tuple
 
 PROG = "torch-ifd"
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 #: kept equal to torch_ifd.io.DEFAULT_MAX_PIXELS (a test checks it) without importing torch here
 DEFAULT_MAX_PIXELS = 2**28
+#: the largest --max-megapixels: a 10^6-megapixel image (one terapixel) is beyond any decoder here
+MAX_MEGAPIXELS = 1e6
 _IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")  # == torch_ifd.io.SUPPORTED_EXTENSIONS
 
 
@@ -91,6 +97,10 @@ def _number(kind, low=None, high=None, low_open=False):
     return parse
 
 
+#: the exposure range of ``shade --exposure``: 2**100 takes a float32 radiance of 1e-30 to white
+MAX_EXPOSURE_STOPS = 100.0
+
+
 def _exposure(text: str):
     if text == "auto":
         return "auto"
@@ -98,8 +108,9 @@ def _exposure(text: str):
         v = float(text)
     except ValueError:
         v = math.nan
-    if not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"expected 'auto' or a finite number of stops, got {text!r}")
+    if not (math.isfinite(v) and abs(v) <= MAX_EXPOSURE_STOPS):
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a finite number of stops in [-{MAX_EXPOSURE_STOPS:g}, "
+                                         f"{MAX_EXPOSURE_STOPS:g}], got {text!r}")
     return v
 
 
@@ -113,6 +124,21 @@ def _noise_mode(text: str):
         raise argparse.ArgumentTypeError(f"expected 'auto', 'white' or a number in (0, 0.5], got {text!r}") from None
 
 
+def _megapixels(text: str) -> float:
+    """``--max-megapixels``: a number > 0 and at most :data:`MAX_MEGAPIXELS` (beyond, pixel counts overflow)."""
+    v = _number(float, 0, low_open=True)(text)
+    if v > MAX_MEGAPIXELS:
+        raise argparse.ArgumentTypeError(f"expected a number > 0 and <= {MAX_MEGAPIXELS:g}, got {text!r}")
+    return v
+
+
+def _path(text: str) -> str:
+    """An argparse type: a non-empty path (an empty one would mean the current folder)."""
+    if not text:
+        raise argparse.ArgumentTypeError("expected a path, got an empty string")
+    return text
+
+
 def _device(text: str):
     import torch
 
@@ -120,6 +146,8 @@ def _device(text: str):
         dev = torch.device(text)
     except (RuntimeError, ValueError):
         raise argparse.ArgumentTypeError(f"not a torch device: {text!r} (e.g. cpu, cuda, cuda:1)") from None
+    if dev.type not in ("cpu", "cuda", "mps"):  # meta holds no data; xla, hpu ... are not supported here
+        raise argparse.ArgumentTypeError(f"device {text!r} is not supported: use cpu, cuda, cuda:N or mps")
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise argparse.ArgumentTypeError(f"device {text!r} requested but CUDA is not available here")
     if dev.type == "mps" and not (hasattr(torch.backends, "mps") and torch.backends.mps.is_available()):
@@ -146,14 +174,16 @@ def build_parser() -> argparse.ArgumentParser:
             "noise and write a before/after figure."
         ),
     )
-    d.add_argument("inputs", nargs="*", metavar="INPUT", help="image files and/or folders of images")
-    d.add_argument("-o", "--output", metavar="OUT",
+    d.add_argument("inputs", nargs="*", type=_path, metavar="INPUT", help="image files and/or folders of images")
+    d.add_argument("-o", "--output", type=_path, metavar="OUT",
                    help="output file (one input file), or folder: several inputs, a folder input, or OUT ending in '/'")
     d.add_argument("-r", "--recursive", action="store_true",
                    help="also denoise images in sub-folders of folder inputs, keeping the tree under OUT")
-    d.add_argument("--mask", metavar="MASK", help="gray image: filter only where it is bright (same size as inputs)")
-    d.add_argument("--max-megapixels", type=_number(float, 0, low_open=True), default=DEFAULT_MAX_PIXELS / 1e6,
-                   metavar="MP", help=f"refuse images whose header declares more pixels (default {DEFAULT_MAX_PIXELS / 1e6:.0f})")
+    d.add_argument("--mask", type=_path, metavar="MASK", help="gray image: filter only where it is bright (same size as inputs)")
+    d.add_argument("--max-megapixels", type=_megapixels,
+                   default=DEFAULT_MAX_PIXELS / 1e6, metavar="MP",
+                   help=f"refuse images whose header declares more pixels, in (0, {MAX_MEGAPIXELS:g}] "
+                        f"(default {DEFAULT_MAX_PIXELS / 1e6:.0f})")
     # ---- denoiser options: passed on by _smooth() only (they follow the denoiser's own API) ----
     d.add_argument("--strength", type=_number(float, 0.0, 4.0), default=1.0,
                    help="multiplier of the noise level the denoiser assumes, in [0, 4]: larger removes more noise "
@@ -162,12 +192,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the noise model: 'auto' estimates per image its level by brightness and its spectrum "
                         "(camera noise; default), 'white' one level per image, SIGMA in (0, 0.5] a given white "
                         "standard deviation (image values in [0, 1])")
-    d.add_argument("--noise-profile", metavar="FILE",
+    d.add_argument("--noise-profile", type=_path, metavar="FILE",
                    help="a saved noise model (--save-noise, or torch_ifd.NoiseModel.save) used for every image; "
                         "overrides --noise")
     d.add_argument("--print-noise", action="store_true",
                    help="print each image's noise model, one line per channel (std, by brightness, spectrum)")
-    d.add_argument("--save-noise", metavar="FILE",
+    d.add_argument("--save-noise", type=_path, metavar="FILE",
                    help="save the noise model of the one INPUT image as JSON, for --noise-profile on other photos "
                         "of the same camera and ISO")
     d.add_argument("--demo-noise", type=_number(float, 0.0, 0.5, low_open=True), default=0.1, metavar="SIGMA",
@@ -192,9 +222,9 @@ def build_parser() -> argparse.ArgumentParser:
             "tone mapped (exposure, then gamma 2.2); TIFF keeps float radiance."
         ),
     )
-    s.add_argument("envmap", metavar="ENVMAP",
+    s.add_argument("envmap", type=_path, metavar="ENVMAP",
                    help="equirectangular .exr/.hdr map (2:1), or a bundled map: city, courtyard, forest, interior, studio")
-    s.add_argument("-o", "--output", metavar="OUT", required=True, help="output image (.png/.jpg 8-bit tone-mapped, .tif float)")
+    s.add_argument("-o", "--output", type=_path, metavar="OUT", required=True, help="output image (.png/.jpg 8-bit tone-mapped, .tif float)")
     s.add_argument("--brdf", choices=("plastic", "ggx", "lambert", "phong"), default="plastic",
                    help="material: plastic = lambert + ggx (default), ggx = specular only, lambert = diffuse only, phong")
     s.add_argument("--albedo", type=_number(float, 0.0, 1.0), default=None,
@@ -214,14 +244,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "lobes, 0 with --lights 0 (default auto); 0 turns it off")
     s.add_argument("--size", type=_number(int, 1, 8192), default=None,
                    help="output width and height of the sphere in [1, 8192] pixels (default 256)")
-    s.add_argument("--normals", metavar="NORMAL_MAP",
+    s.add_argument("--normals", type=_path, metavar="NORMAL_MAP",
                    help="relight this tangent-space normal map (PNG/JPEG/TIFF, 8/16-bit or float) seen straight on, "
                         "instead of a sphere; the output has its size")
     s.add_argument("--normal-convention", choices=("opengl", "directx"), default="opengl",
                    help="green channel of --normals: opengl = +Y up (Blender, glTF; default), directx = +Y down (Unreal)")
-    s.add_argument("--albedo-map", metavar="IMAGE",
+    s.add_argument("--albedo-map", type=_path, metavar="IMAGE",
                    help="with --normals: diffuse colour image of the same size (8/16-bit sRGB, float TIFF linear)")
-    s.add_argument("--roughness-map", metavar="IMAGE",
+    s.add_argument("--roughness-map", type=_path, metavar="IMAGE",
                    help="with --normals: gray roughness image r in [0, 1] of the same size; GGX alpha = r**2, "
                         "raised to 0.1 where lower")
     s.add_argument("--exposure", type=_exposure, default="auto", metavar="STOPS",
@@ -242,33 +272,122 @@ def _is_image_path(path: Path) -> bool:
     return path.suffix.lower() in _IMAGE_EXTENSIONS
 
 
-def _scan_folder(root: Path, recursive: bool, skipped: Dict[str, int]) -> List[Path]:
-    """Images under ``root`` (sorted); counts what is skipped, by reason, into ``skipped``."""
+@dataclass
+class _Scan:
+    """What a walk of the input folders found besides images.
+
+    ``skipped`` counts entries left out on purpose, by reason (one note); ``notes`` are one line
+    each (link cycles, the output folder); ``problems`` name entries that should have been
+    readable images or folders and are not (broken links, unreadable folders, devices): they are
+    printed as errors and make the exit status 1, like an image that fails.
+    """
+
+    skipped: Dict[str, int] = field(default_factory=dict)
+    notes: List[str] = field(default_factory=list)
+    problems: List[str] = field(default_factory=list)
+    visited: Set[Tuple[int, int]] = field(default_factory=set)  # (st_dev, st_ino) of every folder walked
+    exclude: Optional[Tuple[int, int]] = None  # the output folder, when it already exists
+
+    def skip(self, why: str) -> None:
+        self.skipped[why] = self.skipped.get(why, 0) + 1
+
+
+def _folder_key(st: os.stat_result) -> Tuple[int, int]:
+    return st.st_dev, st.st_ino
+
+
+def _link_problem(q: Path) -> Optional[str]:
+    """Why the symbolic link ``q`` leads nowhere (dangling, a loop of links), or None."""
+    try:
+        q.stat()
+    except OSError as e:
+        target = os.readlink(q) if q.is_symlink() else "?"
+        what = "a loop of links" if e.errno == errno.ELOOP else (e.strerror or str(e))
+        return f"broken symbolic link '{q}' -> '{target}' ({what}); skipped"
+    return None
+
+
+def _scan_folder(root: Path, recursive: bool, scan: _Scan, ancestors: Tuple[Path, ...] = ()) -> List[Path]:
+    """Images under ``root`` (sorted); what is not an image goes into ``scan``.
+
+    Every folder is walked once, recognised by device and inode: a symbolic link back to a folder
+    being walked (a cycle) or to one already walked is skipped with a note, so links cannot make
+    the walk endless or exponential.
+    """
+    try:
+        entries = sorted(root.iterdir())
+    except OSError as e:
+        scan.problems.append(f"cannot list folder '{root}': {e.strerror or e}; skipped")
+        return []
     found: List[Path] = []
-    for q in sorted(root.iterdir()):
+    for q in entries:
         if q.name.startswith("."):
-            skipped["hidden"] = skipped.get("hidden", 0) + 1
-        elif q.is_dir():
-            if recursive:
-                found.extend(_scan_folder(q, recursive, skipped))
+            scan.skip("hidden")
+            continue
+        problem = _link_problem(q) if q.is_symlink() else None
+        if problem is not None:
+            scan.problems.append(problem)
+            continue
+        try:
+            st = q.stat()
+        except OSError as e:  # vanished, or unreadable metadata
+            scan.problems.append(f"cannot read '{q}': {e.strerror or e}; skipped")
+            continue
+        if stat.S_ISDIR(st.st_mode):
+            key = _folder_key(st)
+            if key == scan.exclude:
+                scan.notes.append(f"skipped '{q}': it is the output folder")
+            elif not recursive:
+                scan.skip("sub-folder (use --recursive)")
+            elif key in scan.visited:
+                cycle = next((a for a in ancestors + (root,) if _folder_key(a.stat()) == key), None)
+                scan.notes.append(f"skipped '{q}': " + (f"a link back to '{cycle}' (a cycle)" if cycle is not None
+                                                        else "a second path to a folder already walked"))
             else:
-                skipped["sub-folder (use --recursive)"] = skipped.get("sub-folder (use --recursive)", 0) + 1
-        elif q.is_file() and _is_image_path(q):
-            found.append(q)
+                scan.visited.add(key)
+                found.extend(_scan_folder(q, recursive, scan, ancestors + (root,)))
+        elif not _is_image_path(q):
+            scan.skip("not a PNG/JPEG/TIFF")
+        elif not stat.S_ISREG(st.st_mode):
+            scan.problems.append(f"'{q}' is not a regular file ({_file_kind(st.st_mode)}); skipped")
         else:
-            skipped["not a PNG/JPEG/TIFF"] = skipped.get("not a PNG/JPEG/TIFF", 0) + 1
+            found.append(q)
     return found
 
 
-def _collect_inputs(items: Sequence[str], recursive: bool) -> Tuple[List[Tuple[Path, Path]], Dict[str, int]]:
-    """``(file, path relative to its output folder)`` for every input, and the skipped counts."""
+def _file_kind(mode: int) -> str:
+    for test, kind in ((stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISFIFO, "a named pipe"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return kind
+    return "not a regular file"
+
+
+def _collect_inputs(items: Sequence[str], recursive: bool, output: Optional[str] = None
+                    ) -> Tuple[List[Tuple[Path, Path]], _Scan]:
+    """``(file, path relative to its output folder)`` for every input, and what the folder walk found.
+
+    The output folder, when it exists inside an input folder, is left out of the walk.
+    """
     files: List[Tuple[Path, Path]] = []
-    skipped: Dict[str, int] = {}
+    scan = _Scan()
+    if output:
+        try:
+            st = os.stat(output)
+            scan.exclude = _folder_key(st) if stat.S_ISDIR(st.st_mode) else None
+        except OSError:
+            pass
     for item in items:
         p = Path(item)
+        problem = _link_problem(p) if p.is_symlink() else None
+        if problem is not None:
+            raise CLIError(problem.replace("; skipped", ""))
         if p.is_dir():
-            found = _scan_folder(p, recursive, skipped)
+            scan.visited.add(_folder_key(p.stat()))
+            found = _scan_folder(p, recursive, scan)
             if not found:
+                if scan.problems:  # nothing readable: say why, as a failure (exit 1)
+                    raise CLIError(f"folder '{p}' holds no readable images: {scan.problems[-1]}", code=EXIT_FAILED)
                 raise CLIError(f"folder '{p}' holds no images ({', '.join(_IMAGE_EXTENSIONS)})"
                                + ("" if recursive else "; use --recursive for sub-folders"))
             files.extend((f, f.relative_to(p)) for f in found)
@@ -287,7 +406,7 @@ def _collect_inputs(items: Sequence[str], recursive: bool) -> Tuple[List[Tuple[P
         if key not in seen:
             seen.add(key)
             unique.append((f, rel))
-    return unique, skipped
+    return unique, scan
 
 
 def _plan_outputs(inputs: List[Tuple[Path, Path]], output: Optional[str], folder_mode: bool, overwrite: bool,
@@ -318,8 +437,9 @@ def _plan_outputs(inputs: List[Tuple[Path, Path]], output: Optional[str], folder
         targets.add(key)
         if dst.exists() and dst.is_dir():
             raise CLIError(f"output '{dst}' is a folder")
-        if dst.exists() and not overwrite:
-            raise CLIError(f"output '{dst}' exists; pass --overwrite to replace it")
+        if os.path.lexists(dst) and not overwrite:  # a symbolic link, even a dangling one, exists
+            raise CLIError(f"output '{dst}' exists{' (a symbolic link)' if dst.is_symlink() else ''}; "
+                           f"pass --overwrite to replace it")
     return pairs
 
 
@@ -331,6 +451,8 @@ def _prepare_folders(pairs: List[Tuple[Path, Path]], create: bool) -> None:
     """
     import tempfile
 
+    from .io import signals_held
+
     created: List[Path] = []
     try:
         for folder in sorted({dst.parent for _, dst in pairs}):
@@ -338,15 +460,16 @@ def _prepare_folders(pairs: List[Tuple[Path, Path]], create: bool) -> None:
                 if not create:
                     raise CLIError(f"output folder does not exist: '{folder}' (for '{pairs[0][1]}')")
                 missing = [p for p in [folder, *folder.parents] if not p.exists()]
-                try:
-                    folder.mkdir(parents=True)
+                try:  # another run may create the same folders meanwhile: that is no error
+                    folder.mkdir(parents=True, exist_ok=True)
                 except OSError as e:
                     raise CLIError(f"cannot create output folder '{folder}': {e.strerror or e}") from None
                 created.extend(reversed(missing))
             try:
-                fd, probe = tempfile.mkstemp(prefix=".torch-ifd-probe.", dir=folder)
-                os.close(fd)
-                os.unlink(probe)
+                with signals_held():  # no signal between creating the probe and removing it
+                    fd, probe = tempfile.mkstemp(prefix=".torch-ifd-probe.", dir=folder)
+                    os.close(fd)
+                    os.unlink(probe)
             except OSError as e:
                 target = next(dst for _, dst in pairs if dst.parent == folder)
                 raise CLIError(f"cannot write '{target}': output folder '{folder}' is not writable ({e.strerror or e})") from None
@@ -366,15 +489,22 @@ def _notes():
     The notices may come from the batch's reading and writing threads: the handler is installed
     (and removed) on the main thread, around the whole batch, and only called from the others.
     """
-    from .io import ImageNotice
+    from .io import ImageNotice, path_being_read
 
     with warnings.catch_warnings():
         warnings.simplefilter("always", ImageNotice)
         show_other = warnings.showwarning
+        decoder_notes = set()
 
         def show(message, category, filename, lineno, file=None, line=None):
+            reading = path_being_read()  # a decoder's (Pillow's) own warning, on the thread reading a file
             if issubclass(category, ImageNotice):
                 print(f"{PROG}: note: {' '.join(str(message).split())}", file=sys.stderr)
+            elif reading is not None and issubclass(category, UserWarning):
+                text = f"{PROG}: note: {reading.name}: {' '.join(str(message).split())}"
+                if (reading, text) not in decoder_notes:  # Pillow parses an EXIF block up to twice
+                    decoder_notes.add((reading, text))
+                    print(text, file=sys.stderr)
             else:
                 show_other(message, category, filename, lineno, file, line)
 
@@ -437,11 +567,17 @@ def _load_noise_profile(args) -> None:
         raise CLIError(str(e)) from None
 
 
-def _check_save_noise(args, n_inputs: int) -> None:
+def _check_save_noise(args, pairs) -> None:
+    """``--save-noise``: one input, a file name that is neither that input nor its output, not replaced
+    without ``--overwrite``; ``pairs`` are the planned (input, output) pairs."""
     if args.save_noise is None:
         return
-    if n_inputs != 1:
-        raise CLIError(f"--save-noise saves the model of one INPUT image, got {n_inputs}")
+    if len(pairs) != 1:
+        raise CLIError(f"--save-noise saves the model of one INPUT image, got {len(pairs)}")
+    target = Path(args.save_noise).resolve()
+    for role, path in zip(("input", "output"), pairs[0]):
+        if target == Path(path).resolve():
+            raise CLIError(f"--save-noise: '{args.save_noise}' is the {role} image")
     if not args.save_noise or Path(args.save_noise).is_dir():
         raise CLIError(f"--save-noise: expected a file name, got {args.save_noise!r}")
     if Path(args.save_noise).exists() and not args.overwrite:
@@ -557,7 +693,7 @@ def _cmd_denoise_demo(args) -> int:
     out = Path(args.output) if args.output else Path("torch_ifd_denoise_demo.png")
     if out.suffix.lower() not in (".png", ".tif", ".tiff"):
         raise CLIError(f"-o: demo output '{out}' must end in .png or .tif")
-    if out.exists() and not args.overwrite:
+    if os.path.lexists(out) and not args.overwrite:
         raise CLIError(f"output '{out}' exists; pass --overwrite to replace it")
     _prepare_folders([(out, out)], create=False)
     import torch
@@ -596,22 +732,28 @@ def _skipped_line(skipped: Dict[str, int]) -> str:
     return f"{PROG}: note: skipped {total} entr{'y' if total == 1 else 'ies'} in input folders: {reasons}"
 
 
-def _plan_denoise(args) -> Tuple[List[Tuple[Path, Path]], bool]:
-    """The ``(input, output)`` pairs of ``denoise INPUT ...`` and whether OUT is a folder, every check done.
+def _plan_denoise(args) -> Tuple[List[Tuple[Path, Path]], bool, int]:
+    """The ``(input, output)`` pairs of ``denoise INPUT ...``, whether OUT is a folder, and the number
+    of unreadable folder entries (broken links, unreadable folders: each counts as a failed file),
+    every check done.
 
-    Creates the output folders (folder mode) and prints the note about skipped folder entries.
-    Raises :class:`CLIError` before any image is processed.
+    Creates the output folders (folder mode), prints the notes about skipped folder entries and
+    one error line per unreadable entry. Raises :class:`CLIError` before any image is processed.
     """
-    inputs, skipped = _collect_inputs(args.inputs, args.recursive)
+    inputs, scan = _collect_inputs(args.inputs, args.recursive, args.output)
     folder_mode = len(inputs) > 1 or any(Path(i).is_dir() for i in args.inputs)
     if args.mask and not Path(args.mask).is_file():
         raise CLIError(f"--mask: no such mask file: '{args.mask}'")
     pairs = _plan_outputs(inputs, args.output, folder_mode, args.overwrite, protected=[args.mask] if args.mask else [])
     folder_mode = folder_mode or pairs[0][1] != Path(args.output)
     _prepare_folders(pairs, create=folder_mode)
-    if skipped:
-        print(_skipped_line(skipped), file=sys.stderr)
-    return pairs, folder_mode
+    for note in scan.notes:
+        print(f"{PROG}: note: {note}", file=sys.stderr)
+    if scan.skipped:
+        print(_skipped_line(scan.skipped), file=sys.stderr)
+    for problem in scan.problems:
+        _print_error(problem)
+    return pairs, folder_mode, len(scan.problems)
 
 
 def _denoise_pairs(pairs: List[Tuple[Path, Path]], args, mask, device, who: str = "") -> List[Path]:
@@ -674,12 +816,14 @@ def _denoise_pairs(pairs: List[Tuple[Path, Path]], args, mask, device, who: str 
     return failed
 
 
-def _summary_line(total: int, failed: int, seconds: float, where: Path) -> str:
+def _summary_line(total: int, failed: int, seconds: float, where: Path, unreadable: int = 0) -> str:
     done = total - failed
     line = f"denoised {done} of {total} image(s) in {seconds:.2f} s"
     line += f" -> {where}" if done else "; nothing was written"
     if failed and done:
         line += f"; {failed} failed (see above), nothing written for them"
+    if unreadable:
+        line += f"; {unreadable} folder entr{'y' if unreadable == 1 else 'ies'} could not be read (see above)"
     return line
 
 
@@ -709,11 +853,11 @@ def _cmd_denoise(args) -> int:
         if args.mask:
             raise CLIError("--mask needs INPUT images")
         _load_noise_profile(args)
-        _check_save_noise(args, 1)
+        _check_save_noise(args, [(Path("<demo>"), Path(args.output or "torch_ifd_denoise_demo.png"))])
         return _cmd_denoise_demo(args)
     _load_noise_profile(args)
-    pairs, folder_mode = _plan_denoise(args)
-    _check_save_noise(args, len(pairs))
+    pairs, folder_mode, unreadable = _plan_denoise(args)
+    _check_save_noise(args, pairs)
 
     import torch
 
@@ -723,8 +867,8 @@ def _cmd_denoise(args) -> int:
     failed = _denoise_pairs(pairs, args, mask, device)
     if not args.quiet:
         print(_summary_line(len(pairs), len(failed), time.perf_counter() - t0,
-                            pairs[0][1].parent if folder_mode else pairs[0][1]))
-    return EXIT_FAILED if failed else EXIT_OK
+                            pairs[0][1].parent if folder_mode else pairs[0][1], unreadable))
+    return EXIT_FAILED if failed or unreadable else EXIT_OK
 
 
 def _header_cost(path: Path) -> int:
@@ -732,8 +876,10 @@ def _header_cost(path: Path) -> int:
 
     Colour images are denoised on 3 planes, gray on 1; alpha is copied, not denoised.
     """
+    from .io import logged_by
+
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), logged_by("tifffile"):  # the read says it, once, naming the file
             warnings.simplefilter("ignore")  # e.g. Pillow's DecompressionBombWarning: read_image decides
             if path.suffix.lower() in (".tif", ".tiff"):
                 import tifffile
@@ -781,25 +927,25 @@ def _cmd_denoise_ranks(args, world) -> int:
         if args.mask:
             raise CLIError("--mask needs INPUT images")
         _load_noise_profile(args)
-        _check_save_noise(args, 1)
+        _check_save_noise(args, [(Path("<demo>"), Path(args.output or "torch_ifd_denoise_demo.png"))])
         return _cmd_denoise_demo(args)  # one image: rank 0 alone
     _set_threads(args, world)
     device = _rank_device(args.device, world)
     with distributed.process_group(world, device):
-        plan = (None, None, None, None)
+        plan = (None, None, None, None, 0)
         mask = None
         if world.rank == 0:  # one rank checks the file system, so ranks do not race each other's outputs
             try:
                 _load_noise_profile(args)
-                pairs, folder_mode = _plan_denoise(args)
-                _check_save_noise(args, len(pairs))
+                pairs, folder_mode, unreadable = _plan_denoise(args)
+                _check_save_noise(args, pairs)
                 mask = _load_mask(args.mask, args, device) if args.mask else None
-                plan = (pairs, folder_mode, [_header_cost(src) for src, _ in pairs], None)
+                plan = (pairs, folder_mode, [_header_cost(src) for src, _ in pairs], None, unreadable)
             except CLIError as e:
-                plan = (None, None, None, (str(e), e.code))
+                plan = (None, None, None, (str(e), e.code), 0)
             except (ValueError, OSError) as e:  # as main() reports them, but the other ranks must hear of it
-                plan = (None, None, None, (str(e), EXIT_FAILED))
-        pairs, folder_mode, costs, error = distributed.broadcast_object(plan)
+                plan = (None, None, None, (str(e), EXIT_FAILED), 0)
+        pairs, folder_mode, costs, error, unreadable = distributed.broadcast_object(plan)
         if error is not None:
             if world.rank == 0:
                 raise CLIError(*error)
@@ -815,14 +961,17 @@ def _cmd_denoise_ranks(args, world) -> int:
         reports = distributed.gather_objects(report)
         seconds = time.perf_counter() - t0
     if world.rank != 0:
+        # rank 0 alone carries the status: a rank exiting non-zero first would make torchrun stop
+        # rank 0 (SIGTERM) before its summary is out
         return EXIT_OK
     n_failed = sum(r[1] for r in reports)
     if not args.quiet:
-        line = _summary_line(len(pairs), n_failed, seconds, pairs[0][1].parent if folder_mode else pairs[0][1])
+        line = _summary_line(len(pairs), n_failed, seconds, pairs[0][1].parent if folder_mode else pairs[0][1],
+                             unreadable)
         shares = " + ".join(str(r[0]) for r in reports)
         busy = " + ".join(f"{r[2]:.2f}" for r in reports)
         print(f"{line} ({world.size} processes: {shares} images, busy {busy} s)")
-    return EXIT_FAILED if n_failed else EXIT_OK
+    return EXIT_FAILED if n_failed or unreadable else EXIT_OK
 
 
 # ------------------------------------------------------------------------------------------------
@@ -883,7 +1032,7 @@ def _cmd_shade(args) -> int:
     for flag, image in _normal_inputs(args):
         if out.resolve() == Path(image).resolve():
             raise CLIError(f"output '{out}' would overwrite the input {flag} '{image}'; choose another output")
-    if out.exists() and not args.overwrite:
+    if os.path.lexists(out) and not args.overwrite:
         raise CLIError(f"output '{out}' exists; pass --overwrite to replace it")
     _prepare_folders([(env_path, out)], create=False)
 
@@ -1090,21 +1239,71 @@ def _sleeping_threads() -> None:
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised in the main thread like SIGINT's ``KeyboardInterrupt``."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+#: signals that end a run as Ctrl-C does; the default action of SIGTERM and SIGHUP kills the process
+#: at once, leaving the temporary file of an image being written in the output folder
+_TERMINATING = ("SIGTERM", "SIGHUP")
+
+
+@contextmanager
+def _signals_interrupt():
+    """Turn SIGTERM and SIGHUP into :class:`Terminated` for the duration of a run, then restore them.
+
+    The exception unwinds like ``KeyboardInterrupt``: the atomic writes remove their temporary
+    files and the writing thread finishes (or cleans up) the image it holds before the exit.
+    Handlers set by an embedding program (anything but the default) are left alone.
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def raise_terminated(signum, frame):
+        raise Terminated(signum)
+
+    saved = {}
+    for name in _TERMINATING:
+        signum = getattr(signal, name, None)
+        if signum is not None and signal.getsignal(signum) == signal.SIG_DFL:
+            saved[signum] = signal.signal(signum, raise_terminated)
+    try:
+        yield
+    finally:
+        for signum, handler in saved.items():
+            signal.signal(signum, handler)
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Run the command line; returns the exit status (0 ok, 1 processing failed, 2 usage error)."""
+    """Run the command line; returns the exit status (0 ok, 1 processing failed, 2 usage error,
+    130 Ctrl-C, 128 + the signal's number for SIGTERM (143) and SIGHUP (129))."""
     _sleeping_threads()
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
-        if getattr(args, "run", None) is None:
-            parser.print_help()
-            return EXIT_USAGE
-        return args.run(args)
+        with _signals_interrupt():
+            args = parser.parse_args(argv)
+            if getattr(args, "run", None) is None:
+                parser.print_help()
+                return EXIT_USAGE
+            return args.run(args)
     except CLIError as e:
         _print_error(str(e))
         return e.code
     except SystemExit as e:  # --help / --version
         return int(e.code or 0)
+    except Terminated as e:
+        import signal
+
+        _print_error(f"terminated ({signal.Signals(e.signum).name})")
+        return 128 + e.signum
     except KeyboardInterrupt:
         _print_error("interrupted")
         return 130

@@ -36,12 +36,14 @@ over the target with :func:`os.replace`, so a crash never leaves a half-written 
 from __future__ import annotations
 
 import io as _bytes_io
+import logging
 import os
 import struct
 import tempfile
 import threading
 import warnings
 import zlib
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple, Union
@@ -144,6 +146,51 @@ def _notice(path: Path, message: str) -> None:
     warnings.warn(f"{path.name}: {message}", ImageNotice, stacklevel=3)
 
 
+_READING = threading.local()
+
+
+def path_being_read() -> Optional[Path]:
+    """The file :func:`read_image_array` is reading on this thread (None outside a read): lets a
+    warning handler name the file a decoder's own warning (Pillow's ``UserWarning``) is about."""
+    return getattr(_READING, "path", None)
+
+
+class _ThreadRecords(logging.Filter):
+    """Holds back the records this thread logs to one logger, keeping their messages."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.thread = threading.get_ident()
+        self.messages: List[str] = []
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.thread != self.thread:
+            return True
+        self.messages.append(" ".join(record.getMessage().split()))
+        return False
+
+
+@contextmanager
+def logged_by(name: str = "tifffile"):
+    """Collect (and hold back) what this thread logs to logger ``name`` in the block: yields the
+    list of messages. tifffile logs damaged tags without naming the file, one line each."""
+    logger = logging.getLogger(name)
+    records = _ThreadRecords()
+    logger.addFilter(records)
+    try:
+        yield records.messages
+    finally:
+        logger.removeFilter(records)
+
+
+def _decoder_notice(path: Path, messages: List[str]) -> None:
+    """One notice for all the lines a decoder logged about ``path``."""
+    if messages:
+        unique = list(dict.fromkeys(messages))
+        more = f" (and {len(unique) - 1} more)" if len(unique) > 1 else ""
+        _notice(path, f"the decoder reported damage it read past: {unique[0]}{more}")
+
+
 # ------------------------------------------------------------------------------------------------
 # reading
 # ------------------------------------------------------------------------------------------------
@@ -175,39 +222,74 @@ def _orient(arr: np.ndarray, orientation: int) -> np.ndarray:
 
 
 _PIL_LOCK = threading.Lock()
+#: the largest PNG ICC profile read (decompressed); Pillow's own limit, 1 MiB, refused the file
+MAX_PNG_PROFILE_BYTES = 64 * 2**20
 
 
 def _pil_open(path: Path, max_pixels: Optional[int]):
     """Open with Pillow and check the declared size; Pillow's own bomb limit is replaced by ours."""
     from PIL import Image
 
+    from PIL import PngImagePlugin
+
     with _PIL_LOCK, warnings.catch_warnings():
         warnings.simplefilter("ignore", Image.DecompressionBombWarning)
         saved, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, None
+        # a PNG's ICC profile (read here, before the pixels) may be as large as a TIFF's or a JPEG's
+        saved_chunk = PngImagePlugin.MAX_TEXT_CHUNK
+        PngImagePlugin.MAX_TEXT_CHUNK = max(saved_chunk, MAX_PNG_PROFILE_BYTES)
         try:
             im = Image.open(path)
         finally:
             Image.MAX_IMAGE_PIXELS = saved
+            PngImagePlugin.MAX_TEXT_CHUNK = saved_chunk
     try:
         _check_size(im.width, im.height, max_pixels)
     except ImageReadError:
         im.close()
         raise
+    frames = getattr(im, "n_frames", 1)
+    if frames > 1:  # an animated PNG (APNG), a multi-picture JPEG (MPO)
+        _notice(path, f"{im.format} holds {frames} frames; only the first is read")
     return im
 
 
 def _exif_of(im, path: Path) -> Tuple[Optional[bytes], int]:
-    """The EXIF bytes (orientation reset to 1 if it is not) and the orientation found."""
+    """The EXIF bytes (orientation reset to 1 if it is not) and the orientation found.
+
+    A block that does not parse (garbage after ``Exif\\0\\0``, a broken TIFF header) is dropped
+    with a notice, never copied to the output, where it would make the written file unreadable.
+    An orientation that is not an integer in 1..8 (e.g. stored as text) is ignored and reset to 1.
+    """
+    from PIL import Image
+
     raw = im.info.get("exif")
-    exif = im.getexif()
-    orientation = int(exif.get(_ORIENTATION_TAG, 1) or 1)
+    try:
+        if raw:  # the block that would be copied must parse on its own (parsed once: one warning at most)
+            exif = Image.Exif()
+            exif.load(bytes(raw))
+        else:  # no EXIF block yet: Pillow may read one after the pixels (an OSError there is the file's)
+            exif = im.getexif()
+    except (SyntaxError, ValueError, TypeError, KeyError, IndexError, struct.error) as e:
+        _notice(path, f"dropped an unreadable EXIF block ({type(e).__name__}: {' '.join(str(e).split()[:8])}); "
+                      "the output has no EXIF")
+        return None, 1
+    value = exif.get(_ORIENTATION_TAG, 1)
+    try:
+        orientation = int(value or 1)
+    except (TypeError, ValueError):
+        orientation = 0
     if orientation not in range(1, 9):
-        _notice(path, f"ignored an invalid EXIF orientation {orientation}")
-        orientation = 1
+        _notice(path, f"ignored an invalid EXIF orientation {value!r}")
+        orientation = 0
     if orientation != 1:
         exif[_ORIENTATION_TAG] = 1
-        raw = exif.tobytes()
-    return (bytes(raw) if raw else None), orientation
+        try:
+            raw = exif.tobytes()
+        except Exception as e:  # noqa: BLE001 - a tag Pillow cannot write back
+            _notice(path, f"dropped the EXIF block: it cannot be rewritten with orientation 1 ({type(e).__name__})")
+            raw = None
+    return (bytes(raw) if raw else None), max(orientation, 1)
 
 
 def _text_of(im) -> Tuple[Tuple[str, str], ...]:
@@ -318,17 +400,59 @@ def _tiff_dpi(page) -> Optional[Tuple[float, float]]:
     return (value("XResolution") * per_inch, value("YResolution") * per_inch)
 
 
+#: decoded bytes a file may cost per pixel of ``max_pixels``: a 16-bit RGBA image, the largest 8/16-bit
+#: layout, fits at the pixel limit; float TIFFs count 4 bytes a sample (float64 is converted strip by strip)
+DECODED_BYTES_PER_PIXEL = 8
+
+
+def _check_decoded_bytes(page, max_pixels: Optional[int]) -> None:
+    """Refuse a TIFF page whose decoded samples would exceed ``max_pixels * DECODED_BYTES_PER_PIXEL``
+    bytes: a pixel limit alone lets 4 float64 samples a pixel (or hundreds of extra samples) cost
+    far more than an ordinary photo, from a tiny compressed file."""
+    if max_pixels is None:
+        return
+    samples = int(page.imagewidth) * int(page.imagelength) * int(page.imagedepth) * int(page.samplesperpixel)
+    itemsize = 4 if page.dtype == np.float64 else np.dtype(page.dtype).itemsize
+    budget = max_pixels * DECODED_BYTES_PER_PIXEL
+    if samples * itemsize > budget:
+        raise ImageReadError(
+            f"decoding needs {_bytes_text(samples * itemsize)} ({page.imagewidth}x{page.imagelength} pixels x "
+            f"{page.samplesperpixel} samples x {itemsize} bytes), over the limit of {_bytes_text(budget)} "
+            f"({DECODED_BYTES_PER_PIXEL} bytes x max_pixels; raise max_pixels / --max-megapixels to read it)")
+
+
+def _bytes_text(n: int) -> str:
+    return f"{n / 2**20:,.0f} MiB" if n >= 2**20 else f"{n:,} bytes"
+
+
+def _tiff_as_float32(page) -> np.ndarray:
+    """A float64 TIFF page as ``(H, W, S)`` float32, converted one strip or tile at a time."""
+    H, W, S = int(page.imagelength), int(page.imagewidth), int(page.samplesperpixel)
+    out = np.zeros((H, W, S), dtype=np.float32)
+    for segment, (s, _, h, w, _), _ in page.segments():
+        if segment is None:  # a missing strip reads as zeros, as tifffile's own asarray fills it
+            continue
+        block = segment[0]
+        rows, cols = min(block.shape[0], H - h), min(block.shape[1], W - w)
+        out[h:h + rows, w:w + cols, s:s + block.shape[-1]] = block[:rows, :cols]
+    return out
+
+
 def _read_tiff(path: Path, max_pixels: Optional[int]):
     import tifffile
 
     with tifffile.TiffFile(str(path)) as tif:
         page = tif.pages.first
         _check_size(int(page.imagewidth), int(page.imagelength), max_pixels)
+        _check_decoded_bytes(page, max_pixels)
         if len(tif.pages) > 1:
             _notice(path, f"TIFF holds {len(tif.pages)} pages; only the first is read")
-        arr = page.asarray()
-        photometric = int(page.photometric)
         axes = page.axes
+        if page.dtype == np.float64 and int(page.imagedepth) == 1:
+            arr, axes = _tiff_as_float32(page), "YXS"  # strip by strip: no float64 copy of the image
+        else:
+            arr = page.asarray()
+        photometric = int(page.photometric)
         tags = page.tags
         icc = bytes(tags["InterColorProfile"].value) if "InterColorProfile" in tags else None
         orientation = int(tags["Orientation"].value) if "Orientation" in tags else 1
@@ -396,18 +520,23 @@ def read_image_array(path: PathLike, max_pixels: Optional[int] = DEFAULT_MAX_PIX
     fmt = _format_of(path)
     if not path.is_file():
         raise FileNotFoundError(f"no such image file: '{path}'")
+    _READING.path = path
     try:
-        if fmt == "tiff":
-            arr, meta = _read_tiff(path, max_pixels)
-        elif fmt == "png" and _png_bit_depth(path) == 16:
-            arr, meta = _read_png16(path, max_pixels)
-        else:
-            arr, meta = _read_pillow(path, max_pixels, fmt)
+        with logged_by("tifffile") as logged:
+            if fmt == "tiff":
+                arr, meta = _read_tiff(path, max_pixels)
+            elif fmt == "png" and _png_bit_depth(path) == 16:
+                arr, meta = _read_png16(path, max_pixels)
+            else:
+                arr, meta = _read_pillow(path, max_pixels, fmt)
+        _decoder_notice(path, logged)
     except ImageReadError as e:
         raise ImageReadError(f"cannot read image '{path}': {e}") from None
     except (MemoryError, Exception) as e:  # noqa: B014 - decoders raise many types (OSError, png.Error, ...)
         # one message for every decoder failure, naming the file, so a batch can go on with the next
         raise ImageReadError(f"cannot read image '{path}': {type(e).__name__}: {e}") from None
+    finally:
+        _READING.path = None
     arr = np.asarray(arr)
     if arr.ndim == 2:
         arr = arr[..., None]
@@ -519,9 +648,20 @@ def _metadata_for(fmt: str, bit_depth: int, info: Optional[ImageInfo], path: Pat
     if fmt == "tiff" and info.exif:
         dropped.append("EXIF")
         meta["exif"] = None
+    if meta["exif"] and not _exif_parses(meta["exif"]):
+        _notice(path, "the EXIF block of info does not parse and was not written (it would make the file unreadable)")
+        meta["exif"] = None
     if dropped:
         _notice(path, f"{' and '.join(dropped)} cannot be stored in {fmt.upper()} and were not written")
     return {k: v for k, v in meta.items() if v}
+
+
+def _exif_parses(raw: bytes) -> bool:
+    """Whether an EXIF block starts as one must (a TIFF header after the optional ``Exif\\0\\0``):
+    readers refuse a file whose block does not. A header check, silent and thread-safe, where a
+    full parse would warn about each damaged tag again."""
+    head = bytes(raw[6:14]) if bytes(raw[:6]) == b"Exif\x00\x00" else bytes(raw[:8])
+    return len(head) == 8 and head[:4] in (b"II*\x00", b"MM\x00*")
 
 
 def _png_chunks(meta: Dict[str, object]) -> List[Tuple[bytes, bytes]]:
@@ -584,15 +724,37 @@ def _umask() -> int:
     return mask
 
 
+@contextmanager
+def signals_held():
+    """Hold back SIGINT, SIGTERM and SIGHUP (POSIX) while the block runs; they arrive right after it.
+
+    Python runs signal handlers between bytecodes of the main thread, so the ``KeyboardInterrupt``
+    of Ctrl-C (or the command line's SIGTERM/SIGHUP handler) could come between creating a
+    temporary file and remembering its name, where no clean-up can find it.
+    """
+    import signal
+
+    block = getattr(signal, "pthread_sigmask", None)
+    if block is None or threading.current_thread() is not threading.main_thread():
+        yield  # other threads never run Python signal handlers
+        return
+    held = {getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n)}
+    previous = block(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        block(signal.SIG_SETMASK, previous)
+
+
 def _temp_prefix(path: Path) -> str:
     """A hidden temporary name beside ``path`` that stays within the file system's name limit."""
     try:
         name_max = os.pathconf(path.parent, "PC_NAME_MAX")
     except (OSError, ValueError, AttributeError):
         name_max = 255
-    room = name_max - len(path.suffix.encode()) - 8 - 2  # mkstemp adds 8 random characters, we add 2 dots
+    room = name_max - len(os.fsencode(path.suffix)) - 8 - 2  # mkstemp adds 8 random characters, we add 2 dots
     stem = path.stem
-    while len(stem.encode()) > room:
+    while len(os.fsencode(stem)) > room:  # the bytes the file system stores (any name, even not UTF-8)
         stem = stem[:-1]
     return f".{stem}."
 
@@ -700,24 +862,25 @@ def _write_file(path: Path, fmt: str, arr: np.ndarray, bit_depth: int, overwrite
         raise ValueError("JPEG cannot store an alpha channel; write a .png or .tif instead, or drop the alpha")
     if not path.parent.is_dir():
         raise FileNotFoundError(f"output folder does not exist: '{path.parent}'")
-    if not overwrite and path.exists():
+    if not overwrite and os.path.lexists(path):  # a dangling symbolic link is an existing output too
         raise FileExistsError(f"output exists: '{path}' (pass overwrite=True to replace it)")
     meta = _metadata_for(fmt, bit_depth, info, path)
+    tmp = None
     try:
-        fd, tmp_name = tempfile.mkstemp(prefix=_temp_prefix(path), suffix=path.suffix, dir=path.parent)
-    except OSError as e:
-        raise OSError(f"cannot write '{path}': {e.strerror or e}") from None
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
+        with signals_held():  # the temporary file exists only once its name is known to the clean-up
+            fd, tmp_name = tempfile.mkstemp(prefix=_temp_prefix(path), suffix=path.suffix, dir=path.parent)
+            tmp = Path(tmp_name)
+        os.close(fd)
         _write_array(tmp, arr, fmt, bit_depth, quality, meta)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files; give the usual permissions
         os.replace(tmp, path)
     except OSError as e:
-        tmp.unlink(missing_ok=True)
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
         raise OSError(f"cannot write '{path}': {e.strerror or e}") from None
-    except BaseException:
-        tmp.unlink(missing_ok=True)
+    except BaseException:  # KeyboardInterrupt, the command line's SIGTERM/SIGHUP, a codec's error
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
         raise
     return path
 

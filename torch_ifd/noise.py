@@ -306,8 +306,21 @@ class NoiseModel:
                 "psd": self.psd.tolist()}
 
     def save(self, path: Union[str, os.PathLike]) -> None:
-        """Write the model as JSON (readable with :meth:`load`; ``torch-ifd denoise --noise-profile``)."""
-        Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        """Write the model as JSON (readable with :meth:`load`; ``torch-ifd denoise --noise-profile``).
+
+        Written to a temporary file beside ``path`` and renamed over it, so ``path`` never holds a
+        partial profile."""
+        import tempfile
+
+        path = Path(path)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(json.dumps(self.to_dict(), indent=1) + "\n")
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
 
     @classmethod
     def load(cls, path: Union[str, os.PathLike], channels: Optional[int] = None) -> "NoiseModel":

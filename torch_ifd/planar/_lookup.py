@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from .._backends import check_backend, is_compiling, tile_order, to_numpy, use_numba
-from .._checks import check_scalar_or_map, check_tensor
+from .._checks import check_finite, check_scalar_or_map, check_tensor
 from .._tiling import chunks
 from ._lookup_numba import gather_image, gather_points, shift_accumulate
 from .moments import sampled_gaussian_variance
@@ -179,7 +179,7 @@ def _variances(pre: PrefilteredStack, terms: FilterTerms) -> Optional[Tuple[torc
     return slice_var, term_var
 
 
-def _check_weights(weights, decomposition_weights: torch.Tensor) -> torch.Tensor:
+def check_weights(weights, decomposition_weights: torch.Tensor) -> torch.Tensor:
     """Validate a ``weights=`` override against the decomposition's own (same shape, floating)."""
     check_tensor(weights, "weights")
     if not weights.is_floating_point():
@@ -189,6 +189,7 @@ def _check_weights(weights, decomposition_weights: torch.Tensor) -> torch.Tensor
             f"weights must have the shape of decomposition.weights {tuple(decomposition_weights.shape)} "
             f"(one weight per term, per family member), got shape {tuple(weights.shape)}"
         )
+    check_finite(weights, "weights")
     return weights
 
 
@@ -197,7 +198,7 @@ def lookup_terms(pre: PrefilteredStack, decomposition, weights=None, quadratic: 
     terms = FilterTerms.of(decomposition)
     w_all = terms.weights
     if weights is not None:
-        w_all = _check_weights(weights, decomposition.weights)
+        w_all = check_weights(weights, decomposition.weights)
         w_all = w_all.reshape(1, -1) if w_all.dim() == 1 else w_all
     dev = pre.stack.device
     term_z = pre.level_offsets.to(dev)[terms.levels.to(dev)]

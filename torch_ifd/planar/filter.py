@@ -59,12 +59,13 @@ import torch
 from torch import nn
 
 from .._backends import check_backend, is_compiling, needs_autograd, use_numba
-from .._checks import check_image, check_int, check_scalar_or_map, check_tensor, shares_memory
+from .._checks import (check_filter_scale, check_finite, check_image, check_int, check_scalar_or_map, check_tensor,
+                       shares_memory)
 from .._state import StatefulModule, apply_to_container
 from .._tiling import map_tiles
 # (DEFAULT_CHUNK_BYTES, DEFAULT_MAX_MEMORY, MAX_PER_OCTAVE, variance_taps and check_interpolation lived here
 # before the split and stay importable from this module)
-from ._lookup import (DEFAULT_CHUNK_BYTES, LookupTerms, Transform, check_param, lookup, lookup_terms,  # noqa: F401
+from ._lookup import (DEFAULT_CHUNK_BYTES, LookupTerms, Transform, check_param, check_weights, lookup, lookup_terms,  # noqa: F401
                       reduced_angle, shift_filter, shift_taps, variance_taps)
 from ._plan import DEFAULT_MAX_MEMORY, LOOKUP_BAND_PIXELS, tile_plan  # noqa: F401
 from .decomposition import INTERPOLATIONS, check_interpolation  # noqa: F401
@@ -167,6 +168,7 @@ def _check_points(points, B: int, device) -> torch.Tensor:
         raise ValueError(f"points must have shape ({B}, P, 2) holding (x, y) pixels, got {tuple(points.shape)}")
     if points.device != device:
         raise ValueError(f"points is on device {points.device} but the prefiltered image is on {device}")
+    check_finite(points, "points")
     return points
 
 
@@ -319,6 +321,9 @@ def ifd_filter2d(
     max_memory = DEFAULT_MAX_MEMORY if max_memory is None else check_int(max_memory, "max_memory", minimum=1)
     in_place = out is not None and _check_out(out, image, angle=angle, scale=scale, param=param, weights=weights)
     scale_v = check_scalar_or_map(scale, "scale", _like(image, scale), positive=True)  # its range picks the slices
+    check_filter_scale(scale_v, "scale")
+    if weights is not None:  # before the prefiltering, not in the lookups after it
+        check_weights(weights, decomposition.weights)
     options = dict(weights=weights, backend=backend, max_chunk_bytes=max_chunk_bytes, quadratic=quadratic)
     if isinstance(scale_v, torch.Tensor) and scale_v.shape[0] > 1 and not is_compiling():
         lo, hi = scale_v.detach().amin((1, 2, 3)), scale_v.detach().amax((1, 2, 3))

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from .._backends import is_compiling
-from .._checks import check_image, check_int, check_real
+from .._checks import check_filter_scale, check_image, check_int, check_real
 from .._state import DropsCachesOnPickle, cache_field, without_caches
 from .decomposition import Decomposition2d
 from .prefilter import gaussian_stack, scale_space_sigmas
@@ -225,6 +225,7 @@ def prefilter_stack(
     level_sigmas = FilterTerms.of(decomposition).level_sigmas
     per_octave = check_int(per_octave, "per_octave", minimum=1, maximum=MAX_PER_OCTAVE)
     kmin, kmax = _check_scale_range(scale_range)
+    check_filter_scale(kmax, "scale_range")
     sigmas, offsets, scale_ref = stack_sigmas(level_sigmas, kmin, kmax, per_octave)
     return PrefilteredStack(gaussian_stack(image, sigmas), sigmas, offsets, float(per_octave), scale_ref, kmin, kmax,
                             output_dtype=out_dtype)
