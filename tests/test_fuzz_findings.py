@@ -916,6 +916,7 @@ def test_nan_weights_nan_points_and_huge_scales_are_named_before_any_work(gauss_
     "INDICES element is out of DATA bounds" after seconds of work. Each is now a ValueError naming
     the argument, before any blur (gaussian_stack is replaced by a trap)."""
     import torch_ifd.planar.filter as planar_filter
+    import torch_ifd.planar.stack as planar_stack
 
     x = _rand(1, 1, 16, 16)
     layer = ifd.IFDFilter2d(gauss_dec)
@@ -925,7 +926,7 @@ def test_nan_weights_nan_points_and_huge_scales_are_named_before_any_work(gauss_
     def no_work(*args, **kwargs):
         raise AssertionError("work started")
 
-    monkeypatch.setattr(planar_filter, "gaussian_stack", no_work)
+    monkeypatch.setattr(planar_stack, "gaussian_stack", no_work)  # the blur every prefiltering runs
     bad = gauss_dec.weights.clone()
     bad.view(-1)[0] = float("nan")
     with pytest.raises(ValueError, match="^weights must be finite"):
