@@ -29,11 +29,7 @@ KERNEL_FILES = {
 }
 
 # owned elsewhere, to be fixed: (importing module, imported module, private name)
-PRIVATE_IMPORTS_ALLOWED = {
-    ("cli.py", "denoising", "_integer_top"),
-    ("cli.py", "denoising", "_store"),
-    ("cli.py", "io", "_BIT_DEPTHS"),
-}
+PRIVATE_IMPORTS_ALLOWED: set = set()
 
 # owned elsewhere, to be fixed: modules over MAX_MODULE_LINES
 LONG_MODULES_ALLOWED = {"cli.py", "io.py", "noise.py"}

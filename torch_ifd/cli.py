@@ -636,8 +636,9 @@ def _denoise_array(src: Path, dst: Path, arr, info, args, mask, device):
     import numpy as np
     import torch
 
-    from .denoising import _integer_top, _store, denoise
-    from .io import _BIT_DEPTHS
+    from .denoising import denoise, store_result
+    from .io import SAMPLE_TYPES
+    from .noise import integer_full_scale
 
     if mask is not None and tuple(mask.shape[-2:]) != tuple(arr.shape[:2]):
         raise ValueError(
@@ -647,9 +648,9 @@ def _denoise_array(src: Path, dst: Path, arr, info, args, mask, device):
     colour = 3 if info.channels >= 3 else 1
     if not arr.flags.writeable:  # torch.from_numpy warns on read-only arrays
         arr = arr.copy()
-    out = np.empty(arr.shape, dtype=_BIT_DEPTHS[bits])
+    out = np.empty(arr.shape, dtype=SAMPLE_TYPES[bits])
     samples, out_t = torch.from_numpy(arr), torch.from_numpy(out)
-    in_top, out_top = _integer_top(samples, "image"), _integer_top(out_t, "out")  # None: float samples
+    in_top, out_top = integer_full_scale(samples, "image"), integer_full_scale(out_t, "out")  # None: float samples
 
     def as_float(t):
         return t.to(torch.float32) if in_top is None else t.to(torch.float32) / in_top
@@ -658,7 +659,7 @@ def _denoise_array(src: Path, dst: Path, arr, info, args, mask, device):
         if bits == info.bit_depth:
             out[..., -1] = arr[..., -1]
         else:
-            _store(out_t, (..., -1), as_float(samples[..., -1]), out_top)
+            store_result(out_t, (..., -1), as_float(samples[..., -1]), out_top)
     image = samples[..., :colour].permute(2, 0, 1)[None].to(device)
     target = out_t[..., :colour].permute(2, 0, 1)[None]
     result = target if device.type == "cpu" else torch.empty(target.shape, dtype=target.dtype, device=device)
@@ -666,7 +667,7 @@ def _denoise_array(src: Path, dst: Path, arr, info, args, mask, device):
         if mask is None:
             denoise(image, strength=args.strength, out=result, **_noise_arguments(image, args, str(src)))
         else:
-            _store(result, (...,), _smooth(as_float(image), args, mask=mask, src=str(src)), out_top)
+            store_result(result, (...,), _smooth(as_float(image), args, mask=mask, src=str(src)), out_top)
     if result is not target:
         target.copy_(result)
     return out

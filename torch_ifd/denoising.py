@@ -414,7 +414,3 @@ class Denoiser(nn.Module):
         noise = self.noise if isinstance(self.noise, str) else "NoiseModel"
         return f"sigma={self.sigma}, strength={self.strength}, tile_size={self.tile_size}, noise={noise}, pilot={self.pilot}"
 
-
-# the names the command line used before they were public (kept for it until it moves to the new ones)
-_integer_top = integer_full_scale
-_store = store_result

@@ -73,7 +73,8 @@ PathLike = Union[str, os.PathLike]
 SUPPORTED_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 #: largest image (width x height) that :func:`read_image` decodes unless told otherwise
 DEFAULT_MAX_PIXELS = 2**28
-_BIT_DEPTHS = {8: np.uint8, 16: np.uint16, 32: np.float32}
+#: the numpy sample type of each bit depth a file may hold
+SAMPLE_TYPES = {8: np.uint8, 16: np.uint16, 32: np.float32}
 _EXT_FORMAT = {".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg", ".tif": "tiff", ".tiff": "tiff"}
 _ORIENTATION_TAG = 0x0112
 
@@ -628,7 +629,7 @@ def _to_array(image: torch.Tensor, bit_depth: int) -> np.ndarray:
     if bit_depth == 32:
         return src.to(torch.float32).permute(1, 2, 0).contiguous().numpy()
     top = 2**bit_depth - 1
-    out = np.empty((H, W, C), dtype=_BIT_DEPTHS[bit_depth])
+    out = np.empty((H, W, C), dtype=SAMPLE_TYPES[bit_depth])
     rows = max(1, 2**22 // max(1, W * C))  # quantise in blocks of rows: bounded float64 temporaries
     for r in range(0, H, rows):
         block = src[:, r : r + rows].to(torch.float64).permute(1, 2, 0).numpy()
@@ -847,7 +848,7 @@ def write_image_array(
 
 
 def _check_bit_depth(fmt: str, bit_depth: int) -> None:
-    if bit_depth not in _BIT_DEPTHS:
+    if bit_depth not in SAMPLE_TYPES:
         raise ValueError(f"bit_depth must be 8, 16 or 32, got {bit_depth!r}")
     if fmt == "jpeg" and bit_depth != 8:
         raise ValueError(f"JPEG stores 8-bit images only, got bit_depth={bit_depth}; write a .png or .tif instead")
