@@ -992,12 +992,34 @@ def test_numba_threads_neither_change_the_result_nor_torchs_threads(tmp_path):
     assert np.array_equal(one, two), (int((one != two).sum()), float(np.abs(one - two).max()))
 
 
-def test_torch_thread_count_changes_the_result_by_a_few_ulp_at_most(tmp_path):
-    """Finding 21, the bound: torch's float32 bilinear upsampling (F.interpolate, denoising._double)
-    rounds differently on 1 and 2 threads, by one ulp on RGB planes; after the coarse-to-fine sums
-    the result moves by at most a few ulp (measured 3.6e-7 on values about 1). Gray images are not
-    affected. The bound is what is tested; a thread-independent upsampling would make it 0."""
+def test_torch_thread_count_does_not_change_the_result(tmp_path):
+    """Finding 21, the torch side: denoising._double's bilinear F.interpolate rounded differently on
+    1 and 2 torch threads in float32 (one ulp on RGB planes, 180,578 of 294,912 values of a 256x384
+    RGB result moved, by up to 3.6e-7). It is now written with elementwise operations
+    (torch_ifd._units.bilinear_double): 1 and 2 threads give the same bits, RGB and gray."""
     one, _ = _denoise_in_a_process(tmp_path, 1, 1)
     two, _ = _denoise_in_a_process(tmp_path, 1, 2)
-    assert float(np.abs(one - two).max()) <= 8 * np.finfo(np.float32).eps
-    assert np.array_equal(one[:, 3:], two[:, 3:])  # gray: bit for bit
+    assert np.array_equal(one, two), (int((one != two).sum()), float(np.abs(one - two).max()))
+
+
+def test_bilinear_double_is_the_bilinear_upsampling_on_any_thread_count():
+    """The oracle: F.interpolate in float64 (align_corners=False, scale 2), cropped."""
+    import torch.nn.functional as F
+
+    from torch_ifd._units import bilinear_double
+
+    g = torch.Generator().manual_seed(1)
+    saved = torch.get_num_threads()
+    try:
+        for shape in [(1, 3, 64, 96), (2, 1, 7, 5), (1, 2, 1, 1)]:
+            x = torch.rand(*shape, generator=g)
+            H, W = 2 * shape[2] - 1, 2 * shape[3]
+            ref = F.interpolate(x.double(), scale_factor=2, mode="bilinear", align_corners=False)[..., :H, :W]
+            torch.set_num_threads(1)
+            a = bilinear_double(x, H, W)
+            torch.set_num_threads(2)
+            assert torch.equal(a, bilinear_double(x, H, W))
+            assert float((a.double() - ref).abs().max()) <= 2 * torch.finfo(torch.float32).eps
+            assert torch.allclose(bilinear_double(x.double(), H, W), ref, rtol=0, atol=1e-15)
+    finally:
+        torch.set_num_threads(saved)

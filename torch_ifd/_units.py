@@ -26,7 +26,7 @@ import torch
 from ._checks import check_writable_out
 
 __all__ = ["ROBUST_QUANTILE", "UNIT_BAND", "SCALE_SAMPLES", "robust_scale", "unit_exponents", "times_power_of_two",
-           "UnitDenoise", "unit_denoise_call"]
+           "UnitDenoise", "unit_denoise_call", "bilinear_double"]
 
 #: the quantile of :math:`|x|` taken as an image's scale: a few hot pixels do not set it
 ROBUST_QUANTILE = 0.99
@@ -138,7 +138,7 @@ def unit_denoise_call(image, sigma, noise, out) -> Optional[UnitDenoise]:
     ``out`` is checked first (not an expanded view, no ``requires_grad``): those errors come before
     any work. Anything else that is invalid is left to the denoiser's own checks (None).
     """
-    if out is not None:
+    if isinstance(out, torch.Tensor):  # anything else: the denoiser's own check names it
         check_writable_out(out, "out")
     if not isinstance(image, torch.Tensor) or not image.is_floating_point() or image.dim() != 4 or image.numel() == 0:
         return None
@@ -153,3 +153,23 @@ def unit_denoise_call(image, sigma, noise, out) -> Optional[UnitDenoise]:
     work = image if image.dtype in _COMPUTE_DTYPES else image.to(torch.float32)
     return UnitDenoise(image=times_power_of_two(work, exponents), sigma=_scaled_sigma(sigma, exponents),
                        noise=_scaled_noise(noise, exponents), exponents=exponents, dtype=image.dtype, out=out)
+
+
+def bilinear_double(x: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """Bilinear upsampling of ``(B, C, h, w)`` by 2 (``align_corners=False``, edges replicated),
+    cropped to ``H x W``: what ``F.interpolate(x, scale_factor=2, mode="bilinear")`` computes, with
+    elementwise operations only, so the result has the same bits on any number of threads.
+
+    At scale 2 every output sample is ``3/4`` of its nearest input sample plus ``1/4`` of the next
+    one away from it, separably. (torch's float32 bilinear kernel rounds differently on 1 and 2
+    threads, by one ulp: measured on RGB planes, and it made the denoiser's result depend on the
+    thread count.)
+    """
+    def along(t: torch.Tensor, dim: int) -> torch.Tensor:
+        n = t.shape[dim]
+        before = torch.cat([t.narrow(dim, 0, 1), t.narrow(dim, 0, n - 1)], dim)
+        after = torch.cat([t.narrow(dim, 1, n - 1), t.narrow(dim, n - 1, 1)], dim)
+        even, odd = 0.75 * t + 0.25 * before, 0.75 * t + 0.25 * after
+        return torch.stack([even, odd], dim + 1).flatten(dim, dim + 1)
+
+    return along(along(x, 3), 2)[..., :H, :W]

@@ -165,8 +165,10 @@ def _half(x: torch.Tensor) -> torch.Tensor:
 
 
 def _double(x: torch.Tensor, H: int, W: int) -> torch.Tensor:
-    """Bilinear upsampling by 2, cropped to ``H x W``."""
-    return F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)[..., :H, :W]
+    """Bilinear upsampling by 2, cropped to ``H x W`` (the same bits on any number of threads)."""
+    from ._units import bilinear_double
+
+    return bilinear_double(x, H, W)
 
 
 def _multiscale(x: torch.Tensor, pyramid: Sequence[Sequence[NoiseModel]], strength: float) -> torch.Tensor:
