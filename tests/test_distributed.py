@@ -301,8 +301,9 @@ def test_modules_train_under_ddp_like_one_process_on_both_shares(tmp_path):
 def test_torchrun_outcome_is_what_the_docs_say(tmp_path):
     """Issue 21, finding 19: under torchrun a failed file or a usage error ends in torchrun's own
     ChildFailedError report and exit status 1 (torchrun's, not the workers'). The workers' part, as
-    docs/distributed.rst describes it: one error line, rank 0's summary, rank 0 exiting 1 for a
-    failed file (the other rank 0, after rank 0 has its report), every rank exiting 2 for a usage error."""
+    docs/distributed.rst describes it: one error line, rank 0's summary, and rank 0 alone carrying
+    the status (1 for a failed file, 2 for a usage error; the other rank exits 0), so that no rank is
+    stopped by torchrun before it is done."""
     import re
 
     folder = tmp_path / "in"
@@ -316,6 +317,6 @@ def test_torchrun_outcome_is_what_the_docs_say(tmp_path):
     assert len(errors) == 1 and "bad.png" in errors[0], res.stderr
     assert "denoised 1 of 2 image(s)" in res.stdout, res.stdout
     res = _torchrun("denoise", folder, "-o", tmp_path / "out", "--noise", "0.05")  # out/a.png exists now
-    assert sorted(re.findall(r"^\s*exitcode\s*:\s*(-?\d+)", res.stderr, re.M)) == ["2", "2"], res.stderr
+    assert re.findall(r"^\s*exitcode\s*:\s*(-?\d+)", res.stderr, re.M) == ["2"], res.stderr
     errors = [line for line in res.stderr.splitlines() if line.startswith("torch-ifd: error:")]
     assert len(errors) == 1 and "exists; pass --overwrite" in errors[0], res.stderr

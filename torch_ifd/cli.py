@@ -860,10 +860,10 @@ def _cmd_denoise_ranks(args, world) -> int:
             except (ValueError, OSError) as e:  # as main() reports them, but the other ranks must hear of it
                 plan = (None, None, None, (str(e), EXIT_FAILED), 0)
         pairs, folder_mode, costs, error, unreadable = distributed.broadcast_object(plan)
-        if error is not None:
+        if error is not None:  # rank 0 alone carries the status (see below), so it is never cut short
             if world.rank == 0:
                 raise CLIError(*error)
-            return error[1]
+            return EXIT_OK
         if args.mask and world.rank != 0:
             mask = _load_mask(args.mask, args, device)
         t0 = time.perf_counter()
@@ -874,7 +874,7 @@ def _cmd_denoise_ranks(args, world) -> int:
         seconds = time.perf_counter() - t0
     if world.rank != 0:
         # rank 0 alone carries the status: a rank exiting non-zero first would make torchrun stop
-        # rank 0 (SIGTERM) before its summary is out
+        # the others (SIGTERM), rank 0 perhaps before its summary is out
         return EXIT_OK
     n_failed = sum(r[1] for r in reports)
     if not args.quiet:
