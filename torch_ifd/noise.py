@@ -348,16 +348,25 @@ def spectrum_autocovariance(psd: torch.Tensor) -> torch.Tensor:
     r"""``(15, 15)`` stationary autocovariance :math:`r(d_y, d_x)`, lags -7..7, of noise whose 8×8 DCT
     coefficients have variances ``psd`` ``(8, 8)`` (and are uncorrelated): the patch covariance
     :math:`K^\top \operatorname{diag}(\mathrm{psd}) K`, averaged over the pixel pairs of each lag."""
+    K, lag, count = _lag_geometry()
+    S = (K.T * psd.reshape(1, -1).to(torch.float64)) @ K
+    total = torch.zeros((2 * BLOCK - 1) ** 2, dtype=torch.float64).index_add_(0, lag, S.flatten())
+    return (total / count).view(2 * BLOCK - 1, 2 * BLOCK - 1)
+
+
+@lru_cache(maxsize=1)
+def _lag_geometry():
+    """The 2D DCT matrix ``(64, 64)``, the lag index (flattened 15×15) of every pixel pair of an 8×8
+    patch, and the number of pairs of each lag (computed once: the spectra of a denoise call reuse them)."""
     from .shrinkage import dct_matrix
 
     d = dct_matrix(BLOCK)
-    K = torch.kron(d, d)
-    S = K.T @ torch.diag(psd.reshape(-1).to(torch.float64)) @ K
     i = torch.arange(BLOCK * BLOCK)
-    lag = ((i // BLOCK)[None] - (i // BLOCK)[:, None] + BLOCK - 1) * (2 * BLOCK - 1) + (i % BLOCK)[None] - (i % BLOCK)[:, None] + BLOCK - 1
-    total = torch.zeros((2 * BLOCK - 1) ** 2, dtype=torch.float64).index_add_(0, lag.flatten(), S.flatten())
-    count = torch.zeros((2 * BLOCK - 1) ** 2, dtype=torch.float64).index_add_(0, lag.flatten(), torch.ones(S.numel(), dtype=torch.float64))
-    return (total / count).view(2 * BLOCK - 1, 2 * BLOCK - 1)
+    lag = (((i // BLOCK)[None] - (i // BLOCK)[:, None] + BLOCK - 1) * (2 * BLOCK - 1)
+           + (i % BLOCK)[None] - (i % BLOCK)[:, None] + BLOCK - 1).flatten()
+    count = torch.zeros((2 * BLOCK - 1) ** 2, dtype=torch.float64).index_add_(
+        0, lag, torch.ones(lag.numel(), dtype=torch.float64))
+    return torch.kron(d, d), lag, count
 
 
 @lru_cache(maxsize=1)
@@ -372,22 +381,27 @@ def _box_average_matrix() -> torch.Tensor:
     return A
 
 
-def _box_downsampled_spectrum(psd: torch.Tensor) -> Tuple[torch.Tensor, float]:
-    """(relative spectrum (8, 8), level ratio) of noise of spectrum ``psd`` averaged over 2×2 blocks."""
-    from .shrinkage import dct_matrix
-
-    r = spectrum_autocovariance(psd)
+@lru_cache(maxsize=1)
+def _fine_lag_index() -> Tuple[torch.Tensor, torch.Tensor]:
+    """For the pixel pairs of a 16×16 patch: the flattened 15×15 lag index, and whether the lag is
+    within ±7 (beyond, the autocovariance of 8×8-patch noise is taken as 0)."""
     n = 2 * BLOCK
     i = torch.arange(n * n)
     dy = (i // n)[None] - (i // n)[:, None]
     dx = (i % n)[None] - (i % n)[:, None]
     near = (dy.abs() < BLOCK) & (dx.abs() < BLOCK)
-    fine = torch.where(near, r[(dy + BLOCK - 1).clamp(0, n - 2), (dx + BLOCK - 1).clamp(0, n - 2)],
-                       torch.zeros((), dtype=torch.float64))
+    index = (dy + BLOCK - 1).clamp(0, n - 2) * (2 * BLOCK - 1) + (dx + BLOCK - 1).clamp(0, n - 2)
+    return index, near
+
+
+def _box_downsampled_spectrum(psd: torch.Tensor) -> Tuple[torch.Tensor, float]:
+    """(relative spectrum (8, 8), level ratio) of noise of spectrum ``psd`` averaged over 2×2 blocks."""
+    r = spectrum_autocovariance(psd).flatten()
+    index, near = _fine_lag_index()
+    fine = torch.where(near, r[index], torch.zeros((), dtype=torch.float64))
     A = _box_average_matrix()
-    d = dct_matrix(BLOCK)
-    K = torch.kron(d, d)
-    coarse = torch.diagonal(K @ (A @ fine @ A.T) @ K.T).clamp_min(0.0)
+    K = _lag_geometry()[0]
+    coarse = ((K @ (A @ fine @ A.T)) * K).sum(dim=1).clamp_min(0.0)  # the diagonal of K C K^T
     ratio = float(coarse.mean())
     return (coarse / ratio).view(BLOCK, BLOCK), ratio
 
