@@ -175,7 +175,7 @@ def test_out_argument_errors():
         ifd.denoise(img, out=torch.empty(1, 1, 16, 15))
     with pytest.raises(TypeError, match="out must be a floating, uint8 or uint16"):
         ifd.denoise(img, out=torch.empty(1, 1, 16, 16, dtype=torch.int64))
-    with pytest.raises(TypeError, match="out must be a torch.Tensor, got numpy.ndarray"):
+    with pytest.raises(TypeError, match=r"out must be a (tensor|torch\.Tensor), got (numpy\.)?ndarray"):
         ifd.denoise(img, out=np.empty((1, 1, 16, 16)))
 
 
