@@ -456,7 +456,7 @@ NLM_FINE = 0.25
 CV_H = (3, 6, 9, 12, 15, 18, 21, 24)                   # h = hColor
 CV_FINE = (1, 2)
 CV_START = {"low": 6, "mid": 9, "high": 15}            # where the climb on CV_H starts
-BM3D_ROUNDS = ((1.5,), (1.0, 2.0))                      # sigma / true residual std; then outwards by 0.5 while it gains
+BM3D_ROUNDS = ((1.5,), (2.0,), (1.0,))                 # sigma / true residual std; then outwards by 0.5 while it gains
 
 
 def camera_image(name):
@@ -566,7 +566,7 @@ def search(cache, c, peer, fn, coarse, fine, lo, hi, start):
 
 
 def search_bm3d(cache, c, rounds=None):
-    """BM3D's best multiple of the true residual std: 1.5, then 1.0 and 2.0, then outwards while it gains."""
+    """BM3D's best multiple of the true residual std: 1.5, then 2.0, then 1.0, then outwards while it gains."""
     known = {}
     rounds = BM3D_ROUNDS if rounds is None else rounds
     for r in rounds:
