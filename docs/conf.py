@@ -25,7 +25,9 @@ extensions = [
 ]
 autosummary_generate = True
 autosummary_imported_members = False
-autodoc_default_options = {"members": True, "undoc-members": False}
+# a package re-exports its submodules' names in __all__: each object is documented once, on the page of the
+# module that defines it
+autodoc_default_options = {"members": True, "undoc-members": False, "ignore-module-all": True}
 autodoc_typehints = "none"  # numpydoc sections carry the types
 numpydoc_show_class_members = False
 numpydoc_class_members_toctree = False
