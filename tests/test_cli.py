@@ -334,7 +334,7 @@ def test_trailing_slash_makes_a_folder_for_one_input(tmp_path, capsys):
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs a /proc file system (Linux)")
 def test_unwritable_output_is_refused_before_any_work(tmp_path, capsys, monkeypatch):
-    import torch_ifd.cli as cli
+    import torch_ifd.cli.denoise as cli
 
     def never(*a, **k):
         raise AssertionError("an image was processed")
@@ -410,7 +410,7 @@ def test_mask_is_protected_as_an_input(tmp_path, capsys):
     ],
 )
 def test_out_of_range_values_are_status_2_before_any_work(tmp_path, capsys, monkeypatch, argv, needles):
-    import torch_ifd.cli as cli
+    import torch_ifd.cli.denoise as cli
 
     def never(*a, **k):
         raise AssertionError("work started")
@@ -505,7 +505,7 @@ def test_openmp_threads_sleep_unless_the_user_chose(preset):
     env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
     if preset:
         env["OMP_WAIT_POLICY"] = preset
-    code = ("import os, sys; from torch_ifd.cli import _sleeping_threads; _sleeping_threads(); "
+    code = ("import os, sys; from torch_ifd.cli.app import _sleeping_threads; _sleeping_threads(); "
             "print(os.environ.get('OMP_WAIT_POLICY'), 'torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout.split()
     assert out == [preset or "PASSIVE", "False"]
@@ -515,7 +515,8 @@ def test_batch_overlapping_reads_and_writes_gives_each_image_its_own_result(tmp_
     # oracle: the Python function on each image alone, rounded as write_image rounds; the batch reads
     # ahead and writes behind in threads, and a write that fails (a full disk, say) stops nothing
     import torch_ifd
-    from torch_ifd import cli, io
+    from torch_ifd import io
+    from torch_ifd.cli import denoise as cli
 
     real_write = io.write_image_array
 

@@ -71,12 +71,12 @@ def test_atomic_write_leaves_no_temp_and_keeps_old_file_on_failure(tmp_path, mon
     target = tmp_path / "out.png"
     write_image(target, _rand(3))
     before = target.read_bytes()
-    import torch_ifd.io as tio
+    import torch_ifd._image_write as image_write
 
     def boom(*a, **k):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(tio, "_write_array", boom)
+    monkeypatch.setattr(image_write, "_write_array", boom)
     with pytest.raises(RuntimeError, match="disk full"):
         write_image(target, _rand(3, seed=9))
     assert target.read_bytes() == before
@@ -228,9 +228,7 @@ def test_corpus_broken_files_are_errors_naming_the_file(corpus):
 
 def test_max_pixels_limit_is_documented_and_adjustable(corpus):
     folder, _ = corpus
-    from torch_ifd.cli import DEFAULT_MAX_PIXELS as CLI_DEFAULT
-
-    assert DEFAULT_MAX_PIXELS == CLI_DEFAULT == 2**28
+    assert DEFAULT_MAX_PIXELS == 2**28
     with pytest.raises(ImageReadError, match=r"28x20 = 560 pixels, over the limit of 559"):
         read_image(folder / "icc_text.png", max_pixels=559)
     with pytest.raises(ImageReadError, match="over the limit of 100"):

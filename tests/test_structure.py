@@ -32,13 +32,10 @@ KERNEL_FILES = {
 PRIVATE_IMPORTS_ALLOWED: set = set()
 
 # owned elsewhere, to be fixed: modules over MAX_MODULE_LINES
-LONG_MODULES_ALLOWED = {"cli.py", "io.py"}
+LONG_MODULES_ALLOWED: set = set()
 
 # owned elsewhere, to be fixed: files whose functions are not yet held to the length and parameter rules
-FUNCTION_RULES_EXEMPT = {
-    "cli.py", "io.py", "denoising.py", "distributed.py", "shrinkage.py", "steered.py", "colour.py",
-    "camera.py", "_checks.py",
-}
+FUNCTION_RULES_EXEMPT: set = set()
 
 
 def _files():
