@@ -210,7 +210,7 @@ def test_small_images_fall_back_to_white_with_a_note():
     m = estimate_noise(x)
     assert m.method == "white" and "too small" in m.note and "16x16" in m.note
     haar = channel_noise_sigma(torch.einsum("ij,bjhw->bihw", opponent_matrix(torch.float32), x))[0]
-    assert torch.allclose(m.std.float(), haar)
+    assert torch.allclose(m.std.float(), 0.7 * haar)  # FALLBACK_SCALE: the conservative side of the estimate
     # 1023 blocks still fall back, 1024 do not (four interleaved grids on a 136 x 136 image: 1089)
     assert estimate_noise(0.5 + 0.1 * torch.randn(1, 1, 136, 136, generator=g)).method == "estimated"
     assert estimate_noise(0.5 + 0.1 * torch.randn(1, 1, 120, 120, generator=g)).method == "white"

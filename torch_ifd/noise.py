@@ -74,6 +74,10 @@ DEFAULT_FRACTION = 0.05
 #: fewer blocks than this (four interleaved grids: about 128 x 128 px) and the estimate falls back to white
 #: noise (docs/denoise.rst: on 64-1024 blocks the model mistook texture for noise on small photos)
 MIN_MODEL_BLOCKS = 1024
+#: the fallback's white level is the Haar estimate times this: on a small image texture reads as noise
+#: (1.5x the true level at 1/255-3/255 noise), and a level read too high costs far more than one read
+#: too low (docs/noise.rst, "Small images"; benchmarks/bench_small_images.py)
+FALLBACK_SCALE = 0.7
 _SPACES = ("opponent", "channels")
 
 
@@ -390,14 +394,17 @@ def integer_full_scale(x: torch.Tensor, name: str) -> Optional[float]:
 
 
 def _fallback(x: torch.Tensor, top: Optional[float], usable: int) -> NoiseModel:
-    """The white model of an image too small to estimate a model from: the Haar wavelet estimate per
-    channel (on a few hundred blocks the low-texture selection picks texture, and the spectrum it
-    reads destroys small photos; the Haar estimate's worst case is a light over-smoothing)."""
+    """The white model of an image too small to estimate a model from: :data:`FALLBACK_SCALE` times the
+    Haar wavelet estimate per channel (on a few hundred blocks the low-texture selection picks
+    texture, and the spectrum it reads destroys small photos; the Haar estimate reads texture too,
+    hence the scale)."""
     C = x.shape[1]
     planes, _ = float_band_reader(x, top)(0, x.shape[-2])
     sigma = channel_noise_sigma(planes[None])[0] if min(x.shape[-2:]) >= 2 else torch.zeros(C)
     note = (f"{x.shape[-1]}x{x.shape[-2]} px is too small to estimate a noise model from ({usable} of "
-            f"{MIN_MODEL_BLOCKS} 8x8 blocks, about 128x128 px): white noise assumed (Haar wavelet estimate)")
+            f"{MIN_MODEL_BLOCKS} 8x8 blocks, about 128x128 px): white noise assumed, {FALLBACK_SCALE:g} x the "
+            f"Haar wavelet estimate (conservative: texture reads as noise)")
+    sigma = sigma * FALLBACK_SCALE
     return NoiseModel.white(sigma.double().tolist(), channels=C, note=note)
 
 
@@ -442,8 +449,9 @@ def estimate_noise(
     -------
     NoiseModel
         ``method='estimated'``; or, for an image with fewer than :data:`MIN_MODEL_BLOCKS` blocks
-        (about 128×128 pixels), the white model of :func:`estimate_noise_sigma` per channel, with
-        ``method='white'`` and the reason in ``note``: on so few blocks texture reads as noise.
+        (about 128×128 pixels), the white model of :func:`estimate_noise_sigma` per channel times
+        :data:`FALLBACK_SCALE`, with ``method='white'`` and the reason in ``note``: on so few blocks
+        texture reads as noise.
 
     Notes
     -----

@@ -3,4 +3,5 @@ import sys
 
 from .app import main
 
-sys.exit(main())
+if __name__ == "__main__":  # not when imported (the docs build imports every module)
+    sys.exit(main())
