@@ -6,19 +6,9 @@ scale. For a spatially constant scale these are ``len(sigmas)`` blurs; for a per
 they are sampled from a *Gaussian scale space*: blurs at :math:`\sigma_j = \sigma_0 2^{j/Q}`
 (``Q`` levels per octave) between which lookups interpolate linearly in :math:`\log\sigma`.
 
-Accuracy of that interpolation, measured on ``skimage.data.camera()`` (interior pixels, worst
-of fractions 1/4, 1/2, 3/4, PSNR against the exact blur, peak 1):
-
-====  ==========  ==========
-Q     sigma = 1    sigma = 4
-====  ==========  ==========
-2     63.5 dB     60.0 dB
-3     70.5 dB     67.0 dB
-4     75.5 dB     72.0 dB
-====  ==========  ==========
-
-so the default ``Q = 3`` adds an error ~15 dB below the fitting error of a 64-term
-decomposition. Interpolating in :math:`\sigma^2` instead is 3-4 dB worse.
+Linear interpolation in :math:`\log\sigma` is closer to the exact blur than interpolation in
+:math:`\sigma^2`, and the default ``Q = 3`` adds an error far below the fitting error of a 64-term
+decomposition (figures per ``Q`` on :doc:`/measurements`, "Scale-space interpolation").
 
 Borders are reflected about the outermost pixel centres (``numpy``'s ``'reflect'``, torch's
 ``padding_mode='reflection'`` with ``align_corners=True``) for any pad width, including pads
