@@ -2,7 +2,7 @@
 Inverse rendering on the CPU: lighting and GGX roughness from four photos of a sphere
 =====================================================================================
 
-Four views of a glossy metal sphere (GGX, ``alpha = 0.3``, ``f0 = 0.9``) under the bundled ``city``
+Four 64 x 64 views of a glossy metal sphere (GGX, ``alpha = 0.3``, ``f0 = 0.9``) under the bundled ``city``
 map are rendered by brute-force quadrature over every texel (:func:`~torch_ifd.sphere.shade_reference`,
 the ground truth). Starting from ``alpha = 0.5`` and no lights, :func:`~torch_ifd.sphere.fit_lighting`
 recovers the lighting, as SH coefficients of a residual map at order 8 plus 32 point lights, and
@@ -31,6 +31,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 try:  # run from a source checkout without installing
@@ -56,16 +57,18 @@ def views(size, eyes):
     return {k: torch.cat([g[k] for g in gbs]) for k in ("normal", "view", "mask")}
 
 
-def tonemap(img, exposure):
+def tonemap(img, exposure, mask=None):
+    """Display RGB ``(H, W, 3)`` of a radiance image ``(3, H, W)``; RGBA, transparent off the sphere, with ``mask``."""
     x = (img.permute(1, 2, 0).clamp_min(0) * exposure).numpy()
-    return (x / (1 + x)) ** (1 / 2.2)
+    rgb = (x / (1 + x)) ** (1 / 2.2)
+    return rgb if mask is None else np.concatenate([rgb, mask.permute(1, 2, 0).float().numpy()], -1)
 
 
 def main():
     ap = argparse.ArgumentParser(description="inverse rendering of lighting and roughness")
     ap.add_argument("--out", default="out")
     ap.add_argument("--map", default="city")
-    ap.add_argument("--size", type=int, default=32)
+    ap.add_argument("--size", type=int, default=64, help="sphere width and height in pixels")
     ap.add_argument("--steps", type=int, default=40, help="L-BFGS-B iterations")
     ap.add_argument("--lights", type=int, default=32)
     args = ap.parse_args()
@@ -81,18 +84,19 @@ def main():
     options = dict(order=order, param_range=(0.2, 0.6), param_nodes=4)
     shader = FixedGeometryShader(GGX(0.5, f0), train["normal"], train["view"], mask=train["mask"], **options)
     held_shader = FixedGeometryShader(GGX(0.5, f0), held["normal"], held["view"], mask=held["mask"], **options)
-    t2 = time.perf_counter()
+    t2, cpu2 = time.perf_counter(), time.process_time()
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # products over a few thousand pixels: a second thread costs more than it gives
     fit = fit_lighting(shader, images, lights=args.lights, param_init=0.5, steps=args.steps)
     torch.set_num_threads(threads)
-    t3 = time.perf_counter()
+    t3, fit_cpu = time.perf_counter(), time.process_time() - cpu2  # one thread: its CPU time is its time on a quiet machine
     fitted = fit.render(shader)
     predicted = fit.render(held_shader)
     error = float((predicted - truth).norm() / truth.norm())
     recovered = fit.envmap(64)
     sh_map = sh_synthesize(fit.sh, 64)
-    print(f"ground truth {t1 - t0:.1f} s, transfer {t2 - t1:.1f} s, fit {t3 - t2:.1f} s ({len(fit.losses)} evaluations), "
+    print(f"ground truth {t1 - t0:.1f} s, transfer {t2 - t1:.1f} s, fit {t3 - t2:.1f} s ({fit_cpu:.1f} s CPU, "
+          f"{len(fit.losses)} evaluations), "
           f"total {t3 - t0:.1f} s (load average {os.getloadavg()[0]:.1f})")
     print(f"alpha {fit.param:.4f} (truth {alpha_true}), held-out relative RMS error {100 * error:.2f}%, "
           f"training views {100 * float((fitted - images).norm() / images.norm()):.2f}%")
@@ -100,43 +104,40 @@ def main():
           f"light powers >= {float(fit.light_power.min()):.3g}")
 
     exposure = 1.0 / float(images[train["mask"].expand_as(images)].mean())
-    fig = plt.figure(figsize=(12, 7.2))
-    grid = fig.add_gridspec(3, 6, height_ratios=[1, 1, 1.1])
-    for k in range(4):
-        for r, (img, label) in enumerate(((images, "truth"), (fitted, "fit"))):
-            ax = fig.add_subplot(grid[r, k])
-            ax.imshow(tonemap(img[k], exposure))
-            ax.set_title(f"view {k + 1}: {label}", fontsize=8)
-            ax.axis("off")
-    for r, (img, label) in enumerate(((truth, "held-back view: truth"), (predicted, f"prediction ({100 * error:.1f}% error)"))):
-        ax = fig.add_subplot(grid[r, 4])
-        ax.imshow(tonemap(img[0], exposure))
-        ax.set_title(label, fontsize=8)
-        ax.axis("off")
     env_exposure = 1.0 / float(env.mean())
-    for r, (m, label) in enumerate(((env, f"true map ({args.map})"), (recovered, "recovered (SH 8 + lights)"))):
-        ax = fig.add_subplot(grid[r, 5])
-        ax.imshow(tonemap(m.float(), env_exposure))
-        ax.set_title(label, fontsize=8)
-        ax.axis("off")
+    # a square cell per view and a 2:1 cell for the maps, so that every image fills its cell
+    fig = plt.figure(figsize=(12, 6.3))
+    grid = fig.add_gridspec(3, 6, width_ratios=[1, 1, 1, 1, 1, 2], height_ratios=[1, 1, 1.45],
+                            left=0.055, right=0.995, top=0.96, bottom=0.075, wspace=0.04, hspace=0.16)
+    held_label = f"prediction ({100 * error:.1f}% error)"
+    panels = [[(images[k], train["mask"][k], f"view {k + 1}: truth") for k in range(4)]
+              + [(truth[0], held["mask"][0], "held-back view: truth"), (env, None, f"true map ({args.map})")],
+              [(fitted[k], train["mask"][k], f"view {k + 1}: fit") for k in range(4)]
+              + [(predicted[0], held["mask"][0], held_label), (recovered, None, "recovered (SH 8 + lights)")]]
+    for r in range(2):
+        for k, (img, mask, label) in enumerate(panels[r]):
+            ax = fig.add_subplot(grid[r, k])
+            ax.imshow(tonemap(img.float(), env_exposure if mask is None else exposure, mask), interpolation="lanczos")
+            ax.set_title(label, fontsize=8, pad=2)
+            ax.axis("off")
     stages = {"lights": "lights placed", "search": "alpha search", "refine": "L-BFGS-B", "final": "non-negative"}
-    ax = fig.add_subplot(grid[2, :3])
+    plots = grid[2, :].subgridspec(1, 2, wspace=0.16)
+    ax = fig.add_subplot(plots[0])
     for stage, label in stages.items():
         at = [i for i, s in enumerate(fit.stages) if s == stage]
         ax.semilogy(at, [fit.losses[i] for i in at], ".", ms=4, label=label)
-    ax.set_xlabel("evaluation (lighting solved for alpha and the light directions)")
-    ax.set_ylabel("relative squared error")
+    ax.set_xlabel("evaluation (lighting solved for alpha and the light directions)", fontsize=8)
+    ax.set_ylabel("relative squared error", fontsize=8)
     ax.legend(fontsize=7)
-    ax.set_title(f"loss on the four views (fit: {t3 - t2:.1f} s)", fontsize=9)
-    ax = fig.add_subplot(grid[2, 3:])
+    ax.set_title(f"loss on the four views (fit: {fit_cpu:.1f} s CPU, one thread)", fontsize=9)
+    ax = fig.add_subplot(plots[1])
     ax.plot(fit.params, ".-", ms=3, lw=0.8, label="fitted")
     ax.axhline(alpha_true, color="k", ls="--", lw=1, label="truth")
-    ax.set_xlabel("evaluation")
-    ax.set_ylabel("GGX alpha")
+    ax.set_xlabel("evaluation", fontsize=8)
+    ax.set_ylabel("GGX alpha", fontsize=8)
     ax.legend(fontsize=8)
     ax.set_title(f"roughness: {fit.param:.3f} (truth {alpha_true})", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(os.path.join(args.out, "inverse_rendering.png"), dpi=90)
+    fig.savefig(os.path.join(args.out, "inverse_rendering.png"), dpi=100)
 
 
 if __name__ == "__main__":
