@@ -42,6 +42,10 @@ except ImportError:  # pragma: no cover - exercised only where numba is missing
     numba = None
     HAVE_NUMBA = False
 
+from ._kernel_cache import install_compile_notice
+
+install_compile_notice()  # before any kernel module is imported: the first compile says so on stderr
+
 __all__ = [
     "BACKENDS",
     "HAVE_NUMBA",

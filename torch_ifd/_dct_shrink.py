@@ -37,7 +37,7 @@ from ._backends import HAVE_NUMBA, balanced
 
 __all__ = ["shrink_accumulate", "PATCH"]
 
-#: the patch side the kernel is compiled for (other sides take the torch path)
+#: the patch side the kernel runs (other sides take the torch path)
 PATCH = 8
 
 if HAVE_NUMBA:
@@ -48,7 +48,7 @@ if HAVE_NUMBA:
         # out[k, l, col] = the DCT coefficient (k, l) of patch (y0, col * step) of ``plane``:
         # the strip's vertical transforms V = D S (n x Wp), regrouped per patch so that the
         # horizontal transforms' innermost loop runs over the row's patches (contiguous)
-        n = PATCH
+        n = d.shape[0]  # not the constant PATCH: see _shrink_rows
         Wp = plane.shape[1]
         v = np.zeros((n, Wp), dtype=plane.dtype)
         for i in range(n):
@@ -74,7 +74,7 @@ if HAVE_NUMBA:
     def _inverse_add(coeff, d, step, y0, cols, weight, acc):
         # acc[y0:y0+n, :] += the weighted patches D^T (coeff) D of the row, summed into the strip
         # first (D^T is every patch's left factor), then its vertical half once per strip
-        n = PATCH
+        n = d.shape[0]  # not the constant PATCH: see _shrink_rows
         Wp = acc.shape[1]
         s = np.empty((n, n, cols), dtype=coeff.dtype)
         for k in range(n):
@@ -104,7 +104,10 @@ if HAVE_NUMBA:
         # Patch rows first, first + stride, ... of every plane; patch (r, c) covers
         # [r step, r step + n) x [c step, c step + n).
         N, Hp, Wp = noisy.shape
-        n = PATCH  # a compile-time constant: the patch loops unroll
+        # n (= PATCH, checked by shrink_accumulate) read from the array, not the constant: with a
+        # constant LLVM unrolled every 8 x 8 loop around the vectorised column loops, which took 2-2.5x
+        # longer to compile (about 20 s more on 2 cores) and ran no faster (benchmarks/bench_cold_start.py)
+        n = d.shape[0]
         rows = (Hp - n) // step + 1
         cols = (Wp - n) // step + 1
         mine = (rows - first + stride - 1) // stride
