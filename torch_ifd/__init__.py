@@ -28,6 +28,7 @@ def _public_names() -> dict:
     from .denoising import Denoiser, denoise
     from . import distributed, transforms
     from .transforms import DenoiseTransform, IFDTransform, PrefilteredLookup
+    from ._warmup import warmup
 
     names = {n: getattr(planar, n) for n in planar_all}
     names.update(sphere=sphere, SphericalIFD=SphericalIFD, spherical_ifd=spherical_ifd, read_envmap=read_envmap,
@@ -37,7 +38,8 @@ def _public_names() -> dict:
                  eigen2x2=eigen2x2, gaussian_kernels1d=gaussian_kernels1d, estimate_noise_sigma=estimate_noise_sigma,
                  noise=noise, NoiseModel=NoiseModel, estimate_noise=estimate_noise,
                  cached_decomposition=cached_decomposition, transforms=transforms, distributed=distributed,
-                 IFDTransform=IFDTransform, DenoiseTransform=DenoiseTransform, PrefilteredLookup=PrefilteredLookup)
+                 IFDTransform=IFDTransform, DenoiseTransform=DenoiseTransform, PrefilteredLookup=PrefilteredLookup,
+                 warmup=warmup)
     names["__all__"] = ["__version__", *names]
     return names
 

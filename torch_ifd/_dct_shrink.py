@@ -37,7 +37,7 @@ from ._backends import HAVE_NUMBA, balanced
 
 __all__ = ["shrink_accumulate", "PATCH"]
 
-#: the patch side the kernel runs (other sides take the torch path)
+#: the patch side the kernel is compiled for (other sides take the torch path)
 PATCH = 8
 
 if HAVE_NUMBA:
@@ -48,7 +48,7 @@ if HAVE_NUMBA:
         # out[k, l, col] = the DCT coefficient (k, l) of patch (y0, col * step) of ``plane``:
         # the strip's vertical transforms V = D S (n x Wp), regrouped per patch so that the
         # horizontal transforms' innermost loop runs over the row's patches (contiguous)
-        n = d.shape[0]  # not the constant PATCH: see _shrink_rows
+        n = PATCH
         Wp = plane.shape[1]
         v = np.zeros((n, Wp), dtype=plane.dtype)
         for i in range(n):
@@ -74,7 +74,7 @@ if HAVE_NUMBA:
     def _inverse_add(coeff, d, step, y0, cols, weight, acc):
         # acc[y0:y0+n, :] += the weighted patches D^T (coeff) D of the row, summed into the strip
         # first (D^T is every patch's left factor), then its vertical half once per strip
-        n = d.shape[0]  # not the constant PATCH: see _shrink_rows
+        n = PATCH
         Wp = acc.shape[1]
         s = np.empty((n, n, cols), dtype=coeff.dtype)
         for k in range(n):
@@ -104,10 +104,11 @@ if HAVE_NUMBA:
         # Patch rows first, first + stride, ... of every plane; patch (r, c) covers
         # [r step, r step + n) x [c step, c step + n).
         N, Hp, Wp = noisy.shape
-        # n (= PATCH, checked by shrink_accumulate) read from the array, not the constant: with a
-        # constant LLVM unrolled every 8 x 8 loop around the vectorised column loops, which took 2-2.5x
-        # longer to compile (about 20 s more on 2 cores) and ran no faster (benchmarks/bench_cold_start.py)
-        n = d.shape[0]
+        n = PATCH  # a compile-time constant: the aggregation loops below unroll
+        # the gain loops run over k, l < m (= n) read from the array instead: LLVM unrolled those 8 x 8
+        # loops around each vectorised column loop too, which took 1.7x longer to compile (about 17 s
+        # more on 2 cores) for no measurable speed (benchmarks/bench_cold_start.py, docs/install.rst)
+        m = d.shape[0]
         rows = (Hp - n) // step + 1
         cols = (Wp - n) // step + 1
         mine = (rows - first + stride - 1) // stride
@@ -122,8 +123,8 @@ if HAVE_NUMBA:
             energy = np.zeros(cols, dtype=noisy.dtype)
             if wiener:
                 _forward(guide[p], y0, d, step, cols, gain)
-                for k in range(n):
-                    for l in range(n):
+                for k in range(m):
+                    for l in range(m):
                         s = psd[p, k, l]
                         for col in range(cols):
                             v = s * lv[col]
@@ -131,16 +132,16 @@ if HAVE_NUMBA:
                             g = power / max(power + v, 1e-30)
                             gain[k, l, col] = g
             else:
-                for k in range(n):
-                    for l in range(n):
+                for k in range(m):
+                    for l in range(m):
                         s = psd[p, k, l] * lam2
                         for col in range(cols):
                             c = cy[k, l, col]
                             gain[k, l, col] = 1.0 if c * c > s * lv[col] else 0.0
             for col in range(cols):
                 gain[0, 0, col] = 1.0  # the DC is kept
-            for k in range(n):
-                for l in range(n):
+            for k in range(m):
+                for l in range(m):
                     s = psd[p, k, l]
                     for col in range(cols):
                         g = gain[k, l, col]
