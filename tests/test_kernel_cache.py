@@ -15,13 +15,16 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # a library call whose kernels (the separable filter's two) are among the quickest to compile
 _FIRST_CALL = textwrap.dedent("""
+    import sys
+    from torch_ifd._kernel_cache import compile_log, kernel_cached
+    before = kernel_cached("torch_ifd._separable", "_rows")
+    assert "torch" not in sys.modules  # the check needs neither torch nor the kernel
     import torch
-    from torch_ifd._kernel_cache import compile_log
     from torch_ifd._separable import separable_filter
     x, k = torch.rand(1, 1, 8, 8), torch.tensor([0.25, 0.5, 0.25])
     separable_filter(x, k, k)
     separable_filter(x, k, k)
-    print(len(compile_log()))
+    print(before, kernel_cached("torch_ifd._separable", "_rows"), len(compile_log()))
 """)
 
 
@@ -37,10 +40,18 @@ def test_notice_once_when_compiling_into_an_empty_cache_and_never_when_warm(tmp_
     notices = [line for line in cold.stderr.splitlines() if "compiling CPU kernels" in line]
     assert notices == ["torch_ifd: compiling CPU kernels (first run only, about "
                        f"{kc.COMPILE_SECONDS['filtering']} s) for filtering"], cold.stderr
-    assert int(cold.stdout) >= 2  # rows and columns were compiled, each once
+    assert cold.stdout.split() == ["False", "True", "2"]  # rows and columns were compiled, each once
     warm = _run_first_call(tmp_path)  # the same cache, now filled
     assert "compiling" not in warm.stderr, warm.stderr
-    assert int(warm.stdout) == 0
+    assert warm.stdout.split() == ["True", "True", "0"]
+
+
+def test_kernels_cached_names_the_groups():
+    assert {kernel for group in kc.FIRST_CALL_KERNELS.values() for kernel in group} <= {
+        tuple(name.rsplit(".", 1)) for name in kc.kernel_dispatchers()}
+    assert kc.kernels_cached("filtering") in (True, False)
+    with pytest.raises(ValueError, match="group must be one of"):
+        kc.kernels_cached("sharpening")
 
 
 @pytest.mark.parametrize("value, enabled", [("0", False), ("off", False), ("No", False), ("1", True), ("", True)])

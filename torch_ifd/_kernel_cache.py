@@ -41,6 +41,9 @@ __all__ = [
     "kernel_dispatchers",
     "compiled_signatures",
     "cache_directories",
+    "FIRST_CALL_KERNELS",
+    "kernel_cached",
+    "kernels_cached",
 ]
 
 #: environment variable: ``0`` (or ``false``, ``no``, ``off``) silences the first-run notice
@@ -59,6 +62,15 @@ KERNEL_MODULES = tuple(GROUP_OF_MODULE)
 #: cold compile of a group's kernels as a first call needs them, seconds (docs/install.rst,
 #: benchmarks/bench_cold_start.py): the "about N s" of the notice
 COMPILE_SECONDS = {"denoising": 20, "filtering": 25, "shading": 30}
+
+#: the kernels the first call of each group compiles (the CLI's commands, the README's Quickstart)
+FIRST_CALL_KERNELS = {
+    "denoising": (("torch_ifd._dct_shrink", "_shrink_rows"),),
+    "filtering": (("torch_ifd._separable", "_rows"), ("torch_ifd._separable", "_columns"),
+                  ("torch_ifd.planar._lookup_numba", "_gather_kernel")),
+    "shading": (("torch_ifd.sphere._shade_numba", "shade_kernel"), ("torch_ifd.sphere._shade_numba", "lights_kernel"),
+                ("torch_ifd.sphere._residual_numba", "detail_kernel")),
+}
 
 _STATE = {"enabled": None, "noticed": set(), "installed": False, "depth": 0, "start": 0.0}
 _LOG: List[tuple] = []  # (kernel, seconds) of each top-level compile of this package's kernels
@@ -165,3 +177,56 @@ def compiled_signatures() -> Dict[str, list]:
 def cache_directories() -> List[str]:
     """The folders numba's disk cache of this package's kernels lives in (one per kernel folder)."""
     return sorted({d.stats.cache_path for d in kernel_dispatchers().values() if d.stats.cache_path})
+
+
+def _source_stub(module: str, name: str):
+    """A stand-in for kernel ``name`` of ``module`` with what numba's cache keys on (source file,
+    first line, module and qualified name), built from the source alone: no import of torch or numba."""
+    import ast
+    import types
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.joinpath(*module.split(".")[1:]).with_suffix(".py")
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.FunctionDef) and node.name == name:
+            # co_firstlineno of a decorated function is its first decorator's line
+            first = min([node.lineno] + [d.lineno for d in node.decorator_list])
+            break
+    else:
+        raise LookupError(f"no function {name!r} in {path}")
+    code = compile("def stub():\n    pass\n", str(path), "exec").co_consts[0]
+    code = code.replace(co_firstlineno=first, co_name=name, co_qualname=name) if hasattr(code, "co_qualname") \
+        else code.replace(co_firstlineno=first, co_name=name)
+    stub = types.FunctionType(code, {"__name__": module}, name)
+    stub.__qualname__ = name
+    return stub
+
+
+def kernel_cached(module: str, name: str):
+    """Whether numba's disk cache holds a current entry of kernel ``name`` of ``module`` (for some
+    argument types), without importing torch or the kernel (numba's import, about half a second).
+
+    True: the source file is unchanged since the entry was written, by this numba version.
+    False: a first call will compile. None: it cannot tell (numba missing, or its cache internals
+    changed). An entry compiled for another CPU counts as present (the check does not start LLVM).
+    """
+    try:
+        from numba.core.caching import FunctionCache
+    except ImportError:  # pragma: no cover - exercised only where numba is missing
+        return None
+    try:
+        index = FunctionCache(_source_stub(module, name))._cache_file._load_index()
+    except Exception:  # numba's private cache API moved: say so rather than guess
+        return None
+    return bool(index)
+
+
+def kernels_cached(group: str):
+    """:func:`kernel_cached` for every kernel of ``FIRST_CALL_KERNELS[group]``: False as soon as one
+    will compile, None when one cannot be told. Lets a command say "compiling" before its imports."""
+    if group not in FIRST_CALL_KERNELS:
+        raise ValueError(f"group must be one of {tuple(FIRST_CALL_KERNELS)}, got {group!r}")
+    states = [kernel_cached(module, name) for module, name in FIRST_CALL_KERNELS[group]]
+    if False in states:
+        return False
+    return None if None in states else True
