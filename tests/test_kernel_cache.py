@@ -135,6 +135,24 @@ def test_warmup_reports_progress_and_rejects_other_dtypes():
             ifd.warmup(bad)
 
 
+def test_warmup_report_prints_each_step_and_the_cache(capsys):
+    previous = kc.set_compile_notice(True)
+    try:
+        from torch_ifd._warmup import warmup_report
+
+        assert warmup_report([torch.float64]) == 0
+        assert kc.set_compile_notice(previous) is True  # restored after the report silenced it
+    finally:
+        kc.set_compile_notice(previous)
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[:3] == ["[1/3] filtering float64 ...", "[2/3] denoising float64 ...", "[3/3] shading ..."]
+    assert lines[3].startswith("compiled ") and "cache: " in lines[3] and len(lines) == 4
+
+
+def test_compiling_since_is_none_between_compiles():
+    assert kc.compiling_since() is None
+
+
 def test_python_m_warmup_help():
     out = subprocess.run([sys.executable, "-m", "torch_ifd", "warmup", "--help"], cwd=ROOT, capture_output=True,
                          text=True, check=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))

@@ -14,17 +14,10 @@ def _warmup_main(argv) -> int:
     args = ap.parse_args(argv)
     import torch
 
-    from ._kernel_cache import cache_directories, compile_log, set_compile_notice
-    from ._warmup import warmup
+    from ._warmup import warmup_report
 
-    set_compile_notice(False)  # this command prints its own progress
     dtypes = {"float32": (torch.float32,), "float64": (torch.float64,), "both": (torch.float32, torch.float64)}
-    seconds = warmup(dtypes[args.dtype], progress=lambda i, n, name: print(f"[{i + 1}/{n}] {name} ...",
-                                                                           file=sys.stderr, flush=True))
-    compiled = compile_log()
-    print(f"compiled {len(compiled)} kernels in {sum(s for _, s in compiled):.1f} s "
-          f"(warmup {sum(seconds.values()):.1f} s); cache: {', '.join(cache_directories())}", file=sys.stderr)
-    return 0
+    return warmup_report(dtypes[args.dtype])
 
 
 if __name__ == "__main__":

@@ -106,8 +106,8 @@ if HAVE_NUMBA:
         N, Hp, Wp = noisy.shape
         n = PATCH  # a compile-time constant: the aggregation loops below unroll
         # the gain loops run over k, l < m (= n) read from the array instead: LLVM unrolled those 8 x 8
-        # loops around each vectorised column loop too, which took 1.7x longer to compile (about 17 s
-        # more on 2 cores) for no measurable speed (benchmarks/bench_cold_start.py, docs/install.rst)
+        # loops around each vectorised column loop too, which cost 15% more compile time for no
+        # measurable speed (docs/install.rst)
         m = d.shape[0]
         rows = (Hp - n) // step + 1
         cols = (Wp - n) // step + 1

@@ -38,6 +38,7 @@ __all__ = [
     "set_compile_notice",
     "notice_enabled",
     "compile_log",
+    "compiling_since",
     "kernel_dispatchers",
     "compiled_signatures",
     "cache_directories",
@@ -84,11 +85,13 @@ def notice_enabled() -> bool:
     return os.environ.get(NOTICE_ENV, "1").strip().lower() not in ("0", "false", "no", "off")
 
 
-def set_compile_notice(enabled) -> None:
-    """Print (True), silence (False) or leave to ``TORCH_IFD_COMPILE_NOTICE`` (None) the first-run notice."""
+def set_compile_notice(enabled):
+    """Print (True), silence (False) or leave to ``TORCH_IFD_COMPILE_NOTICE`` (None) the first-run
+    notice; returns the previous setting, to restore it."""
     if enabled is not None and not isinstance(enabled, bool):
         raise TypeError(f"enabled must be True, False or None, got {enabled!r}")
-    _STATE["enabled"] = enabled
+    previous, _STATE["enabled"] = _STATE["enabled"], enabled
+    return previous
 
 
 def _kernel_of(event) -> str:
@@ -150,6 +153,13 @@ def compile_log() -> List[tuple]:
     kernel came from numba's disk cache."""
     with _LOCK:
         return list(_LOG)
+
+
+def compiling_since():
+    """``time.perf_counter()`` at the start of the compile now under way (of this package's
+    kernels), or None: a command line's progress display polls it from another thread."""
+    with _LOCK:
+        return _STATE["start"] if _STATE["depth"] > 0 else None
 
 
 def kernel_dispatchers() -> Dict[str, object]:

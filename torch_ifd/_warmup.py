@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import time
 import warnings
-from typing import Callable, Dict, Optional, Sequence
+from typing import Callable, Dict, Optional, Sequence, TextIO
 
 import torch
 
-__all__ = ["warmup", "WARMUP_STEPS"]
+__all__ = ["warmup", "warmup_report", "WARMUP_STEPS"]
 
 
 def _filtering(dtype: torch.dtype) -> None:
@@ -113,3 +113,32 @@ def warmup(dtypes: Sequence[torch.dtype] = (torch.float32, torch.float64),
         seconds[label] = time.perf_counter() - t
     return seconds
 
+
+
+def warmup_report(dtypes: Sequence[torch.dtype] = (torch.float32, torch.float64), stream: Optional[TextIO] = None) -> int:
+    """:func:`warmup` with a line per step and a summary on ``stream`` (stderr by default), for a
+    command line: ``python -m torch_ifd warmup`` (and ``torch-ifd warmup``). Returns 0.
+
+    The lines::
+
+        [1/5] filtering float32 ...
+        ...
+        compiled 16 kernels in 212.4 s (warmup 230.1 s); cache: /path/torch_ifd/__pycache__, ...
+
+    The first-run notice is silenced meanwhile (these lines say the same) and restored after.
+    """
+    import sys
+
+    from ._kernel_cache import cache_directories, compile_log, set_compile_notice
+
+    out = sys.stderr if stream is None else stream
+    before = len(compile_log())
+    previous = set_compile_notice(False)
+    try:
+        seconds = warmup(dtypes, progress=lambda i, n, name: print(f"[{i + 1}/{n}] {name} ...", file=out, flush=True))
+    finally:
+        set_compile_notice(previous)
+    compiled = compile_log()[before:]
+    print(f"compiled {len(compiled)} kernels in {sum(s for _, s in compiled):.1f} s (warmup "
+          f"{sum(seconds.values()):.1f} s); cache: {', '.join(cache_directories())}", file=out, flush=True)
+    return 0
