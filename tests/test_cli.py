@@ -613,3 +613,20 @@ def test_noise_model_options(tmp_path, capsys):
         code, _, err = _run(capsys, "denoise", src, "-o", tmp_path / "u", *argv)
         assert code == 2, (argv, err)
         assert err.count("error:") == 1
+
+
+def test_warmup_command_compiles_ahead_and_reports_each_step(capsys):
+    # torch-ifd warmup (and python -m torch_ifd warmup) runs torch_ifd.warmup with one line per step;
+    # afterwards the kernels it names hold a compiled signature (the registry, not the code under test's report)
+    from torch_ifd import _kernel_cache as kc
+
+    code, out, err = _run(capsys, "warmup", "--dtype", "float64")
+    assert code == 0 and out == ""
+    lines = err.strip().splitlines()
+    assert lines[0].startswith("[1/") and "filtering float64" in err and "shading" in err, err
+    assert lines[-1].startswith("compiled ") and "cache:" in lines[-1], err
+    signatures = kc.compiled_signatures()
+    assert all(signatures[f"torch_ifd.planar._lookup_numba.{k}"] for k in ("_gather_kernel", "_shift_kernel")), signatures
+    code, _, err = _run(capsys, "warmup", "--dtype", "float16")
+    assert code == 2
+    _one_line_error(err, "--dtype", "float16")

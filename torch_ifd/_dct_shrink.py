@@ -104,7 +104,11 @@ if HAVE_NUMBA:
         # Patch rows first, first + stride, ... of every plane; patch (r, c) covers
         # [r step, r step + n) x [c step, c step + n).
         N, Hp, Wp = noisy.shape
-        n = PATCH  # a compile-time constant: the patch loops unroll
+        n = PATCH  # a compile-time constant: the aggregation loops below unroll
+        # the gain loops run over k, l < m (= n) read from the array instead: LLVM unrolled those 8 x 8
+        # loops around each vectorised column loop too, which cost 15% more compile time for no
+        # measurable speed (docs/install.rst)
+        m = d.shape[0]
         rows = (Hp - n) // step + 1
         cols = (Wp - n) // step + 1
         mine = (rows - first + stride - 1) // stride
@@ -119,8 +123,8 @@ if HAVE_NUMBA:
             energy = np.zeros(cols, dtype=noisy.dtype)
             if wiener:
                 _forward(guide[p], y0, d, step, cols, gain)
-                for k in range(n):
-                    for l in range(n):
+                for k in range(m):
+                    for l in range(m):
                         s = psd[p, k, l]
                         for col in range(cols):
                             v = s * lv[col]
@@ -128,16 +132,16 @@ if HAVE_NUMBA:
                             g = power / max(power + v, 1e-30)
                             gain[k, l, col] = g
             else:
-                for k in range(n):
-                    for l in range(n):
+                for k in range(m):
+                    for l in range(m):
                         s = psd[p, k, l] * lam2
                         for col in range(cols):
                             c = cy[k, l, col]
                             gain[k, l, col] = 1.0 if c * c > s * lv[col] else 0.0
             for col in range(cols):
                 gain[0, 0, col] = 1.0  # the DC is kept
-            for k in range(n):
-                for l in range(n):
+            for k in range(m):
+                for l in range(m):
                     s = psd[p, k, l]
                     for col in range(cols):
                         g = gain[k, l, col]

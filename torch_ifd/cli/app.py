@@ -8,7 +8,7 @@ import sys
 from contextlib import contextmanager
 from typing import Optional, Sequence
 
-from . import denoise, shade
+from . import denoise, shade, warmup
 from ._common import EXIT_FAILED, EXIT_USAGE, PROG, CLIError, Parser, print_error
 
 __all__ = ["build_parser", "main", "Terminated"]
@@ -23,6 +23,7 @@ def build_parser():
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     denoise.add_parser(sub)
     shade.add_parser(sub)
+    warmup.add_parser(sub)
     return parser
 
 
