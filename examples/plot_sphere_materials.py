@@ -71,7 +71,7 @@ def main():
     names = bundled_envmap_names()
     diffuse = SphericalIFD(Lambert(0.8), N, lights=64)
     glossy = SphericalIFD(GGX(0.25, 0.9), N, lights=256)
-    fig, axes = plt.subplots(2, len(names), figsize=(2.4 * len(names), 5))
+    fig, axes = plt.subplots(2, len(names), figsize=(2.4 * len(names), 5.4))  # room for each title
     for c, name in enumerate(names):
         env = load_bundled_envmap(name, 256)
         for r, s in enumerate((diffuse, glossy)):
