@@ -180,3 +180,23 @@ def test_sphere_default_size_unchanged(files, capsys):
     assert code == 0, err
     assert read_image(files / "sphere.tif")[0].shape[-2:] == (256, 256)
     assert math.isfinite(float(read_image(files / "sphere.tif")[0].sum()))
+
+
+@pytest.mark.parametrize("name", ["city", "courtyard", "forest", "interior", "studio"])
+def test_default_material_shows_a_highlight_of_the_map(name, tmp_path, capsys):
+    """No material options: a glossy plastic whose brightest pixel (the map's sun, window or lamp) is far above the
+    median (the former GGX 0.3 + Lambert 0.5 stayed at 1.9-3.5 on four of the five maps; the new default is >= 5.3)."""
+    code, _, err = _run(capsys, "shade", name, "--size", "64", "-o", tmp_path / "s.tif")
+    assert code == 0, err
+    radiance = read_image(tmp_path / "s.tif")[0]
+    inside = sphere_gbuffer(64, eye=(0.0, -1.0, 0.0))["mask"][:, 0]
+    lum = (0.2126 * radiance[:, 0] + 0.7152 * radiance[:, 1] + 0.0722 * radiance[:, 2])[inside]
+    assert float(lum.max() / lum.median()) > 4.5
+
+
+def test_default_material_is_the_documented_plastic(tmp_path, capsys):
+    common = ["shade", "courtyard", "--size", "32"]
+    assert _run(capsys, *common, "-o", tmp_path / "d.tif")[0] == 0
+    assert _run(capsys, *common, "--brdf", "plastic", "--alpha", "0.1", "--f0", "0.04", "--albedo", "0.1",
+                "-o", tmp_path / "e.tif")[0] == 0
+    assert torch.equal(read_image(tmp_path / "d.tif")[0], read_image(tmp_path / "e.tif")[0])

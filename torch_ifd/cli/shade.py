@@ -14,7 +14,12 @@ from .._formats import SUPPORTED_EXTENSIONS, is_image_path
 from ._common import EXIT_FAILED, EXIT_OK, PROG, CLIError, auto_or, exposure, nonempty_path, notes, number, torch_device
 from .files import prepare_folders
 
-__all__ = ["add_parser", "run_shade"]
+__all__ = ["add_parser", "run_shade", "DEFAULT_ALPHA", "PLASTIC_ALBEDO"]
+
+#: the default material, a glossy plastic whose highlight shows the map (chosen by eye on the five
+#: bundled maps, benchmarks/bench_shade_default.py): GGX roughness and the plastic's diffuse albedo
+DEFAULT_ALPHA = 0.1
+PLASTIC_ALBEDO = 0.1
 
 
 def add_parser(sub) -> None:
@@ -24,7 +29,8 @@ def add_parser(sub) -> None:
         help="render a sphere lit by an environment map (spherical IFD)",
         description=(
             "Render a sphere lit by an equirectangular environment map (EXR/HDR) by spherical IFD. The default "
-            "material is a plastic: Lambert diffuse (--albedo) plus GGX specular (--alpha, --f0). PNG/JPEG are "
+            "material is a glossy plastic: Lambert diffuse (--albedo, 0.1) plus GGX specular (--alpha 0.1, --f0 0.04), "
+            "whose highlight mirrors the map's sun, windows or lamps. PNG/JPEG are "
             "tone mapped (exposure, then gamma 2.2); TIFF keeps float radiance."
         ),
     )
@@ -34,9 +40,10 @@ def add_parser(sub) -> None:
     s.add_argument("--brdf", choices=("plastic", "ggx", "lambert", "phong"), default="plastic",
                    help="material: plastic = lambert + ggx (default), ggx = specular only, lambert = diffuse only, phong")
     s.add_argument("--albedo", type=number(float, 0.0, 1.0), default=None,
-                   help="diffuse reflectance in [0, 1] of lambert and plastic (default 1 for lambert, 0.5 for plastic)")
-    s.add_argument("--alpha", type=number(float, 0.1, 1.0), default=0.3,
-                   help="GGX roughness in [0.1, 1] (the tabulated range): larger = blurrier highlight (default 0.3)")
+                   help=f"diffuse reflectance in [0, 1] of lambert and plastic (default 1 for lambert, {PLASTIC_ALBEDO:g} "
+                        "for plastic)")
+    s.add_argument("--alpha", type=number(float, 0.1, 1.0), default=DEFAULT_ALPHA,
+                   help=f"GGX roughness in [0.1, 1] (the tabulated range): larger = blurrier highlight (default {DEFAULT_ALPHA:g})")
     s.add_argument("--f0", type=number(float, 0.0, 1.0), default=0.04,
                    help="GGX reflectance at normal incidence in [0, 1]: 0.04 plastic/glass, ~1 metal (default 0.04)")
     s.add_argument("--exponent", type=number(float, 1.0, 300.0), default=32.0,
@@ -75,7 +82,7 @@ def _make_brdf(sphere, args):
         return sphere.Lambert(albedo=1.0 if args.albedo is None else args.albedo)
     if args.brdf == "plastic":
         return sphere.SumBRDF(sphere.GGX(alpha=args.alpha, f0=args.f0),
-                              sphere.Lambert(albedo=0.5 if args.albedo is None else args.albedo))
+                              sphere.Lambert(albedo=PLASTIC_ALBEDO if args.albedo is None else args.albedo))
     return sphere.Phong(exponent=args.exponent)
 
 
@@ -266,7 +273,7 @@ def _relight_normal_map(args, env, maps, out: Path, device) -> int:
         return shader(normal, view, tangent=tangent, params=params, mask=inside)
 
     with torch.no_grad():
-        diffuse_albedo = 1.0 if args.brdf == "lambert" else 0.5
+        diffuse_albedo = 1.0 if args.brdf == "lambert" else PLASTIC_ALBEDO
         diffuse_albedo = diffuse_albedo if args.albedo is None else args.albedo
         if args.brdf in ("ggx", "plastic"):
             if alpha is None:
