@@ -33,7 +33,7 @@ from .stack import FilterTerms, PrefilteredStack, curvature_planes, value_range
 
 __all__ = ["DEFAULT_CHUNK_BYTES", "Transform", "LookupTerms", "PointFrames", "ShiftTaps", "SliceTaps",
            "variance_taps", "lookup_terms", "member_weights", "shift_taps", "shift_filter", "torch_gather",
-           "lookup", "crop_map", "point_frames", "reduced_angle", "check_param"]
+           "lookup", "numba_gather", "crop_map", "point_frames", "reduced_angle", "check_param"]
 
 ScalarOrMap = Union[float, torch.Tensor]
 
@@ -408,9 +408,20 @@ def _numba_gather_block(pre: PrefilteredStack, frames: PointFrames, terms: Looku
     return torch.from_numpy(out).reshape(out.shape[0], out.shape[1], h * w).to(pre.stack.device)  # (B, C, N)
 
 
-def _numba_gather(pre: PrefilteredStack, frames: PointFrames, terms: LookupTerms,
-                  quadratic: bool = False) -> torch.Tensor:
-    """:func:`~torch_ifd.planar._lookup_numba.gather_points` on arbitrary points -> (B, C, N)."""
+def numba_gather(pre: PrefilteredStack, frames: PointFrames, terms: LookupTerms, quadratic: bool = False,
+                 tile_hw: Optional[Tuple[int, int]] = None) -> torch.Tensor:
+    """:func:`~torch_ifd.planar._lookup_numba.gather_points` on arbitrary points -> (B, C, N).
+
+    ``tile_hw``: the points are the pixels of an (h, w) block in row-major order; they are then
+    visited in 16 x 16 tiles (the texels of a tile's lookups stay in L2, where a row-major sweep
+    streams every term's source rows again: docs/measurements.rst).
+    """
+    if tile_hw is not None:
+        perm = tile_order(*tile_hw, pre.stack.device)
+        vals = numba_gather(pre, frames.take(perm), terms, quadratic)
+        out = torch.empty_like(vals)
+        out[:, :, perm] = vals
+        return out
     stack_np = pre.channels_last_numpy(quadratic)
     npdt = stack_np.dtype
     B = stack_np.shape[0]
@@ -460,17 +471,9 @@ def lookup(pre: PrefilteredStack, cx, cy, transform: Transform, terms: LookupTer
         terms = terms.with_weights(member_weights(terms.weights, 0.0 if param is None else float(param)))
     if not use_numba(check_backend(backend), stack.device, stack.dtype, [stack, *grad_inputs, terms.weights]):
         return torch_gather(pre, frames, terms, max_chunk_bytes=max_chunk_bytes, quadratic=quadratic)
-    if tile_hw is None:
-        return _numba_gather(pre, frames, terms, quadratic)
-    if stack.shape[1] <= 2 and origin is not None and not quadratic:
+    if tile_hw is not None and stack.shape[1] <= 2 and origin is not None and not quadratic:
         return _numba_gather_block(pre, frames, terms, transform, origin=origin, size=tile_hw)
-    # visit pixels in 16 x 16 tiles: the texels of a tile's lookups then stay in L2, where a
-    # row-major sweep streams every term's source rows again (docs/measurements.rst)
-    perm = tile_order(*tile_hw, stack.device)
-    vals = _numba_gather(pre, frames.take(perm), terms, quadratic)
-    out = torch.empty_like(vals)
-    out[:, :, perm] = vals
-    return out
+    return numba_gather(pre, frames, terms, quadratic, tile_hw)
 
 
 def reduced_angle(angle: ScalarOrMap) -> ScalarOrMap:

@@ -58,15 +58,16 @@ from typing import Optional, Tuple, Union
 import torch
 from torch import nn
 
-from .._backends import check_backend, is_compiling, needs_autograd, use_numba
+from .._backends import check_backend, is_compiling, needs_autograd
 from .._checks import (check_filter_scale, check_finite, check_image, check_int, check_scalar_or_map, check_tensor,
                        shares_memory)
 from .._state import StatefulModule, apply_to_container
 from .._tiling import map_tiles
 # (DEFAULT_CHUNK_BYTES, DEFAULT_MAX_MEMORY, MAX_PER_OCTAVE, variance_taps and check_interpolation lived here
 # before the split and stay importable from this module)
-from ._lookup import (DEFAULT_CHUNK_BYTES, LookupTerms, Transform, check_param, check_weights, lookup, lookup_terms,  # noqa: F401
-                      reduced_angle, shift_filter, shift_taps, variance_taps)
+from ._lookup import (DEFAULT_CHUNK_BYTES, LookupTerms, Transform, check_param, check_weights, lookup_terms,  # noqa: F401
+                      reduced_angle, shift_taps, variance_taps)
+from ._ops import lookup, shift_filter  # the lookups, through the custom ops while torch.compile traces
 from ._plan import DEFAULT_MAX_MEMORY, LOOKUP_BAND_PIXELS, tile_plan  # noqa: F401
 from .decomposition import INTERPOLATIONS, check_interpolation  # noqa: F401
 from .stack import (COMPUTE_DTYPES, DEFAULT_PER_OCTAVE, MAX_PER_OCTAVE, FilterTerms, PrefilteredStack,  # noqa: F401
@@ -127,9 +128,7 @@ def _filter_region(pre: PrefilteredStack, decomposition, transform: Transform, *
     transform = Transform(angle, scale, check_param(transform.param, terms.num_members, like))
     check_scale_in_range(scale, pre)
     if transform.is_constant:  # spatially constant transform: whole-image shifts
-        shift = shift_taps(pre, terms, *transform.values())
-        out = shift_filter(pre, shift, numba=use_numba(backend, stack.device, stack.dtype, [stack, shift.w]),
-                           quadratic=quadratic)
+        out = shift_filter(pre, terms, transform, backend=backend, quadratic=quadratic)
         return pre.cast_output(out[:, :, y0:y0 + h, x0:x0 + w])
     return pre.cast_output(_filter_bands(pre, transform, terms, (y0, x0, h, w), backend=backend,
                                          max_chunk_bytes=max_chunk_bytes, quadratic=quadratic))
@@ -463,6 +462,10 @@ class IFDFilter2d(StatefulModule):
         self.register_buffer("offsets", offsets.detach().clone().to(torch.float64))
         self.register_buffer("levels", levels.detach().clone())
         self.register_buffer("level_sigmas", sigmas.detach().clone().to(torch.float64))
+        # the same as Python floats: the prefilter's structure depends on them, and under
+        # torch.compile a value read from a buffer is data-dependent (loading a state of other
+        # level sigmas raises, so they never change)
+        self._sigma_values = tuple(float(v) for v in self.level_sigmas)
         w = w.detach().clone()
         if learnable_weights:
             self.weights = nn.Parameter(w.to(torch.get_default_dtype()))
@@ -501,7 +504,8 @@ class IFDFilter2d(StatefulModule):
 
     # the module's own view of the decomposition, so .to(device) moves everything
     def _dec(self) -> FilterTerms:
-        return FilterTerms(self.weights, self.offsets, self.levels, self.level_sigmas)
+        return FilterTerms(self.weights, self.offsets, self.levels, self.level_sigmas,
+                           getattr(self, "_sigma_values", None))
 
     def forward(
         self,

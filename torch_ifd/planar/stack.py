@@ -66,12 +66,17 @@ class FilterTerms:
     offsets : Tensor, shape (s, 2), term offsets ``(x, y)`` in pixels, canonical frame
     levels : Tensor, shape (s,), int64, each term's level into ``level_sigmas``
     level_sigmas : Tensor, shape (b,), the levels' Gaussian sigmas (pixels)
+    sigma_values : tuple of float, optional; ``level_sigmas`` as Python floats, when the owner
+        knows them (:class:`~torch_ifd.planar.filter.IFDFilter2d`): the prefilter's structure
+        (which blurs, which FFTs) depends on them, so under ``torch.compile`` they must be
+        constants, not values read from a tensor
     """
 
     weights: torch.Tensor
     offsets: torch.Tensor
     levels: torch.Tensor
     level_sigmas: torch.Tensor
+    sigma_values: Optional[Tuple[float, ...]] = None
 
     @classmethod
     def of(cls, decomposition) -> "FilterTerms":
@@ -222,7 +227,8 @@ def prefilter_stack(
     check_image(image, "image")
     out_dtype = None if image.dtype in COMPUTE_DTYPES else image.dtype  # cast outputs back to half/bfloat16
     image = image.to(compute_dtype(image.dtype))
-    level_sigmas = FilterTerms.of(decomposition).level_sigmas
+    terms = FilterTerms.of(decomposition)
+    level_sigmas = terms.level_sigmas if terms.sigma_values is None else terms.sigma_values
     per_octave = check_int(per_octave, "per_octave", minimum=1, maximum=MAX_PER_OCTAVE)
     kmin, kmax = _check_scale_range(scale_range)
     check_filter_scale(kmax, "scale_range")
@@ -231,10 +237,13 @@ def prefilter_stack(
                             output_dtype=out_dtype)
 
 
-def stack_sigmas(level_sigmas: torch.Tensor, kmin: float, kmax: float, per_octave: int):
+def stack_sigmas(level_sigmas, kmin: float, kmax: float, per_octave: int):
     """(slice sigmas, level offsets (b,) float64, scale_ref) of the stack for scales in ``[kmin, kmax]``:
-    the ``b`` exact blurs for one scale, else the scale space."""
-    ls = [float(s) for s in level_sigmas.detach().cpu()]
+    the ``b`` exact blurs for one scale, else the scale space. ``level_sigmas``: a tensor or floats."""
+    if isinstance(level_sigmas, torch.Tensor):
+        ls = [float(s) for s in level_sigmas.detach().cpu()]
+    else:
+        ls = [float(s) for s in level_sigmas]
     if kmax <= kmin * (1 + 1e-9):
         return [s * kmin for s in ls], torch.arange(len(ls), dtype=torch.float64), kmin
     sigmas, offs = scale_space_sigmas(ls, kmin, kmax, per_octave)
