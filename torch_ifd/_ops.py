@@ -3,7 +3,7 @@ how their gradients are recomputed through the differentiable torch path.
 
 Under ``torch.compile`` dynamo cannot trace into numba's dispatcher, so the fused CPU kernels are
 registered as custom ops (:mod:`torch_ifd.planar._ops`, :mod:`torch_ifd.sphere._ops`,
-:mod:`torch_ifd._dct_ops`): opaque nodes of the graph with a fake implementation (the output's
+the DCT shrinkage): opaque nodes of the graph with a fake implementation (the output's
 shape and dtype) and an autograd formula. The formula recomputes the op's value with the torch
 path under ``enable_grad`` and differentiates that (the kernels are forward only); the recomputation
 is traced into the backward graph like any torch code. Eager calls do not go through the ops: they
@@ -42,3 +42,4 @@ def recomputed_grads(value: Callable[..., torch.Tensor], grad: torch.Tensor,
         out = value(*leaves)
         found = iter(torch.autograd.grad(out, wrt, grad, allow_unused=True))
     return [next(found) if n and isinstance(t, torch.Tensor) else None for t, n in zip(inputs, needs)]
+

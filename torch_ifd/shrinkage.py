@@ -154,6 +154,8 @@ def dct_shrink(
     """
     from ._backends import check_backend, to_numpy, use_numba, use_serial_numba
     from ._dct_shrink import PATCH as KERNEL_PATCH, shrink_accumulate
+    from ._ops import traced_kernels
+    from ._shrink_ops import dct_shrink as dct_shrink_op
 
     backend = check_backend(backend)
     _check_planes(noisy, guide, psd, level)
@@ -166,6 +168,10 @@ def dct_shrink(
     psd = psd.to(device=noisy.device, dtype=noisy.dtype)
     tensors = [t for t in (noisy, guide, psd, level) if t is not None]
     unsupported = None if n == KERNEL_PATCH else f"the kernel is compiled for {KERNEL_PATCH} x {KERNEL_PATCH} patches"
+    if unsupported is None and traced_kernels(backend, noisy.device, noisy.dtype):  # under torch.compile
+        out, div = dct_shrink_op(yp, None if guide is None else qp, psd, plevel, step=step, threshold=float(threshold),
+                                 divergence=divergence)
+        return out[crop], (div[crop] if divergence else None)
     parallel = use_numba(backend, noisy.device, noisy.dtype, tensors, unsupported=unsupported)
     # a forked worker that cannot start numba's threads runs the serial build rather than the torch
     # twin: hard thresholding turns a rounding difference into a flipped coefficient
@@ -178,10 +184,10 @@ def dct_shrink(
         num, den = torch.from_numpy(numerator)[:, None], torch.from_numpy(denominator)[:, None]
         div = (torch.from_numpy(centre)[:, None] / den)[crop] if divergence else None
         return (num / den)[crop], div
-    return _shrink_torch(yp, None if guide is None else qp, psd, plevel, step, threshold, divergence, crop)
+    return shrink_torch(yp, None if guide is None else qp, psd, plevel, step, threshold, divergence, crop)
 
 
-def _shrink_torch(yp, qp, psd, plevel, step: int, threshold: float, divergence: bool, crop):
+def shrink_torch(yp, qp, psd, plevel, step: int, threshold: float, divergence: bool, crop):
     """The differentiable twin of the kernel (unfold, matrix products, fold)."""
     n = PATCH
     N = yp.shape[0]

@@ -35,6 +35,7 @@ from .._backends import is_compiling
 from .._checks import check_image, check_real
 from .._kernels1d import PREFILTER_TRUNCATE, gaussian_kernel1d  # gaussian_kernel1d: public here too
 from .._separable import separable_filter
+from ._fft_ops import fft_blurs, fft_transfer
 
 __all__ = [
     "TRUNCATE",
@@ -98,17 +99,6 @@ def _separable_blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
     return separable_filter(image.unsqueeze(1), k, k)[:, 0]
 
 
-def _fft_transfer(sigma: float, n: int, dtype, device) -> torch.Tensor:
-    """DFT (length ``n``) of the circularly embedded sampled Gaussian: the same operator as
-    :func:`_separable_blur` on a domain padded by at least the kernel radius."""
-    k = gaussian_kernel1d(sigma, torch.float64)
-    r = k.numel() // 2
-    emb = torch.zeros(n, dtype=torch.float64)
-    emb[: r + 1] = k[r:]
-    emb[n - r:] = k[:r]
-    return torch.fft.fft(emb).real.to(dtype=dtype, device=device)
-
-
 def _smooth_size(n: int) -> int:
     """Smallest 2^a 3^b 5^c >= n (FFT sizes with small prime factors are several times faster)."""
     best = 1 << max(0, (n - 1).bit_length())
@@ -147,12 +137,16 @@ def _iter_fft_blurs(image: torch.Tensor, sigmas: Sequence[float]) -> Iterator[to
     headroom = _fft_headroom(x, Hp * Wp)
     if headroom != 1.0:
         x = x * (1.0 / headroom)
+    if is_compiling():  # inductor sees no complex tensor (torch_ifd.planar._fft_ops)
+        for y in fft_blurs(x, [float(s) for s in sigmas]).unbind(0):
+            yield y[:, rmax:rmax + H, rmax:rmax + W]
+        return
     spec = torch.fft.rfft2(x)
     del x
     real = image.dtype
     for s in sigmas:
-        ty = _fft_transfer(s, Hp, real, image.device)
-        tx = _fft_transfer(s, Wp, real, image.device)[: Wp // 2 + 1]
+        ty = fft_transfer(s, Hp, real, image.device)
+        tx = fft_transfer(s, Wp, real, image.device)[: Wp // 2 + 1]
         y = torch.fft.irfft2(spec * (ty[:, None] * tx[None, :]), s=(Hp, Wp))
         y = y[:, rmax:rmax + H, rmax:rmax + W]
         yield y if headroom == 1.0 else y * headroom
