@@ -88,3 +88,27 @@ def test_planar_ops_pass_opcheck(small_dec):
     torch.library.opcheck(planar_ops.shift, (stack, tables, weights[None].detach().requires_grad_(), None, None),
                           dict(angle=0.3, scale=1.2, per_octave=pre.per_octave, scale_ref=pre.scale_ref,
                                quadratic=False))
+
+
+def test_dct_shrink_fullgraph_matches_eager_and_gradients(one_thread):
+    from torch_ifd import _shrink_ops
+    from torch_ifd.shrinkage import dct_shrink
+
+    torch.manual_seed(3)
+    y = torch.rand(2, 1, 14, 15, dtype=torch.float64)
+    guide = torch.rand(2, 1, 14, 15, dtype=torch.float64)
+    psd, level = torch.ones(2, 8, 8, dtype=torch.float64), torch.full_like(y, 0.01)
+
+    def wiener(y, guide):
+        out, div = dct_shrink(y, guide, psd=psd, level=level, divergence=True)
+        return out, div
+
+    got = compiled_without_breaks(wiener, y, guide)
+    want = dct_shrink(y, guide, psd=psd, level=level, divergence=True, backend="torch")
+    for g, w in zip(got, want):
+        assert float((g - w).abs().max()) < 1e-10
+    compiled = torch.compile(lambda y, guide: wiener(y, guide)[0], fullgraph=True)
+    assert torch.autograd.gradcheck(compiled, (y.requires_grad_(), guide.requires_grad_()), eps=1e-6, atol=1e-6)
+    yp = torch.rand(1, 1, 16, 16, dtype=torch.float64, requires_grad=True)
+    torch.library.opcheck(_shrink_ops.dct_shrink, (yp, None, psd[:1], torch.full((1, 1, 3, 3), 0.01, dtype=torch.float64)),
+                          dict(step=4, threshold=2.7, divergence=False))

@@ -58,7 +58,7 @@ def _backward(ctx, grads):
     full = (..., slice(None), slice(None))
 
     def value(noisy, guide, psd, level):
-        out, _ = shrink_torch(noisy, guide, psd, level, o["step"], o["threshold"], False, full)
+        out, _ = shrink_torch(noisy, guide, psd, level, o["step"], o["threshold"], False, full, cached=False)
         return out
 
     g = recomputed_grads(value, grads[0], (noisy, guide, psd, level), ctx.needs_input_grad[:4])

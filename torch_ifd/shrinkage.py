@@ -187,11 +187,12 @@ def dct_shrink(
     return shrink_torch(yp, None if guide is None else qp, psd, plevel, step, threshold, divergence, crop)
 
 
-def shrink_torch(yp, qp, psd, plevel, step: int, threshold: float, divergence: bool, crop):
-    """The differentiable twin of the kernel (unfold, matrix products, fold)."""
+def shrink_torch(yp, qp, psd, plevel, step: int, threshold: float, divergence: bool, crop, *, cached: bool = True):
+    """The differentiable twin of the kernel (unfold, matrix products, fold); ``cached=False``
+    builds the DCT matrix afresh (a traced backward cannot read a cached tensor)."""
     n = PATCH
     N = yp.shape[0]
-    K = _dct2_matrix(n, yp.dtype, str(yp.device))
+    K = _dct2_matrix(n, yp.dtype, str(yp.device)) if cached else torch.kron(*[dct_matrix(n)] * 2).to(yp)
     size = yp.shape[-2:]
     coeffs = K @ F.unfold(yp, n, stride=step)                          # (N, n², L)
     var = psd.reshape(N, n * n, 1) * plevel.reshape(N, 1, -1)
