@@ -201,10 +201,23 @@ def _tile_order_cpu(H: int, W: int, tile: int) -> torch.Tensor:
     return (y * W + x)[keep]
 
 
+def _tile_order_traced(H: int, W: int, tile: int, device) -> torch.Tensor:
+    # while dynamo traces: no cache (dynamo warns that it ignores it) and no boolean mask (a
+    # data-dependent shape); a stable sort moves the H * W kept indices to the front, in order
+    Hp, Wp = -(-H // tile) * tile, -(-W // tile) * tile
+    idx = torch.arange(Hp * Wp, device=device).view(Hp // tile, tile, Wp // tile, tile).permute(0, 2, 1, 3).reshape(-1)
+    y, x = idx // Wp, idx % Wp
+    dropped = ((y >= H) | (x >= W)).to(torch.uint8)
+    first = torch.sort(dropped, stable=True).indices[: H * W]
+    return (y * W + x)[first]
+
+
 def tile_order(H: int, W: int, device=None, tile: int = 16) -> torch.Tensor:
     """Permutation of the ``H * W`` row-major pixel indices that visits ``tile x tile`` blocks in
     turn (row by row inside each): the order in which the kernels visit an image's pixels, so that
     the texels of neighbouring pixels' lookups stay in cache."""
+    if is_compiling():
+        return _tile_order_traced(H, W, tile, device)
     return _tile_order_cpu(H, W, tile).to(device)
 
 
