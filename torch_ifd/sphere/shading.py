@@ -26,11 +26,13 @@ from typing import Optional, Tuple, Union
 
 import torch
 
-from .._backends import check_backend, use_numba
+from .._backends import check_backend, needs_autograd, use_numba
 from .._checks import check_int, check_real
+from .._ops import traced_kernels
 from .._state import StatefulModule, apply_to_container, without_caches
 from .._tiling import chunks
 from ._evaluate import cosine_weighted_sum, detail_chunks, pixel_order, shade_chunks, shade_fused
+from ._ops import fused_shading
 from .brdf import BRDF
 from .directions import MAX_IFD_ORDER
 from .environment import (PrefilteredEnvironment, ShadingTables, build_param_table, build_shading_tables,
@@ -95,12 +97,18 @@ def shade_prefiltered(
         idx = idx[pixels(mask)[idx, 0]]
     grads = (normal, view, tangent, param_map, env.atlas, env.derivatives, env.light_power,
              None if env.detail is None else env.detail.atlas)
-    fused = use_numba(backend, normal.device, dtype, grads, None if lookup == "table" else f"lookup={lookup!r}")
+    # while dynamo traces the kernels run as a custom op (forward only: a gradient takes the torch path)
+    traced = lookup == "table" and traced_kernels(backend, normal.device, dtype) and not needs_autograd(grads)
+    fused = not traced and use_numba(backend, normal.device, dtype, grads,
+                                     None if lookup == "table" else f"lookup={lookup!r}")
     sub = (n[idx], v[idx], None if t is None else t[idx], None if p is None else p[idx])
     check_unit(sub[0], "normal", None)  # (P, 3): the shaded pixels only
     check_unit(sub[1], "view", None)
-    vals = shade_fused(env, tables, *sub) if fused else shade_chunks(env, tables, *sub, lookup, chunk)
-    if residual_samples and env.detail is not None:
+    if traced:
+        vals = fused_shading(env, tables, *sub, residual_samples=residual_samples)
+    else:
+        vals = shade_fused(env, tables, *sub) if fused else shade_chunks(env, tables, *sub, lookup, chunk)
+    if residual_samples and env.detail is not None and not traced:
         detail = (detail_correction_fused(env.detail, b, residual_samples, *sub) if fused
                   else detail_chunks(env, b, *sub, residual_samples, chunk))
         vals = vals + detail.to(vals.dtype)
