@@ -112,3 +112,21 @@ def test_dct_shrink_fullgraph_matches_eager_and_gradients(one_thread):
     yp = torch.rand(1, 1, 16, 16, dtype=torch.float64, requires_grad=True)
     torch.library.opcheck(_shrink_ops.dct_shrink, (yp, None, psd[:1], torch.full((1, 1, 3, 3), 0.01, dtype=torch.float64)),
                           dict(step=4, threshold=2.7, divergence=False))
+
+
+def test_spherical_ifd_fullgraph_matches_eager_and_gradients(one_thread):
+    from torch_ifd.sphere import GGX, SphericalIFD, sphere_gbuffer
+
+    torch.manual_seed(4)
+    env = torch.rand(3, 16, 32, dtype=torch.float64) + 0.1
+    shader = SphericalIFD(GGX(0.4), order=3, lights=2, view_samples=8).prefilter(env)
+    gb = sphere_gbuffer(8, dtype=torch.float64)
+    got = compiled_without_breaks(shader, gb["normal"], gb["view"])
+    torch_shader = SphericalIFD(GGX(0.4), order=3, lights=2, view_samples=8, backend="torch").prefilter(env)
+    want = torch_shader(gb["normal"], gb["view"])
+    assert float((got - want).abs().max()) < 1e-6
+    # a gradient is needed: the traced torch path
+    view = gb["view"][..., 2:6, 2:6].contiguous().requires_grad_()
+    normal = gb["normal"][..., 2:6, 2:6].contiguous()
+    compiled = torch.compile(lambda view: shader(normal, view), fullgraph=True)
+    assert torch.autograd.gradcheck(compiled, (view,), eps=1e-6, atol=1e-6)
