@@ -3,7 +3,8 @@
 Cases (``backend="auto"``: the numba kernels eager, their custom ops compiled; ``--torch`` for the
 torch path): ``IFDFilter2d.forward`` with a per-pixel angle map (prefiltering included),
 ``IFDFilter2d.forward`` with a constant transform (the shift path), the lookup path
-``filter_prefiltered`` alone, and ``SphericalIFD.forward``. Times: eager and compiled calls
+``filter_prefiltered`` alone, ``SphericalIFD.forward`` and the denoiser's Wiener step
+``dct_shrink`` on three planes. Times: eager and compiled calls
 interleaved, ``--repeat`` rounds after one warm-up call each, min of the rounds; one intra-op
 thread by default (``--threads``), as a loaded machine's timings are otherwise noise.
 
@@ -19,6 +20,7 @@ import torch._dynamo
 
 import torch_ifd as ifd
 from torch_ifd.planar.filter import filter_prefiltered, prefilter_stack
+from torch_ifd.shrinkage import dct_shrink
 from torch_ifd.sphere import GGX, SphericalIFD, sphere_gbuffer
 
 
@@ -32,11 +34,16 @@ def cases(size: int, backend: str):
     shader = SphericalIFD(GGX(0.4), order=6, lights=8, view_samples=16, backend=backend)
     shader.prefilter(torch.rand(3, 32, 64) + 0.1)
     gb = sphere_gbuffer(size // 2, dtype=torch.float32)
+    guide = torch.rand(3, 1, size, size)
+    noisy = guide + 0.1 * torch.randn_like(guide)
+    psd, level = torch.ones(3, 8, 8), torch.full_like(noisy, 0.01)
     return {
         "IFDFilter2d.forward (angle map)": (lambda x, a: layer(x, angle=a), (x, a)),
         "IFDFilter2d.forward (constant)": (lambda x: layer(x, angle=0.5, scale=1.5), (x,)),
         "filter_prefiltered (lookup path)": (lambda a, s: filter_prefiltered(pre, dec, a, s, backend=backend), (a, s)),
         "SphericalIFD.forward": (lambda n, v: shader(n, v), (gb["normal"], gb["view"])),
+        "dct_shrink (Wiener step)": (lambda y, g: dct_shrink(y, g, psd=psd, level=level, backend=backend)[0],
+                                     (noisy, guide)),
     }
 
 

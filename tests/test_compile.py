@@ -16,6 +16,10 @@ from torch._dynamo.utils import counters
 import torch_ifd as ifd
 from torch_ifd.planar import _ops as planar_ops
 
+#: the gradient checks trace with dynamo and AOTAutograd (what the ops' autograd formulas meet)
+#: but skip inductor's code generation, which the value checks cover and which costs minutes here
+GRAD_BACKEND = "aot_eager"
+
 
 def compiled_without_breaks(fn, *args):
     """``fn(*args)`` compiled with fullgraph=True; asserts no graph break and no warning."""
@@ -64,7 +68,7 @@ def test_ifd_filter2d_compiled_gradients_match_finite_differences(small_dec, one
             x, layer._dec(), 0.4, 1.2, weights=weights)
 
     torch._dynamo.reset()
-    compiled = torch.compile(filtered, fullgraph=True)
+    compiled = torch.compile(filtered, fullgraph=True, backend=GRAD_BACKEND)
     weights = layer.weights.detach().clone().requires_grad_()
     assert torch.autograd.gradcheck(compiled, (x, angle, weights), eps=1e-6, atol=1e-6)
 
@@ -107,7 +111,7 @@ def test_dct_shrink_fullgraph_matches_eager_and_gradients(one_thread):
     want = dct_shrink(y, guide, psd=psd, level=level, divergence=True, backend="torch")
     for g, w in zip(got, want):
         assert float((g - w).abs().max()) < 1e-10
-    compiled = torch.compile(lambda y, guide: wiener(y, guide)[0], fullgraph=True)
+    compiled = torch.compile(lambda y, guide: wiener(y, guide)[0], fullgraph=True, backend=GRAD_BACKEND)
     assert torch.autograd.gradcheck(compiled, (y.requires_grad_(), guide.requires_grad_()), eps=1e-6, atol=1e-6)
     yp = torch.rand(1, 1, 16, 16, dtype=torch.float64, requires_grad=True)
     torch.library.opcheck(_shrink_ops.dct_shrink, (yp, None, psd[:1], torch.full((1, 1, 3, 3), 0.01, dtype=torch.float64)),
@@ -128,5 +132,5 @@ def test_spherical_ifd_fullgraph_matches_eager_and_gradients(one_thread):
     # a gradient is needed: the traced torch path
     view = gb["view"][..., 2:6, 2:6].contiguous().requires_grad_()
     normal = gb["normal"][..., 2:6, 2:6].contiguous()
-    compiled = torch.compile(lambda view: shader(normal, view), fullgraph=True)
+    compiled = torch.compile(lambda view: shader(normal, view), fullgraph=True, backend=GRAD_BACKEND)
     assert torch.autograd.gradcheck(compiled, (view,), eps=1e-6, atol=1e-6)
