@@ -113,8 +113,8 @@ def test_dct_shrink_fullgraph_matches_eager_and_gradients(one_thread):
         assert float((g - w).abs().max()) < 1e-10
     compiled = torch.compile(lambda y, guide: wiener(y, guide)[0], fullgraph=True, backend=GRAD_BACKEND)
     assert torch.autograd.gradcheck(compiled, (y.requires_grad_(), guide.requires_grad_()), eps=1e-6, atol=1e-6)
-    yp = torch.rand(1, 1, 16, 16, dtype=torch.float64, requires_grad=True)
-    torch.library.opcheck(_shrink_ops.dct_shrink, (yp, None, psd[:1], torch.full((1, 1, 3, 3), 0.01, dtype=torch.float64)),
+    plane = torch.rand(1, 1, 11, 12, dtype=torch.float64, requires_grad=True)
+    torch.library.opcheck(_shrink_ops.dct_shrink, (plane, None, psd[:1], torch.full_like(plane, 0.01)),
                           dict(step=4, threshold=2.7, divergence=False))
 
 

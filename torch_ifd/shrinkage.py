@@ -62,7 +62,7 @@ def _dct2_matrix(n: int, dtype: torch.dtype, device: str) -> torch.Tensor:
     return torch.kron(d, d).to(dtype=dtype, device=device)
 
 
-def _patch_grid_pad(image: torch.Tensor, n: int, step: int) -> torch.Tensor:
+def patch_grid_pad(image: torch.Tensor, n: int, step: int) -> torch.Tensor:
     """Reflect-pad by ``n - 1`` (every pixel lies in the same number of patches), then extend so that
     the last patch of the stride-``step`` grid ends on the last row/column."""
     p = n - 1
@@ -72,9 +72,9 @@ def _patch_grid_pad(image: torch.Tensor, n: int, step: int) -> torch.Tensor:
     return F.pad(padded, (0, ew, 0, eh), mode="replicate") if eh or ew else padded
 
 
-def _patch_levels(level: torch.Tensor, n: int, step: int) -> torch.Tensor:
+def patch_levels(level: torch.Tensor, n: int, step: int) -> torch.Tensor:
     """``(N, 1, rows, cols)`` mean of the padded level map over each patch of the grid."""
-    return F.avg_pool2d(_patch_grid_pad(level, n, step), n, stride=step)
+    return F.avg_pool2d(patch_grid_pad(level, n, step), n, stride=step)
 
 
 def _check_planes(noisy, guide, psd, level):
@@ -162,16 +162,17 @@ def dct_shrink(
     N, _, H, W = noisy.shape
     n, p = PATCH, PATCH - 1
     crop = (..., slice(p, p + H), slice(p, p + W))
-    yp = _patch_grid_pad(noisy, n, step)
-    qp = yp if guide is None else _patch_grid_pad(guide.to(noisy.dtype), n, step)
-    plevel = _patch_levels(level.to(noisy.dtype), n, step)            # (N, 1, rows, cols)
+    if n == KERNEL_PATCH and traced_kernels(backend, noisy.device, noisy.dtype):  # under torch.compile
+        g = None if guide is None else guide.to(noisy.dtype)
+        out, div = dct_shrink_op(noisy, g, psd.to(noisy), level.to(noisy.dtype), step=step, threshold=float(threshold),
+                                 divergence=divergence)
+        return out, (div if divergence else None)
+    yp = patch_grid_pad(noisy, n, step)
+    qp = yp if guide is None else patch_grid_pad(guide.to(noisy.dtype), n, step)
+    plevel = patch_levels(level.to(noisy.dtype), n, step)            # (N, 1, rows, cols)
     psd = psd.to(device=noisy.device, dtype=noisy.dtype)
     tensors = [t for t in (noisy, guide, psd, level) if t is not None]
     unsupported = None if n == KERNEL_PATCH else f"the kernel is compiled for {KERNEL_PATCH} x {KERNEL_PATCH} patches"
-    if unsupported is None and traced_kernels(backend, noisy.device, noisy.dtype):  # under torch.compile
-        out, div = dct_shrink_op(yp, None if guide is None else qp, psd, plevel, step=step, threshold=float(threshold),
-                                 divergence=divergence)
-        return out[crop], (div[crop] if divergence else None)
     parallel = use_numba(backend, noisy.device, noisy.dtype, tensors, unsupported=unsupported)
     # a forked worker that cannot start numba's threads runs the serial build rather than the torch
     # twin: hard thresholding turns a rounding difference into a flipped coefficient
