@@ -62,7 +62,7 @@ def _dct2_matrix(n: int, dtype: torch.dtype, device: str) -> torch.Tensor:
     return torch.kron(d, d).to(dtype=dtype, device=device)
 
 
-def _patch_grid_pad(image: torch.Tensor, n: int, step: int) -> torch.Tensor:
+def patch_grid_pad(image: torch.Tensor, n: int, step: int) -> torch.Tensor:
     """Reflect-pad by ``n - 1`` (every pixel lies in the same number of patches), then extend so that
     the last patch of the stride-``step`` grid ends on the last row/column."""
     p = n - 1
@@ -72,9 +72,9 @@ def _patch_grid_pad(image: torch.Tensor, n: int, step: int) -> torch.Tensor:
     return F.pad(padded, (0, ew, 0, eh), mode="replicate") if eh or ew else padded
 
 
-def _patch_levels(level: torch.Tensor, n: int, step: int) -> torch.Tensor:
+def patch_levels(level: torch.Tensor, n: int, step: int) -> torch.Tensor:
     """``(N, 1, rows, cols)`` mean of the padded level map over each patch of the grid."""
-    return F.avg_pool2d(_patch_grid_pad(level, n, step), n, stride=step)
+    return F.avg_pool2d(patch_grid_pad(level, n, step), n, stride=step)
 
 
 def _check_planes(noisy, guide, psd, level):
@@ -154,15 +154,22 @@ def dct_shrink(
     """
     from ._backends import check_backend, to_numpy, use_numba, use_serial_numba
     from ._dct_shrink import PATCH as KERNEL_PATCH, shrink_accumulate
+    from ._ops import traced_kernels
+    from ._shrink_ops import dct_shrink as dct_shrink_op
 
     backend = check_backend(backend)
     _check_planes(noisy, guide, psd, level)
     N, _, H, W = noisy.shape
     n, p = PATCH, PATCH - 1
     crop = (..., slice(p, p + H), slice(p, p + W))
-    yp = _patch_grid_pad(noisy, n, step)
-    qp = yp if guide is None else _patch_grid_pad(guide.to(noisy.dtype), n, step)
-    plevel = _patch_levels(level.to(noisy.dtype), n, step)            # (N, 1, rows, cols)
+    if n == KERNEL_PATCH and traced_kernels(backend, noisy.device, noisy.dtype):  # under torch.compile
+        g = None if guide is None else guide.to(noisy.dtype)
+        out, div = dct_shrink_op(noisy, g, psd.to(noisy), level.to(noisy.dtype), step=step, threshold=float(threshold),
+                                 divergence=divergence)
+        return out, (div if divergence else None)
+    yp = patch_grid_pad(noisy, n, step)
+    qp = yp if guide is None else patch_grid_pad(guide.to(noisy.dtype), n, step)
+    plevel = patch_levels(level.to(noisy.dtype), n, step)            # (N, 1, rows, cols)
     psd = psd.to(device=noisy.device, dtype=noisy.dtype)
     tensors = [t for t in (noisy, guide, psd, level) if t is not None]
     unsupported = None if n == KERNEL_PATCH else f"the kernel is compiled for {KERNEL_PATCH} x {KERNEL_PATCH} patches"
@@ -178,14 +185,15 @@ def dct_shrink(
         num, den = torch.from_numpy(numerator)[:, None], torch.from_numpy(denominator)[:, None]
         div = (torch.from_numpy(centre)[:, None] / den)[crop] if divergence else None
         return (num / den)[crop], div
-    return _shrink_torch(yp, None if guide is None else qp, psd, plevel, step, threshold, divergence, crop)
+    return shrink_torch(yp, None if guide is None else qp, psd, plevel, step, threshold, divergence, crop)
 
 
-def _shrink_torch(yp, qp, psd, plevel, step: int, threshold: float, divergence: bool, crop):
-    """The differentiable twin of the kernel (unfold, matrix products, fold)."""
+def shrink_torch(yp, qp, psd, plevel, step: int, threshold: float, divergence: bool, crop, *, cached: bool = True):
+    """The differentiable twin of the kernel (unfold, matrix products, fold); ``cached=False``
+    builds the DCT matrix afresh (a traced backward cannot read a cached tensor)."""
     n = PATCH
     N = yp.shape[0]
-    K = _dct2_matrix(n, yp.dtype, str(yp.device))
+    K = _dct2_matrix(n, yp.dtype, str(yp.device)) if cached else torch.kron(*[dct_matrix(n)] * 2).to(yp)
     size = yp.shape[-2:]
     coeffs = K @ F.unfold(yp, n, stride=step)                          # (N, n², L)
     var = psd.reshape(N, n * n, 1) * plevel.reshape(N, 1, -1)
