@@ -630,3 +630,23 @@ def test_warmup_command_compiles_ahead_and_reports_each_step(capsys):
     code, _, err = _run(capsys, "warmup", "--dtype", "float16")
     assert code == 2
     _one_line_error(err, "--dtype", "float16")
+
+
+def test_a_cold_kernel_cache_is_said_once_before_the_work(tmp_path, capsys, monkeypatch):
+    # where numba's disk cache lacks the command's kernels (kernels_cached is False: its own test
+    # compiles into an empty cache), the command says so on one line before it imports torch's work,
+    # and the library's own notice for that group is not printed again; a warm cache says nothing
+    from torch_ifd import _kernel_cache as kc
+
+    src = write_image(tmp_path / "a.png", _img())
+    code, _, err = _run(capsys, "denoise", src, "-o", tmp_path / "warm.png", "-q", *WHITE)
+    assert code == 0 and "compiling" not in err, err
+    monkeypatch.setattr(kc, "kernels_cached", lambda group: False)
+    code, _, err = _run(capsys, "denoise", src, "-o", tmp_path / "cold.png", "-q", *WHITE)
+    assert code == 0
+    _one_line_note(err, "compiling CPU kernels", "first run only", "warmup")
+    assert "denoising" in kc._STATE["noticed"]
+    code, _, err = _run(capsys, "shade", "studio", "--size", "8", "--order", "2", "--lights", "0", "-o",
+                        tmp_path / "s.png")
+    assert code == 0
+    _one_line_note(err, "compiling CPU kernels", "about 30 s")

@@ -36,6 +36,7 @@ __all__ = [
     "KERNEL_MODULES",
     "install_compile_notice",
     "set_compile_notice",
+    "mark_noticed",
     "notice_enabled",
     "compile_log",
     "compiling_since",
@@ -92,6 +93,15 @@ def set_compile_notice(enabled):
         raise TypeError(f"enabled must be True, False or None, got {enabled!r}")
     previous, _STATE["enabled"] = _STATE["enabled"], enabled
     return previous
+
+
+def mark_noticed(group: str) -> None:
+    """Count ``group``'s first-run notice as printed (a command line that said it already, before
+    its imports); the other groups keep theirs."""
+    if group not in COMPILE_SECONDS:
+        raise ValueError(f"group must be one of {tuple(COMPILE_SECONDS)}, got {group!r}")
+    with _LOCK:
+        _STATE["noticed"].add(group)
 
 
 def _kernel_of(event) -> str:

@@ -15,7 +15,7 @@ from .._formats import DEFAULT_MAX_PIXELS
 __all__ = [
     "PROG", "EXIT_OK", "EXIT_FAILED", "EXIT_USAGE", "DEFAULT_MAX_PIXELS", "MAX_MEGAPIXELS", "MAX_EXPOSURE_STOPS",
     "CLIError", "Parser", "number", "exposure", "noise_mode", "megapixels", "nonempty_path", "torch_device",
-    "auto_or", "print_error", "notes", "pixel_limit",
+    "auto_or", "print_error", "notes", "pixel_limit", "compile_progress",
 ]
 
 PROG = "torch-ifd"
@@ -179,3 +179,56 @@ def notes():
 
 def pixel_limit(args) -> int:
     return int(args.max_megapixels * 1e6)
+
+
+@contextmanager
+def compile_progress(group: str, device=None, quiet: bool = False):
+    """Say at once when the command's CPU kernels (``group`` of :mod:`torch_ifd._kernel_cache`) are
+    not in numba's disk cache and will compile, and on a terminal count the seconds while they do.
+
+    The check reads numba's cache index before torch is imported, so the line comes within a
+    second of the start instead of when the compile begins; the library's own notice for the group
+    is then not printed again. Nothing is said for a GPU device (no CPU kernels run) or when the
+    cache cannot be read (the library's notice still comes when a compile starts).
+    """
+    import threading
+
+    if device is not None and getattr(device, "type", "cpu") != "cpu":
+        yield
+        return
+    from .._kernel_cache import COMPILE_SECONDS, compiling_since, kernels_cached, mark_noticed
+
+    if kernels_cached(group) is not False:
+        yield
+        return
+    print(f"{PROG}: note: compiling CPU kernels (first run only, about {COMPILE_SECONDS[group]} s); "
+          f"'{PROG} warmup' compiles them ahead", file=sys.stderr, flush=True)
+    mark_noticed(group)
+    if quiet or not sys.stderr.isatty():  # no '\r' progress lines in logs
+        yield
+        return
+    done = threading.Event()
+
+    def show() -> None:
+        shown = False
+        while not done.wait(1.0):
+            start = compiling_since()
+            if start is not None:
+                import time
+
+                print(f"\rcompiling CPU kernels ... {time.perf_counter() - start:.0f} s", end="", file=sys.stderr,
+                      flush=True)
+                shown = True
+            elif shown:
+                print("\r\033[K", end="", file=sys.stderr, flush=True)
+                shown = False
+        if shown:
+            print("\r\033[K", end="", file=sys.stderr, flush=True)
+
+    thread = threading.Thread(target=show, name="torch-ifd-compile-progress", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join()

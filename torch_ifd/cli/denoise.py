@@ -11,7 +11,8 @@ import time
 from pathlib import Path
 from typing import List, Tuple
 
-from ._common import (DEFAULT_MAX_PIXELS, EXIT_FAILED, EXIT_OK, MAX_MEGAPIXELS, PROG, CLIError, megapixels,
+from ._common import (DEFAULT_MAX_PIXELS, EXIT_FAILED, EXIT_OK, MAX_MEGAPIXELS, PROG, CLIError, compile_progress,
+                      megapixels,
                       noise_mode, nonempty_path, notes, number, pixel_limit, print_error, torch_device)
 from .files import collect_inputs, header_cost, plan_outputs, prepare_folders, skipped_line
 
@@ -248,6 +249,11 @@ def run_demo(args) -> int:
     if os.path.lexists(out) and not args.overwrite:
         raise CLIError(f"output '{out}' exists; pass --overwrite to replace it")
     prepare_folders([(out, out)], create=False)
+    with compile_progress("denoising", args.device, args.quiet):
+        return _demo(args, out)
+
+
+def _demo(args, out: Path) -> int:
     import torch
 
     from ..io import labelled_row, write_image
@@ -406,7 +412,11 @@ def run_denoise(args) -> int:
     load_noise_profile(args)
     pairs, folder_mode, unreadable = plan_denoise(args)
     check_save_noise(args, pairs)
+    with compile_progress("denoising", args.device, args.quiet):
+        return _denoise_planned(args, pairs, folder_mode, unreadable)
 
+
+def _denoise_planned(args, pairs, folder_mode: bool, unreadable: int) -> int:
     import torch
 
     device = args.device or torch.device("cpu")

@@ -11,7 +11,8 @@ from pathlib import Path
 from typing import Dict, List, Tuple
 
 from .._formats import SUPPORTED_EXTENSIONS, is_image_path
-from ._common import EXIT_FAILED, EXIT_OK, PROG, CLIError, auto_or, exposure, nonempty_path, notes, number, torch_device
+from ._common import (EXIT_FAILED, EXIT_OK, PROG, CLIError, auto_or, compile_progress, exposure, nonempty_path, notes,
+                      number, torch_device)
 from .files import prepare_folders
 
 __all__ = ["add_parser", "run_shade", "DEFAULT_ALPHA", "PLASTIC_ALBEDO"]
@@ -147,6 +148,11 @@ def run_shade(args) -> int:
     if args.residual_samples not in ("auto", 0) and args.brdf not in ("ggx", "plastic"):
         raise CLIError(f"--residual-samples {args.residual_samples} needs a GGX lobe (--brdf ggx or plastic), got "
                        f"--brdf {args.brdf}; leave it at auto or 0")
+    with compile_progress("shading", args.device):
+        return _shade_checked(args, env_path, bundled, out)
+
+
+def _shade_checked(args, env_path: Path, bundled: bool, out: Path) -> int:
     import torch
 
     device = args.device or torch.device("cpu")
