@@ -380,11 +380,12 @@ def torch_gather(pre: PrefilteredStack, frames: PointFrames, terms: LookupTerms,
     return out
 
 
-def _term_tables(terms: LookupTerms, npdt) -> list:
-    """The kernels' per-term tables: offsets x, y, slice coordinates, member weights (P, s)."""
+def _term_tables(terms: LookupTerms, npdt) -> dict:
+    """The kernels' per-term tables, by keyword: offsets x, y, slice coordinates, member weights (P, s)."""
     w = terms.weights
-    tables = (terms.offsets[:, 0], terms.offsets[:, 1], terms.term_z, w.reshape(-1, w.shape[-1]))
-    return [to_numpy(t, npdt) for t in tables]
+    tables = dict(term_ox=terms.offsets[:, 0], term_oy=terms.offsets[:, 1], term_z=terms.term_z,
+                  weights=w.reshape(-1, w.shape[-1]))
+    return {k: to_numpy(t, npdt) for k, t in tables.items()}
 
 
 def _numba_gather_block(pre: PrefilteredStack, frames: PointFrames, terms: LookupTerms, transform: Transform, *,
@@ -404,7 +405,7 @@ def _numba_gather_block(pre: PrefilteredStack, frames: PointFrames, terms: Looku
     pmap = frames.pmap
     maps = [block(frames.ax, turns), block(frames.ay, turns), block(frames.zs, isinstance(scale, torch.Tensor)),
             block(torch.zeros_like(frames.ax[:, :1]) if pmap is None else pmap, isinstance(param, torch.Tensor))]
-    out = gather_image(stack_np, origin, size, *maps, *_term_tables(terms, npdt))
+    out = gather_image(stack_np, origin, size, *maps, **_term_tables(terms, npdt))
     return torch.from_numpy(out).reshape(out.shape[0], out.shape[1], h * w).to(pre.stack.device)  # (B, C, N)
 
 
@@ -430,7 +431,7 @@ def numba_gather(pre: PrefilteredStack, frames: PointFrames, terms: LookupTerms,
     tables = _term_tables(terms, npdt)
     v = terms.variances
     var = {} if v is None else dict(slice_var=to_numpy(v[0], npdt), term_var=to_numpy(v[1], npdt))
-    out = gather_points(stack_np, *coords, *tables, quadratic=quadratic, **var)
+    out = gather_points(stack_np, *coords, **tables, quadratic=quadratic, **var)
     return torch.from_numpy(out).permute(0, 2, 1).to(pre.stack.device)  # (B, C, N)
 
 

@@ -250,7 +250,7 @@ def shift_accumulate(stack, term_j, term_dy, term_dx, term_w):
     return out
 
 
-def gather_points(stack, cx, cy, ax, ay, zs, param, term_ox, term_oy, term_z, weights, quadratic=False,
+def gather_points(stack, cx, cy, ax, ay, zs, param, *, term_ox, term_oy, term_z, weights, quadratic=False,
                   slice_var=None, term_var=None):
     """Run the fused kernel on numpy arrays (see module docstring); returns ``(B, N, C)``.
 
@@ -313,7 +313,7 @@ if HAVE_NUMBA:
                         out[b, 1, y, x] = acc1
 
 
-def gather_image(stack, origin, size, ax, ay, zs, param, term_ox, term_oy, term_z, weights, tile: int = 16):
+def gather_image(stack, origin, size, ax, ay, zs, param, *, term_ox, term_oy, term_z, weights, tile: int = 16):
     """The lookups of the pixels of a ``size = (h, w)`` block of the images at ``origin = (y0, x0)``,
     for stacks of one or two channels: ``(B, C, h, w)``.
 
