@@ -7,7 +7,9 @@ import torch
 from torch_ifd.sphere import (GGX, AnisotropicGGX, Lambert, Phong, SphericalIFD, envmap_directions, envmap_solid_angles,
                               shade_reference, spherical_ifd, sphere_gbuffer)
 from torch_ifd.sphere.quadrature import hemisphere_quadrature
-from torch_ifd.sphere.residual import AUTO_RESIDUAL_SAMPLES, detail_correction, residual_detail, supports_detail
+from torch_ifd.sphere.residual import (AUTO_RESIDUAL_SAMPLES, exact_samples, fibonacci_lattice, level_offset, detail_correction,
+                                       octahedral_coords, octahedral_directions, octahedral_lookup, residual_detail,
+                                       supports_detail)
 from torch_ifd.sphere.shading import local_frames
 
 
@@ -51,17 +53,99 @@ def test_constant_detail_gives_the_directional_albedo(brdf):
     assert torch.allclose(est, ref.expand_as(est), rtol=3e-3, atol=1e-4)
 
 
-def test_pyramid_keeps_the_integral_and_wraps():
-    env = _detailed_map(16)
+def _unit(count, seed):
+    g = torch.Generator().manual_seed(seed)
+    d = torch.randn(count, 3, generator=g, dtype=torch.float64)
+    return d / d.norm(dim=-1, keepdim=True)
+
+
+def test_octahedral_map_round_trips():
+    d = torch.cat([_unit(2000, 3), torch.eye(3, dtype=torch.float64), -torch.eye(3, dtype=torch.float64)])
+    u, v = octahedral_coords(d)
+    assert float(u.abs().max()) <= 1 and float(v.abs().max()) <= 1
+    assert torch.allclose(octahedral_directions(u, v), d, atol=1e-12)
+    # and the square back: texel centres of a 32 x 32 level
+    c = (torch.arange(32, dtype=torch.float64) + 0.5) / 16 - 1
+    uu, vv = torch.meshgrid(c, c, indexing="xy")
+    u2, v2 = octahedral_coords(octahedral_directions(uu, vv) * 3.0)  # any length
+    assert torch.allclose(u2, uu, atol=1e-12) and torch.allclose(v2, vv, atol=1e-12)
+
+
+def _smooth_map(h):
+    """A smooth map in closed form: ``H(d) = 1 + d_x + 2 d_y - d_z + 3 d_x d_z`` (RGB scaled)."""
+    d = envmap_directions(h, dtype=torch.float64)
+    f = 1 + d[..., 0] + 2 * d[..., 1] - d[..., 2] + 3 * d[..., 0] * d[..., 2]
+    return torch.stack([f, 0.5 * f, 2 * f]), lambda x: 1 + x[..., 0] + 2 * x[..., 1] - x[..., 2] + 3 * x[..., 0] * x[..., 2]
+
+
+def test_pyramid_levels_keep_the_integral_and_lookups_are_seamless():
+    env, exact = _smooth_map(64)
     det = residual_detail(env, torch.zeros(3, 1, dtype=torch.float64))
-    assert det.heights == [16, 8, 4]
-    for k, (hk, r0) in enumerate(zip(det.heights, det.row0)):
-        lev = det.atlas[:, r0:r0 + hk, : 2 * hk + 2]
-        inner = lev[:, :, 1:-1]
-        assert torch.equal(lev[:, :, 0], inner[:, :, -1]) and torch.equal(lev[:, :, -1], inner[:, :, 0])
-        total = (inner * envmap_solid_angles(hk, dtype=torch.float64)[:, None]).sum((1, 2))
-        ref = (env * envmap_solid_angles(16, dtype=torch.float64)[:, None]).sum((1, 2))
-        assert torch.allclose(total, ref, rtol=1e-12), k
+    assert det.sizes == [64, 32, 16, 8, 4]
+    # the integral of every level, texels weighted by brute-force subdivided solid angles,
+    # against the map's own quadrature: ∫ H = 4π (the odd terms vanish)
+    for k, (rk, r0) in enumerate(zip(det.sizes, det.row0)):
+        lev = det.atlas[:, r0 + 1:r0 + 1 + rk, 1:1 + rk]
+        sub = 8 * rk
+        c = (torch.arange(sub, dtype=torch.float64) + 0.5) * (2 / sub) - 1
+        uu, vv = torch.meshgrid(c, c, indexing="xy")
+        jac = octahedral_directions(uu, vv).abs().sum(-1) ** 3 * (2 / sub) ** 2
+        omega = jac.reshape(rk, 8, rk, 8).sum((1, 3))
+        assert abs(float(omega.sum()) - 4 * math.pi) < 1e-3
+        total = (lev * omega).sum((1, 2))
+        assert torch.allclose(total, 4 * math.pi * torch.tensor([1.0, 0.5, 2.0], dtype=torch.float64), rtol=2e-3), k
+    # level-0 lookups follow the closed form everywhere, also across the folded edges of the square
+    d = torch.cat([_unit(3000, 4), torch.tensor([[0.0, 0.0, -1.0], [1e-3, 1e-3, -1.0], [1.0, 1e-9, -1e-3]],
+                                                dtype=torch.float64)])
+    d = d / d.norm(dim=-1, keepdim=True)
+    got = octahedral_lookup(det, d, torch.zeros(d.shape[0], dtype=torch.float64))
+    assert float((got[0] - exact(d)).abs().max()) < 0.06  # texel size x gradient, no seam of O(1)
+    assert torch.allclose(got[1], 0.5 * got[0]) and torch.allclose(got[2], 2 * got[0])
+
+
+def test_correction_matches_quadrature_of_the_detail():
+    # a smooth detail map: the estimate from the pyramid against ∫ H ρ cos by brute-force quadrature
+    env, exact = _smooth_map(64)
+    det = residual_detail(env, torch.zeros(3, 1, dtype=torch.float64))
+    dirs, wq = hemisphere_quadrature(200)
+    eye = torch.eye(3, dtype=torch.float64)
+    n = torch.nn.functional.normalize(torch.tensor([[0.3, -0.5, 0.8], [0.0, 0.0, 1.0], [-0.7, 0.2, -0.3]],
+                                                   dtype=torch.float64), dim=-1)
+    v = torch.nn.functional.normalize(n + torch.tensor([[0.5, 0.2, 0.0], [0.0, 1.5, 0.0], [1.0, 2.0, 0.5]],
+                                                       dtype=torch.float64), dim=-1)
+    for brdf, t in ((GGX(0.3, (0.9, 0.6, 0.3)), None), (AnisotropicGGX(0.2, 0.5), eye[0].expand(3, 3))):
+        x, y, wo = local_frames(n, v, t)
+        est = detail_correction(det, brdf, 1024, n, x, y, wo)
+        ref = []
+        for i in range(3):
+            world = dirs[..., :1] * x[i] + dirs[..., 1:2] * y[i] + dirs[..., 2:3] * n[i]
+            rho = brdf.eval(dirs, wo[i].expand_as(dirs)) * (dirs[..., 2] * wq)[..., None]
+            ref.append((rho * exact(world)[..., None] * torch.tensor([1.0, 0.5, 2.0], dtype=torch.float64)).sum((0, 1)))
+        ref = torch.stack(ref)
+        assert torch.allclose(est, ref, rtol=2e-2, atol=1e-3), (brdf, est, ref)
+
+
+@pytest.mark.parametrize("brdf", [GGX(0.3), AnisotropicGGX(0.2, 0.5)], ids=["ggx", "aniso"])
+def test_sample_table_interpolates_the_exact_samples(brdf):
+    # views between the table's nodes: the interpolated samples against samples drawn at the exact view
+    det = residual_detail(_detailed_map(32), torch.zeros(3, 1, dtype=torch.float64))
+    wo = _views(40, 5)
+    wo = torch.cat([wo[:, :2].abs(), wo[:, 2:]], 1)
+    eye = torch.eye(3, dtype=torch.float64)
+    n, x, y = (eye[2].expand(40, 3), eye[0].expand(40, 3), eye[1].expand(40, 3))
+    if brdf.isotropic:
+        s = torch.hypot(wo[:, 0], wo[:, 1])
+        wo = torch.stack([s, torch.zeros_like(s), wo[:, 2]], -1)
+    est = detail_correction(det, brdf, 96, n, x, y, wo)
+    lobe_a = (brdf.alpha, brdf.alpha) if isinstance(brdf, GGX) else (brdf.alpha_u, brdf.alpha_v)
+    ax = torch.full((40, 1), lobe_a[0], dtype=torch.float64)
+    ay = torch.full((40, 1), lobe_a[1], dtype=torch.float64)
+    u1, u2 = fibonacci_lattice(96, torch.float64, "cpu")
+    wi, lod, weight = exact_samples(brdf, wo[:, None], ax, ay, u1[None], u2[None], 96)
+    lod = lod + math.log2(det.sizes[0]) - level_offset(wi)
+    ref = (octahedral_lookup(det, wi, lod) * weight.expand(-1, -1, 3).permute(2, 0, 1)).sum(-1).T
+    scale = float(ref.abs().max())
+    assert float((est - ref).abs().max()) < 0.02 * scale
 
 
 @pytest.mark.parametrize("brdf,order", [(GGX(0.3), 6), (AnisotropicGGX(0.2, 0.5), 6)], ids=["ggx", "aniso"])

@@ -23,6 +23,7 @@ J. Křivánek, M. Colbert, "Real-time Shading with Filtered Importance Sampling"
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import List, Optional, Tuple
@@ -50,19 +51,23 @@ AUTO_RESIDUAL_SAMPLES = {"GGX": (96, 0.3), "AnisotropicGGX": (128, 0.2)}
 
 @dataclass
 class ResidualDetail(DropsCachesOnPickle):
-    """Mip pyramid of the detail map ``H = R - R_N`` packed in one atlas (float64).
+    """Octahedral mip pyramid of the detail map ``H = R - R_N`` packed in one atlas (float64).
+
+    Direction ``d`` maps to the square ``[-1, 1]^2`` by :func:`octahedral_coords` (a few multiplies
+    and one division, no ``atan2``), so a lookup costs what a planar bilinear lookup costs.
 
     Attributes
     ----------
-    atlas : Tensor, shape (3, Ha, 2H + 2)
-        Level ``k`` (``H/2**k`` rows) at rows ``row0[k]:row0[k] + H/2**k``, with one wrapped column on
-        each side so that bilinear lookups wrap in longitude.
-    heights, row0 : list of int
-        Rows of each level and its first atlas row.
+    atlas : Tensor, shape (3, Ha, R_0 + 2)
+        Level ``k`` (``R_k = R_0 / 2**k`` texels square) at rows ``row0[k]:row0[k] + R_k + 2`` and
+        columns ``0:R_k + 2``: the level with one texel of border on each side, copied from across
+        the square's edges as the octahedral map folds them, so that bilinear lookups need no test.
+    sizes, row0 : list of int
+        Texels per side of each level and its first atlas row (the top border row).
     """
 
     atlas: torch.Tensor
-    heights: List[int]
+    sizes: List[int]
     row0: List[int]
     _numpy: Optional[np.ndarray] = cache_field()  # channels-last float64 copy for the kernel
 
@@ -73,28 +78,88 @@ class ResidualDetail(DropsCachesOnPickle):
         return self._numpy
 
 
-def residual_detail(residual: torch.Tensor, sh: torch.Tensor, min_height: int = 4) -> ResidualDetail:
+def octahedral_coords(d: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Octahedral map of directions ``d`` ``(..., 3)`` (any length) to the square: ``(u, v)`` in ``[-1, 1]``.
+
+    ``d / |d|_1`` on the octahedron, projected on ``z = 0``; the lower half folded over the diagonals
+    (Praun & Hoppe 2003; Cigolle et al. 2014). Texel solid angle at ``d`` (unit):
+    ``dω = |d|_1^3 du dv``.
+    """
+    inv = 1.0 / d.abs().sum(-1)
+    u, v = d[..., 0] * inv, d[..., 1] * inv
+    lower = d[..., 2] < 0
+    fu = (1 - v.abs()) * torch.where(u < 0, -1.0, 1.0).to(d.dtype)
+    fv = (1 - u.abs()) * torch.where(v < 0, -1.0, 1.0).to(d.dtype)
+    return torch.where(lower, fu, u), torch.where(lower, fv, v)
+
+
+def octahedral_directions(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Unit directions ``(..., 3)`` of square points ``(u, v)``: the inverse of :func:`octahedral_coords`."""
+    z = 1 - u.abs() - v.abs()
+    lower = z < 0
+    x = torch.where(lower, (1 - v.abs()) * torch.where(u < 0, -1.0, 1.0).to(u.dtype), u)
+    y = torch.where(lower, (1 - u.abs()) * torch.where(v < 0, -1.0, 1.0).to(u.dtype), v)
+    d = torch.stack([x, y, z], -1)
+    return d / d.norm(dim=-1, keepdim=True)
+
+
+def _pad_octahedral(level: torch.Tensor) -> torch.Tensor:
+    """``(3, R, R)`` -> ``(3, R + 2, R + 2)``: across each edge of the square the map continues mirrored
+    (the texel beyond ``(i, 0)`` is ``(R - 1 - i, 0)``), and beyond each corner is the opposite corner."""
+    rows = torch.cat([level[:, :1].flip(2), level, level[:, -1:].flip(2)], 1)  # (3, R + 2, R)
+    return torch.cat([rows[:, :, :1].flip(1), rows, rows[:, :, -1:].flip(1)], 2)
+
+
+def residual_detail(residual: torch.Tensor, sh: torch.Tensor, min_size: int = 4) -> ResidualDetail:
     """The :class:`ResidualDetail` of a residual map ``(3, H, 2H)`` and its SH coefficients ``(3, N**2)``.
 
-    Levels are halved with solid-angle weights (:func:`~torch_ifd.sphere.envmap.downsample_envmap`)
-    while the height is even and at least ``2 * min_height``. Differentiable in both.
+    Level 0 has ``R_0`` = the power of two ``>= H`` texels per side (about the texels of the map's
+    equator band), each the solid-angle weighted mean of 2 x 2 bilinear samples of the lat-long
+    detail; coarser levels are solid-angle weighted 2 x 2 means, down to ``min_size``. Differentiable
+    in both.
     """
     h = residual.shape[1]
     detail = residual.to(sh.dtype) - sh_synthesize(sh, h)
-    levels = [detail]
-    while levels[-1].shape[1] % 2 == 0 and levels[-1].shape[1] >= 2 * min_height:
-        levels.append(downsample_envmap(levels[-1], 2))
-    width = 2 * h + 2
-    rows, heights, row0 = [], [], []
-    r = 0
+    size = 1 << max(int(math.ceil(math.log2(h))), 2)
+    fine = 2 * size
+    c = (torch.arange(fine, dtype=sh.dtype, device=sh.device) + 0.5) * (2.0 / fine) - 1
+    uu, vv = torch.meshgrid(c, c, indexing="xy")  # u along columns, v along rows
+    dirs = octahedral_directions(uu, vv)
+    weight = dirs.abs().sum(-1) ** 3  # texel solid angle, up to the common factor (2 / fine)^2
+    weight = weight * (4 * math.pi / float(weight.sum()))
+    vals = _sample_latlong(detail, dirs)  # (3, fine, fine)
+    levels, wsum = [], weight
+    acc = vals * weight
+    while True:
+        acc = F.avg_pool2d(acc[None], 2)[0] * 4
+        wsum = F.avg_pool2d(wsum[None, None], 2)[0, 0] * 4
+        levels.append(acc / wsum)
+        if levels[-1].shape[1] < 2 * min_size or levels[-1].shape[1] % 2:
+            break
+    width = size + 2
+    rows, sizes, row0, r = [], [], [], 0
     for lev in levels:
-        hk = lev.shape[1]
-        padded = torch.cat([lev[:, :, -1:], lev, lev[:, :, :1]], 2)
+        padded = _pad_octahedral(lev)
         rows.append(F.pad(padded, (0, width - padded.shape[2])))
-        heights.append(hk)
+        sizes.append(lev.shape[1])
         row0.append(r)
-        r += hk
-    return ResidualDetail(torch.cat(rows, 1), heights, row0)
+        r += padded.shape[1]
+    return ResidualDetail(torch.cat(rows, 1), sizes, row0)
+
+
+def _sample_latlong(image: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+    """Bilinear lookups ``(3, ...)`` of a lat-long map ``(3, H, 2H)`` at unit directions ``(..., 3)``
+    (wrapped in longitude, clamped at the poles)."""
+    h = image.shape[1]
+    theta = torch.atan2(torch.hypot(dirs[..., 0], dirs[..., 1]), dirs[..., 2])
+    phi = torch.remainder(torch.atan2(dirs[..., 1], dirs[..., 0]), 2 * math.pi)
+    padded = torch.cat([image[:, :, -1:], image, image[:, :, :1]], 2)  # (3, H, 2H + 2)
+    row = theta / math.pi * h - 0.5
+    col = phi / (2 * math.pi) * (2 * h) + 0.5
+    grid = torch.stack([col * (2 / (2 * h + 1)) - 1, row * (2 / (h - 1)) - 1 if h > 1 else row * 0], -1)
+    out = F.grid_sample(padded[None], grid.reshape(1, 1, -1, 2), mode="bilinear", padding_mode="border",
+                        align_corners=True)
+    return out.reshape(3, *dirs.shape[:-1])
 
 
 def supports_detail(brdf: BRDF) -> bool:
@@ -136,7 +201,7 @@ def _glossy_lobe(brdf: BRDF) -> Optional[BRDF]:
     return None
 
 
-def _lattice(samples: int, dtype, device) -> Tuple[torch.Tensor, torch.Tensor]:
+def fibonacci_lattice(samples: int, dtype, device) -> Tuple[torch.Tensor, torch.Tensor]:
     """A 2D Fibonacci lattice ``(u1, u2)`` in ``[0, 1)^2`` of ``samples`` points (stratified in both)."""
     i = torch.arange(samples, dtype=torch.float64)
     u1 = (i + 0.5) / samples
@@ -174,70 +239,191 @@ def _sample_vndf(wo: torch.Tensor, ax: torch.Tensor, ay: torch.Tensor, u1: torch
     return ne / ne.norm(dim=-1, keepdim=True).clamp_min(1e-30)
 
 
-def _lookup(detail: ResidualDetail, d: torch.Tensor, lod: torch.Tensor) -> torch.Tensor:
-    """Trilinear lookups ``(3, P, S)`` of the pyramid at world directions ``d`` ``(P, S, 3)``."""
-    dtype = d.dtype
-    theta = torch.atan2(torch.hypot(d[..., 0], d[..., 1]), d[..., 2])
-    phi = torch.remainder(torch.atan2(d[..., 1], d[..., 0]), 2 * math.pi)
-    nlev = len(detail.heights)
-    lod = lod.clamp(0, nlev - 1)
-    k0 = lod.detach().floor().clamp(max=nlev - 1)
-    k1 = (k0 + 1).clamp(max=nlev - 1)
-    frac = lod - k0
-    hk_all = torch.tensor(detail.heights, dtype=dtype, device=d.device)
-    r0_all = torch.tensor(detail.row0, dtype=dtype, device=d.device)
-    ha, wa = detail.atlas.shape[1:]
-    pts = []
-    for k in (k0, k1):
-        hk, r0 = hk_all[k.long()], r0_all[k.long()]
-        row = (theta / math.pi * hk - 0.5).clamp(min=0.0)
-        row = torch.minimum(row, hk - 1) + r0
-        col = phi / (2 * math.pi) * (2 * hk) + 0.5  # texel j centre at phi = 2 pi (j + 0.5) / (2 h), plus the pad
-        pts.append(torch.stack([col * (2 / (wa - 1)) - 1, row * (2 / (ha - 1)) - 1], -1))
-    grid = torch.stack(pts)  # (2, P, S, 2)
-    vals = F.grid_sample(detail.atlas.to(dtype)[None], grid.reshape(1, 2, -1, 2), mode="bilinear",
-                         padding_mode="border", align_corners=True)[0].reshape(3, 2, *d.shape[:2])
-    return vals[:, 0] * (1 - frac) + vals[:, 1] * frac
+#: nodes of the sample tables (:func:`sample_table`): view elevations in ``[0, π/2]``, view azimuths
+#: in ``[0, π/2]`` (anisotropic lobes) and values of a per-pixel roughness over its table range
+TABLE_ELEVATIONS, TABLE_AZIMUTHS, TABLE_PARAMS = 64, 9, 16
+#: ``1.5 log2(x) ≈ t (c1 + c2 t)``, ``t = x - 1``, on ``[1, √3]`` (error 0.0075): the octahedral
+#: texel's solid angle ``|d|_1^3`` in mip levels without a ``log2`` per sample
+LOG2_FIT = (2.0818227301961057, -0.639463798092078)
+#: fields of a sample table entry: local direction (3), its level offset, its weights (3 channels)
+FIELDS = 7
 
 
-def detail_correction(detail: ResidualDetail, brdf: BRDF, samples: int, n: torch.Tensor, x: torch.Tensor,
-                      y: torch.Tensor, wo: torch.Tensor, param: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """Estimate of ``∫ H ρ cos dω`` ``(P, 3)`` for pixels with frames ``n, x, y`` and local views ``wo`` ``(P, 3)``.
+def _param_nodes(lobe: BRDF, param_range: Tuple[float, float]) -> List[float]:
+    lo, hi = float(param_range[0]), float(param_range[1])
+    u = np.linspace(0.0, 1.0, TABLE_PARAMS)
+    vals = lo * (hi / lo) ** u if lobe.param_log else lo + (hi - lo) * u
+    vals[0], vals[-1] = lo, hi
+    return vals.tolist()
 
-    ``samples`` directions per pixel from the visible normals of the BRDF's GGX lobe
-    (:func:`supports_detail`); ``param`` ``(P,)``: the per-pixel parameter. Differentiable in the
-    detail atlas and in ``param``.
+
+def _alphas(lobe: BRDF, value: Optional[float]) -> Tuple[float, float]:
+    if isinstance(lobe, GGX):
+        a = lobe.alpha if value is None else value
+        return float(a), float(a)
+    return float(lobe.alpha_u), float(lobe.alpha_v if value is None else value)
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_table(kind: str, f0: Tuple[float, ...], alphas: Tuple[Tuple[float, float], ...], samples: int) -> torch.Tensor:
+    aniso = kind == "aniso"
+    lobe = AnisotropicGGX(alphas[0][0], alphas[0][1], f0) if aniso else GGX(alphas[0][0], f0)
+    na = TABLE_AZIMUTHS if aniso else 1
+    th = torch.linspace(1e-6, math.pi / 2 - 1e-6, TABLE_ELEVATIONS, dtype=torch.float64)
+    az = torch.linspace(1e-6, math.pi / 2 - 1e-6, na, dtype=torch.float64) if aniso else torch.zeros(1, dtype=torch.float64)
+    st, ct = th.sin()[None, :], th.cos()[None, :]
+    wo = torch.stack([st * az.cos()[:, None], st * az.sin()[:, None], ct.expand(na, -1)], -1).reshape(-1, 1, 3)
+    u1, u2 = fibonacci_lattice(samples, torch.float64, "cpu")
+    out = []
+    for ax, ay in alphas:
+        a_x = torch.full((wo.shape[0], 1), ax, dtype=torch.float64)
+        a_y = torch.full((wo.shape[0], 1), ay, dtype=torch.float64)
+        wi, lod, weight = exact_samples(lobe, wo, a_x, a_y, u1[None], u2[None], samples)
+        out.append(torch.cat([wi, lod[..., None], weight.expand(*weight.shape[:2], 3)], -1))
+    return torch.stack(out).reshape(len(alphas), na, TABLE_ELEVATIONS, samples, FIELDS).contiguous()
+
+
+def sample_table(brdf: BRDF, samples: int, with_param: bool = False,
+                 param_range: Optional[Tuple[float, float]] = None) -> torch.Tensor:
+    """The detail samples of the BRDF's GGX-type lobe, tabulated over the local view:
+    ``(NP, NA, NV, S, 7)`` float64.
+
+    Entry ``[ip, ia, iv, s]`` is sample ``s`` for the view at elevation node ``iv``
+    (:data:`TABLE_ELEVATIONS` in ``[0, π/2]``), azimuth node ``ia`` (:data:`TABLE_AZIMUTHS` in
+    ``[0, π/2]``, anisotropic lobes; else 1) and roughness node ``ip`` (``with_param``:
+    :data:`TABLE_PARAMS` over ``param_range``, geometric for ``param_log``; else 1): the local direction
+    ``ω_i`` (3), the mip level offset ``-½ log2(4 S p(ω_i))`` and the weights ``F G_2 / G_1(ω_o) / S``
+    per channel (3; 0 below the horizon). Shading interpolates the entries (multilinearly in the node
+    coordinates), so that a pixel's samples cost a rotation and a lookup each, without the BRDF.
     """
     lobe = _glossy_lobe(brdf)
     if lobe is None:
         raise ValueError(f"residual samples need a GGX or AnisotropicGGX lobe, got {brdf!r}")
-    dtype = n.dtype
-    ax, ay = _roughness(lobe, param, brdf, n)
-    ax, ay = ax.to(dtype), ay.to(dtype)
-    u1, u2 = _lattice(samples, dtype, n.device)
-    w = wo[:, None, :]
-    h = _sample_vndf(w, ax, ay, u1[None], u2[None])  # (P, S, 3)
+    values = _param_nodes(lobe, param_range or lobe.param_range) if with_param else [None]
+    alphas = tuple(_alphas(lobe, a) for a in values)
+    kind = "aniso" if isinstance(lobe, AnisotropicGGX) else "ggx"
+    return _cached_table(kind, tuple(float(c) for c in rgb3(lobe.f0)), alphas, int(samples))
+
+
+def exact_samples(lobe: BRDF, w: torch.Tensor, ax, ay, u1, u2, samples: int):
+    """Directions ``(P, S, 3)``, level offsets ``(P, S)`` and weights ``(P, S, C)`` of local views ``(P, 1, 3)``."""
+    h = _sample_vndf(w, ax, ay, u1, u2)  # (P, S, 3)
     wh = (w * h).sum(-1)
     wi = 2 * wh[..., None] * h - w
     # rho cos / pdf = F G2 / G1(wo) for visible-normal sampling; 0 below the horizon
-    val = lobe.eval(wi, w.expand_as(wi), None if param is None or lobe is not _param_owner(brdf) else param[:, None])
+    val = lobe.eval(wi, w.expand_as(wi), ax if isinstance(lobe, GGX) else ay)  # the roughness of each view
     lam = lambda v: 0.5 * (torch.sqrt(1 + ((ax * v[..., 0]) ** 2 + (ay * v[..., 1]) ** 2) / v[..., 2].clamp_min(1e-12) ** 2) - 1)  # noqa: E731
-    lam_o, lam_i = lam(w), lam(wi)
     hz = h[..., 2].clamp_min(1e-12)
     tt = (h[..., 0] / ax) ** 2 + (h[..., 1] / ay) ** 2 + hz * hz
-    dist = 1.0 / (math.pi * ax * ay * tt * tt)
-    pdf = dist / (4 * w[..., 2].clamp_min(1e-12) * (1 + lam_o))
-    weight = val * (wi[..., 2].clamp_min(0) / pdf.clamp_min(1e-30))[..., None]  # (P, S, C) = F G2 / G1
-    # level: texels of the sample's solid angle 1/(S pdf); level-0 texels cover (pi/H0)^2 sin(theta)
-    world = wi[..., :1] * x[:, None] + wi[..., 1:2] * y[:, None] + wi[..., 2:3] * n[:, None]
-    h0 = detail.heights[0]
-    sin_t = torch.hypot(world[..., 0], world[..., 1]).clamp_min(math.pi / h0)
-    texel = (math.pi / h0) ** 2 * sin_t
-    lod = 0.5 * torch.log2((1.0 / (samples * pdf.clamp_min(1e-30)) / texel).clamp_min(1.0))
-    hv = _lookup(detail, world, lod)  # (3, P, S)
-    if weight.shape[-1] == 1:
-        return (hv * weight[..., 0][None]).mean(-1).transpose(0, 1)
-    return (hv * weight.permute(2, 0, 1)).mean(-1).transpose(0, 1)
+    pdf = 1.0 / (math.pi * ax * ay * tt * tt) / (4 * w[..., 2].clamp_min(1e-12) * (1 + lam(w)))
+    weight = val * (wi[..., 2].clamp_min(0) / pdf.clamp_min(1e-30))[..., None] / samples
+    weight = torch.where((wi[..., 2] > 0)[..., None], weight, torch.zeros((), dtype=w.dtype))
+    # level: the sample's share 1/(S pdf) of the sphere over a level-0 texel 4 |d|_1^3 / R0^2 (see lookup)
+    lod = -0.5 * torch.log2(4 * samples * pdf.clamp_min(1e-30))
+    return wi, lod, weight
+
+
+def _table_corners(table: torch.Tensor, wo: torch.Tensor, pc: Optional[torch.Tensor]):
+    """Entries ``(P, S, 7)`` of ``table`` interpolated at local views ``wo`` ``(P, 3)`` (first quadrant)
+    and parameter node coordinates ``pc`` ``(P,)``."""
+    NP, NA, NV = table.shape[:3]
+    th = torch.atan2(torch.hypot(wo[:, 0], wo[:, 1]), wo[:, 2])
+    coords = [(th - 1e-6) * ((NV - 1) / (math.pi / 2 - 2e-6))]
+    sizes = [NV]
+    if NA > 1:
+        coords.insert(0, (torch.atan2(wo[:, 1], wo[:, 0]) - 1e-6) * ((NA - 1) / (math.pi / 2 - 2e-6)))
+        sizes.insert(0, NA)
+    if NP > 1:
+        coords.insert(0, pc)
+        sizes.insert(0, NP)
+    flat = table.reshape(-1, *table.shape[3:])
+    base = torch.zeros(wo.shape[0], dtype=torch.long, device=wo.device)
+    terms = [(base, torch.ones_like(wo[:, 0]))]
+    stride = [1]
+    for sz in reversed(sizes[1:]):
+        stride.insert(0, stride[0] * sz)
+    for c, sz, st in zip(coords, sizes, stride):
+        c = c.clamp(0, sz - 1)
+        i0 = c.detach().floor().clamp(max=sz - 2).long()
+        f = c - i0
+        terms = [(b + i0 * st, w * (1 - f)) for b, w in terms] + [(b + (i0 + 1) * st, w * f) for b, w in terms]
+    out = None
+    for idx, w in terms:
+        t = flat[idx] * w[:, None, None]
+        out = t if out is None else out + t
+    return out
+
+
+def octahedral_lookup(detail: ResidualDetail, d: torch.Tensor, lod: torch.Tensor) -> torch.Tensor:
+    """Trilinear lookups ``(3, ...)`` of the pyramid at directions ``d`` ``(..., 3)`` (any length) and
+    levels ``lod`` ``(...)`` (clamped to the pyramid), as the fused kernel computes them."""
+    u, v = octahedral_coords(d)
+    L = len(detail.sizes)
+    lod = lod.clamp(0, L - 1)
+    k0 = lod.detach().floor().clamp(max=L - 1)
+    k1 = (k0 + 1).clamp(max=L - 1)
+    frac = lod - k0
+    sizes = torch.tensor(detail.sizes, dtype=d.dtype, device=d.device)
+    row0 = torch.tensor(detail.row0, dtype=torch.long, device=d.device)
+    wa = detail.atlas.shape[2]
+    plane = detail.atlas.to(d.dtype).reshape(3, -1)
+    vals = []
+    for k in (k0.long(), k1.long()):
+        rk = sizes[k]
+        x, y = (u + 1) * 0.5 * rk + 0.5, (v + 1) * 0.5 * rk + 0.5  # texel i of the level: centre i + 1 in the padded level
+        c0 = torch.minimum(x.detach().floor(), rk).long()
+        r0 = torch.minimum(y.detach().floor(), rk).long()
+        fc, fr = x - c0, y - r0
+        idx = (row0[k] + r0) * wa + c0
+        g = lambda off: plane.index_select(1, (idx + off).reshape(-1)).reshape(3, *idx.shape)  # noqa: E731
+        top = g(0) + fc * (g(1) - g(0))
+        bottom = g(wa) + fc * (g(wa + 1) - g(wa))
+        vals.append(top + fr * (bottom - top))
+    return vals[0] + frac * (vals[1] - vals[0])
+
+
+def level_offset(d: torch.Tensor) -> torch.Tensor:
+    """``1.5 log2 |d|_1`` of unit directions (:data:`LOG2_FIT`)."""
+    t = d.abs().sum(-1) - 1
+    return t * (LOG2_FIT[0] + LOG2_FIT[1] * t)
+
+
+def detail_correction(detail: ResidualDetail, brdf: BRDF, samples: int, n: torch.Tensor, x: torch.Tensor,
+                      y: torch.Tensor, wo: torch.Tensor, param: Optional[torch.Tensor] = None,
+                      param_range: Optional[Tuple[float, float]] = None) -> torch.Tensor:
+    """Estimate of ``∫ H ρ cos dω`` ``(P, 3)`` for pixels with frames ``n, x, y`` and local views ``wo`` ``(P, 3)``.
+
+    ``samples`` directions per pixel from the visible normals of the BRDF's GGX lobe
+    (:func:`supports_detail`), read from the :func:`sample_table` at the pixel's view (and
+    ``param`` ``(P,)``, the per-pixel parameter, tabulated over ``param_range``, default the lobe's),
+    rotated into its frame and looked up in the octahedral pyramid at the level of the sample's
+    solid angle. Differentiable in the detail atlas and in ``param``.
+    """
+    lobe = _glossy_lobe(brdf)
+    if lobe is None:
+        raise ValueError(f"residual samples need a GGX or AnisotropicGGX lobe, got {brdf!r}")
+    owns = param is not None and lobe is _param_owner(brdf)
+    table = sample_table(brdf, samples, owns, param_range).to(device=n.device, dtype=n.dtype)
+    # the table covers views in the first quadrant: flip the frame's axes (isotropic: rotate it to the view)
+    if table.shape[1] == 1:
+        s = torch.hypot(wo[:, 0], wo[:, 1])
+        flat = s < 1e-12
+        c = torch.where(flat, torch.ones_like(s), wo[:, 0] / s.clamp_min(1e-30))[:, None]
+        sn = torch.where(flat, torch.zeros_like(s), wo[:, 1] / s.clamp_min(1e-30))[:, None]
+        x, y = c * x + sn * y, c * y - sn * x
+        wo = torch.stack([s, torch.zeros_like(s), wo[:, 2]], -1)
+    else:
+        sx, sy = torch.where(wo[:, :1] < 0, -1.0, 1.0).to(n.dtype), torch.where(wo[:, 1:2] < 0, -1.0, 1.0).to(n.dtype)
+        x, y, wo = x * sx, y * sy, wo * torch.cat([sx, sy, torch.ones_like(sx)], 1)
+    pc = None
+    if owns:
+        lo, hi = param_range or lobe.param_range
+        pc = (torch.log(param / lo) / math.log(hi / lo) if lobe.param_log else (param - lo) / (hi - lo)) * (TABLE_PARAMS - 1)
+    e = _table_corners(table, wo, pc)  # (P, S, 7)
+    world = e[..., :1] * x[:, None] + e[..., 1:2] * y[:, None] + e[..., 2:3] * n[:, None]
+    lod = e[..., 3] + math.log2(detail.sizes[0]) - level_offset(world)
+    hv = octahedral_lookup(detail, world, lod)  # (3, P, S)
+    return (hv * e[..., 4:].permute(2, 0, 1)).sum(-1).transpose(0, 1)
 
 
 def _param_owner(brdf: BRDF) -> Optional[BRDF]:
@@ -245,23 +431,28 @@ def _param_owner(brdf: BRDF) -> Optional[BRDF]:
 
 
 def detail_correction_fused(detail: ResidualDetail, brdf: BRDF, samples: int, n: torch.Tensor, v: torch.Tensor,
-                            t: Optional[torch.Tensor] = None, param: Optional[torch.Tensor] = None) -> torch.Tensor:
+                            t: Optional[torch.Tensor] = None, param: Optional[torch.Tensor] = None,
+                            param_range: Optional[Tuple[float, float]] = None) -> torch.Tensor:
     """:func:`detail_correction` of pixels with normals, views (and tangents) ``(P, 3)`` by the fused CPU
     kernel (float64, no autograd; 0 where the view is below the surface)."""
-    from ._residual_numba import detail_kernel, lattice_disc
+    from ._residual_numba import PIXEL_BLOCK, detail_kernel
 
     lobe = _glossy_lobe(brdf)
     if lobe is None:
         raise ValueError(f"residual samples need a GGX or AnisotropicGGX lobe, got {brdf!r}")
     f64 = np.float64
+    owns = param is not None and lobe is _param_owner(brdf)
+    table = sample_table(brdf, samples, owns, param_range).numpy()
     nn_, vv = to_numpy(n, f64), to_numpy(v, f64)
     tt = nn_ if t is None else to_numpy(t, f64)
-    ax, ay = _roughness(lobe, param, brdf, n[:1] if param is None else n)
-    u1, u2 = _lattice(samples, torch.float64, "cpu")
-    d1, d2 = lattice_disc(u1.numpy(), u2.numpy())
+    pc = np.zeros(1, dtype=f64)
+    if owns:
+        lo, hi = param_range or lobe.param_range
+        p = to_numpy(param, f64)
+        pc = (np.log(p / lo) / math.log(hi / lo) if lobe.param_log else (p - lo) / (hi - lo)) * (TABLE_PARAMS - 1)
     out = np.zeros((nn_.shape[0], 3), dtype=f64)
-    with balanced(nn_.shape[0]):  # dynamic chunks: a thread slowed by other load does not hold up the loop
-        detail_kernel(nn_, vv, tt, t is not None, to_numpy(ax[:, 0], f64), to_numpy(ay[:, 0], f64),
-                      np.asarray(rgb3(lobe.f0), dtype=f64), d1, d2, detail.atlas_numpy(),
-                      np.asarray(detail.heights, dtype=np.int64), np.asarray(detail.row0, dtype=np.int64), out)
+    with balanced(-(-nn_.shape[0] // PIXEL_BLOCK)):  # dynamic chunks: a thread slowed by other load does not hold up the loop
+        detail_kernel(nn_, vv, tt, t is not None, pc, table, math.log2(detail.sizes[0]), LOG2_FIT[0], LOG2_FIT[1],
+                      detail.atlas_numpy(), np.asarray(detail.sizes, dtype=np.int64),
+                      np.asarray(detail.row0, dtype=np.int64), out)
     return torch.from_numpy(out)
