@@ -70,7 +70,15 @@ def _interpolate(table, pc, ox, oy, oz, e):
     iv, iv1, fv = _node((math.atan2(math.sqrt(ox * ox + oy * oy), oz) - 1e-6) * ((NV - 1) / span), NV)
     ia, ia1, fa = _node((math.atan2(oy, ox) - 1e-6) * ((NA - 1) / span), NA)
     ip, ip1, fp = _node(pc, NP)
-    e[:, :] = 0.0
+    flat = table.reshape(NP * NA * NV, e.shape[0] * 7)
+    row = e.reshape(e.shape[0] * 7)
+    if NP == 1 and NA == 1:  # the common case, a blend of two contiguous rows (vectorizes)
+        a = flat[iv]
+        b = flat[iv1]
+        for i in range(row.shape[0]):
+            row[i] = a[i] + fv * (b[i] - a[i])
+        return
+    row[:] = 0.0
     for corner in range(8):
         jp = ip1 if corner & 4 else ip
         ja = ia1 if corner & 2 else ia
@@ -79,10 +87,9 @@ def _interpolate(table, pc, ox, oy, oz, e):
              * (fv if corner & 1 else 1.0 - fv))
         if w == 0.0:
             continue
-        src = table[jp, ja, jv]
-        for s in range(e.shape[0]):
-            for f in range(7):
-                e[s, f] += w * src[s, f]
+        src = flat[(jp * NA + ja) * NV + jv]
+        for i in range(row.shape[0]):
+            row[i] += w * src[i]
 
 
 @numba.njit(inline="always", fastmath=True, error_model="numpy")
@@ -99,16 +106,20 @@ def _sum_samples(e, nx, ny, nz, ax, ay, az, bx, by, bz, log2_size, c1, c2, atlas
         l1 = abs(wx) + abs(wy) + abs(wz)
         u = wx / l1
         w = wy / l1
-        if wz < 0.0:
-            u, w = (1.0 - abs(w)) * (1.0 if u >= 0.0 else -1.0), (1.0 - abs(u)) * (1.0 if w >= 0.0 else -1.0)
+        # the lower half folded over the diagonals, by selects (a branch here mispredicts near the horizon)
+        lower = wz < 0.0
+        fu = (1.0 - abs(w)) * (1.0 if u >= 0.0 else -1.0)
+        fw = (1.0 - abs(u)) * (1.0 if w >= 0.0 else -1.0)
+        u = fu if lower else u
+        w = fw if lower else w
         tt = l1 - 1.0
         lod = min(max(e[s, 3] + log2_size - tt * (c1 + c2 * tt), 0.0), L - 1.0)
         k0 = int(lod)
         fl = lod - k0
         a0, a1, a2 = _bilinear(atlas, sizes[k0], row0[k0], u, w)
-        if fl > 0.0 and k0 + 1 < L:
-            b0, b1, b2 = _bilinear(atlas, sizes[k0 + 1], row0[k0 + 1], u, w)
-            a0, a1, a2 = a0 + fl * (b0 - a0), a1 + fl * (b1 - a1), a2 + fl * (b2 - a2)
+        k1 = min(k0 + 1, L - 1)  # both levels always: a test of fl costs more than the lookup it saves
+        b0, b1, b2 = _bilinear(atlas, sizes[k1], row0[k1], u, w)
+        a0, a1, a2 = a0 + fl * (b0 - a0), a1 + fl * (b1 - a1), a2 + fl * (b2 - a2)
         acc0 += a0 * e[s, 4]
         acc1 += a1 * e[s, 5]
         acc2 += a2 * e[s, 6]
