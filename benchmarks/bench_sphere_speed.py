@@ -3,12 +3,13 @@
 GGX 0.3, order 12, 256 lights, ``residual_samples="auto"`` (96), a 512x512 sphere G-buffer
 (float32) under the full city map (1024x512), the fused CPU path. Each variant is timed in
 interleaved rounds (min of ``--repeat``), with one thread (``torch.set_num_threads(1)``, which also
-sets numba's pool), so that the ratio survives other load on the machine; ``--threads`` adds a row
-with more threads.
+sets numba's pool) and this process's CPU time, so that the ratio survives other load on the
+machine; ``--threads`` adds a row of wall times with more threads.
 
-* ``before``: the kernels and the residual module of ``--before`` (git; default the commit before
-  this change), i.e. the lat-long pyramid with two ``atan2`` and a ``log2`` per sample, with the
-  glue of this version;
+* ``before``: the residual detail of ``--before`` (``residual.py`` and ``_residual_numba.py`` read
+  from git; default the commit before this change): the lat-long pyramid, with two ``atan2``, a
+  ``log2`` and the GGX sampling per sample; the band and light kernels (unchanged) and the glue of
+  this version;
 * ``after``: this version;
 * ``no residual``: ``residual_samples=0`` (this version), the floor the correction adds to.
 
@@ -36,9 +37,6 @@ except ImportError:  # pragma: no cover
 import torch_ifd.sphere.environment as environment
 import torch_ifd.sphere.shading as shading
 from torch_ifd.sphere import GGX, SphericalIFD, bundled_envmap_path, read_envmap, sphere_gbuffer
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _sphere_before import kernels_of, using  # noqa: E402
 
 BEFORE = "4ade134"
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -93,15 +91,15 @@ def _old_residual(old, detail):
         shading.detail_correction_fused = saved
 
 
-def _interleaved_min(funcs, repeat):
+def _interleaved_min(funcs, repeat, clock):
     for f in funcs.values():
         f()
     best = {k: float("inf") for k in funcs}
     for _ in range(repeat):
         for k, f in funcs.items():
-            t = time.perf_counter()
+            t = clock()
             f()
-            best[k] = min(best[k], time.perf_counter() - t)
+            best[k] = min(best[k], clock() - t)
     return best
 
 
@@ -114,7 +112,6 @@ def main() -> None:
     args = ap.parse_args()
     _module_at(args.before, "torch_ifd/sphere/_residual_numba.py", "_residual_numba_before")
     old = _module_at(args.before, "torch_ifd/sphere/residual.py", "_residual_before")
-    old_kernels = kernels_of(args.before)
     env = read_envmap(bundled_envmap_path("city"))
     gb = sphere_gbuffer(args.size, dtype=torch.float32)
     n, v, m = gb["normal"], gb["view"], gb["mask"]
@@ -126,7 +123,7 @@ def main() -> None:
     plain = SphericalIFD(GGX(0.3), 12, 256, residual_samples=0).prefilter(env)
 
     def before():
-        with using(old_kernels), _old_residual(old, old_detail):
+        with _old_residual(old, old_detail):
             return after(n, v, mask=m)
 
     funcs = {"before": before, "after": lambda: after(n, v, mask=m), "no residual": lambda: plain(n, v, mask=m)}
@@ -139,10 +136,11 @@ def main() -> None:
     saved = torch.get_num_threads()
     for threads in [1] + ([args.threads] if args.threads else []):
         torch.set_num_threads(threads)  # also numba's pool (torch_ifd._backends)
-        best = _interleaved_min(funcs, args.repeat)
+        clock = time.process_time if threads == 1 else time.perf_counter
+        best = _interleaved_min(funcs, args.repeat, clock)
         row = ", ".join(f"{k} {t:.3f} s ({npx / t / 1e6:.3f} M px/s, {args.size ** 2 / t / 1e6:.3f} M of the "
                         f"{args.size}² image/s)" for k, t in best.items())
-        print(f"{threads} thread(s), min of {args.repeat} interleaved: {row}; before/after {best['before'] / best['after']:.2f}x",
+        print(f"{threads} thread(s), {'CPU' if threads == 1 else 'wall'} time, min of {args.repeat} interleaved: {row}; before/after {best['before'] / best['after']:.2f}x",
               flush=True)
     torch.set_num_threads(saved)
     print(f"load average after: {', '.join(f'{x:.1f}' for x in os.getloadavg())}")

@@ -240,8 +240,11 @@ def _sample_vndf(wo: torch.Tensor, ax: torch.Tensor, ay: torch.Tensor, u1: torch
 
 
 #: nodes of the sample tables (:func:`sample_table`): view elevations in ``[0, π/2]``, view azimuths
-#: in ``[0, π/2]`` (anisotropic lobes) and values of a per-pixel roughness over its table range
-TABLE_ELEVATIONS, TABLE_AZIMUTHS, TABLE_PARAMS = 64, 9, 16
+#: in ``[0, π/2]`` (anisotropic lobes; fewer with a per-pixel roughness, which multiplies the table by
+#: ``TABLE_PARAMS``) and values of a per-pixel roughness over its table range. Measured against samples
+#: drawn at each pixel's exact view (courtyard, 300 random views): GGX 0.3 0.23% of the correction
+#: with 64 elevations; anisotropic GGX (0.2, 0.5) 2.0% with 9 azimuths, 0.60% with 17, 0.23% with 33.
+TABLE_ELEVATIONS, TABLE_AZIMUTHS, TABLE_PARAM_AZIMUTHS, TABLE_PARAMS = 64, 33, 9, 16
 #: ``1.5 log2(x) ≈ t (c1 + c2 t)``, ``t = x - 1``, on ``[1, √3]`` (error 0.0075): the octahedral
 #: texel's solid angle ``|d|_1^3`` in mip levels without a ``log2`` per sample
 LOG2_FIT = (2.0818227301961057, -0.639463798092078)
@@ -268,7 +271,7 @@ def _alphas(lobe: BRDF, value: Optional[float]) -> Tuple[float, float]:
 def _cached_table(kind: str, f0: Tuple[float, ...], alphas: Tuple[Tuple[float, float], ...], samples: int) -> torch.Tensor:
     aniso = kind == "aniso"
     lobe = AnisotropicGGX(alphas[0][0], alphas[0][1], f0) if aniso else GGX(alphas[0][0], f0)
-    na = TABLE_AZIMUTHS if aniso else 1
+    na = (TABLE_AZIMUTHS if len(alphas) == 1 else TABLE_PARAM_AZIMUTHS) if aniso else 1
     th = torch.linspace(1e-6, math.pi / 2 - 1e-6, TABLE_ELEVATIONS, dtype=torch.float64)
     az = torch.linspace(1e-6, math.pi / 2 - 1e-6, na, dtype=torch.float64) if aniso else torch.zeros(1, dtype=torch.float64)
     st, ct = th.sin()[None, :], th.cos()[None, :]
@@ -290,7 +293,7 @@ def sample_table(brdf: BRDF, samples: int, with_param: bool = False,
 
     Entry ``[ip, ia, iv, s]`` is sample ``s`` for the view at elevation node ``iv``
     (:data:`TABLE_ELEVATIONS` in ``[0, π/2]``), azimuth node ``ia`` (:data:`TABLE_AZIMUTHS` in
-    ``[0, π/2]``, anisotropic lobes; else 1) and roughness node ``ip`` (``with_param``:
+    ``[0, π/2]``, anisotropic lobes, :data:`TABLE_PARAM_AZIMUTHS` with ``with_param``; else 1) and roughness node ``ip`` (``with_param``:
     :data:`TABLE_PARAMS` over ``param_range``, geometric for ``param_log``; else 1): the local direction
     ``ω_i`` (3), the mip level offset ``-½ log2(4 S p(ω_i))`` and the weights ``F G_2 / G_1(ω_o) / S``
     per channel (3; 0 below the horizon). Shading interpolates the entries (multilinearly in the node
