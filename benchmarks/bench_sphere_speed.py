@@ -30,10 +30,8 @@ import time
 
 import torch
 
-try:  # run from a source checkout without installing
-    import torch_ifd  # noqa: F401
-except ImportError:  # pragma: no cover
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+# the checkout this file is in, before any installed copy: the "after" is this version
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import torch_ifd.sphere.environment as environment
 import torch_ifd.sphere.shading as shading
 from torch_ifd.sphere import GGX, SphericalIFD, bundled_envmap_path, read_envmap, sphere_gbuffer
