@@ -16,10 +16,20 @@ integrates, so only the small high-frequency remainder is sampled. Each directio
 a mip pyramid at the level whose texels match the direction's share ``1/(S p)`` of the sphere
 (filtered importance sampling, Křivánek & Colbert 2008), so that few directions do not alias.
 
+What makes it cheap: the pyramid is octahedral (:func:`octahedral_coords`: a direction becomes a
+texel by an L1 normalisation and a fold, no ``atan2``), and the samples of a lobe, which in the
+local frame depend only on the view (and the roughness), are tabulated once (:func:`sample_table`)
+with their level offsets, so that a pixel blends two table rows (isotropic, constant roughness)
+and then costs per sample a rotation into its frame, the octahedral map, a level from the table
+(the texel's solid angle ``|d|_1^3`` by a quadratic in ``|d|_1``, no ``log2``) and two bilinear
+lookups.
+
 References
 ----------
 E. Heitz, "Sampling the GGX Distribution of Visible Normals", JCGT 7(4), 2018.
 J. Křivánek, M. Colbert, "Real-time Shading with Filtered Importance Sampling", CGF 27(4), 2008.
+E. Praun, H. Hoppe, "Spherical Parametrization and Remeshing", SIGGRAPH 2003 (the octahedral map).
+Z. Cigolle et al., "A Survey of Efficient Representations for Independent Unit Vectors", JCGT 3(2), 2014.
 """
 from __future__ import annotations
 
@@ -38,7 +48,8 @@ from .brdf import BRDF, GGX, AnisotropicGGX, SumBRDF, rgb3
 from .envmap import downsample_envmap, envmap_solid_angles, sh_synthesize
 
 __all__ = ["ResidualDetail", "residual_detail", "detail_correction", "detail_correction_fused", "supports_detail",
-           "auto_residual_samples", "AUTO_RESIDUAL_SAMPLES"]
+           "auto_residual_samples", "AUTO_RESIDUAL_SAMPLES", "octahedral_coords", "octahedral_directions",
+           "octahedral_lookup", "sample_table"]
 
 #: Directions per pixel that ``SphericalIFD(residual_samples="auto")`` takes, by the type of the sampled
 #: lobe: ``(count, alpha)``, the count for lobes at least as wide as ``alpha`` (GGX ``alpha``; the
@@ -127,6 +138,7 @@ def residual_detail(residual: torch.Tensor, sh: torch.Tensor, min_size: int = 4)
     wsum = dirs.abs().sum(-1) ** 3  # texel solid angle (dω = |d|_1^3 du dv), up to a common factor
     levels = [_sample_latlong(detail, dirs)]  # (3, size, size)
     while levels[-1].shape[1] >= 2 * min_size and levels[-1].shape[1] % 2 == 0:
+        # a 2x2 box: a [1, 3, 3, 1] tent between levels was worse (forest, GGX 0.3: rims 1.5% -> 2.0%)
         acc = F.avg_pool2d((levels[-1] * wsum)[None], 2)[0]
         wsum = F.avg_pool2d(wsum[None, None], 2)[0, 0]
         levels.append(acc / wsum)
@@ -386,7 +398,7 @@ def level_offset(d: torch.Tensor) -> torch.Tensor:
 
 
 def detail_correction(detail: ResidualDetail, brdf: BRDF, samples: int, n: torch.Tensor, x: torch.Tensor,
-                      y: torch.Tensor, wo: torch.Tensor, param: Optional[torch.Tensor] = None,
+                      y: torch.Tensor, wo: torch.Tensor, param: Optional[torch.Tensor] = None, *,
                       param_range: Optional[Tuple[float, float]] = None) -> torch.Tensor:
     """Estimate of ``∫ H ρ cos dω`` ``(P, 3)`` for pixels with frames ``n, x, y`` and local views ``wo`` ``(P, 3)``.
 
@@ -428,7 +440,7 @@ def _param_owner(brdf: BRDF) -> Optional[BRDF]:
 
 
 def detail_correction_fused(detail: ResidualDetail, brdf: BRDF, samples: int, n: torch.Tensor, v: torch.Tensor,
-                            t: Optional[torch.Tensor] = None, param: Optional[torch.Tensor] = None,
+                            t: Optional[torch.Tensor] = None, param: Optional[torch.Tensor] = None, *,
                             param_range: Optional[Tuple[float, float]] = None) -> torch.Tensor:
     """:func:`detail_correction` of pixels with normals, views (and tangents) ``(P, 3)`` by the fused CPU
     kernel (float64, no autograd; 0 where the view is below the surface)."""
