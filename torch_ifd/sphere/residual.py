@@ -54,11 +54,12 @@ __all__ = ["ResidualDetail", "residual_detail", "detail_correction", "detail_cor
 #: Directions per pixel that ``SphericalIFD(residual_samples="auto")`` takes, by the type of the sampled
 #: lobe: ``(count, alpha)``, the count for lobes at least as wide as ``alpha`` (GGX ``alpha``; the
 #: smaller of anisotropic GGX's two), scaled by ``alpha / lobe alpha`` up to twice for sharper ones
-#: (:func:`auto_residual_samples`). Measured (``benchmarks/bench_sphere.py``, section ``rims``; order
-#: 12, 256 lights, the five shipped maps): GGX 0.3 with 96 and GGX 0.15 with 192 directions, and
-#: anisotropic GGX (0.2, 0.5) with 128, whose lobe is stretched along one axis so that the same
-#: lattice covers it more sparsely.
-AUTO_RESIDUAL_SAMPLES = {"GGX": (96, 0.3), "AnisotropicGGX": (128, 0.2)}
+#: (:func:`auto_residual_samples`). Measured (order 12, 256 lights, the five shipped maps and four
+#: others, ``docs/measurements.rst``): GGX 0.3 with 128 directions (96 with the earlier lat-long
+#: pyramid; 96 on the octahedral one err more on detailed maps, forest and warehouse), anisotropic GGX
+#: (0.2, 0.5) with 128, whose lobe is stretched along one axis so that the same lattice covers it
+#: more sparsely.
+AUTO_RESIDUAL_SAMPLES = {"GGX": (128, 0.3), "AnisotropicGGX": (128, 0.2)}
 
 @dataclass
 class ResidualDetail(DropsCachesOnPickle):
@@ -180,7 +181,7 @@ def auto_residual_samples(brdf: BRDF) -> int:
 
     >>> from torch_ifd.sphere import GGX, AnisotropicGGX, Lambert
     >>> auto_residual_samples(GGX(0.3)), auto_residual_samples(GGX(0.15)), auto_residual_samples(GGX(0.6))
-    (96, 192, 96)
+    (128, 256, 128)
     >>> auto_residual_samples(AnisotropicGGX(0.2, 0.5)), auto_residual_samples(Lambert())
     (128, 0)
     """

@@ -216,7 +216,7 @@ class SphericalIFD(StatefulModule):
         (the same directions for every pixel, no noise). Needs a GGX or AnisotropicGGX lobe (alone
         or summed with smooth lobes) and a map given to :meth:`prefilter` (maps given to :meth:`prefilter_sh` have no residual).
         ``"auto"`` (default): when the BRDF has such a lobe, ``lights > 0`` and ``lookup="table"``,
-        96 directions for GGX with ``alpha >= 0.3`` and 128 for AnisotropicGGX with both alphas
+        128 directions for GGX with ``alpha >= 0.3`` and 128 for AnisotropicGGX with both alphas
         ``>= 0.2``, more for sharper lobes, up to twice that
         (:func:`~torch_ifd.sphere.residual.auto_residual_samples`); otherwise 0, so that Lambert,
         Phong, MERL, ``lights=0`` (plain IFD, whose residual still holds the bright sources) and
