@@ -76,11 +76,12 @@ def _captured_residual():
 
 @contextlib.contextmanager
 def _old_residual(old, detail):
-    """Inside the block, shading corrects with ``old.detail_correction_fused`` on the old ``detail``."""
+    """Inside the block, shading corrects with ``old.detail_correction_fused`` on the old ``detail``,
+    with the old default count of directions."""
     saved = shading.detail_correction_fused
 
     def fused(_detail, brdf, samples, *sub, param_range=None):
-        return old.detail_correction_fused(detail, brdf, samples, *sub)
+        return old.detail_correction_fused(detail, brdf, old.auto_residual_samples(brdf), *sub)
 
     shading.detail_correction_fused = fused
     try:
@@ -127,7 +128,8 @@ def main() -> None:
     funcs = {"before": before, "after": lambda: after(n, v, mask=m), "no residual": lambda: plain(n, v, mask=m)}
     ref = before()
     diff = float((after(n, v, mask=m) - ref).abs().max() / ref.abs().max())
-    print(f"GGX 0.3, order 12, 256 lights, residual_samples={after.residual_samples}; {args.size}x{args.size} "
+    print(f"GGX 0.3, order 12, 256 lights, residual_samples='auto' (before {old.auto_residual_samples(GGX(0.3))}, "
+          f"after {after.residual_samples}); {args.size}x{args.size} "
           f"sphere ({npx} shaded pixels), city 1024x512, float32; before = {args.before}; load average "
           f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}")
     print(f"max |after - before| / max radiance: {diff:.2e}")
