@@ -8,9 +8,14 @@ of the npm package ``@pmndrs/assets`` (``hdri/*.exr.js``: base64 EXR, 512x256; d
 Per map, downsampled to 128x256 like ``bench_sphere.py``'s tables: GGX 0.3 and anisotropic GGX
 (0.2, 0.5) at order 12 with 256 lights, with no residual samples and with the default, relative
 RMSE vs :func:`~torch_ifd.sphere.shade_reference` on a 24x24 sphere G-buffer, over all pixels, the
-rims (n.v < 0.2) and the rest.
+rims (n.v < 0.2) and the rest. A bundled map's name (``city``, ...) works as well as a path.
 
-Run:  python benchmarks/bench_sphere_unseen.py MAP.exr [MAP.exr ...]
+``--exactness``: instead, band-limited exactness with ``lights=0`` (plain IFD, no residual samples):
+GGX 0.3 at orders 6, 10 and 12, the default table lookups against ``lookup="sh"`` (the exact
+band-limited result of the same order), max error over 400 random pixels relative to the largest
+value (as ``bench_sphere.py``'s section ``lookups``).
+
+Run:  python benchmarks/bench_sphere_unseen.py MAP.exr [MAP.exr ...] [--exactness]
 """
 from __future__ import annotations
 
@@ -30,12 +35,42 @@ def rel_rmse(a, ref, mask):
     return float(((a[m] - ref[m]) ** 2).mean().sqrt() / (ref[m] ** 2).mean().sqrt())
 
 
+def _load(path, height):
+    env = read_envmap(path, dtype=torch.float64)
+    return downsample_envmap(env, max(1, env.shape[1] // height))
+
+
+def exactness(maps, height, orders=(6, 10, 12)) -> None:
+    g = torch.Generator().manual_seed(1)
+    n = torch.nn.functional.normalize(torch.randn(400, 3, generator=g, dtype=torch.float64), dim=-1)
+    v = torch.nn.functional.normalize(torch.randn(400, 3, generator=g, dtype=torch.float64), dim=-1)
+    v = torch.nn.functional.normalize(torch.where((v * n).sum(-1, keepdim=True) < 0, -v, v) + 0.05 * n, dim=-1)
+    ni, vi = (x.T.reshape(1, 3, -1, 1).contiguous() for x in (n, v))
+    print(f"lights=0, GGX 0.3, maps at {height}x{2 * height}: default lookups vs lookup='sh', max rel error, "
+          f"orders {', '.join(map(str, orders))}")
+    for path in maps:
+        env = _load(path, height)
+        row = []
+        for order in orders:
+            s = SphericalIFD(GGX(0.3), order, lights=0)
+            table = s.prefilter(env)(ni, vi)
+            s.lookup = "sh"
+            exact = s.prefilter(env)(ni, vi)
+            row.append(float((table - exact).abs().max() / exact.abs().max()))
+        name = os.path.splitext(os.path.basename(path))[0]
+        print(f"{name:>10}: " + " ".join(f"{e:.2e}" for e in row), flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("maps", nargs="+")
     ap.add_argument("--height", type=int, default=128)
     ap.add_argument("--order", type=int, default=12)
+    ap.add_argument("--exactness", action="store_true", help="band-limited exactness with lights=0 instead")
     args = ap.parse_args()
+    if args.exactness:
+        exactness(args.maps, args.height)
+        return
     gb = sphere_gbuffer(24)
     n, v, t, m = gb["normal"], gb["view"], gb["tangent"], gb["mask"]
     nv = (n * v).sum(1, keepdim=True)
@@ -43,8 +78,7 @@ def main() -> None:
     print(f"order {args.order}, lights 256, maps at {args.height}x{2 * args.height}, 24x24 sphere "
           f"({int(rim.sum())} of {int(m.sum())} pixels are rims); rel RMSE all / rims / rest")
     for path in args.maps:
-        env = read_envmap(path, dtype=torch.float64)
-        env = downsample_envmap(env, env.shape[1] // args.height)
+        env = _load(path, args.height)
         name = os.path.splitext(os.path.basename(path))[0]
         for label, brdf in BRDFS.items():
             ref = shade_reference(env, n, v, brdf, t, mask=m)
