@@ -51,15 +51,16 @@ def shade_chunks(env, tables, n, v, t, p, lookup: str, chunk: int) -> torch.Tens
     return torch.cat(pieces) if pieces else n.new_zeros(0, 3)
 
 
-def detail_chunks(env, brdf, n, v, t, p, samples: int, chunk: int, *, param_range=None) -> torch.Tensor:
+def detail_chunks(env, brdf, n, v, t, p, samples: int, chunk: int, *, param_range=None,
+                  param_count=None) -> torch.Tensor:
     """The residual detail correction of pixels ``(P, 3)`` (0 where the view is below the surface;
-    ``param_range``: the range the per-pixel parameter ``p`` is tabulated over)."""
+    ``param_range``, ``param_count``: the nodes the per-pixel parameter ``p`` is tabulated at)."""
     per = max(1, chunk // max(1, samples // 8))  # the correction holds (P, samples) intermediates
     pieces = []
     for sl in chunks(n.shape[0], per):
         x, y, wo = local_frames(n[sl], v[sl], None if t is None else t[sl])
         c = detail_correction(env.detail, brdf, samples, n[sl], x, y, wo, None if p is None else p[sl],
-                              param_range=param_range)
+                              param_range=param_range, param_count=param_count)
         pieces.append(torch.where((wo[:, 2] > 0)[:, None], c, torch.zeros((), dtype=n.dtype, device=n.device)))
     return torch.cat(pieces) if pieces else n.new_zeros(0, 3)
 

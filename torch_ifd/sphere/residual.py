@@ -259,9 +259,9 @@ LOG2_FIT = (2.0818227301961057, -0.639463798092078)
 FIELDS = 7
 
 
-def _param_nodes(lobe: BRDF, param_range: Tuple[float, float]) -> List[float]:
+def _param_nodes(lobe: BRDF, param_range: Tuple[float, float], count: int) -> List[float]:
     lo, hi = float(param_range[0]), float(param_range[1])
-    u = np.linspace(0.0, 1.0, TABLE_PARAMS)
+    u = np.linspace(0.0, 1.0, count)
     vals = lo * (hi / lo) ** u if lobe.param_log else lo + (hi - lo) * u
     vals[0], vals[-1] = lo, hi
     return vals.tolist()
@@ -294,14 +294,16 @@ def _cached_table(kind: str, f0: Tuple[float, ...], alphas: Tuple[Tuple[float, f
 
 
 def sample_table(brdf: BRDF, samples: int, with_param: bool = False,
-                 param_range: Optional[Tuple[float, float]] = None) -> torch.Tensor:
+                 param_range: Optional[Tuple[float, float]] = None, param_count: Optional[int] = None) -> torch.Tensor:
     """The detail samples of the BRDF's GGX-type lobe, tabulated over the local view:
     ``(NP, NA, NV, S, 7)`` float64.
 
     Entry ``[ip, ia, iv, s]`` is sample ``s`` for the view at elevation node ``iv``
     (:data:`TABLE_ELEVATIONS` in ``[0, π/2]``), azimuth node ``ia`` (:data:`TABLE_AZIMUTHS` in
-    ``[0, π/2]``, anisotropic lobes, :data:`TABLE_PARAM_AZIMUTHS` with ``with_param``; else 1) and roughness node ``ip`` (``with_param``:
-    :data:`TABLE_PARAMS` over ``param_range``, geometric for ``param_log``; else 1): the local direction
+    ``[0, π/2]``, anisotropic lobes, :data:`TABLE_PARAM_AZIMUTHS` with ``with_param``; else 1) and
+    roughness node ``ip`` (``with_param``: ``param_count`` nodes, default :data:`TABLE_PARAMS`, over
+    ``param_range``, geometric for ``param_log``; shading passes the count of the IFD weight table,
+    so that both have the same nodes; else 1): the local direction
     ``ω_i`` (3), the mip level offset ``-½ log2(4 S p(ω_i))`` and the weights ``F G_2 / G_1(ω_o) / S``
     per channel (3; 0 below the horizon). Shading interpolates the entries (multilinearly in the node
     coordinates), so that a pixel's samples cost a rotation and a lookup each, without the BRDF.
@@ -309,7 +311,7 @@ def sample_table(brdf: BRDF, samples: int, with_param: bool = False,
     lobe = _glossy_lobe(brdf)
     if lobe is None:
         raise ValueError(f"residual samples need a GGX or AnisotropicGGX lobe, got {brdf!r}")
-    values = _param_nodes(lobe, param_range or lobe.param_range) if with_param else [None]
+    values = _param_nodes(lobe, param_range or lobe.param_range, param_count or TABLE_PARAMS) if with_param else [None]
     alphas = tuple(_alphas(lobe, a) for a in values)
     kind = "aniso" if isinstance(lobe, AnisotropicGGX) else "ggx"
     return _cached_table(kind, tuple(float(c) for c in rgb3(lobe.f0)), alphas, int(samples))
@@ -400,12 +402,13 @@ def level_offset(d: torch.Tensor) -> torch.Tensor:
 
 def detail_correction(detail: ResidualDetail, brdf: BRDF, samples: int, n: torch.Tensor, x: torch.Tensor,
                       y: torch.Tensor, wo: torch.Tensor, param: Optional[torch.Tensor] = None, *,
-                      param_range: Optional[Tuple[float, float]] = None) -> torch.Tensor:
+                      param_range: Optional[Tuple[float, float]] = None, param_count: Optional[int] = None) -> torch.Tensor:
     """Estimate of ``∫ H ρ cos dω`` ``(P, 3)`` for pixels with frames ``n, x, y`` and local views ``wo`` ``(P, 3)``.
 
     ``samples`` directions per pixel from the visible normals of the BRDF's GGX lobe
     (:func:`supports_detail`), read from the :func:`sample_table` at the pixel's view (and
-    ``param`` ``(P,)``, the per-pixel parameter, tabulated over ``param_range``, default the lobe's),
+    ``param`` ``(P,)``, the per-pixel parameter, tabulated at ``param_count`` nodes over ``param_range``,
+    as in :func:`sample_table`),
     rotated into its frame and looked up in the octahedral pyramid at the level of the sample's
     solid angle. Differentiable in the detail atlas and in ``param``.
     """
@@ -413,7 +416,7 @@ def detail_correction(detail: ResidualDetail, brdf: BRDF, samples: int, n: torch
     if lobe is None:
         raise ValueError(f"residual samples need a GGX or AnisotropicGGX lobe, got {brdf!r}")
     owns = param is not None and lobe is _param_owner(brdf)
-    table = sample_table(brdf, samples, owns, param_range).to(device=n.device, dtype=n.dtype)
+    table = sample_table(brdf, samples, owns, param_range, param_count).to(device=n.device, dtype=n.dtype)
     # the table covers views in the first quadrant: flip the frame's axes (isotropic: rotate it to the view)
     if table.shape[1] == 1:
         s = torch.hypot(wo[:, 0], wo[:, 1])
@@ -428,7 +431,7 @@ def detail_correction(detail: ResidualDetail, brdf: BRDF, samples: int, n: torch
     pc = None
     if owns:
         lo, hi = param_range or lobe.param_range
-        pc = (torch.log(param / lo) / math.log(hi / lo) if lobe.param_log else (param - lo) / (hi - lo)) * (TABLE_PARAMS - 1)
+        pc = (torch.log(param / lo) / math.log(hi / lo) if lobe.param_log else (param - lo) / (hi - lo)) * (table.shape[0] - 1)
     e = _table_corners(table, wo, pc)  # (P, S, 7)
     world = e[..., :1] * x[:, None] + e[..., 1:2] * y[:, None] + e[..., 2:3] * n[:, None]
     lod = e[..., 3] + math.log2(detail.sizes[0]) - level_offset(world)
@@ -442,7 +445,7 @@ def _param_owner(brdf: BRDF) -> Optional[BRDF]:
 
 def detail_correction_fused(detail: ResidualDetail, brdf: BRDF, samples: int, n: torch.Tensor, v: torch.Tensor,
                             t: Optional[torch.Tensor] = None, param: Optional[torch.Tensor] = None, *,
-                            param_range: Optional[Tuple[float, float]] = None) -> torch.Tensor:
+                            param_range: Optional[Tuple[float, float]] = None, param_count: Optional[int] = None) -> torch.Tensor:
     """:func:`detail_correction` of pixels with normals, views (and tangents) ``(P, 3)`` by the fused CPU
     kernel (float64, no autograd; 0 where the view is below the surface)."""
     from ._residual_numba import PIXEL_BLOCK, detail_kernel
@@ -452,14 +455,14 @@ def detail_correction_fused(detail: ResidualDetail, brdf: BRDF, samples: int, n:
         raise ValueError(f"residual samples need a GGX or AnisotropicGGX lobe, got {brdf!r}")
     f64 = np.float64
     owns = param is not None and lobe is _param_owner(brdf)
-    table = sample_table(brdf, samples, owns, param_range).numpy()
+    table = sample_table(brdf, samples, owns, param_range, param_count).numpy()
     nn_, vv = to_numpy(n, f64), to_numpy(v, f64)
     tt = nn_ if t is None else to_numpy(t, f64)
     pc = np.zeros(1, dtype=f64)
     if owns:
         lo, hi = param_range or lobe.param_range
         p = to_numpy(param, f64)
-        pc = (np.log(p / lo) / math.log(hi / lo) if lobe.param_log else (p - lo) / (hi - lo)) * (TABLE_PARAMS - 1)
+        pc = (np.log(p / lo) / math.log(hi / lo) if lobe.param_log else (p - lo) / (hi - lo)) * (table.shape[0] - 1)
     out = np.zeros((nn_.shape[0], 3), dtype=f64)
     with balanced(-(-nn_.shape[0] // PIXEL_BLOCK)):  # dynamic chunks: a thread slowed by other load does not hold up the loop
         detail_kernel(nn_, vv, tt, t is not None, pc, table, math.log2(detail.sizes[0]), LOG2_FIT[0], LOG2_FIT[1],

@@ -101,8 +101,9 @@ def shade_prefiltered(
     check_unit(sub[1], "view", None)
     vals = shade_fused(env, tables, *sub) if fused else shade_chunks(env, tables, *sub, lookup, chunk)
     if residual_samples and env.detail is not None:
-        detail = (detail_correction_fused(env.detail, b, residual_samples, *sub, param_range=tables.param_range)
-                  if fused else detail_chunks(env, b, *sub, residual_samples, chunk, param_range=tables.param_range))
+        nodes = dict(param_range=tables.param_range, param_count=None if p is None else tables.params.table.shape[1])
+        detail = (detail_correction_fused(env.detail, b, residual_samples, *sub, **nodes) if fused
+                  else detail_chunks(env, b, *sub, residual_samples, chunk, **nodes))
         vals = vals + detail.to(vals.dtype)
     img = n.new_zeros(n.shape[0], 3).index_put((idx,), vals.to(dtype)).reshape(B, H, W, 3).permute(0, 3, 1, 2)
     return (img if albedo is None else img * albedo).to(out_dtype)
