@@ -213,7 +213,7 @@ class SphericalIFD(StatefulModule):
         Directions per pixel of the residual detail correction (:mod:`torch_ifd.sphere.residual`):
         what ``order`` bands miss of the residual map, sampled along the GGX lobe (0: off). It
         removes most of the error of glossy lobes at grazing views and of maps with fine detail, at a
-        few times the shading time of 0 samples (measured: ``docs/measurements.rst``), deterministic
+        cost under the shading time of 0 samples (measured: ``docs/measurements.rst``), deterministic
         (the same directions for every pixel, no noise). Needs a GGX or AnisotropicGGX lobe (alone
         or summed with smooth lobes) and a map given to :meth:`prefilter` (maps given to :meth:`prefilter_sh` have no residual).
         ``"auto"`` (default): when the BRDF has such a lobe, ``lights > 0`` and ``lookup="table"``,
