@@ -81,7 +81,7 @@ def _smooth_map(h):
 def test_pyramid_levels_keep_the_integral_and_lookups_are_seamless():
     env, exact = _smooth_map(64)
     det = residual_detail(env, torch.zeros(3, 1, dtype=torch.float64))
-    assert det.sizes == [128, 64, 32, 16, 8, 4]
+    assert det.sizes == [64, 32, 16, 8, 4]
     # the integral of every level, texels weighted by brute-force subdivided solid angles,
     # against the map's own quadrature: ∫ H = 4π (the odd terms vanish)
     for k, (rk, r0) in enumerate(zip(det.sizes, det.row0)):

@@ -125,24 +125,28 @@ def _pad_octahedral(level: torch.Tensor) -> torch.Tensor:
 def residual_detail(residual: torch.Tensor, sh: torch.Tensor, min_size: int = 4) -> ResidualDetail:
     """The :class:`ResidualDetail` of a residual map ``(3, H, 2H)`` and its SH coefficients ``(3, N**2)``.
 
-    Level 0 has ``R_0`` = twice the power of two ``>= H`` texels per side, bilinear samples of the
-    lat-long detail at the texel centres (its texels are smaller than the map's at the equator by
-    2-10x in solid angle, so that the sharpest samples, at the rims, find detail there); coarser
-    levels are solid-angle weighted 2 x 2 means, down to ``min_size``. Differentiable in both.
+    Level 0 has ``R_0`` = the power of two ``>= H`` texels per side, each the solid-angle weighted
+    mean of 2 x 2 bilinear samples of the lat-long detail (a level of ``2 R_0`` texels, finer than
+    the map at the equator, changed no result on nine maps at the default sample counts: no sample
+    was sharp enough to read it, and it took 4x the memory); coarser levels are solid-angle weighted
+    2 x 2 means, down to ``min_size``. Differentiable in both.
     """
     h = residual.shape[1]
     detail = residual.to(sh.dtype) - sh_synthesize(sh, h)
-    size = 2 << max(int(math.ceil(math.log2(h))), 1)
-    c = (torch.arange(size, dtype=sh.dtype, device=sh.device) + 0.5) * (2.0 / size) - 1
+    size = 1 << max(int(math.ceil(math.log2(h))), 2)
+    fine = 2 * size
+    c = (torch.arange(fine, dtype=sh.dtype, device=sh.device) + 0.5) * (2.0 / fine) - 1
     uu, vv = torch.meshgrid(c, c, indexing="xy")  # u along columns, v along rows
     dirs = octahedral_directions(uu, vv)
     wsum = dirs.abs().sum(-1) ** 3  # texel solid angle (dω = |d|_1^3 du dv), up to a common factor
-    levels = [_sample_latlong(detail, dirs)]  # (3, size, size)
-    while levels[-1].shape[1] >= 2 * min_size and levels[-1].shape[1] % 2 == 0:
+    level = _sample_latlong(detail, dirs)  # (3, fine, fine)
+    levels = []
+    while not levels or (levels[-1].shape[1] >= 2 * min_size and levels[-1].shape[1] % 2 == 0):
         # a 2x2 box: a [1, 3, 3, 1] tent between levels was worse (forest, GGX 0.3: rims 1.5% -> 2.0%)
-        acc = F.avg_pool2d((levels[-1] * wsum)[None], 2)[0]
+        acc = F.avg_pool2d((level * wsum)[None], 2)[0]
         wsum = F.avg_pool2d(wsum[None, None], 2)[0, 0]
-        levels.append(acc / wsum)
+        level = acc / wsum
+        levels.append(level)
     width = size + 2
     rows, sizes, row0, r = [], [], [], 0
     for lev in levels:
