@@ -80,7 +80,7 @@ def _old_residual(old, detail):
     with the old default count of directions."""
     saved = shading.detail_correction_fused
 
-    def fused(_detail, brdf, samples, *sub, param_range=None):
+    def fused(_detail, brdf, samples, *sub, **_nodes):
         return old.detail_correction_fused(detail, brdf, old.auto_residual_samples(brdf), *sub)
 
     shading.detail_correction_fused = fused
