@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import itertools
 import weakref
-from typing import Dict, Optional, Tuple
+from typing import Dict, Optional
 
 import torch
 
@@ -70,7 +70,8 @@ def shade(n: Tensor, v: Tensor, t: Optional[Tensor], p: Optional[Tensor], direct
     use_numba("numba", n.device, torch.float64)  # raises where the kernels cannot run; sets their threads
     vals = shade_fused(env, tables, n, v, t, p)
     if residual_samples and env.detail is not None:
-        vals = vals + detail_correction_fused(env.detail, brdf, residual_samples, n, v, t, p).to(vals.dtype)
+        nodes = dict(param_range=param_range, param_count=None if p is None else params.table.shape[1])
+        vals = vals + detail_correction_fused(env.detail, brdf, residual_samples, n, v, t, p, **nodes).to(vals.dtype)
     return vals.to(torch.float64).contiguous()
 
 

@@ -109,8 +109,9 @@ def shade_prefiltered(
     else:
         vals = shade_fused(env, tables, *sub) if fused else shade_chunks(env, tables, *sub, lookup, chunk)
     if residual_samples and env.detail is not None and not traced:
-        detail = (detail_correction_fused(env.detail, b, residual_samples, *sub) if fused
-                  else detail_chunks(env, b, *sub, residual_samples, chunk))
+        nodes = dict(param_range=tables.param_range, param_count=None if p is None else tables.params.table.shape[1])
+        detail = (detail_correction_fused(env.detail, b, residual_samples, *sub, **nodes) if fused
+                  else detail_chunks(env, b, *sub, residual_samples, chunk, **nodes))
         vals = vals + detail.to(vals.dtype)
     img = n.new_zeros(n.shape[0], 3).index_put((idx,), vals.to(dtype)).reshape(B, H, W, 3).permute(0, 3, 1, 2)
     return (img if albedo is None else img * albedo).to(out_dtype)
@@ -220,11 +221,11 @@ class SphericalIFD(StatefulModule):
         Directions per pixel of the residual detail correction (:mod:`torch_ifd.sphere.residual`):
         what ``order`` bands miss of the residual map, sampled along the GGX lobe (0: off). It
         removes most of the error of glossy lobes at grazing views and of maps with fine detail, at a
-        few times the shading time of 0 samples (measured: ``docs/measurements.rst``), deterministic
+        cost under the shading time of 0 samples (measured: ``docs/measurements.rst``), deterministic
         (the same directions for every pixel, no noise). Needs a GGX or AnisotropicGGX lobe (alone
         or summed with smooth lobes) and a map given to :meth:`prefilter` (maps given to :meth:`prefilter_sh` have no residual).
         ``"auto"`` (default): when the BRDF has such a lobe, ``lights > 0`` and ``lookup="table"``,
-        96 directions for GGX with ``alpha >= 0.3`` and 128 for AnisotropicGGX with both alphas
+        128 directions for GGX with ``alpha >= 0.3`` and 128 for AnisotropicGGX with both alphas
         ``>= 0.2``, more for sharper lobes, up to twice that
         (:func:`~torch_ifd.sphere.residual.auto_residual_samples`); otherwise 0, so that Lambert,
         Phong, MERL, ``lights=0`` (plain IFD, whose residual still holds the bright sources) and
