@@ -54,7 +54,7 @@ def add_parser(sub) -> None:
                    help="brightest texels shaded exactly as point lights, in [0, 65536]; 0 = plain IFD (default 256)")
     s.add_argument("--residual-samples", type=auto_or(number(int, 0, 4096)), default="auto", metavar="{auto,S}",
                    help="directions per pixel that correct what the SH bands miss of a GGX lobe (grazing views, "
-                        "fine map detail), an integer in [0, 4096] or auto: 96 for --alpha >= 0.3, more for sharper "
+                        "fine map detail), an integer in [0, 4096] or auto: 128 for --alpha >= 0.3, up to 256 for sharper "
                         "lobes, 0 with --lights 0 (default auto); 0 turns it off")
     s.add_argument("--size", type=number(int, 1, 8192), default=None,
                    help="output width and height of the sphere in [1, 8192] pixels (default 256)")
