@@ -237,7 +237,7 @@ def _lambert_band_factors(order):
     return torch.tensor(a, dtype=torch.float64)
 
 
-def _interleaved_min(funcs, repeat=5, clock=time.perf_counter):
+def interleaved_min(funcs, repeat=5, clock=time.perf_counter):
     """Min time of each callable over ``repeat`` interleaved rounds (after one warm-up each); ``clock``:
     wall time, or ``time.process_time`` for the CPU time of this process (which other processes on
     the machine change much less, with one thread)."""
@@ -302,7 +302,7 @@ def section_lookups(size=512):
             saved = torch.get_num_threads()
             torch.set_num_threads(threads or saved)  # also numba's pool (torch_ifd._backends)
             try:
-                best = _interleaved_min(funcs, repeat, clock)
+                best = interleaved_min(funcs, repeat, clock)
             finally:
                 torch.set_num_threads(saved)
             ref = best.get("before", best["linear"])
@@ -348,7 +348,7 @@ def section_table(height=128, size=24, time_size=256, names=None):
                 return s(gbuf["normal"], gbuf["view"], gbuf["tangent"], mask=gbuf["mask"])
 
             # both options timed in interleaved rounds, so that their ratio survives a changing load
-            times = _interleaved_min({i: (lambda i=i: shade_with(i, tg)) for i in envs}, 3)
+            times = interleaved_min({i: (lambda i=i: shade_with(i, tg)) for i in envs}, 3)
             for interp in envs:
                 e = [rel_rmse(shade_with(interp, gb), ref, k) * 100 for k in (m, rim, rest)]
                 print(f"{name:>10} {c:>20} {o:5d} {interp:>9} {e[0]:6.2f}% {e[1]:6.2f}% {e[2]:6.2f}% {times[interp]:7.3f}", flush=True)
@@ -374,7 +374,7 @@ def section_rims(height=128, size=24, time_size=256, names=None):
     times = {}
     for c, o, _ in RIM_OPTIONS:  # each BRDF's options timed in interleaved rounds, against no samples
         pre = {k: SphericalIFD(brdfs[c], o, 256, residual_samples=k[2]).prefilter(city) for k in opts if k[:2] == (c, o)}
-        times.update(_interleaved_min({k: (lambda s=s: s(tg["normal"], tg["view"], tg["tangent"], mask=tg["mask"]))
+        times.update(interleaved_min({k: (lambda s=s: s(tg["normal"], tg["view"], tg["tangent"], mask=tg["mask"]))
                                        for k, s in pre.items()}, 3))
     gb = sphere_gbuffer(size)
     n, v, t, m = gb["normal"], gb["view"], gb["tangent"], gb["mask"]

@@ -32,9 +32,12 @@ import torch
 
 # the checkout this file is in, before any installed copy: the "after" is this version
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(1, os.path.dirname(os.path.abspath(__file__)))
 import torch_ifd.sphere.environment as environment
 import torch_ifd.sphere.shading as shading
 from torch_ifd.sphere import GGX, SphericalIFD, bundled_envmap_path, read_envmap, sphere_gbuffer
+
+from bench_sphere import interleaved_min  # noqa: E402 - the interleaved timing of the sphere benchmarks
 
 BEFORE = "4ade134"
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -90,18 +93,6 @@ def _old_residual(old, detail):
         shading.detail_correction_fused = saved
 
 
-def _interleaved_min(funcs, repeat, clock):
-    for f in funcs.values():
-        f()
-    best = {k: float("inf") for k in funcs}
-    for _ in range(repeat):
-        for k, f in funcs.items():
-            t = clock()
-            f()
-            best[k] = min(best[k], clock() - t)
-    return best
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
@@ -137,7 +128,7 @@ def main() -> None:
     for threads in [1] + ([args.threads] if args.threads else []):
         torch.set_num_threads(threads)  # also numba's pool (torch_ifd._backends)
         clock = time.process_time if threads == 1 else time.perf_counter
-        best = _interleaved_min(funcs, args.repeat, clock)
+        best = interleaved_min(funcs, args.repeat, clock)
         row = ", ".join(f"{k} {t:.3f} s ({npx / t / 1e6:.3f} M px/s, {args.size ** 2 / t / 1e6:.3f} M of the "
                         f"{args.size}² image/s)" for k, t in best.items())
         print(f"{threads} thread(s), {'CPU' if threads == 1 else 'wall'} time, min of {args.repeat} interleaved: {row}; before/after {best['before'] / best['after']:.2f}x",

@@ -26,8 +26,8 @@ def add_parser(sub) -> None:
         "denoise",
         help="edge-preserving denoising of photos",
         description=(
-            "Denoise PNG/JPEG/TIFF photos (torch_ifd.denoise: an IFD-steered pilot, a DCT Wiener refinement and "
-            "a per-pixel SURE blend). Keeps bit depth, alpha, ICC profile, EXIF and DPI; applies the EXIF "
+            "Denoise PNG/JPEG/TIFF photos (torch_ifd.denoise: each image's noise estimated by brightness and "
+            "frequency, then sliding-DCT hard thresholding and an empirical Wiener step on three scales). Keeps bit depth, alpha, ICC profile, EXIF and DPI; applies the EXIF "
             "orientation (the output is upright, orientation 1); converts CMYK, palette and 1-bit images "
             "to RGB/RGB(A)/gray with a one-line note. Without INPUT: denoise a bundled image with synthetic "
             "noise and write a before/after figure."
