@@ -247,7 +247,7 @@ def test_shade_residual_samples_reach_the_shader(tmp_path, capsys):
     from torch_ifd.sphere import GGX, SphericalIFD, load_bundled_envmap, sphere_gbuffer
 
     # a GGX sphere by default ("auto") and with the correction off: each as SphericalIFD renders it
-    args = ("shade", "forest", "--brdf", "ggx", "--order", "4", "--lights", "8", "--size", "12")
+    args = ("shade", "forest", "--brdf", "ggx", "--alpha", "0.3", "--order", "4", "--lights", "8", "--size", "12")
     env = load_bundled_envmap("forest").to(torch.float32)
     g = sphere_gbuffer(12, eye=(0.0, -1.0, 0.0), dtype=torch.float32)
     got = {}

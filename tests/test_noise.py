@@ -210,10 +210,27 @@ def test_small_images_fall_back_to_white_with_a_note():
     m = estimate_noise(x)
     assert m.method == "white" and "too small" in m.note and "16x16" in m.note
     haar = channel_noise_sigma(torch.einsum("ij,bjhw->bihw", opponent_matrix(torch.float32), x))[0]
-    assert torch.allclose(m.std.float(), 0.7 * haar)  # FALLBACK_SCALE: the conservative side of the estimate
+    assert bool((m.std.float() <= haar + 1e-7).all()) and bool((m.std.float() >= 0.5 * haar - 1e-7).all())
     # 1023 blocks still fall back, 1024 do not (four interleaved grids on a 136 x 136 image: 1089)
     assert estimate_noise(0.5 + 0.1 * torch.randn(1, 1, 136, 136, generator=g)).method == "estimated"
     assert estimate_noise(0.5 + 0.1 * torch.randn(1, 1, 120, 120, generator=g)).method == "white"
+
+
+def test_small_image_fallback_takes_the_texture_out_of_the_haar_level():
+    # oracle: the injected noise level. On pure noise the two-scale fallback is unbiased like the Haar
+    # estimate; on a textured photo crop with little noise the Haar estimate reads the texture, the
+    # fallback much less (docs/noise.rst, "Small images")
+    from skimage import data
+
+    g = torch.Generator().manual_seed(8)
+    m = estimate_noise(0.5 + 0.1 * torch.randn(1, 1, 120, 120, generator=g, dtype=torch.float64))
+    assert m.method == "white" and abs(float(m.std[0]) - 0.1) < 0.005
+    crop = torch.from_numpy(data.astronaut()[30:130, 180:280].astype(np.float64) / 255).permute(2, 0, 1)[None]
+    noisy = crop + 0.01 * torch.randn(crop.shape, generator=g, dtype=torch.float64)
+    luma = torch.einsum("ij,bjhw->bihw", opponent_matrix(torch.float64), noisy)
+    haar = float(channel_noise_sigma(luma)[0, 0])
+    got = float(estimate_noise(noisy).std[0])
+    assert haar > 0.013 and abs(got - 0.01) < 0.5 * abs(haar - 0.01), (haar, got)
 
 
 def test_large_images_are_sampled():

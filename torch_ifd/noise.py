@@ -60,6 +60,7 @@ __all__ = [
     "estimate_noise_sigma",
     "haar_diagonal",
     "channel_noise_sigma",
+    "two_scale_sigma",
     "spectrum_autocovariance",
     "integer_full_scale",
     "BLOCK",
@@ -74,10 +75,11 @@ DEFAULT_FRACTION = 0.05
 #: fewer blocks than this (four interleaved grids: about 128 x 128 px) and the estimate falls back to white
 #: noise (docs/denoise.rst: on 64-1024 blocks the model mistook texture for noise on small photos)
 MIN_MODEL_BLOCKS = 1024
-#: the fallback's white level is the Haar estimate times this: on a small image texture reads as noise
-#: (1.5x the true level at 1/255-3/255 noise), and a level read too high costs far more than one read
-#: too low (docs/noise.rst, "Small images"; benchmarks/bench_small_images.py)
-FALLBACK_SCALE = 0.7
+#: the fallback removes from the Haar level what persists at twice the scale (texture does, white noise
+#: halves) on images at least this wide; the result stays within [FALLBACK_FLOOR, 1] x the Haar level
+#: (docs/noise.rst, "Small images"; benchmarks/bench_small_images.py)
+FALLBACK_TWO_SCALE_MIN = 16
+FALLBACK_FLOOR = 0.5
 _SPACES = ("opponent", "channels")
 
 
@@ -394,18 +396,41 @@ def integer_full_scale(x: torch.Tensor, name: str) -> Optional[float]:
 
 
 def _fallback(x: torch.Tensor, top: Optional[float], usable: int) -> NoiseModel:
-    """The white model of an image too small to estimate a model from: :data:`FALLBACK_SCALE` times the
-    Haar wavelet estimate per channel (on a few hundred blocks the low-texture selection picks
-    texture, and the spectrum it reads destroys small photos; the Haar estimate reads texture too,
-    hence the scale)."""
+    """The white model of an image too small to estimate a model from: per channel the Haar wavelet
+    estimate less what persists at twice the scale (on a few hundred blocks the low-texture selection
+    picks texture, and the spectrum it reads destroys small photos; the Haar estimate reads texture
+    too, see :func:`two_scale_sigma`)."""
     C = x.shape[1]
     planes, _ = float_band_reader(x, top)(0, x.shape[-2])
-    sigma = channel_noise_sigma(planes[None])[0] if min(x.shape[-2:]) >= 2 else torch.zeros(C)
+    sigma = two_scale_sigma(planes[None])[0] if min(x.shape[-2:]) >= 2 else torch.zeros(C)
     note = (f"{x.shape[-1]}x{x.shape[-2]} px is too small to estimate a noise model from ({usable} of "
-            f"{MIN_MODEL_BLOCKS} 8x8 blocks, about 128x128 px): white noise assumed, {FALLBACK_SCALE:g} x the "
-            f"Haar wavelet estimate (conservative: texture reads as noise)")
-    sigma = sigma * FALLBACK_SCALE
+            f"{MIN_MODEL_BLOCKS} 8x8 blocks, about 128x128 px): white noise assumed (Haar wavelet estimate less "
+            f"what persists at twice the scale); it may read texture as noise: pass a lower strength if detail is lost")
     return NoiseModel.white(sigma.double().tolist(), channels=C, note=note)
+
+
+def two_scale_sigma(image: torch.Tensor) -> torch.Tensor:
+    r"""``(B, C)`` white noise sigma per channel with the texture the Haar estimate reads taken out.
+
+    With :math:`h_1` the Haar MAD estimate (:func:`channel_noise_sigma`) of the image and :math:`h_2`
+    that of its 2x2 means, white noise of level :math:`\sigma` gives :math:`h_1^2 = \sigma^2 + t_1^2`
+    and :math:`h_2^2 = \sigma^2/4 + t_2^2` (the means halve it), while the texture of natural images
+    (a :math:`1/f^2` spectrum) keeps about the same coefficient energy at both scales,
+    :math:`t_2 \approx t_1`. Hence
+
+    .. math:: \hat\sigma^2 = \frac{h_1^2 - h_2^2}{3/4}, \qquad
+              \hat\sigma \in [\text{FALLBACK\_FLOOR}\; h_1,\ h_1],
+
+    on images at least :data:`FALLBACK_TWO_SCALE_MIN` pixels wide (``h_1`` alone below).
+    """
+    h1 = channel_noise_sigma(image)
+    if min(image.shape[-2:]) < FALLBACK_TWO_SCALE_MIN:
+        return h1
+    H, W = image.shape[-2:]
+    means = torch.nn.functional.avg_pool2d(image[..., : H // 2 * 2, : W // 2 * 2], 2)
+    h2 = channel_noise_sigma(means)
+    sigma = ((h1 * h1 - h2 * h2) / 0.75).clamp_min(0).sqrt()
+    return torch.minimum(torch.maximum(sigma, FALLBACK_FLOOR * h1), h1)
 
 
 def float_band_reader(image: torch.Tensor, top: Optional[float] = None):
@@ -449,9 +474,9 @@ def estimate_noise(
     -------
     NoiseModel
         ``method='estimated'``; or, for an image with fewer than :data:`MIN_MODEL_BLOCKS` blocks
-        (about 128×128 pixels), the white model of :func:`estimate_noise_sigma` per channel times
-        :data:`FALLBACK_SCALE`, with ``method='white'`` and the reason in ``note``: on so few blocks
-        texture reads as noise.
+        (about 128×128 pixels), the white model of :func:`two_scale_sigma` per channel (the Haar
+        estimate less the texture it reads), with ``method='white'`` and the reason in ``note``: on so
+        few blocks texture reads as noise.
 
     Notes
     -----
@@ -462,8 +487,8 @@ def estimate_noise(
     Examples
     --------
     >>> g = torch.Generator().manual_seed(0)
-    >>> clean = torch.linspace(0.1, 0.9, 128).expand(1, 3, 128, 128)
-    >>> model = estimate_noise(clean + 0.05 * torch.randn(1, 3, 128, 128, generator=g))
+    >>> clean = torch.linspace(0.1, 0.9, 160).expand(1, 3, 160, 160)
+    >>> model = estimate_noise(clean + 0.05 * torch.randn(1, 3, 160, 160, generator=g))
     >>> [round(s, 2) for s in model.std.tolist()]
     [0.05, 0.05, 0.05]
     """
