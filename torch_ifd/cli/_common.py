@@ -192,6 +192,7 @@ def compile_progress(group: str, device=None, quiet: bool = False):
     cache cannot be read (the library's notice still comes when a compile starts).
     """
     import threading
+    import time
 
     if device is not None and getattr(device, "type", "cpu") != "cpu":
         yield
@@ -214,8 +215,6 @@ def compile_progress(group: str, device=None, quiet: bool = False):
         while not done.wait(1.0):
             start = compiling_since()
             if start is not None:
-                import time
-
                 print(f"\rcompiling CPU kernels ... {time.perf_counter() - start:.0f} s", end="", file=sys.stderr,
                       flush=True)
                 shown = True

@@ -151,7 +151,10 @@ def load_mask(path: str, args, device):
     except ValueError as e:
         raise CLIError(f"--mask: {e}") from None
     if info.channels in (3, 4):
-        m = (0.2126 * m[:, 0:1] + 0.7152 * m[:, 1:2] + 0.0722 * m[:, 2:3])
+        from ..tonemap import REC709_LUMA
+
+        r, g, b = REC709_LUMA
+        m = r * m[:, 0:1] + g * m[:, 1:2] + b * m[:, 2:3]
     else:
         m = m[:, :1]
     return m.to(device)

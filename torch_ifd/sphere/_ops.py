@@ -70,8 +70,8 @@ def shade(n: Tensor, v: Tensor, t: Optional[Tensor], p: Optional[Tensor], direct
     use_numba("numba", n.device, torch.float64)  # raises where the kernels cannot run; sets their threads
     vals = shade_fused(env, tables, n, v, t, p)
     if residual_samples and env.detail is not None:
-        nodes = dict(param_range=param_range, param_count=None if p is None else params.table.shape[1])
-        vals = vals + detail_correction_fused(env.detail, brdf, residual_samples, n, v, t, p, **nodes).to(vals.dtype)
+        vals = vals + detail_correction_fused(env.detail, brdf, residual_samples, n, v, t, p,
+                                              **tables.detail_nodes(p)).to(vals.dtype)
     return vals.to(torch.float64).contiguous()
 
 

@@ -130,6 +130,13 @@ class ShadingTables:
     param_range: Tuple[float, float]
     params: Optional[WeightTable] = None
 
+    def detail_nodes(self, param: Optional[torch.Tensor]) -> dict:
+        """The roughness nodes the residual correction's sample table shares with the IFD weight table
+        (keywords of :func:`~.residual.detail_correction_fused` / ``detail_chunks``): the parameter
+        range, and with a parameter map the weight table's node count, so that a pixel at a node
+        shades as the constant BRDF there."""
+        return dict(param_range=self.param_range, param_count=None if param is None else self.params.table.shape[1])
+
 
 def build_shading_tables(brdf: BRDF, order: int, view_samples: int = 64, azimuth_samples: int = 16,
                          param_samples: Optional[int] = None, param_range: Optional[tuple] = None,

@@ -109,7 +109,7 @@ def shade_prefiltered(
     else:
         vals = shade_fused(env, tables, *sub) if fused else shade_chunks(env, tables, *sub, lookup, chunk)
     if residual_samples and env.detail is not None and not traced:
-        nodes = dict(param_range=tables.param_range, param_count=None if p is None else tables.params.table.shape[1])
+        nodes = tables.detail_nodes(p)
         detail = (detail_correction_fused(env.detail, b, residual_samples, *sub, **nodes) if fused
                   else detail_chunks(env, b, *sub, residual_samples, chunk, **nodes))
         vals = vals + detail.to(vals.dtype)
