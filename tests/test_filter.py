@@ -123,6 +123,63 @@ def test_numba_and_torch_paths_agree(dtype, interpolation, channels):
         assert (a - b).abs().max() < tol
 
 
+def _grid_sample_lookups(stack, ax, ay, zs, param, ox, oy, tz, weights):
+    """Oracle for the block kernel: every term of every pixel read with torch's 3D ``grid_sample``
+    (reflection padding, align_corners) in float64, weighted by the member-mixed term weights."""
+    B, J, H, W, C = stack.shape
+    vol = torch.from_numpy(stack).double().permute(0, 4, 1, 2, 3)  # (B, C, J, H, W)
+    _, h, w = ax.shape
+    yy, xx = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    a, s_, z, p = (torch.from_numpy(np.broadcast_to(m, (B, h, w)).copy()).double() for m in (ax, ay, zs, param))
+    P = weights.shape[0]
+    p0 = p.floor().clamp(0, P - 1)
+    t = (p - p0).clamp(0, 1)
+    p0 = p0.long()
+    p1 = (p0 + 1).clamp(max=P - 1)
+    wt = torch.from_numpy(weights).double()
+    out = torch.zeros(B, C, h, w, dtype=torch.float64)
+    for i in range(len(ox)):
+        px = xx + a * float(ox[i]) - s_ * float(oy[i])
+        py = yy + s_ * float(ox[i]) + a * float(oy[i])
+        pz = (float(tz[i]) + z).clamp(0, J - 1)
+        norm = [(px * 2 / (W - 1) - 1) if W > 1 else px * 0, (py * 2 / (H - 1) - 1) if H > 1 else py * 0,
+                (pz * 2 / (J - 1) - 1) if J > 1 else pz * 0]
+        grid = torch.stack(norm, -1)[:, None]  # (B, 1, h, w, 3)
+        vals = torch.nn.functional.grid_sample(vol, grid, mode="bilinear", padding_mode="reflection",
+                                               align_corners=True)[:, :, 0]
+        wpix = (1 - t) * wt[p0, i] + t * wt[p1, i]
+        out += vals * wpix[:, None]
+    return out
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("shape", [(2, 3, 37, 45, 3), (1, 4, 20, 33, 4), (1, 1, 18, 1, 2), (1, 2, 1, 17, 1),
+                                   (1, 3, 40, 40, 5)])
+def test_block_kernel_matches_grid_sample_inside_across_one_and_many_reflections(dtype, shape):
+    # offsets of 0.3 px (no reflection), ~20 px (a fold at the border) and ~200 px (many periods of
+    # the reflection): the block kernel picks its reading mode per term and tile from the range of
+    # the tile's positions, so each mode must agree with an independent trilinear read
+    from torch_ifd.planar._lookup_numba import gather_image
+
+    B, J, H, W, C = shape
+    rng = np.random.default_rng(sum(shape))
+    stack = rng.random(shape).astype(dtype)
+    h, w = H, W
+    ax = (0.8 + 0.4 * rng.random((B, h, w))).astype(dtype)
+    ay = (0.5 * rng.standard_normal((1, h, w))).astype(dtype)
+    zs = (1.5 * rng.standard_normal((B, 1, w))).astype(dtype)
+    param = (2.0 * rng.random((B, h, 1))).astype(dtype)
+    ox = np.concatenate([rng.uniform(-0.3, 0.3, 3), rng.uniform(-20, 20, 3), rng.uniform(-200, 200, 2)]).astype(dtype)
+    oy = np.concatenate([rng.uniform(-0.3, 0.3, 3), rng.uniform(-20, 20, 3), rng.uniform(-200, 200, 2)]).astype(dtype)
+    tz = rng.uniform(-0.5, J, ox.size).astype(dtype)
+    weights = rng.standard_normal((3, ox.size)).astype(dtype)
+    out = gather_image(stack, (0, 0), (h, w), ax, ay, zs, param, term_ox=ox, term_oy=oy, term_z=tz,
+                       weights=weights, tile=8)
+    ref = _grid_sample_lookups(stack, ax, ay, zs, param, ox, oy, tz, weights)
+    tol = 2e-5 if dtype == np.float32 else 1e-12  # float32 positions ~200 px carry ~1e-5 px of rounding
+    assert np.abs(out - ref.numpy()).max() / np.abs(weights).sum() < tol
+
+
 def test_block_kernel_reads_its_band_and_tile_of_the_stack():
     # bands of rows (LOOKUP_BAND_PIXELS) and tiles (max_memory) start away from the stack's origin:
     # the block kernel must read its own pixels, checked against the torch path

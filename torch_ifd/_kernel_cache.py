@@ -69,7 +69,7 @@ COMPILE_SECONDS = {"denoising": 20, "filtering": 25, "shading": 30}
 FIRST_CALL_KERNELS = {
     "denoising": (("torch_ifd._dct_shrink", "_shrink_rows"),),
     "filtering": (("torch_ifd._separable", "_rows"), ("torch_ifd._separable", "_columns"),
-                  ("torch_ifd.planar._lookup_numba", "_gather_kernel")),
+                  ("torch_ifd.planar._lookup_numba", "_gather_image_kernel")),
     "shading": (("torch_ifd.sphere._shade_numba", "shade_kernel"), ("torch_ifd.sphere._shade_numba", "lights_kernel"),
                 ("torch_ifd.sphere._residual_numba", "detail_kernel")),
 }
@@ -118,7 +118,8 @@ def _on_start(kernel: str) -> None:
         _STATE["depth"] += 1
         if _STATE["depth"] == 1:
             _STATE["start"] = time.perf_counter()
-        group = GROUP_OF_MODULE[kernel.rsplit(".", 1)[0]]
+        # the module is a prefix: a nested function's qualname has dots of its own
+        group = next(g for m, g in GROUP_OF_MODULE.items() if kernel.startswith(m + "."))
         if group in _STATE["noticed"] or not notice_enabled():
             return
         _STATE["noticed"].add(group)

@@ -21,8 +21,8 @@ __all__ = ["warmup", "warmup_report", "WARMUP_STEPS"]
 
 
 def _filtering(dtype: torch.dtype) -> None:
-    # the prefilter's separable kernels; per-pixel lookups of an RGB image (gather_points) and of a
-    # gray one (gather_image); a constant transform (whole-image shifts)
+    # the prefilter's separable kernels; per-pixel lookups of an RGB and of a gray image (the block
+    # kernel gather_image); scattered points (gather_points); a constant transform (whole-image shifts)
     from .planar import IFDFilter2d, anisotropic_gaussian, decompose2d
 
     dec = decompose2d(anisotropic_gaussian(sigma_u=2.0, sigma_v=1.0, size=9), terms=4)
@@ -35,6 +35,8 @@ def _filtering(dtype: torch.dtype) -> None:
         layer(rgb, angle=angle, scale=scale)
         layer(rgb[:, :1], angle=angle, scale=scale)
         layer(rgb, angle=0.3, scale=1.0)
+        layer.prefilter(rgb)
+        layer.sample(torch.tensor([[[3.5, 7.25], [10.0, 2.0]]], dtype=dtype), angle=0.3)
 
 
 def _denoising(dtype: torch.dtype) -> None:

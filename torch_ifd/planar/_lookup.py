@@ -472,7 +472,7 @@ def lookup(pre: PrefilteredStack, cx, cy, transform: Transform, terms: LookupTer
         terms = terms.with_weights(member_weights(terms.weights, 0.0 if param is None else float(param)))
     if not use_numba(check_backend(backend), stack.device, stack.dtype, [stack, *grad_inputs, terms.weights]):
         return torch_gather(pre, frames, terms, max_chunk_bytes=max_chunk_bytes, quadratic=quadratic)
-    if tile_hw is not None and stack.shape[1] <= 2 and origin is not None and not quadratic:
+    if tile_hw is not None and origin is not None and not quadratic:
         return _numba_gather_block(pre, frames, terms, transform, origin=origin, size=tile_hw)
     return numba_gather(pre, frames, terms, quadratic, tile_hw)
 

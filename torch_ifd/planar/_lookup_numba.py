@@ -269,17 +269,160 @@ def gather_points(stack, cx, cy, ax, ay, zs, param, *, term_ox, term_oy, term_z,
 
 
 if HAVE_NUMBA:
+    from numba import types
+    from numba.extending import overload
 
-    @njit(parallel=True, cache=True)  # no fastmath: it lets LLVM vectorise the term loop into slow gathers
+    def as_type(like, value):
+        """``value`` converted to the float type of ``like`` (compiled: float32 stays float32)."""
+        return type(like)(value)
+
+    @overload(as_type, inline="always")
+    def _as_type_impl(like, value):
+        # numba promotes float32 op int64 to float64; the tile kernel converts its integers
+        # explicitly so that a float32 stack is read with float32 arithmetic (4 lanes, not 2)
+        if isinstance(like, types.Float):
+            target = like
+
+            def impl(like, value):
+                return target(value)
+            return impl
+
+    @njit(inline="always")
+    def _offset_span(lo_a, hi_a, lo_s, hi_s, dx, dy):
+        # the range of a dx - s dy (x) and s dx + a dy (y) over a in [lo_a, hi_a], s in [lo_s, hi_s]
+        ax0 = lo_a * dx
+        ax1 = hi_a * dx
+        sy0 = lo_s * dy
+        sy1 = hi_s * dy
+        sx0 = lo_s * dx
+        sx1 = hi_s * dx
+        ay0 = lo_a * dy
+        ay1 = hi_a * dy
+        return (min(ax0, ax1) - max(sy0, sy1), max(ax0, ax1) - min(sy0, sy1),
+                min(sx0, sx1) + min(ay0, ay1), max(sx0, sx1) + max(ay0, ay1))
+
+    @njit(inline="always", fastmath=True)
+    def _reflect_typed(p, n):
+        # _reflect in p's float type
+        if n == 1:
+            return as_type(p, 0)
+        if p >= 0 and p <= n - 1:
+            return p
+        period = as_type(p, 2 * (n - 1))
+        p = abs(p) % period
+        if p > n - 1:
+            p = period - p
+        return p
+
+    @njit(inline="always", fastmath=True)
+    def _texel_weights(k, wt, fx, fy, fz, wts):
+        # the 8 trilinear weights of lookup k, times the term weight wt: slice iz (0-3), iz + 1 (4-7),
+        # each (y, x) = (0, 0), (0, 1), (1, 0), (1, 1)
+        wb = wt * fz
+        wa = wt - wb
+        gx = as_type(fx, 1) - fx
+        lo = wa - wa * fy
+        hi = wa * fy
+        wts[0, k] = lo * gx
+        wts[1, k] = lo * fx
+        wts[2, k] = hi * gx
+        wts[3, k] = hi * fx
+        lo = wb - wb * fy
+        hi = wb * fy
+        wts[4, k] = lo * gx
+        wts[5, k] = lo * fx
+        wts[6, k] = hi * gx
+        wts[7, k] = hi * fx
+
+    @njit(inline="always", fastmath=True)
+    def _tile_positions(mode, n, X, Y, A, Sn, Z, WP, dx, dy, z0, W, H, J, cells, wts):
+        # pass 1 of a term over a tile: the lookup cells (ix, iy, iz) and trilinear weights of its n
+        # pixels. mode 0: every position inside [0, W - 1) x [0, H - 1) (no reflection); 1: within
+        # one reflection of the image (branch-free |.| folds); 2: anything (the general reflection).
+        # Modes 0 and 1 are branch-free loops that LLVM vectorises over the pixels.
+        zero = as_type(dx, 0)
+        zhi = as_type(dx, J - 1)
+        xm = as_type(dx, W - 1)
+        ym = as_type(dx, H - 1)
+        jm2 = np.int32(max(J - 2, 0))
+        wm2 = np.int32(max(W - 2, 0))
+        hm2 = np.int32(max(H - 2, 0))
+        if mode == 0:
+            for k in range(n):
+                px = X[k] + A[k] * dx - Sn[k] * dy
+                py = Y[k] + Sn[k] * dx + A[k] * dy
+                z = min(max(z0 + Z[k], zero), zhi)
+                ix = np.int32(px)
+                iy = np.int32(py)
+                iz = min(np.int32(z), jm2)
+                _texel_weights(k, WP[k], px - as_type(dx, ix), py - as_type(dx, iy), z - as_type(dx, iz), wts)
+                cells[0, k] = ix
+                cells[1, k] = iy
+                cells[2, k] = iz
+        elif mode == 1:
+            for k in range(n):
+                px = X[k] + A[k] * dx - Sn[k] * dy
+                py = Y[k] + Sn[k] * dx + A[k] * dy
+                px = xm - abs(xm - abs(px))
+                py = ym - abs(ym - abs(py))
+                z = min(max(z0 + Z[k], zero), zhi)
+                ix = min(np.int32(px), wm2)
+                iy = min(np.int32(py), hm2)
+                iz = min(np.int32(z), jm2)
+                _texel_weights(k, WP[k], px - as_type(dx, ix), py - as_type(dx, iy), z - as_type(dx, iz), wts)
+                cells[0, k] = ix
+                cells[1, k] = iy
+                cells[2, k] = iz
+        else:
+            for k in range(n):
+                px = _reflect_typed(X[k] + A[k] * dx - Sn[k] * dy, W)
+                py = _reflect_typed(Y[k] + Sn[k] * dx + A[k] * dy, H)
+                z = min(max(z0 + Z[k], zero), zhi)
+                ix = max(min(np.int32(px), wm2), 0)
+                iy = max(min(np.int32(py), hm2), 0)
+                iz = min(np.int32(z), jm2)
+                _texel_weights(k, WP[k], px - as_type(dx, ix), py - as_type(dx, iy), z - as_type(dx, iz), wts)
+                cells[0, k] = ix
+                cells[1, k] = iy
+                cells[2, k] = iz
+
+    @njit(inline="always", fastmath=True)
+    def _tile_reads(n, b, flat, J, H, W, C, cells, wts, acc):
+        # pass 2: for each pixel, the 8 texels of its cell, all channels, weighted and summed.
+        # Indices are unsigned so that numba emits no negative-index wraparound per read; on a
+        # one-texel axis the far texel is the near one.
+        uC = np.uint64(C if W > 1 else 0)
+        uR = np.uint64(W * C if H > 1 else 0)
+        uS = np.uint64(H * W * C if J > 1 else 0)
+        for k in range(n):
+            t = np.uint64((((b * J + cells[2, k]) * H + cells[1, k]) * W + cells[0, k]) * C)
+            w0 = wts[0, k]
+            w1 = wts[1, k]
+            w2 = wts[2, k]
+            w3 = wts[3, k]
+            w4 = wts[4, k]
+            w5 = wts[5, k]
+            w6 = wts[6, k]
+            w7 = wts[7, k]
+            for c in range(C):
+                u = t + np.uint64(c)
+                acc[c, k] += (w0 * flat[u] + w1 * flat[u + uC] + w2 * flat[u + uR] + w3 * flat[u + uR + uC]
+                              + w4 * flat[u + uS] + w5 * flat[u + uS + uC] + w6 * flat[u + uS + uR]
+                              + w7 * flat[u + uS + uR + uC])
+
+    @njit(parallel=True, fastmath=True, cache=True)
     def _gather_image_kernel(stack, oy, ox, ax, ay, zs, param, term_ox, term_oy, term_z, weights, tile, out):
-        # stack (B, J, H, W, C) with C in {1, 2}; out (B, C, h, w): the pixels [oy, oy + h) x
-        # [ox, ox + w) of the stack, visited in tile x tile blocks (one block per parallel job) and
-        # accumulated in registers; ax, ay, zs, param (Bm, hm, wm), each axis 1 (broadcast) or out's.
+        # stack (B, J, H, W, C) channels-last; out (B, C, h, w): the pixels [oy, oy + h) x [ox, ox + w)
+        # of the stack, one tile x tile block per parallel job. ax, ay, zs, param (Bm, hm, wm), each
+        # axis 1 (broadcast) or out's; term tables in the stack's dtype. Term-major inside a tile: for
+        # one term, pass 1 computes the cells and weights of all the tile's pixels (vectorised; the
+        # reflection is chosen once per term from the range of the tile's positions), pass 2 reads
+        # and accumulates (the tile's reads of one term are neighbouring texels).
         B, J, H, W, C = stack.shape
         h, w = out.shape[2], out.shape[3]
         S = term_ox.shape[0]
         P = weights.shape[0]
-        two = C == 2
+        flat = stack.reshape(-1)
         nty = (h + tile - 1) // tile
         ntx = (w + tile - 1) // tile
         for job in prange(B * nty * ntx):
@@ -288,47 +431,91 @@ if HAVE_NUMBA:
             ty = r // ntx
             y0 = ty * tile
             x0 = (r - ty * ntx) * tile
-            for y in range(y0, min(y0 + tile, h)):
-                for x in range(x0, min(x0 + tile, w)):
-                    a = ax[min(b, ax.shape[0] - 1), min(y, ax.shape[1] - 1), min(x, ax.shape[2] - 1)]
-                    s_ = ay[min(b, ay.shape[0] - 1), min(y, ay.shape[1] - 1), min(x, ay.shape[2] - 1)]
-                    zshift = zs[min(b, zs.shape[0] - 1), min(y, zs.shape[1] - 1), min(x, zs.shape[2] - 1)]
-                    pp = param[min(b, param.shape[0] - 1), min(y, param.shape[1] - 1), min(x, param.shape[2] - 1)]
-                    p0, p1, tp = _member(pp, P)
-                    acc0 = 0.0
-                    acc1 = 0.0
-                    for i in range(S):
-                        wt = weights[p0, i] + tp * (weights[p1, i] - weights[p0, i])
-                        ix, iy, iz, fx, fy, fz = _term_cell(ox + x, oy + y, a, s_, term_ox[i], term_oy[i],
-                                                            term_z[i] + zshift, W, H, J)
-                        ix1, iy1, w00, w01, w10, w11 = _corners(ix, iy, fx, fy, W, H)
-                        for slice_, wz in ((iz, wt * (1.0 - fz)), (iz + 1 if J > 1 else iz, wt * fz)):
-                            if wz == 0.0:  # a constant scale reads exact levels: the upper slice is skipped
-                                continue
-                            acc0 += wz * _bilinear(stack, b, slice_, iy, ix, iy1, ix1, 0, w00, w01, w10, w11)
-                            if two:
-                                acc1 += wz * _bilinear(stack, b, slice_, iy, ix, iy1, ix1, 1, w00, w01, w10, w11)
-                    out[b, 0, y, x] = acc0
-                    if two:
-                        out[b, 1, y, x] = acc1
+            th = min(tile, h - y0)
+            tw = min(tile, w - x0)
+            n = th * tw
+            dt = term_ox.dtype
+            X = np.empty(n, dtype=dt)
+            Y = np.empty(n, dtype=dt)
+            A = np.empty(n, dtype=dt)
+            Sn = np.empty(n, dtype=dt)
+            Z = np.empty(n, dtype=dt)
+            WP = np.empty(n, dtype=dt)
+            P0 = np.zeros(n, dtype=np.int64)
+            TP = np.zeros(n, dtype=dt)
+            cells = np.empty((3, n), dtype=np.int32)
+            wts = np.empty((8, n), dtype=dt)
+            acc = np.zeros((C, n), dtype=dt)
+            lo_a = hi_a = ax[min(b, ax.shape[0] - 1), 0, 0]
+            lo_s = hi_s = ay[min(b, ay.shape[0] - 1), 0, 0]
+            k = 0
+            for yy in range(y0, y0 + th):
+                for xx in range(x0, x0 + tw):
+                    a = ax[min(b, ax.shape[0] - 1), min(yy, ax.shape[1] - 1), min(xx, ax.shape[2] - 1)]
+                    s_ = ay[min(b, ay.shape[0] - 1), min(yy, ay.shape[1] - 1), min(xx, ay.shape[2] - 1)]
+                    A[k] = a
+                    Sn[k] = s_
+                    Z[k] = zs[min(b, zs.shape[0] - 1), min(yy, zs.shape[1] - 1), min(xx, zs.shape[2] - 1)]
+                    X[k] = as_type(a, ox + xx)
+                    Y[k] = as_type(a, oy + yy)
+                    if P > 1:
+                        p0, p1, tp = _member(param[min(b, param.shape[0] - 1), min(yy, param.shape[1] - 1),
+                                                   min(xx, param.shape[2] - 1)], P)
+                        P0[k] = p0
+                        TP[k] = tp
+                    lo_a = min(lo_a, a)
+                    hi_a = max(hi_a, a)
+                    lo_s = min(lo_s, s_)
+                    hi_s = max(hi_s, s_)
+                    k += 1
+            for i in range(S):
+                dx = term_ox[i]
+                dy = term_oy[i]
+                for k in range(n):
+                    if P > 1:
+                        p1 = min(P0[k] + 1, P - 1)
+                        WP[k] = weights[P0[k], i] + TP[k] * (weights[p1, i] - weights[P0[k], i])
+                    else:
+                        WP[k] = weights[0, i]
+                lx, hx, ly, hy = _offset_span(lo_a, hi_a, lo_s, hi_s, dx, dy)
+                # the tile's positions of this term lie in [xlo, xhi] x [ylo, yhi] (half a pixel of
+                # margin against rounding: a cell's far corner must stay inside the row)
+                xlo = ox + x0 + lx - 0.5
+                xhi = ox + x0 + tw - 1 + hx + 0.5
+                ylo = oy + y0 + ly - 0.5
+                yhi = oy + y0 + th - 1 + hy + 0.5
+                mode = 2
+                if W > 1 and H > 1:
+                    if xlo >= 0 and xhi < W - 1 and ylo >= 0 and yhi < H - 1:
+                        mode = 0
+                    elif xlo > -(W - 1) and xhi < 2 * (W - 1) and ylo > -(H - 1) and yhi < 2 * (H - 1):
+                        mode = 1
+                _tile_positions(mode, n, X, Y, A, Sn, Z, WP, dx, dy, term_z[i], W, H, J, cells, wts)
+                _tile_reads(n, b, flat, J, H, W, C, cells, wts, acc)
+            k = 0
+            for yy in range(y0, y0 + th):
+                for xx in range(x0, x0 + tw):
+                    for c in range(C):
+                        out[b, c, yy, xx] = acc[c, k]
+                    k += 1
 
 
 def gather_image(stack, origin, size, ax, ay, zs, param, *, term_ox, term_oy, term_z, weights, tile: int = 16):
-    """The lookups of the pixels of a ``size = (h, w)`` block of the images at ``origin = (y0, x0)``,
-    for stacks of one or two channels: ``(B, C, h, w)``.
+    """The lookups of the pixels of a ``size = (h, w)`` block of the images at ``origin = (y0, x0)``: ``(B, C, h, w)``.
 
-    ``stack`` (B, J, H, W, C) channels-last with C in {1, 2}; ``ax, ay, zs, param`` the per-pixel
+    ``stack`` (B, J, H, W, C) channels-last, contiguous; ``ax, ay, zs, param`` the per-pixel
     ``k cos``, ``k sin``, slice shift and member index as (Bm, hm, wm) arrays, each axis of length
-    1 (broadcast) or the block's. Pixels are visited in ``tile x tile`` blocks (the texels a block
-    reads stay in L2) and summed in registers: 1.2x faster than :func:`gather_points` on the
-    denoiser's two-channel stacks, without the permuted copies of the coordinates.
+    1 (broadcast) or the block's; the term tables in the stack's dtype (arithmetic is done in it).
+    Pixels are visited in ``tile x tile`` blocks, one term at a time inside a block: the positions
+    and weights of a term for the whole block in one vectorised pass, then the reads (neighbouring
+    pixels read neighbouring texels); summed in a block-sized accumulator. Linear lookups only (the
+    quadratic ones and scattered points go through :func:`gather_points`). Speed against the point
+    kernel: ``benchmarks/bench_lookup_speed.py``.
     """
     B, J, H, W, C = stack.shape
-    if C not in (1, 2):
-        raise ValueError(f"gather_image handles stacks of 1 or 2 channels, got {C}")
     h, w = size
     out = np.empty((B, C, h, w), dtype=stack.dtype)
     with balanced(B * (-(-h // tile)) * (-(-w // tile))):
-        _gather_image_kernel(stack, int(origin[0]), int(origin[1]), ax, ay, zs, param, term_ox, term_oy, term_z,
-                             weights, tile, out)
+        _gather_image_kernel(np.ascontiguousarray(stack), int(origin[0]), int(origin[1]), ax, ay, zs, param,
+                             term_ox, term_oy, term_z, weights, tile, out)
     return out
