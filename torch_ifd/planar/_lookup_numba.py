@@ -19,6 +19,7 @@ import math
 import numpy as np
 
 from .._backends import balanced
+from .._numba_types import as_type
 
 try:  # numba is a core dependency, but keep the library importable without it
     from numba import njit, prange
@@ -269,23 +270,6 @@ def gather_points(stack, cx, cy, ax, ay, zs, param, *, term_ox, term_oy, term_z,
 
 
 if HAVE_NUMBA:
-    from numba import types
-    from numba.extending import overload
-
-    def as_type(like, value):
-        """``value`` converted to the float type of ``like`` (compiled: float32 stays float32)."""
-        return type(like)(value)
-
-    @overload(as_type, inline="always")
-    def _as_type_impl(like, value):
-        # numba promotes float32 op int64 to float64; the tile kernel converts its integers
-        # explicitly so that a float32 stack is read with float32 arithmetic (4 lanes, not 2)
-        if isinstance(like, types.Float):
-            target = like
-
-            def impl(like, value):
-                return target(value)
-            return impl
 
     @njit(inline="always")
     def _offset_span(lo_a, hi_a, lo_s, hi_s, dx, dy):
