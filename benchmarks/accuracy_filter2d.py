@@ -9,7 +9,10 @@ exact output's range for derivatives (the issue's targets: >= 50 dB for aspect <
 Each case is run twice: fitted for and applied with bilinear lookups (``interpolation="linear"``,
 the default) and with quadratic lookups (``interpolation="quadratic"``), side by side.
 
-Run:  python benchmarks/accuracy_filter2d.py [--pixels 64] [--quick]
+``--dtype float32`` filters a float32 copy of the image (the lookups then compute in float32; the
+exact filter stays float64).
+
+Run:  python benchmarks/accuracy_filter2d.py [--pixels 64] [--quick] [--dtype float64|float32]
 """
 import argparse
 import math
@@ -27,7 +30,10 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pixels", type=int, default=64, help="output pixels per side of the evaluated region")
     ap.add_argument("--quick", action="store_true", help="the cases up to 64 terms and sigma_u <= 16 only")
+    ap.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="dtype of the filtered image")
     args = ap.parse_args()
+    dtype = getattr(torch, args.dtype)
+    print(f"image dtype {args.dtype}; exact filter float64", flush=True)
     img = torch.from_numpy(skimage.data.camera().astype(np.float64) / 255)[None, None]
     N = args.pixels
 
@@ -52,7 +58,8 @@ def main():
             t = time.perf_counter()
             dec = ifd.decompose2d(k, terms=terms, interpolation=interpolation)
             t_fit = time.perf_counter() - t
-            out = ifd.ifd_filter2d(crop, dec, angle, scale, interpolation=interpolation)
+            out = ifd.ifd_filter2d(crop.to(dtype), dec, angle.to(dtype), scale.to(dtype),
+                                   interpolation=interpolation).double()
             e = out[0, 0][pix[:, 1], pix[:, 0]] - ref[0, 0]
             p = 20 * math.log10(peak / float(e.pow(2).mean().sqrt()))
             cols.append(f"{interpolation[:4]}: fit {-20 * math.log10(dec.kernel_error):5.1f} dB "

@@ -105,3 +105,16 @@ def test_wide_slices_on_decimated_grid_are_accurate(sigma):
     m = int(3 * sigma)
     err = (out - ref)[:-m, :-m]  # the far border reflects about a point up to 1 px further
     assert -20 * math.log10(float(np.sqrt((err**2).mean()))) > 70.0
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_decimated_slices_fused_and_differentiable_paths_agree(dtype):
+    # without a gradient the numba kernel upsamples each decimated slice straight into the
+    # channels-last stack; with one, torch's lerps and a copy do it: both the same interpolation
+    img = torch.rand(2, 3, 70, 53, dtype=dtype, generator=torch.Generator().manual_seed(5))
+    sig = [1.5, 12.0, 20.0, 26.0, 50.0]  # factors 1, 2, 2, 4, 8
+    fused = gaussian_stack(img, sig)
+    grad = gaussian_stack(img.clone().requires_grad_(True), sig)
+    assert grad.requires_grad
+    tol = 1e-6 if dtype == torch.float32 else 1e-14
+    assert float((fused - grad.detach()).abs().max()) < tol

@@ -53,3 +53,26 @@ def test_float32_and_gradient_path():
 def test_bad_border():
     with pytest.raises(ValueError, match="border_type"):
         separable_filter(torch.rand(1, 1, 8, 8), torch.ones(3), torch.ones(3), "mirror")
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("f, H, W", [(2, 17, 30), (4, 40, 9), (8, 33, 33)])
+def test_upsample_into_matches_separable_linear_interpolation(dtype, f, H, W):
+    # coarse sample i sits on pixel f i; each output pixel is the linear interpolation along both
+    # axes (numpy's interp per row, then per column: an independent implementation), written in
+    # place into a channels-last (H, W, C) slice
+    from torch_ifd._separable import upsample_into
+    from torch_ifd.planar.prefilter import _linear_taps
+
+    rng = np.random.default_rng(f + H + W)
+    C = 3
+    hc, wc = -(-(H - 1) // f) + 1, -(-(W - 1) // f) + 1
+    coarse = rng.random((C, hc, wc)).astype(dtype)
+    out = np.full((H, W, C), np.nan, dtype=dtype)
+    taps = [tuple(t.numpy() for t in _linear_taps(n, f, size, None)) for n, size in ((H, hc), (W, wc))]
+    upsample_into(coarse, taps[0], taps[1], out)
+    pos_y, pos_x = np.arange(H) / f, np.arange(W) / f
+    rows = np.stack([[np.interp(pos_y, np.arange(hc), coarse[c, :, j]) for j in range(wc)] for c in range(C)])  # (C, wc, H)
+    ref = np.stack([[np.interp(pos_x, np.arange(wc), rows[c, :, y]) for y in range(H)] for c in range(C)])  # (C, H, W)
+    tol = 1e-6 if dtype == np.float32 else 1e-13
+    assert np.abs(out - ref.transpose(1, 2, 0)).max() < tol

@@ -22,7 +22,7 @@ import torch
 
 from ._backends import HAVE_NUMBA, balanced, to_numpy, use_numba
 
-__all__ = ["separable_filter"]
+__all__ = ["separable_filter", "upsample_into"]
 
 #: border modes, as numbers for the kernel
 _MODES = {"reflect": 0, "replicate": 1, "circular": 2, "constant": 3}
@@ -99,6 +99,28 @@ if HAVE_NUMBA:
             out[p, y] = acc
 
 
+    @njit(parallel=True, fastmath=True, cache=True)
+    def _upsample_kernel(coarse, y0, y1, ty, x0, x1, tx, out):
+        # coarse (C, hc, wc) planes; out (H, W, C) channels-last: out[y, x, c] = lerp(lerp(coarse[c,
+        # y0, :], coarse[c, y1, :], ty[y])[x0], ..[x1], tx[x]), the order of torch.lerp in
+        # prefilter._upsample
+        H, W, C = out.shape
+        wc = coarse.shape[2]
+        for y in prange(H):
+            rows = np.empty((C, wc), dtype=out.dtype)
+            t = ty[y]
+            for c in range(C):
+                a = coarse[c, y0[y]]
+                d = coarse[c, y1[y]]
+                for i in range(wc):
+                    rows[c, i] = a[i] + t * (d[i] - a[i])
+            for x in range(W):
+                u = tx[x]
+                for c in range(C):
+                    lo = rows[c, x0[x]]
+                    out[y, x, c] = lo + u * (rows[c, x1[x]] - lo)
+
+
 def _kornia_path(x: torch.Tensor, kx: torch.Tensor, ky: torch.Tensor, border_type: str) -> torch.Tensor:
     # all planes as the channels of one image: kornia then runs one depthwise convolution per pass.
     # Imported here: the numba path (the CLI's) does not need kornia's half-second import.
@@ -145,3 +167,13 @@ def separable_filter(x: torch.Tensor, kernel_x: torch.Tensor, kernel_y: torch.Te
         out = np.empty_like(planes)
         _columns(tmp, to_numpy(ky, dt), mode, out)
     return torch.from_numpy(out).view(B, C, H, W)
+
+
+def upsample_into(coarse: np.ndarray, taps_y, taps_x, out: np.ndarray) -> None:
+    """Bilinear upsampling of ``coarse`` ``(C, hc, wc)`` written into ``out`` ``(H, W, C)`` (one image's
+    slice of a channels-last stack, contiguous); ``taps_y``, ``taps_x``: ``(i0, i1, t)`` per output
+    row / column as :func:`torch_ifd.planar.prefilter._linear_taps` gives them."""
+    y0, y1, ty = taps_y
+    x0, x1, tx = taps_x
+    with balanced(out.shape[0]):
+        _upsample_kernel(np.ascontiguousarray(coarse), y0, y1, ty.astype(out.dtype), x0, x1, tx.astype(out.dtype), out)

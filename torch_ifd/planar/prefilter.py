@@ -21,10 +21,10 @@ from typing import Iterator, List, Sequence, Tuple
 
 import torch
 
-from .._backends import is_compiling
+from .._backends import is_compiling, use_numba
 from .._checks import check_image, check_real
 from .._kernels1d import PREFILTER_TRUNCATE, gaussian_kernel1d  # gaussian_kernel1d: public here too
-from .._separable import separable_filter
+from .._separable import separable_filter, upsample_into
 from ._fft_ops import fft_blurs, fft_transfer
 
 __all__ = [
@@ -42,13 +42,14 @@ __all__ = [
 
 #: Gaussian kernels are truncated at ``TRUNCATE * sigma`` (tail mass per axis below 6e-7).
 TRUNCATE = PREFILTER_TRUNCATE
-#: Below this sigma (pixels) the separable spatial path is used, above it the FFT path. With the
-#: numba separable kernel (torch_ifd._separable) a 512^2 or 900^2 slice up to sigma 4 took 3-4x less
-#: time than one inverse FFT of the padded image (measured in one run, 1 thread).
-FFT_MIN_SIGMA = 4.0
+#: Below this sigma (pixels) the separable spatial path is used, above it the FFT path: with the
+#: numba separable kernel (torch_ifd._separable) one blur of a 1024^2 RGB image took less time than
+#: an FFT blur up to sigma ~10 (docs/measurements.rst, "Prefilter").
+FFT_MIN_SIGMA = 6.0
 #: Slices wider than ``DECIMATE_MIN_SIGMA_EFF * f`` are blurred on a grid decimated by ``f`` (a power
 #: of two) and upsampled bilinearly; with at least 6 coarse samples per sigma the upsampling error is
-#: below -77 dB on natural images (measured on skimage's camera), far under the fitting error.
+#: below -77 dB on natural images (measured on skimage's camera), far under the fitting error (3
+#: samples, tried for speed, measured 65-67 dB per slice: docs/measurements.rst, "Prefilter").
 DECIMATE_MIN_SIGMA_EFF = 6.0
 
 
@@ -105,14 +106,9 @@ def _smooth_size(n: int) -> int:
     return best
 
 
-def _fft_blurs(image: torch.Tensor, sigmas: Sequence[float]) -> List[torch.Tensor]:
-    """Blur ``(N, H, W)`` by several wide Gaussians with one forward FFT of the padded image."""
-    return list(_iter_fft_blurs(image, sigmas))
-
-
 def _iter_fft_blurs(image: torch.Tensor, sigmas: Sequence[float]) -> Iterator[torch.Tensor]:
-    """The blurs of :func:`_fft_blurs` one at a time (a consumer that copies each away keeps one
-    padded plane alive, not ``len(sigmas)``).
+    """Blurs of ``(N, H, W)`` by several wide Gaussians from one forward FFT of the padded image, one
+    at a time (a consumer that copies each away keeps one padded plane alive, not ``len(sigmas)``).
 
     The image is reflect-padded by at least the widest kernel radius, up to FFT-friendly sizes, so
     the circular convolution equals the linear one on the kept region.
@@ -140,6 +136,18 @@ def _iter_fft_blurs(image: torch.Tensor, sigmas: Sequence[float]) -> Iterator[to
         y = torch.fft.irfft2(spec * (ty[:, None] * tx[None, :]), s=(Hp, Wp))
         y = y[:, rmax:rmax + H, rmax:rmax + W]
         yield y if headroom == 1.0 else y * headroom
+
+
+def _iter_blurs(image: torch.Tensor, sigmas: Sequence[float]) -> Iterator[torch.Tensor]:
+    """``(N, H, W)`` blurred by each of ``sigmas`` in turn: separable below ``FFT_MIN_SIGMA``, the rest
+    from one shared forward FFT (the same sampled, truncated kernels on both paths)."""
+    wide = [s for s in sigmas if s >= FFT_MIN_SIGMA]
+    ffts = _iter_fft_blurs(image, wide) if wide else iter(())
+    for s in sigmas:
+        if s >= FFT_MIN_SIGMA:
+            yield next(ffts)
+        else:
+            yield image if s == 0 else _separable_blur(image, s)
 
 
 def _fft_headroom(x: torch.Tensor, n: int) -> float:
@@ -199,7 +207,7 @@ def _upsample(coarse: torch.Tensor, f: int, H: int, W: int) -> torch.Tensor:
     return torch.lerp(rows.index_select(-1, x0), rows.index_select(-1, x1), tx)
 
 
-def _decimated_blurs(base: torch.Tensor, groups, H: int, W: int):
+def _decimated_blurs(base: torch.Tensor, groups) -> Iterator[Tuple[int, int, torch.Tensor]]:
     """Wide blurs computed on decimated grids, for each decimation factor ``f`` in ``groups``.
 
     ``base`` is the image blurred by ``sigma_b = 4`` at full resolution. The grid of factor 2 takes
@@ -207,23 +215,37 @@ def _decimated_blurs(base: torch.Tensor, groups, H: int, W: int):
     grid of factor ``2 f`` is the grid of factor ``f`` blurred to ``sigma_b = 4 f`` and decimated
     again, so every level costs a quarter of the one before. A slice of sigma ``s`` on the grid of
     factor ``f`` (blurred to ``2 f``) gets the remaining ``sqrt(s^2 - (2 f)^2) / f`` coarse pixels,
-    and bilinear interpolation (``align_corners=True``) maps coarse sample ``i`` back to pixel
-    ``f i``. Within ``s`` of the bottom/right border the reflection is about a point up to ``f - 1``
-    pixels beyond the last pixel.
+    and bilinear interpolation (``align_corners=True``, :func:`_upsample`) maps coarse sample ``i``
+    back to pixel ``f i``. Within ``s`` of the bottom/right border the reflection is about a point
+    up to ``f - 1`` pixels beyond the last pixel.
 
-    ``groups`` maps factor -> list of sigmas; returns factor -> list of ``(N, H, W)`` blurs.
+    ``groups`` maps factor -> list of sigmas; yields ``(f, k, coarse)``: the ``k``-th sigma of group
+    ``f`` on its coarse grid, ``(N, hc, wc)``, one at a time.
     """
-    out = {}
     coarse, f = _decimate2(base), 2  # blurred to sigma 2 f = 4 at factor 2
     top = max(groups)
     while f <= top:
         if f in groups:
             rest = [math.sqrt(max(s * s - (2.0 * f) ** 2, 0.0)) / f for s in groups[f]]
-            out[f] = [_upsample(y, f, H, W) for y in _fft_blurs(coarse, rest)]
+            for k, y in enumerate(_iter_blurs(coarse, rest)):
+                yield f, k, y
         if 2 * f <= top:  # blur from 2 f to 4 f (coarse units: divide by f), then decimate
-            coarse = _decimate2(_fft_blurs(coarse, [math.sqrt((4.0 * f) ** 2 - (2.0 * f) ** 2) / f])[0])
+            coarse = _decimate2(next(_iter_blurs(coarse, [math.sqrt((4.0 * f) ** 2 - (2.0 * f) ** 2) / f])))
         f *= 2
-    return out
+
+
+def _put_upsampled(store: torch.Tensor, i: int, coarse: torch.Tensor, f: int, fused: bool) -> None:
+    """Slice ``i`` of the channels-last ``store`` (B, J, H, W, C) = ``coarse`` (B C, hc, wc) upsampled by
+    ``f``: by the numba kernel straight into the slice (``fused``) or by :func:`_upsample` and a copy."""
+    B, J, H, W, C = store.shape
+    if not fused:
+        store[:, i] = _upsample(coarse, f, H, W).reshape(B, C, H, W).permute(0, 2, 3, 1)
+        return
+    hc, wc = coarse.shape[-2:]
+    taps = [tuple(t.numpy() for t in _linear_taps(n, f, size, coarse.device)) for n, size in ((H, hc), (W, wc))]
+    planes, slices = coarse.detach().numpy(), store.detach().numpy()
+    for b in range(B):
+        upsample_into(planes[b * C:(b + 1) * C], taps[0], taps[1], slices[b, i])
 
 
 def gaussian_blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -295,19 +317,20 @@ def gaussian_stack(image: torch.Tensor, sigmas: Sequence[float], exact: bool = F
         groups.setdefault(1 if exact else _decimation(sigmas[i]), []).append(i)
     full = groups.pop(1, [])
     # one forward FFT at full resolution serves the full-resolution slices and, when some slices
-    # are decimated, the sigma-4 base of the decimated grids
-    full_sigmas = [sigmas[i] for i in full] + ([4.0] if groups else [])
+    # are decimated, the sigma-4 base of the decimated grids (separable when that is cheaper)
+    base_sigma = [4.0] if groups else []
     base = None
-    for k, y in enumerate(_iter_fft_blurs(flat, full_sigmas) if full_sigmas else ()):
+    for k, y in enumerate(_iter_blurs(flat, [sigmas[i] for i in full] + base_sigma)):
         if k < len(full):
             put(full[k], y)
         else:
             base = y
     if groups:
-        coarse = _decimated_blurs(base, {f: [sigmas[i] for i in idx] for f, idx in groups.items()}, H, W)
-        for f, idx in groups.items():
-            for i, y in zip(idx, coarse[f]):
-                put(i, y)
+        # the numba kernel writes each upsampled slice in place (no full-size temporaries), when
+        # no gradient is needed; else the differentiable torch path
+        fused = use_numba("auto", image.device, image.dtype, [image])
+        for f, k, y in _decimated_blurs(base, {f: [sigmas[i] for i in idx] for f, idx in groups.items()}):
+            _put_upsampled(store, groups[f][k], y, f, fused)
     return stack
 
 
