@@ -5,7 +5,10 @@ Three paths compute the same sum (see :mod:`torch_ifd.planar.filter` for the mat
 * :func:`shift_filter` (angle, scale and param all constant): every term is a whole-image
   bilinear shift of one slice, a few strided axpys, no gather;
 * the numba gathers (CPU, no autograd needed): fused kernels of
-  :mod:`~torch_ifd.planar._lookup_numba` that compute each position, read 8 texels and accumulate;
+  :mod:`~torch_ifd.planar._lookup_numba` that compute each position, read 8 texels and accumulate:
+  the block kernel (``gather_image``: the pixels of an image block, linear lookups, term by term
+  inside 16 x 16 tiles) and the point kernel (``gather_points``: scattered points and quadratic
+  lookups);
 * :func:`torch_gather` (any device, differentiable): one 3D ``grid_sample`` per chunk of terms.
 
 :func:`lookup` picks the gather path for per-pixel transforms. The records passed between them are
@@ -463,7 +466,8 @@ def lookup(pre: PrefilteredStack, cx, cy, transform: Transform, terms: LookupTer
 
     ``grad_inputs``: the tensors a gradient may be needed for (the torch path is taken then).
     ``tile_hw``: the points are the pixels of an (h, w) block of the stack in row-major order, at
-    ``origin = (y0, x0)``; the numba path then visits them in 16 x 16 tiles.
+    ``origin = (y0, x0)``; the numba path then visits them in 16 x 16 tiles (linear lookups: the
+    block kernel; quadratic ones: the point kernel on the points in tile order).
     """
     stack = pre.stack
     frames = point_frames(pre, cx, cy, transform)

@@ -299,24 +299,22 @@ if HAVE_NUMBA:
         return p
 
     @njit(inline="always", fastmath=True)
-    def _texel_weights(k, wt, fx, fy, fz, wts):
-        # the 8 trilinear weights of lookup k, times the term weight wt: slice iz (0-3), iz + 1 (4-7),
-        # each (y, x) = (0, 0), (0, 1), (1, 0), (1, 1)
-        wb = wt * fz
-        wa = wt - wb
+    def _corner_weights(k, row, w, fx, fy, wts):
+        # rows row .. row + 3 of wts: the bilinear weights of the corners (0, 0), (0, 1), (1, 0), (1, 1), times w
         gx = as_type(fx, 1) - fx
-        lo = wa - wa * fy
-        hi = wa * fy
-        wts[0, k] = lo * gx
-        wts[1, k] = lo * fx
-        wts[2, k] = hi * gx
-        wts[3, k] = hi * fx
-        lo = wb - wb * fy
-        hi = wb * fy
-        wts[4, k] = lo * gx
-        wts[5, k] = lo * fx
-        wts[6, k] = hi * gx
-        wts[7, k] = hi * fx
+        lo = w - w * fy
+        hi = w * fy
+        wts[row, k] = lo * gx
+        wts[row + 1, k] = lo * fx
+        wts[row + 2, k] = hi * gx
+        wts[row + 3, k] = hi * fx
+
+    @njit(inline="always", fastmath=True)
+    def _texel_weights(k, wt, fx, fy, fz, wts):
+        # the 8 trilinear weights of lookup k, times the term weight wt: slice iz (rows 0-3), iz + 1 (4-7)
+        wb = wt * fz
+        _corner_weights(k, 0, wt - wb, fx, fy, wts)
+        _corner_weights(k, 4, wb, fx, fy, wts)
 
     @njit(inline="always", fastmath=True)
     def _tile_positions(mode, n, X, Y, A, Sn, Z, WP, dx, dy, z0, W, H, J, cells, wts):
