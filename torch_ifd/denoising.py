@@ -271,6 +271,89 @@ def _check_image(image: torch.Tensor) -> Optional[float]:
     return top
 
 
+# ------------------------------------------------------------------------------------------------
+# the same under torch.compile (docs/compile.rst)
+# ------------------------------------------------------------------------------------------------
+def _traced_models(work: torch.Tensor, sigma, noise: NoiseArg, factor: torch.Tensor):
+    """Packed noise models (:func:`torch_ifd._denoise_ops.pack_models`) of the images ``work``
+    (already in the denoiser's units, by ``factor`` ``(B,)``), as :func:`noise_models` makes them."""
+    from ._denoise_ops import estimated_noise, pack_models, scaled_models
+
+    B, C = work.shape[:2]
+    if sigma is not None:  # a tensor's values are not checked: that would read them back
+        s = (sigma if isinstance(sigma, torch.Tensor) else check_real(sigma, "sigma", minimum=0.0))
+        s = torch.as_tensor(s, dtype=torch.float64, device=work.device).reshape(-1).expand(B) * factor
+        return (work.new_zeros((B, 1), dtype=torch.float64), (s**2)[:, None, None].expand(B, C, 1),
+                work.new_ones((B, C, PATCH, PATCH), dtype=torch.float64))
+    if isinstance(noise, str):
+        if noise not in NOISE_MODES:
+            raise ValueError(f"noise must be one of {NOISE_MODES}, a NoiseModel or a sequence of them, got {noise!r}")
+        return estimated_noise(work.detach(), white=noise == "white")  # estimated in the denoiser's units
+    models = [noise] * B if isinstance(noise, NoiseModel) else noise
+    if not isinstance(models, (list, tuple)) or len(models) != B or not all(isinstance(m, NoiseModel) for m in models):
+        raise TypeError(f"noise must be one of {NOISE_MODES}, a NoiseModel or a sequence of {B} NoiseModels, "
+                        f"got {type(noise).__name__}")
+    if any(m.channels != C for m in models):
+        raise ValueError(f"noise describes {models[0].channels} channel(s), but the image has {C}")
+    intensity, variance, psd = pack_models(models, max(m.intensity.numel() for m in models))
+    return (*scaled_models(intensity, variance, factor), psd)
+
+
+def _traced_units(image: torch.Tensor, top: Optional[float]):
+    """(the image in the denoiser's units and compute dtype, the two power-of-two factors ``(2, B)``)
+    (:mod:`torch_ifd._units`; integer images: as they are, factors 1)."""
+    from ._denoise_ops import unit_factors
+
+    if top is not None:
+        return image, torch.ones(2, image.shape[0], dtype=torch.float64, device=image.device)
+    work = image if image.dtype in (torch.float32, torch.float64) else image.to(torch.float32)
+    factors = unit_factors(work.detach())
+    for f in factors:  # two exact multiplications, as times_power_of_two
+        work = work * f.to(work.dtype).view(-1, 1, 1, 1)
+    return work, factors
+
+
+def _traced_denoise(image, sigma, strength: float, tile_size: Optional[int], seed: int, out: Optional[torch.Tensor],
+                    noise: NoiseArg) -> torch.Tensor:
+    """:func:`denoise` (``pilot='dct'``) while dynamo traces it: the units, the noise models and the
+    models of the coarser scales come from the custom ops of :mod:`torch_ifd._denoise_ops` as
+    tensors, the pass-through of a noiseless model is a ``where``; the rest is the eager code.
+    Checks that read values (finiteness, a sigma tensor's values) are skipped."""
+    from ._checks import check_writable_out
+    from ._denoise_ops import traced_pyramid
+
+    if out is not None:
+        check_writable_out(out, "out")
+        _check_out(out, image)
+    top = _check_image(image)
+    strength = check_real(strength, "strength", minimum=0.0, maximum=MAX_STRENGTH)
+    if tile_size is not None:
+        tile_size = check_int(tile_size, "tile_size", minimum=64)
+    work, factors = _traced_units(image, top)
+    intensity, variance, psd = _traced_models(work, sigma, noise, factors[0] * factors[1])
+    # floating images are denoised into a buffer of the compute dtype and scaled back; integer ones into out
+    into = out if top is not None and out is not None else None
+    result = torch.empty_like(work if into is None else into, memory_format=torch.contiguous_format)
+    result_top = None if top is None else integer_full_scale(result, "out")
+    if strength > 0.0:
+        options = dict(top=top, out_top=result_top, tile_size=tile_size, pilot="dct", seed=check_int(seed, "seed"),
+                       strength=strength, pyramid=traced_pyramid(intensity, variance, psd, SCALES))
+        _denoise_windows(work, result, options["pyramid"][0], options)
+    keep = torch.empty_like(result)  # what a noiseless model (or strength 0) returns: the input
+    store_result(keep, (...,), work if top is None or result_top == top else work.to(torch.float32) / top, result_top)
+    noisy = (variance > 0).any() if strength > 0.0 else torch.zeros((), dtype=torch.bool, device=work.device)
+    result = torch.where(noisy, result, keep)
+    if top is not None:
+        return result if into is None else into.copy_(result)
+    for f in factors:
+        result = result / f.to(result.dtype).view(-1, 1, 1, 1)
+    if out is None:
+        return result.to(image.dtype)
+    out_top = integer_full_scale(out, "out")
+    store_result(out, (...,), result, out_top)
+    return out
+
+
 def denoise(
     image: torch.Tensor,
     sigma: Optional[Union[float, torch.Tensor]] = None,
@@ -339,9 +422,12 @@ def denoise(
     >>> denoise((noisy * 255).round().to(torch.uint8), sigma=0.03).dtype
     torch.uint8
     """
+    from ._backends import is_compiling
     from ._checks import shares_memory
     from ._units import unit_denoise_call
 
+    if is_compiling() and pilot == "dct":  # torch.compile: the data-dependent steps as custom ops
+        return _traced_denoise(image, sigma, strength, tile_size, seed, out, noise)
     unit = unit_denoise_call(image, sigma, noise, out)  # other units or dtypes: denoised in [0, 1]-like float32/64
     if unit is not None:
         if out is not None:
