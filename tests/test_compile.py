@@ -134,3 +134,92 @@ def test_spherical_ifd_fullgraph_matches_eager_and_gradients(one_thread):
     normal = gb["normal"][..., 2:6, 2:6].contiguous()
     compiled = torch.compile(lambda view: shader(normal, view), fullgraph=True, backend=GRAD_BACKEND)
     assert torch.autograd.gradcheck(compiled, (view,), eps=1e-6, atol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------------
+# the denoiser (torch_ifd._denoise_ops: units, noise models and coarse spectra as custom ops)
+# ------------------------------------------------------------------------------------------------
+def noisy_ramp(batch: int, channels: int, side: int, seed: int, dtype=torch.float32) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    clean = torch.linspace(0.1, 0.9, side, dtype=dtype).expand(batch, channels, side, side)
+    return (clean + 0.05 * torch.randn(batch, channels, side, side, generator=g, dtype=dtype)).contiguous()
+
+
+def test_denoise_fullgraph_matches_eager(one_thread):
+    # 136 px: enough blocks for an estimated model (a smaller image falls back to white noise, with a notice)
+    x = noisy_ramp(1, 3, 136, seed=5)
+    got = compiled_without_breaks(ifd.denoise, x)
+    model = ifd.denoising.noise_models(x)[0]
+    assert model.method == "estimated" and model.intensity.numel() > 1  # the intensity-dependent level
+    want = ifd.denoise(x)
+    assert got.shape == want.shape and got.dtype == want.dtype
+    assert float((got - want).abs().max()) < 1e-6
+
+
+def _denoise_variants():
+    from torch_ifd.noise import NoiseModel
+
+    camera = NoiseModel.poisson_gaussian(0.01, 0.0004)
+    return {
+        "uint8": (lambda x: ifd.denoise(x), (noisy_ramp(2, 3, 72, 6).clamp(0, 1) * 255).round().to(torch.uint8)),
+        "units x1000, white": (lambda x: ifd.denoise(x, noise="white"), noisy_ramp(1, 3, 72, 7) * 1000),
+        "camera model, float16": (lambda x: ifd.denoise(x, noise=camera), noisy_ramp(1, 3, 72, 8).half()),
+        "sigma per image, gray": (lambda x: ifd.denoise(x, sigma=torch.tensor([0.05, 0.02])), noisy_ramp(2, 1, 72, 9)),
+        "tiles, uint8 out": (lambda x: ifd.denoise(x, tile_size=64, out=torch.empty(x.shape, dtype=torch.uint8)),
+                             noisy_ramp(1, 3, 136, 10)),
+        "noiseless model": (lambda x: ifd.denoise(x, sigma=0.0), noisy_ramp(1, 3, 72, 11)),
+        "Denoiser module": (ifd.Denoiser(strength=1.5), noisy_ramp(1, 3, 160, 12, torch.float64)),
+    }
+
+
+@pytest.mark.parametrize("case", list(_denoise_variants()))
+def test_denoise_compiled_variants_match_eager(case, one_thread):
+    # every branch of the traced route (units, dtypes, given models, tiles, out, the pass-through);
+    # aot_eager runs the traced graph op by op, so the result has the eager bits
+    fn, x = _denoise_variants()[case]
+    torch._dynamo.reset()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ifd.noise.NoiseNotice)  # 72 px images fall back to white noise
+        got = torch.compile(fn, fullgraph=True, backend=GRAD_BACKEND)(x)
+        want = fn(x)
+    assert got.dtype == want.dtype and torch.equal(got, want)
+
+
+def test_denoise_compiled_fallback_warns_like_eager(one_thread):
+    x = noisy_ramp(1, 3, 40, seed=13)
+    torch._dynamo.reset()
+    with pytest.warns(ifd.noise.NoiseNotice, match="too small to estimate a noise model") as caught:
+        torch.compile(ifd.denoise, fullgraph=True, backend=GRAD_BACKEND)(x)
+    with pytest.warns(ifd.noise.NoiseNotice) as eager:
+        ifd.denoise(x)
+    assert str(caught[-1].message) == str(eager[0].message)
+
+
+def test_denoise_compiled_gradients(one_thread):
+    # the noise model is fixed (estimated from the detached image), as in eager: with a given model
+    # the compiled denoiser's gradient is that of finite differences, and with an estimated one it is eager's
+    from torch_ifd.noise import NoiseModel
+
+    camera = NoiseModel.poisson_gaussian(0.01, 0.0004)  # a level that depends on the estimate's intensity
+    x = noisy_ramp(1, 3, 8, seed=14, dtype=torch.float64).requires_grad_()
+    torch._dynamo.reset()
+    compiled = torch.compile(lambda x: ifd.denoise(x, noise=camera), fullgraph=True, backend=GRAD_BACKEND)
+    assert torch.autograd.gradcheck(compiled, (x,), eps=1e-6, atol=1e-6)
+    y = noisy_ramp(1, 3, 24, seed=15, dtype=torch.float64).requires_grad_()
+    weights = torch.randn(y.shape, generator=torch.Generator().manual_seed(16), dtype=torch.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ifd.noise.NoiseNotice)
+        want, = torch.autograd.grad((ifd.denoise(y) * weights).sum(), y)
+        got, = torch.autograd.grad((torch.compile(ifd.denoise, fullgraph=True, backend=GRAD_BACKEND)(y) * weights).sum(), y)
+    assert float((got - want).abs().max()) < 1e-10
+
+
+def test_denoise_ops_pass_opcheck():
+    from torch_ifd import _denoise_ops
+
+    x = noisy_ramp(2, 3, 136, seed=17, dtype=torch.float64)
+    torch.library.opcheck(_denoise_ops.unit_factors, (x * 100,))
+    torch.library.opcheck(_denoise_ops.estimated_noise, (x,), dict(white=False))
+    torch.library.opcheck(_denoise_ops.estimated_noise, (x,), dict(white=True))
+    psd = torch.rand(4, 8, 8, dtype=torch.float64) + 0.5
+    torch.library.opcheck(_denoise_ops.downsampled_spectra, (psd,), dict(scales=3))
