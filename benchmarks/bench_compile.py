@@ -3,8 +3,9 @@
 Cases (``backend="auto"``: the numba kernels eager, their custom ops compiled; ``--torch`` for the
 torch path): ``IFDFilter2d.forward`` with a per-pixel angle map (prefiltering included),
 ``IFDFilter2d.forward`` with a constant transform (the shift path), the lookup path
-``filter_prefiltered`` alone, ``SphericalIFD.forward`` and the denoiser's Wiener step
-``dct_shrink`` on three planes. Times: eager and compiled calls
+``filter_prefiltered`` alone, ``SphericalIFD.forward``, the denoiser's Wiener step
+``dct_shrink`` on three planes and the whole denoiser ``denoise`` (its noise model estimated, on an
+RGB image of ``--size`` plus 8 px: enough blocks for a model). Times: eager and compiled calls
 interleaved, ``--repeat`` rounds after one warm-up call each, min of the rounds; one intra-op
 thread by default (``--threads``), as a loaded machine's timings are otherwise noise.
 
@@ -37,6 +38,8 @@ def cases(size: int, backend: str):
     guide = torch.rand(3, 1, size, size)
     noisy = guide + 0.1 * torch.randn_like(guide)
     psd, level = torch.ones(3, 8, 8), torch.full_like(noisy, 0.01)
+    side = size + 8  # 128 px hold too few blocks to estimate a noise model from (it falls back, with a notice)
+    photo = torch.linspace(0.1, 0.9, side).expand(1, 3, side, side) + 0.05 * torch.randn(1, 3, side, side)
     return {
         "IFDFilter2d.forward (angle map)": (lambda x, a: layer(x, angle=a), (x, a)),
         "IFDFilter2d.forward (constant)": (lambda x: layer(x, angle=0.5, scale=1.5), (x,)),
@@ -44,6 +47,7 @@ def cases(size: int, backend: str):
         "SphericalIFD.forward": (lambda n, v: shader(n, v), (gb["normal"], gb["view"])),
         "dct_shrink (Wiener step)": (lambda y, g: dct_shrink(y, g, psd=psd, level=level, backend=backend)[0],
                                      (noisy, guide)),
+        "denoise (estimated noise model)": (lambda x: ifd.denoise(x), (photo,)),
     }
 
 

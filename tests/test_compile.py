@@ -223,3 +223,16 @@ def test_denoise_ops_pass_opcheck():
     torch.library.opcheck(_denoise_ops.estimated_noise, (x,), dict(white=True))
     psd = torch.rand(4, 8, 8, dtype=torch.float64) + 0.5
     torch.library.opcheck(_denoise_ops.downsampled_spectra, (psd,), dict(scales=3))
+
+
+def test_denoise_steered_pilot_runs_eagerly_under_compile(one_thread):
+    x = noisy_ramp(1, 3, 40, seed=18)
+
+    def steered(x):
+        return ifd.denoise(x, sigma=0.05, pilot="ifd")
+
+    torch._dynamo.reset()
+    assert torch.equal(torch.compile(steered, backend=GRAD_BACKEND)(x), steered(x))  # a graph break, eager inside
+    torch._dynamo.reset()
+    with pytest.raises(torch._dynamo.exc.Unsupported, match=r"pilot='ifd'\) does not compile"):
+        torch.compile(steered, fullgraph=True, backend=GRAD_BACKEND)(x)

@@ -36,7 +36,7 @@ from torch import nn
 
 from ._checks import check_image, check_int, check_real
 from .colour import from_opponent, opponent_matrix, to_opponent
-from .noise import NoiseModel, NoiseNotice, integer_full_scale
+from .noise import BLOCK, NoiseModel, NoiseNotice, integer_full_scale
 from .shrinkage import HARD_THRESHOLD, PATCH, dct_shrink
 from .steered import STEERED_HALO, rademacher_probe, steered_denoise, steered_pilot, sure_blend, wiener_dct
 
@@ -284,7 +284,7 @@ def _traced_models(work: torch.Tensor, sigma, noise: NoiseArg, factor: torch.Ten
         s = (sigma if isinstance(sigma, torch.Tensor) else check_real(sigma, "sigma", minimum=0.0))
         s = torch.as_tensor(s, dtype=torch.float64, device=work.device).reshape(-1).expand(B) * factor
         return (work.new_zeros((B, 1), dtype=torch.float64), (s**2)[:, None, None].expand(B, C, 1),
-                work.new_ones((B, C, PATCH, PATCH), dtype=torch.float64))
+                work.new_ones((B, C, BLOCK, BLOCK), dtype=torch.float64))
     if isinstance(noise, str):
         if noise not in NOISE_MODES:
             raise ValueError(f"noise must be one of {NOISE_MODES}, a NoiseModel or a sequence of them, got {noise!r}")
@@ -412,7 +412,9 @@ def denoise(
     patches of two stride-2 grids (three 64-point transforms per patch). Differentiable with
     respect to a floating ``image`` (the noise model and the thresholding pattern are treated as
     fixed). Tiles are converted to floating point one at a time, so beyond the input and the output
-    the peak memory is one tile's working set, whatever the image size.
+    the peak memory is one tile's working set, whatever the image size. ``torch.compile`` traces it
+    into one graph (``fullgraph=True``; ``pilot='dct'``): the decisions taken from the pixel values
+    (units, noise model) run as custom ops, with the same results (``docs/compile.rst``).
 
     Examples
     --------
@@ -428,6 +430,8 @@ def denoise(
 
     if is_compiling() and pilot == "dct":  # torch.compile: the data-dependent steps as custom ops
         return _traced_denoise(image, sigma, strength, tile_size, seed, out, noise)
+    if is_compiling():  # the steered pilot reads values back and draws its probe with numpy: run it eagerly
+        return _steered_denoise_eagerly(image, sigma, strength, tile_size, seed, out, noise=noise, pilot=pilot)
     unit = unit_denoise_call(image, sigma, noise, out)  # other units or dtypes: denoised in [0, 1]-like float32/64
     if unit is not None:
         if out is not None:
@@ -461,6 +465,12 @@ def denoise(
     options = dict(top=top, out_top=out_top, tile_size=tile_size, pilot=pilot, seed=seed, strength=strength,
                    pyramid=model_pyramid(models) if pilot == "dct" else None)
     return _denoise_windows(image, out, models, options)
+
+
+@torch.compiler.disable(reason="denoise(pilot='ifd') does not compile (docs/compile.rst)")
+def _steered_denoise_eagerly(*args, **kwargs) -> torch.Tensor:
+    """:func:`denoise` with ``pilot='ifd'`` under ``torch.compile``: run eagerly (a graph break)."""
+    return denoise(*args, **kwargs)
 
 
 class Denoiser(nn.Module):
