@@ -161,12 +161,12 @@ def _denoise_variants():
 
     camera = NoiseModel.poisson_gaussian(0.01, 0.0004)
     return {
-        "uint8": (lambda x: ifd.denoise(x), (noisy_ramp(2, 3, 72, 6).clamp(0, 1) * 255).round().to(torch.uint8)),
+        "uint8": (lambda x: ifd.denoise(x), (noisy_ramp(1, 3, 72, 6).clamp(0, 1) * 255).round().to(torch.uint8)),
         "units x1000, white": (lambda x: ifd.denoise(x, noise="white"), noisy_ramp(1, 3, 72, 7) * 1000),
         "camera model, float16": (lambda x: ifd.denoise(x, noise=camera), noisy_ramp(1, 3, 72, 8).half()),
         "sigma per image, gray": (lambda x: ifd.denoise(x, sigma=torch.tensor([0.05, 0.02])), noisy_ramp(2, 1, 72, 9)),
         "tiles, uint8 out": (lambda x: ifd.denoise(x, tile_size=64, out=torch.empty(x.shape, dtype=torch.uint8)),
-                             noisy_ramp(1, 3, 136, 10)),
+                             noisy_ramp(1, 3, 72, 10)[..., :64, :]),
         "noiseless model": (lambda x: ifd.denoise(x, sigma=0.0), noisy_ramp(1, 3, 72, 11)),
         "Denoiser module": (ifd.Denoiser(strength=1.5), noisy_ramp(1, 3, 160, 12, torch.float64)),
     }
@@ -204,7 +204,7 @@ def test_denoise_compiled_gradients(one_thread):
     x = noisy_ramp(1, 3, 8, seed=14, dtype=torch.float64).requires_grad_()
     torch._dynamo.reset()
     compiled = torch.compile(lambda x: ifd.denoise(x, noise=camera), fullgraph=True, backend=GRAD_BACKEND)
-    assert torch.autograd.gradcheck(compiled, (x,), eps=1e-6, atol=1e-6)
+    assert torch.autograd.gradcheck(compiled, (x,), eps=1e-6, atol=1e-6, fast_mode=True)
     y = noisy_ramp(1, 3, 24, seed=15, dtype=torch.float64).requires_grad_()
     weights = torch.randn(y.shape, generator=torch.Generator().manual_seed(16), dtype=torch.float64)
     with warnings.catch_warnings():

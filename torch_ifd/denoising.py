@@ -318,7 +318,8 @@ def _traced_denoise(image, sigma, strength: float, tile_size: Optional[int], see
     """:func:`denoise` (``pilot='dct'``) while dynamo traces it: the units, the noise models and the
     models of the coarser scales come from the custom ops of :mod:`torch_ifd._denoise_ops` as
     tensors, the pass-through of a noiseless model is a ``where``; the rest is the eager code.
-    Checks that read values (finiteness, a sigma tensor's values) are skipped."""
+    Checks that read values or addresses (finiteness, a sigma tensor's values, whether a tiled
+    ``out`` overlaps the image) are skipped."""
     from ._checks import check_writable_out
     from ._denoise_ops import traced_pyramid
 
