@@ -185,6 +185,18 @@ def test_denoise_compiled_variants_match_eager(case, one_thread):
     assert got.dtype == want.dtype and torch.equal(got, want)
 
 
+def test_denoise_compiled_for_a_second_size_matches_eager(one_thread):
+    # the second size recompiles with symbolic shapes (dynamo's automatic dynamic shapes): the ops'
+    # fake implementations and the traced route take them
+    compiled = torch.compile(ifd.denoise, fullgraph=True, backend=GRAD_BACKEND)
+    torch._dynamo.reset()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ifd.noise.NoiseNotice)
+        for side in (72, 88):
+            x = noisy_ramp(1, 3, side, seed=side)
+            assert torch.equal(compiled(x), ifd.denoise(x))
+
+
 def test_denoise_compiled_fallback_warns_like_eager(one_thread):
     x = noisy_ramp(1, 3, 40, seed=13)
     torch._dynamo.reset()
