@@ -160,6 +160,7 @@ def _denoise_variants():
     from torch_ifd.noise import NoiseModel
 
     camera = NoiseModel.poisson_gaussian(0.01, 0.0004)
+    eight_bit = (noisy_ramp(1, 3, 72, 11).clamp(0, 1) * 255).round().to(torch.uint8)
     return {
         "uint8": (lambda x: ifd.denoise(x), (noisy_ramp(1, 3, 72, 6).clamp(0, 1) * 255).round().to(torch.uint8)),
         "units x1000, white": (lambda x: ifd.denoise(x, noise="white"), noisy_ramp(1, 3, 72, 7) * 1000),
@@ -168,6 +169,9 @@ def _denoise_variants():
         "tiles, uint8 out": (lambda x: ifd.denoise(x, tile_size=64, out=torch.empty(x.shape, dtype=torch.uint8)),
                              noisy_ramp(1, 3, 72, 10)[..., :64, :]),
         "noiseless model": (lambda x: ifd.denoise(x, sigma=0.0), noisy_ramp(1, 3, 72, 11)),
+        "noiseless model, uint8": (lambda x: ifd.denoise(x, sigma=0.0), eight_bit),
+        "strength 0, uint8 into uint16": (
+            lambda x: ifd.denoise(x, strength=0.0, out=torch.empty(x.shape, dtype=torch.uint16)), eight_bit),
         "Denoiser module": (ifd.Denoiser(strength=1.5), noisy_ramp(1, 3, 160, 12, torch.float64)),
     }
 
@@ -222,7 +226,8 @@ def test_denoise_compiled_gradients(one_thread):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ifd.noise.NoiseNotice)
         want, = torch.autograd.grad((ifd.denoise(y) * weights).sum(), y)
-        got, = torch.autograd.grad((torch.compile(ifd.denoise, fullgraph=True, backend=GRAD_BACKEND)(y) * weights).sum(), y)
+        compiled = torch.compile(ifd.denoise, fullgraph=True, backend=GRAD_BACKEND)
+        got, = torch.autograd.grad((compiled(y) * weights).sum(), y)
     assert float((got - want).abs().max()) < 1e-10
 
 

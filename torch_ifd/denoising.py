@@ -340,8 +340,10 @@ def _traced_denoise(image, sigma, strength: float, tile_size: Optional[int], see
         options = dict(top=top, out_top=result_top, tile_size=tile_size, pilot="dct", seed=check_int(seed, "seed"),
                        strength=strength, pyramid=traced_pyramid(intensity, variance, psd, SCALES))
         _denoise_windows(work, result, options["pyramid"][0], options)
-    keep = torch.empty_like(result)  # what a noiseless model (or strength 0) returns: the input
-    store_result(keep, (...,), work if top is None or result_top == top else work.to(torch.float32) / top, result_top)
+    keep = work  # what a noiseless model (or strength 0) returns: the input, in the result's scale
+    if result_top != top:
+        keep = torch.empty_like(result)
+        store_result(keep, (...,), work.to(torch.float32) / top, result_top)
     noisy = (variance > 0).any() if strength > 0.0 else torch.zeros((), dtype=torch.bool, device=work.device)
     result = torch.where(noisy, result, keep)
     if top is not None:
