@@ -30,11 +30,13 @@ from typing import List, Sequence
 
 import torch
 
+from .noise import DEFAULT_BINS
+
 __all__ = ["ESTIMATED_POINTS", "unit_factors", "estimated_noise", "downsampled_spectra", "pack_models",
            "TracedNoiseModel", "traced_pyramid", "scaled_models"]
 
-#: intensity points of an estimated model under ``torch.compile`` (the most an estimate has)
-ESTIMATED_POINTS = 8
+#: intensity points of an estimated model under ``torch.compile`` (the most an estimate has: its bins)
+ESTIMATED_POINTS = DEFAULT_BINS
 
 
 @torch.library.custom_op("torch_ifd::unit_factors", mutates_args=())
