@@ -21,7 +21,7 @@ from .brdf import BRDF
 from .environment import PrefilteredEnvironment, ShadingTables
 from .frames import local_frames, param_coord
 from .harmonics import real_sh
-from .residual import detail_correction
+from .residual import detail_correction, fused_dtype
 from .tables import band_scale
 
 __all__ = ["PIXEL_TILE", "pixel_order", "shade_chunks", "detail_chunks", "shade_fused", "ifd_weights",
@@ -66,28 +66,29 @@ def detail_chunks(env, brdf, n, v, t, p, samples: int, chunk: int, *, param_rang
 
 
 def shade_fused(env: PrefilteredEnvironment, tables: ShadingTables, n, v, t, p) -> torch.Tensor:
-    """The fused CPU kernels (one compiled float64 signature; the caller casts back)."""
+    """The fused CPU kernels, computing in float32 for float32 pixels, else in float64 (one compiled
+    signature each; the caller casts back)."""
     from ._shade_numba import MODEL_CODES, PIXEL_BLOCK, lights_kernel, shade_kernel
 
-    f64 = np.float64
+    f = fused_dtype(n)
     wt = tables.views if p is None else tables.params
-    weights = wt.kernel_table()
-    nn_, vv = to_numpy(n, f64), to_numpy(v, f64)
-    tt = nn_ if t is None else to_numpy(t, f64)
-    pc = np.zeros(1, dtype=f64) if p is None else to_numpy(param_coord(p, tables) * (weights.shape[0] - 1), f64)
-    geo = [to_numpy(g, f64) for g in env.texel_geometry(tables.band_of.cpu())]
-    out = np.empty((nn_.shape[0], 3), dtype=f64)
+    weights = wt.kernel_table(f)
+    nn_, vv = to_numpy(n, f), to_numpy(v, f)
+    tt = nn_ if t is None else to_numpy(t, f)
+    pc = np.zeros(1, dtype=f) if p is None else to_numpy(param_coord(p, tables) * (weights.shape[0] - 1), f)
+    geo = [to_numpy(g, f) for g in env.texel_geometry(tables.band_of.cpu())]
+    out = np.empty((nn_.shape[0], 3), dtype=f)
     with balanced(-(-nn_.shape[0] // PIXEL_BLOCK)):
-        shade_kernel(nn_, vv, tt, t is not None, pc, to_numpy(tables.directions, f64),
+        shade_kernel(nn_, vv, tt, t is not None, pc, to_numpy(tables.directions, f),
                      to_numpy(tables.band_of, np.int64), to_numpy(tables.dir_index, np.int64), *geo,
-                     env.atlas_numpy(), weights, wt.theta_max, out)
+                     env.atlas_numpy(f), weights, wt.theta_max, out)
     spec = tables.brdf.fused_lights()
     if env.light_dirs.shape[0] and spec is not None:
         model, color, a1, a2 = spec
-        pv = np.zeros(1, dtype=f64) if p is None else to_numpy(p, f64)
+        pv = np.zeros(1, dtype=f) if p is None else to_numpy(p, f)
         with balanced(nn_.shape[0]):  # lights as (3, K) rows: see lights_kernel
-            lights_kernel(nn_, vv, tt, t is not None, pv, p is not None, to_numpy(env.light_dirs.T, f64),
-                          to_numpy(env.light_power.T, f64), MODEL_CODES[model], np.asarray(color, dtype=f64),
+            lights_kernel(nn_, vv, tt, t is not None, pv, p is not None, to_numpy(env.light_dirs.T, f),
+                          to_numpy(env.light_power.T, f), MODEL_CODES[model], np.asarray(color, dtype=f),
                           float(a1), float(a2), out)
     res = torch.from_numpy(out)
     if env.light_dirs.shape[0] and spec is None:  # a BRDF without a fused form: its lights through eval

@@ -13,6 +13,10 @@ import math
 
 import numba
 import numpy as np
+from numba import types
+from numba.extending import overload
+
+from .._numba_types import as_type
 
 # fastmath without "reassoc": reassociation lets LLVM vectorize the lookup loops' sums, and the
 # vectorized loop reads the atlas with AVX gathers, which are slow on this class of CPU (measured: the
@@ -23,32 +27,79 @@ FASTMATH = {"nnan", "ninf", "nsz", "arcp", "contract", "afn"}
 PIXEL_BLOCK = 128
 
 
+#: ``atan(a) = a P(a²)`` on ``[0, 1]``: P of degree 7, fitted (near-minimax, weighted least squares)
+#: in float64; max error 3.7e-8 rad in float64 arithmetic, 1.4e-7 in float32 (a few float32 ulps)
+ATAN_COEFFS = (0.9999993356019539, -0.3332986081863226, 0.1994656571257883, -0.13908628857926741,
+               0.09642193827721857, -0.0559122618076678, 0.02186290374158989, -0.004054550243157387)
+
+
+def atan2_of(y, x):
+    """``atan2(y, x)``; in compiled code branch-free and inlined for float32 (so that a loop of
+    them vectorizes: libm's ``atan2f`` is a call per element, and was about half the time of the
+    shading kernel), ``math.atan2`` for float64 (whose results the torch path matches to 1e-12)."""
+    return math.atan2(y, x)
+
+
+@overload(atan2_of, inline="always")
+def _atan2_of_impl(y, x):
+    if y == types.float32 and x == types.float32:
+        c0, c1, c2, c3, c4, c5, c6, c7 = (np.float32(c) for c in ATAN_COEFFS)
+        zero, half_pi, pi = np.float32(0.0), np.float32(0.5 * math.pi), np.float32(math.pi)
+        tiny = np.float32(1e-30)
+
+        def impl(y, x):
+            # the octant folds as arithmetic on 0/1 masks (conditional expressions in an inlined
+            # overload upset numba's SSA check)
+            ax, ay = abs(x), abs(y)
+            a = min(ax, ay) / max(max(ax, ay), tiny)
+            s = a * a
+            r = a * (c0 + s * (c1 + s * (c2 + s * (c3 + s * (c4 + s * (c5 + s * (c6 + s * c7)))))))
+            r += np.float32(ay > ax) * (half_pi - r - r)
+            r += np.float32(x < zero) * (pi - r - r)
+            return r - np.float32(y < zero) * (r + r)
+        return impl
+    if isinstance(y, types.Float) and isinstance(x, types.Float):
+        return lambda y, x: math.atan2(y, x)
+    return None
+
+
 @numba.njit(parallel=True, cache=True, fastmath=FASTMATH, error_model="numpy")
 def shade_kernel(n, v, t, aniso, pcoord, dirs, band_of, dir_of, sy, oy, sx, ox, atlas, weights, theta_max, out):
     """``atlas`` is ``(Ha, Wa, 3 + 3D)``: the values of the band tables, then the ``D`` derivatives
     of ``tables.BandAtlas`` (RGB each), which select the interpolation: ``D = 0`` bilinear,
-    ``D = 2`` bilinear with the curvature correction, ``D = 3`` bicubic Hermite."""
+    ``D = 2`` bilinear with the curvature correction, ``D = 3`` bicubic Hermite.
+
+    All float arrays share one dtype (float32 or float64), and the arithmetic is done in it
+    (:func:`~torch_ifd._numba_types.as_type` on every literal and index)."""
     P = n.shape[0]
     J = dirs.shape[0]
     S = band_of.shape[0]
     C = weights.shape[3]
     block = PIXEL_BLOCK
     nblocks = (P + block - 1) // block
+    flat = atlas.reshape(-1)
     for bi in numba.prange(nblocks):
         th = np.empty(J, dtype=atlas.dtype)
         ph = np.empty(J, dtype=atlas.dtype)
         g = np.empty((C, S), dtype=atlas.dtype)
+        cells = np.empty(S, dtype=np.int32)
+        fr = np.empty(S, dtype=atlas.dtype)
+        fc = np.empty(S, dtype=atlas.dtype)
         for p in range(bi * block, min(P, (bi + 1) * block)):
-            _shade_pixel(p, n, v, t, aniso, pcoord, dirs, dir_of, sy, oy, sx, ox, atlas, weights, theta_max, out, th, ph, g)
+            _shade_pixel(p, n, v, t, aniso, pcoord, dirs, dir_of, sy, oy, sx, ox, atlas, flat, weights, theta_max,
+                         out, th, ph, g, cells, fr, fc)
 
 
 @numba.njit(inline="always", error_model="numpy")
 def local_frame(p, n, v, t, aniso):
     """Shading frame of pixel ``p``: normal, tangent ``a`` (from ``t``, else from the view),
     bitangent ``b = n x a``, and the view's local ``(x, y)`` and ``n . v``. For anisotropic BRDFs
-    the frame is flipped so the view lies in the first quadrant (the tables cover only that)."""
+    the frame is flipped so the view lies in the first quadrant (the tables cover only that).
+    Computed in the dtype of ``n``."""
     nx, ny, nz = n[p, 0], n[p, 1], n[p, 2]
     vx, vy, vz = v[p, 0], v[p, 1], v[p, 2]
+    zero = as_type(nx, 0.0)
+    one = as_type(nx, 1.0)
     vn = vx * nx + vy * ny + vz * nz
     if aniso:
         tx, ty, tz = t[p, 0], t[p, 1], t[p, 2]
@@ -57,156 +108,174 @@ def local_frame(p, n, v, t, aniso):
     else:
         ax, ay, az = vx - vn * nx, vy - vn * ny, vz - vn * nz
     an = math.sqrt(ax * ax + ay * ay + az * az)
-    if an < 1e-7:
-        if abs(nx) < 0.9:
-            ax, ay, az = 1.0 - nx * nx, -nx * ny, -nx * nz
+    if an < as_type(nx, 1e-7):
+        if abs(nx) < as_type(nx, 0.9):
+            ax, ay, az = one - nx * nx, -nx * ny, -nx * nz
         else:
-            ax, ay, az = -ny * nx, 1.0 - ny * ny, -ny * nz
+            ax, ay, az = -ny * nx, one - ny * ny, -ny * nz
         an = math.sqrt(ax * ax + ay * ay + az * az)
     ax, ay, az = ax / an, ay / an, az / an
     bx, by, bz = ny * az - nz * ay, nz * ax - nx * az, nx * ay - ny * ax
     wx = vx * ax + vy * ay + vz * az
     wy = vx * bx + vy * by + vz * bz
     if aniso:
-        if wx < 0.0:
+        if wx < zero:
             ax, ay, az, wx = -ax, -ay, -az, -wx
-        if wy < 0.0:
+        if wy < zero:
             bx, by, bz, wy = -bx, -by, -bz, -wy
     return nx, ny, nz, ax, ay, az, bx, by, bz, wx, wy, vn
 
 
 @numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
-def _shade_pixel(p, n, v, t, aniso, pcoord, dirs, dir_of, sy, oy, sx, ox, atlas, weights, theta_max, out, th, ph, g):
+def _node(c, size):
+    """Lower node, upper node and fraction of table coordinate ``c`` (index units) clamped to
+    ``[0, size - 1]`` like grid_sample's border padding; in the dtype of ``c``."""
+    if size == 1:
+        return 0, 0, as_type(c, 0.0)
+    c = min(max(c, as_type(c, 0.0)), as_type(c, size - 1))
+    i = min(int(c), size - 2)
+    return i, i + 1, c - as_type(c, i)
+
+
+@numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
+def _shade_pixel(p, n, v, t, aniso, pcoord, dirs, dir_of, sy, oy, sx, ox, atlas, flat, weights, theta_max, out,
+                 th, ph, g, cells, fr, fc):
     J = dirs.shape[0]
     S = dir_of.shape[0]
     NP, NA, NV, C = weights.shape[0], weights.shape[1], weights.shape[2], weights.shape[3]
-    two_pi = 2.0 * math.pi
     nx, ny, nz, ax, ay, az, bx, by, bz, wx, wy, vn = local_frame(p, n, v, t, aniso)
-    if vn <= 0.0:
-        out[p, 0] = 0.0
-        out[p, 1] = 0.0
-        out[p, 2] = 0.0
+    zero = as_type(nx, 0.0)
+    if vn <= zero:
+        out[p, 0] = zero
+        out[p, 1] = zero
+        out[p, 2] = zero
         return
-    # table coordinates (index units), clamped like grid_sample's border padding
-    theta_o = math.atan2(math.sqrt(wx * wx + wy * wy), vn)
-    cv = min(max(theta_o / theta_max * (NV - 1), 0.0), NV - 1.0)
-    iv = min(int(cv), NV - 2) if NV > 1 else 0
-    fv = cv - iv if NV > 1 else 0.0
-    if NA > 1:
-        ca = min(max(math.atan2(wy, wx) / (0.5 * math.pi) * (NA - 1), 0.0), NA - 1.0)
-        ia = min(int(ca), NA - 2)
-        fa = ca - ia
-    else:
-        ia, fa = 0, 0.0
-    if NP > 1:
-        cp = min(max(pcoord[p], 0.0), NP - 1.0)
-        ip = min(int(cp), NP - 2)
-        fp = cp - ip
-    else:
-        ip, fp = 0, 0.0
-    iv1 = iv + 1 if NV > 1 else iv
-    ia1 = ia + 1 if NA > 1 else ia
-    ip1 = ip + 1 if NP > 1 else ip
+    theta_o = atan2_of(math.sqrt(wx * wx + wy * wy), vn)
+    iv, iv1, fv = _node(theta_o / as_type(nx, theta_max) * as_type(nx, NV - 1), NV)
+    ia, ia1, fa = _node(atan2_of(wy, wx) / as_type(nx, 0.5 * math.pi) * as_type(nx, NA - 1) if NA > 1 else zero, NA)
+    ip, ip1, fp = _node(pcoord[p] if NP > 1 else zero, NP)
+    two_pi = as_type(nx, 2.0 * math.pi)
     for j in range(J):
         zx, zy, zz = dirs[j, 0], dirs[j, 1], dirs[j, 2]
         dx = zx * ax + zy * bx + zz * nx
         dy = zx * ay + zy * by + zz * ny
         dz = zx * az + zy * bz + zz * nz
-        th[j] = math.atan2(math.sqrt(dx * dx + dy * dy), dz)
-        f = math.atan2(dy, dx)
-        ph[j] = f + two_pi if f < 0.0 else f
-    # IFD weights of this pixel, interpolated from the table once
-    if NP == 1 and NA == 1:
-        for ch in range(C):
-            for k in range(S):
-                g[ch, k] = (1 - fv) * weights[0, 0, iv, ch, k] + fv * weights[0, 0, iv1, ch, k]
-    else:
-        for ch in range(C):
-            for k in range(S):
-                g[ch, k] = (
-                    (1 - fp) * ((1 - fa) * ((1 - fv) * weights[ip, ia, iv, ch, k] + fv * weights[ip, ia, iv1, ch, k])
-                                + fa * ((1 - fv) * weights[ip, ia1, iv, ch, k] + fv * weights[ip, ia1, iv1, ch, k]))
-                    + fp * ((1 - fa) * ((1 - fv) * weights[ip1, ia, iv, ch, k] + fv * weights[ip1, ia, iv1, ch, k])
-                            + fa * ((1 - fv) * weights[ip1, ia1, iv, ch, k] + fv * weights[ip1, ia1, iv1, ch, k]))
-                )
+        th[j] = atan2_of(math.sqrt(dx * dx + dy * dy), dz)
+        f = atan2_of(dy, dx)
+        ph[j] = f + two_pi if f < zero else f
+    _pixel_weights(weights, ip, ip1, fp, ia, ia1, fa, iv, iv1, fv, g)
+    # pass 1 (vectorised over the lookups): the atlas cell of each lookup and the fractions in it.
+    # r >= 0.5 and c >= 0.5 by construction of the padded atlas, and both stay one texel inside its
+    # far edges, so truncation is floor and no clamping is needed.
+    wa = np.int32(atlas.shape[1])
+    nch = np.int32(atlas.shape[2])
+    for k in range(S):
+        j = dir_of[k]
+        r = th[j] * sy[k] + oy[k]
+        c = ph[j] * sx[k] + ox[k]
+        r0 = np.int32(r)
+        c0 = np.int32(c)
+        fr[k] = r - as_type(r, r0)
+        fc[k] = c - as_type(c, c0)
+        cells[k] = (r0 * wa + c0) * nch
     c1 = 1 if C == 3 else 0
     c2 = 2 if C == 3 else 0
-    # one loop per interpolation, so that the lookup loop holds no branch
+    # pass 2: the reads, one loop per interpolation (no branch inside)
     if atlas.shape[2] == 9:
-        acc0, acc1, acc2 = _sum_quadratic(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2)
+        acc0, acc1, acc2 = _sum_quadratic(flat, atlas.shape[1], cells, fr, fc, g, c1, c2)
     elif atlas.shape[2] == 12:
-        acc0, acc1, acc2 = _sum_cubic(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2)
+        acc0, acc1, acc2 = _sum_cubic(flat, atlas.shape[1], cells, fr, fc, g, c1, c2)
     else:
-        acc0, acc1, acc2 = _sum_linear(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2)
+        acc0, acc1, acc2 = _sum_linear(flat, atlas.shape[1], cells, fr, fc, g, c1, c2)
     out[p, 0] = acc0
     out[p, 1] = acc1
     out[p, 2] = acc2
 
 
-# The lookup loops: r >= 0.5 and c >= 0.5 by construction of the padded atlas, and both stay one
-# texel inside its far edges, so truncation is floor and no clamping is needed.
 @numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
-def _cell(th, ph, dir_of, sy, oy, sx, ox, k):
-    """Atlas cell ``(r0, c0)`` of lookup ``k`` and the fractions ``(fr, fc)`` inside it."""
-    j = dir_of[k]
-    r = th[j] * sy[k] + oy[k]
-    c = ph[j] * sx[k] + ox[k]
-    r0 = int(r)
-    c0 = int(c)
-    return r0, c0, r - r0, c - c0
+def _pixel_weights(weights, ip, ip1, fp, ia, ia1, fa, iv, iv1, fv, g):
+    """``g`` ``(C, S)``: the IFD weights of a pixel, interpolated from the table once (lerps of
+    contiguous rows, which vectorize)."""
+    C, S = g.shape
+    if weights.shape[0] == 1 and weights.shape[1] == 1:
+        for ch in range(C):
+            for k in range(S):
+                a = weights[0, 0, iv, ch, k]
+                g[ch, k] = a + fv * (weights[0, 0, iv1, ch, k] - a)
+        return
+    for ch in range(C):
+        for k in range(S):
+            a00 = weights[ip, ia, iv, ch, k]
+            a01 = weights[ip, ia1, iv, ch, k]
+            a10 = weights[ip1, ia, iv, ch, k]
+            a11 = weights[ip1, ia1, iv, ch, k]
+            a00 += fv * (weights[ip, ia, iv1, ch, k] - a00)
+            a01 += fv * (weights[ip, ia1, iv1, ch, k] - a01)
+            a10 += fv * (weights[ip1, ia, iv1, ch, k] - a10)
+            a11 += fv * (weights[ip1, ia1, iv1, ch, k] - a11)
+            a00 += fa * (a01 - a00)
+            a10 += fa * (a11 - a10)
+            g[ch, k] = a00 + fp * (a10 - a00)
 
 
+# The read loops take the flat atlas and unsigned offsets: numba emits no negative-index
+# wraparound code per read (np.uint64 operands only: mixed with int64, numba goes to float64).
 @numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
-def _sum_linear(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2):
-    acc0 = 0.0
-    acc1 = 0.0
-    acc2 = 0.0
-    for k in range(dir_of.shape[0]):
-        r0, c0, fr, fc = _cell(th, ph, dir_of, sy, oy, sx, ox, k)
-        w00 = (1 - fr) * (1 - fc)
-        w01 = (1 - fr) * fc
-        w10 = fr * (1 - fc)
-        w11 = fr * fc
-        acc0 += g[0, k] * (w00 * atlas[r0, c0, 0] + w01 * atlas[r0, c0 + 1, 0] + w10 * atlas[r0 + 1, c0, 0] + w11 * atlas[r0 + 1, c0 + 1, 0])
-        acc1 += g[c1, k] * (w00 * atlas[r0, c0, 1] + w01 * atlas[r0, c0 + 1, 1] + w10 * atlas[r0 + 1, c0, 1] + w11 * atlas[r0 + 1, c0 + 1, 1])
-        acc2 += g[c2, k] * (w00 * atlas[r0, c0, 2] + w01 * atlas[r0, c0 + 1, 2] + w10 * atlas[r0 + 1, c0, 2] + w11 * atlas[r0 + 1, c0 + 1, 2])
+def _sum_linear(flat, wa, cells, fr, fc, g, c1, c2):
+    uc = np.uint64(3)
+    ur = np.uint64(wa * 3)
+    acc0 = acc1 = acc2 = as_type(fr[0], 0.0)
+    for k in range(cells.shape[0]):
+        u = np.uint64(cells[k])
+        a = fr[k]
+        b = fc[k]
+        acc0 += g[0, k] * _lerp2(flat, u, ur, uc, a, b)
+        acc1 += g[c1, k] * _lerp2(flat, u + np.uint64(1), ur, uc, a, b)
+        acc2 += g[c2, k] * _lerp2(flat, u + np.uint64(2), ur, uc, a, b)
     return acc0, acc1, acc2
 
 
 @numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
-def _sum_quadratic(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2):
+def _lerp2(flat, u, ur, uc, fr, fc):
+    """Bilinear lookup in lerp form (fewer operations than the four corner weights)."""
+    a = flat[u]
+    b = flat[u + ur]
+    a += fc * (flat[u + uc] - a)
+    b += fc * (flat[u + ur + uc] - b)
+    return a + fr * (b - a)
+
+
+@numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
+def _sum_quadratic(flat, wa, cells, fr, fc, g, c1, c2):
     """Bilinear minus ``t(1-t) f_aa/2 + u(1-u) f_bb/2`` at the cell centre (exact for quadratics)."""
-    acc0 = 0.0
-    acc1 = 0.0
-    acc2 = 0.0
-    for k in range(dir_of.shape[0]):
-        r0, c0, fr, fc = _cell(th, ph, dir_of, sy, oy, sx, ox, k)
-        # bilinear in lerp form (fewer operations than the four corner weights)
-        qr = fr * (1 - fr)
-        qc = fc * (1 - fc)
-        acc0 += g[0, k] * _lerp2_corrected(atlas, r0, c0, fr, fc, qr, qc, 0)
-        acc1 += g[c1, k] * _lerp2_corrected(atlas, r0, c0, fr, fc, qr, qc, 1)
-        acc2 += g[c2, k] * _lerp2_corrected(atlas, r0, c0, fr, fc, qr, qc, 2)
+    uc = np.uint64(9)
+    ur = np.uint64(wa * 9)
+    one = as_type(fr[0], 1.0)
+    acc0 = acc1 = acc2 = as_type(fr[0], 0.0)
+    for k in range(cells.shape[0]):
+        u = np.uint64(cells[k])
+        a = fr[k]
+        b = fc[k]
+        qr = a * (one - a)
+        qc = b * (one - b)
+        acc0 += g[0, k] * _lerp2_corrected(flat, u, ur, uc, a, b, qr, qc, np.uint64(0))
+        acc1 += g[c1, k] * _lerp2_corrected(flat, u, ur, uc, a, b, qr, qc, np.uint64(1))
+        acc2 += g[c2, k] * _lerp2_corrected(flat, u, ur, uc, a, b, qr, qc, np.uint64(2))
     return acc0, acc1, acc2
 
 
 @numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
-def _lerp2_corrected(atlas, r0, c0, fr, fc, qr, qc, ch):
-    a = atlas[r0, c0, ch]
-    b = atlas[r0 + 1, c0, ch]
-    a += fc * (atlas[r0, c0 + 1, ch] - a)
-    b += fc * (atlas[r0 + 1, c0 + 1, ch] - b)
-    return a + fr * (b - a) - qr * atlas[r0, c0, 3 + ch] - qc * atlas[r0, c0, 6 + ch]
+def _lerp2_corrected(flat, u, ur, uc, fr, fc, qr, qc, ch):
+    u = u + ch
+    return _lerp2(flat, u, ur, uc, fr, fc) - qr * flat[u + np.uint64(3)] - qc * flat[u + np.uint64(6)]
 
 
 @numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
-def _sum_cubic(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2):
-    acc0 = 0.0
-    acc1 = 0.0
-    acc2 = 0.0
-    for k in range(dir_of.shape[0]):
-        r0, c0, fr, fc = _cell(th, ph, dir_of, sy, oy, sx, ox, k)
-        s0, s1, s2 = _hermite_lookup(atlas, r0, c0, fr, fc)
+def _sum_cubic(flat, wa, cells, fr, fc, g, c1, c2):
+    ur = np.uint64(wa * 12)
+    acc0 = acc1 = acc2 = as_type(fr[0], 0.0)
+    for k in range(cells.shape[0]):
+        s0, s1, s2 = _hermite_lookup(flat, np.uint64(cells[k]), ur, fr[k], fc[k])
         acc0 += g[0, k] * s0
         acc1 += g[c1, k] * s1
         acc2 += g[c2, k] * s2
@@ -214,34 +283,41 @@ def _sum_cubic(atlas, th, ph, dir_of, sy, oy, sx, ox, g, c1, c2):
 
 
 @numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
-def _hermite_lookup(atlas, r0, c0, fr, fc):
-    """Bicubic Hermite interpolation in the cell ``[r0, r0+1] x [c0, c0+1]`` from the values and the
-    derivatives stored at its corners (exact for bicubic polynomials); returns the 3 channels."""
+def _hermite_lookup(flat, u, ur, fr, fc):
+    """Bicubic Hermite interpolation in the cell at flat offset ``u`` (rows ``ur`` apart) from the
+    values and the derivatives stored at its corners (exact for bicubic polynomials); returns the 3
+    channels."""
+    one = as_type(fr, 1.0)
+    two = as_type(fr, 2.0)
+    three = as_type(fr, 3.0)
     fr2 = fr * fr
     fc2 = fc * fc
     # 1D Hermite basis: value at 0 / at 1, slope at 0 / at 1
-    ha0 = (2.0 * fr - 3.0) * fr2 + 1.0
-    ha1 = 1.0 - ha0
-    hb0 = (fr - 2.0) * fr2 + fr
-    hb1 = (fr - 1.0) * fr2
-    va0 = (2.0 * fc - 3.0) * fc2 + 1.0
-    va1 = 1.0 - va0
-    vb0 = (fc - 2.0) * fc2 + fc
-    vb1 = (fc - 1.0) * fc2
-    return (_hermite_channel(atlas, r0, c0, 0, ha0, ha1, hb0, hb1, va0, va1, vb0, vb1),
-            _hermite_channel(atlas, r0, c0, 1, ha0, ha1, hb0, hb1, va0, va1, vb0, vb1),
-            _hermite_channel(atlas, r0, c0, 2, ha0, ha1, hb0, hb1, va0, va1, vb0, vb1))
+    ha0 = (two * fr - three) * fr2 + one
+    ha1 = one - ha0
+    hb0 = (fr - two) * fr2 + fr
+    hb1 = (fr - one) * fr2
+    va0 = (two * fc - three) * fc2 + one
+    va1 = one - va0
+    vb0 = (fc - two) * fc2 + fc
+    vb1 = (fc - one) * fc2
+    return (_hermite_channel(flat, u, ur, ha0, ha1, hb0, hb1, va0, va1, vb0, vb1),
+            _hermite_channel(flat, u + np.uint64(1), ur, ha0, ha1, hb0, hb1, va0, va1, vb0, vb1),
+            _hermite_channel(flat, u + np.uint64(2), ur, ha0, ha1, hb0, hb1, va0, va1, vb0, vb1))
 
 
 @numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
-def _hermite_channel(atlas, r0, c0, ch, ha0, ha1, hb0, hb1, va0, va1, vb0, vb1):
-    r1 = r0 + 1
-    c1 = c0 + 1
+def _hermite_channel(flat, u, ur, ha0, ha1, hb0, hb1, va0, va1, vb0, vb1):
+    uc = np.uint64(12)
+    v = u + ur
+    d3 = np.uint64(3)
+    d6 = np.uint64(6)
+    d9 = np.uint64(9)
     # along the columns first: the value and the row-derivative on rows r0 and r1 ...
-    f0 = va0 * atlas[r0, c0, ch] + va1 * atlas[r0, c1, ch] + vb0 * atlas[r0, c0, 6 + ch] + vb1 * atlas[r0, c1, 6 + ch]
-    f1 = va0 * atlas[r1, c0, ch] + va1 * atlas[r1, c1, ch] + vb0 * atlas[r1, c0, 6 + ch] + vb1 * atlas[r1, c1, 6 + ch]
-    d0 = va0 * atlas[r0, c0, 3 + ch] + va1 * atlas[r0, c1, 3 + ch] + vb0 * atlas[r0, c0, 9 + ch] + vb1 * atlas[r0, c1, 9 + ch]
-    d1 = va0 * atlas[r1, c0, 3 + ch] + va1 * atlas[r1, c1, 3 + ch] + vb0 * atlas[r1, c0, 9 + ch] + vb1 * atlas[r1, c1, 9 + ch]
+    f0 = va0 * flat[u] + va1 * flat[u + uc] + vb0 * flat[u + d6] + vb1 * flat[u + uc + d6]
+    f1 = va0 * flat[v] + va1 * flat[v + uc] + vb0 * flat[v + d6] + vb1 * flat[v + uc + d6]
+    d0 = va0 * flat[u + d3] + va1 * flat[u + uc + d3] + vb0 * flat[u + d9] + vb1 * flat[u + uc + d9]
+    d1 = va0 * flat[v + d3] + va1 * flat[v + uc + d3] + vb0 * flat[v + d9] + vb1 * flat[v + uc + d9]
     # ... then along the rows
     return ha0 * f0 + ha1 * f1 + hb0 * d0 + hb1 * d1
 
@@ -258,14 +334,15 @@ def lights_kernel(n, v, t, aniso, pcoord, has_param, ldirs, lpow, code, color, a
     ``ldirs``, ``lpow``: ``(3, K)``, one row per component, so that the loop over the lights reads
     them with unit stride and LLVM vectorizes it (branch-free: lights below the surface are
     selected away, not skipped). The per-pixel factors (the view's masking term, the roughness of
-    the pixel) are computed once per pixel, not once per light."""
+    the pixel) are computed once per pixel, not once per light. The float arrays share one dtype,
+    the arithmetic is done in it."""
     P = n.shape[0]
     for p in numba.prange(P):
         nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz = local_frame(p, n, v, t, aniso)
-        if oz <= 0.0:
+        if oz <= as_type(oz, 0.0):
             continue
-        q1 = a1
-        q2 = a2
+        q1 = as_type(oz, a1)
+        q2 = as_type(oz, a2)
         if has_param:
             if code == ANISO_GGX:
                 q2 = pcoord[p]
@@ -286,23 +363,22 @@ def lights_kernel(n, v, t, aniso, pcoord, has_param, ldirs, lpow, code, color, a
 def _lights_phong(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, ox, oy, oz, color, q1, lambert):
     """Phong of exponent ``q1``, or (``lambert``) Lambert: the same loop without the lobe, which
     then vectorizes (no power, and lights below the surface selected away)."""
-    acc0 = 0.0
-    acc1 = 0.0
-    acc2 = 0.0
+    zero = as_type(nx, 0.0)
+    acc0 = acc1 = acc2 = zero
     for k in range(ldirs.shape[1]):
         lx, ly, lz = ldirs[0, k], ldirs[1, k], ldirs[2, k]
         iz = lx * nx + ly * ny + lz * nz
         if lambert:
-            w = iz if iz > 0.0 else 0.0
+            w = iz if iz > zero else zero
         else:
-            if iz <= 0.0:
+            if iz <= zero:
                 continue
-            c = max(-ox * (lx * ax + ly * ay + lz * az) - oy * (lx * bx + ly * by + lz * bz) + oz * iz, 0.0)
+            c = max(-ox * (lx * ax + ly * ay + lz * az) - oy * (lx * bx + ly * by + lz * bz) + oz * iz, zero)
             w = c**q1 * iz
         acc0 += w * lpow[0, k]
         acc1 += w * lpow[1, k]
         acc2 += w * lpow[2, k]
-    f = 1.0 / math.pi if lambert else (q1 + 2.0) / (2.0 * math.pi)
+    f = as_type(nx, 1.0 / math.pi) if lambert else (q1 + as_type(nx, 2.0)) * as_type(nx, 0.5 / math.pi)
     return acc0 * color[0] * f, acc1 * color[1] * f, acc2 * color[2] * f
 
 
@@ -312,41 +388,47 @@ def _lights_ggx(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, vx, vy, vz, ox,
     ``au``) in the form of ``brdf._half_vector_cosines``: ``|ω_i + ω_o|² = 2 + 2 ω_i·ω_o``. The
     isotropic case needs no local frame: ``ω_i·ω_o = l·v`` in any orthonormal frame. ``aniso`` is
     the same for every light, so LLVM takes the branches out of the loop."""
+    zero = as_type(nx, 0.0)
+    one = as_type(nx, 1.0)
+    two = as_type(nx, 2.0)
+    half = as_type(nx, 0.5)
+    tiny = as_type(nx, 1e-12)
+    tiny2 = as_type(nx, 1e-30)  # |ω_i + ω_o|² floor (representable in float32)
     s2 = au * au
-    co = max(oz, 1e-12)
+    co = max(oz, tiny)
     if aniso:
-        lo = 0.5 * (math.sqrt(1.0 + (au * au * ox * ox + av * av * oy * oy) / (co * co)) - 1.0)
+        lo = half * (math.sqrt(one + (au * au * ox * ox + av * av * oy * oy) / (co * co)) - one)
+        dn = as_type(nx, math.pi) * au * av
     else:
-        lo = 0.5 * (math.sqrt(1.0 + s2 * (1.0 - co * co) / (co * co)) - 1.0)
-    acc0 = 0.0
-    acc1 = 0.0
-    acc2 = 0.0
-    acc_f0 = 0.0
-    acc_f1 = 0.0
-    acc_f2 = 0.0
+        lo = half * (math.sqrt(one + s2 * (one - co * co) / (co * co)) - one)
+        dn = as_type(nx, 1.0 / math.pi) * s2
+    iau = one / au
+    iav = one / av
+    # D G2 / (4 cos_i cos_o) times the cosine cos_i: the cos_i cancels; 1/(4 cos_o) is taken out of
+    # the loop. With Λ_i = (sqrt(q)/cos_i - 1)/2, q = cos_i² + tan²θ_i cos_i², 1 + Λ_i + Λ_o =
+    # (sqrt(q)/2 + m cos_i) / cos_i with m = 1/2 + Λ_o: one division and one root per light.
+    m = half + lo
+    acc0 = acc1 = acc2 = acc_f0 = acc_f1 = acc_f2 = zero
     for k in range(ldirs.shape[1]):
         lx, ly, lz = ldirs[0, k], ldirs[1, k], ldirs[2, k]
         iz = lx * nx + ly * ny + lz * nz
         ix = lx * ax + ly * ay + lz * az
         iy = lx * bx + ly * by + lz * bz
         dot = ix * ox + iy * oy + iz * oz if aniso else lx * vx + ly * vy + lz * vz
-        ci = max(iz, 1e-12)
-        inv = 1.0 / math.sqrt(max(2.0 + 2.0 * dot, 1e-60))
+        ci = max(iz, tiny)
+        inv = one / math.sqrt(max(two + two * dot, tiny2))
         hz = (iz + oz) * inv
         if aniso:
-            hx, hy = (ix + ox) * inv, (iy + oy) * inv
-            e = (hx / au) ** 2 + (hy / av) ** 2 + hz * hz
-            d = 1.0 / (math.pi * au * av * (e * e))
-            tan2 = (au * au * ix * ix + av * av * iy * iy) / (ci * ci)
+            hx, hy = (ix + ox) * inv * iau, (iy + oy) * inv * iav
+            e = hx * hx + hy * hy + hz * hz
+            q = ci * ci + au * au * ix * ix + av * av * iy * iy
+            w = ci / (dn * (e * e) * (half * math.sqrt(q) + m * ci))
         else:
-            tt = hz * hz * (s2 - 1.0) + 1.0
-            d = s2 / (math.pi * (tt * tt))
-            tan2 = s2 * (1.0 - ci * ci) / (ci * ci)
-        li = 0.5 * (math.sqrt(1.0 + tan2) - 1.0)
-        # D G2 / (4 cos_i cos_o) times the cosine cos_i: the cos_i cancels
-        w = d / ((1.0 + li + lo) * 4.0 * co)
-        w = w if iz > 0.0 else 0.0
-        x = 1.0 - min(max((1.0 + dot) * inv, 0.0), 1.0)
+            tt = hz * hz * (s2 - one) + one
+            q = s2 + (one - s2) * (ci * ci)
+            w = dn * ci / ((tt * tt) * (half * math.sqrt(q) + m * ci))
+        w = w if iz > zero else zero
+        x = one - min(max((one + dot) * inv, zero), one)
         x2 = x * x
         wf = w * (x2 * x2 * x)
         # Schlick f0 + (1 - f0) (1 - ω_i·h)^5, summed as f0 Σ w Φ + (1 - f0) Σ w (1 - ω_i·h)^5 Φ
@@ -356,5 +438,6 @@ def _lights_ggx(ldirs, lpow, nx, ny, nz, ax, ay, az, bx, by, bz, vx, vy, vz, ox,
         acc_f0 += wf * lpow[0, k]
         acc_f1 += wf * lpow[1, k]
         acc_f2 += wf * lpow[2, k]
-    return (color[0] * acc0 + (1.0 - color[0]) * acc_f0, color[1] * acc1 + (1.0 - color[1]) * acc_f1,
-            color[2] * acc2 + (1.0 - color[2]) * acc_f2)
+    f = one / (as_type(nx, 4.0) * co)
+    return ((color[0] * acc0 + (one - color[0]) * acc_f0) * f, (color[1] * acc1 + (one - color[1]) * acc_f1) * f,
+            (color[2] * acc2 + (one - color[2]) * acc_f2) * f)

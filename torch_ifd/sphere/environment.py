@@ -63,12 +63,13 @@ class PrefilteredEnvironment(DropsCachesOnPickle):
         ha, wa = self.atlas.shape[1:]
         return torch.stack([ay * 2 / (ha - 1), by * 2 / (ha - 1) - 1, ax * 2 / (wa - 1), bx * 2 / (wa - 1) - 1])
 
-    def atlas_numpy(self) -> np.ndarray:
-        """``(Ha, Wa, 3 + 3D)``: the values, then the ``D`` derivatives (the kernel's layout)."""
-        if self._numpy is None:
+    def atlas_numpy(self, dtype=np.float64) -> np.ndarray:
+        """``(Ha, Wa, 3 + 3D)`` in ``dtype``: the values, then the ``D`` derivatives (the kernel's
+        layout; the last dtype asked for is cached)."""
+        if self._numpy is None or self._numpy.dtype != dtype:
             d = self.derivatives
             planes = self.atlas if d is None else torch.cat([self.atlas, d.flatten(0, 1)])
-            self._numpy = to_numpy(planes.permute(1, 2, 0), np.float64)
+            self._numpy = to_numpy(planes.permute(1, 2, 0), dtype)
         return self._numpy
 
 

@@ -47,7 +47,7 @@ from .._state import DropsCachesOnPickle, cache_field
 from .brdf import BRDF, GGX, AnisotropicGGX, SumBRDF, rgb3
 from .envmap import downsample_envmap, envmap_solid_angles, sh_synthesize
 
-__all__ = ["ResidualDetail", "residual_detail", "detail_correction", "detail_correction_fused", "supports_detail",
+__all__ = ["ResidualDetail", "residual_detail", "detail_correction", "detail_correction_fused", "fused_dtype", "supports_detail",
            "auto_residual_samples", "AUTO_RESIDUAL_SAMPLES", "octahedral_coords", "octahedral_directions",
            "octahedral_lookup", "sample_table"]
 
@@ -83,10 +83,10 @@ class ResidualDetail(DropsCachesOnPickle):
     row0: List[int]
     _numpy: Optional[np.ndarray] = cache_field()  # channels-last float64 copy for the kernel
 
-    def atlas_numpy(self) -> np.ndarray:
-        """``(Ha, Wa, 3)`` float64 (the kernel's layout)."""
-        if self._numpy is None:
-            self._numpy = to_numpy(self.atlas.detach().permute(1, 2, 0), np.float64)
+    def atlas_numpy(self, dtype=np.float64) -> np.ndarray:
+        """``(Ha, Wa, 3)`` in ``dtype`` (the kernel's layout; the last dtype asked for is cached)."""
+        if self._numpy is None or self._numpy.dtype != dtype:
+            self._numpy = to_numpy(self.atlas.detach().permute(1, 2, 0), dtype)
         return self._numpy
 
 
@@ -447,29 +447,41 @@ def _param_owner(brdf: BRDF) -> Optional[BRDF]:
     return brdf if isinstance(brdf, (GGX, AnisotropicGGX)) else getattr(brdf, "_owner", None)
 
 
+def fused_dtype(n: torch.Tensor) -> type:
+    """The numpy dtype the fused CPU kernels compute in for pixels ``n``: float32 for float32
+    pixels (half the memory traffic, twice the SIMD lanes), else float64."""
+    return np.float32 if n.dtype == torch.float32 else np.float64
+
+
 def detail_correction_fused(detail: ResidualDetail, brdf: BRDF, samples: int, n: torch.Tensor, v: torch.Tensor,
                             t: Optional[torch.Tensor] = None, param: Optional[torch.Tensor] = None, *,
                             param_range: Optional[Tuple[float, float]] = None, param_count: Optional[int] = None) -> torch.Tensor:
     """:func:`detail_correction` of pixels with normals, views (and tangents) ``(P, 3)`` by the fused CPU
-    kernel (float64, no autograd; 0 where the view is below the surface)."""
+    kernel (in :func:`fused_dtype`, no autograd; 0 where the view is below the surface)."""
     from ._residual_numba import PIXEL_BLOCK, detail_kernel
 
     lobe = _glossy_lobe(brdf)
     if lobe is None:
         raise ValueError(f"residual samples need a GGX or AnisotropicGGX lobe, got {brdf!r}")
-    f64 = np.float64
+    r = detail.sizes[0]
+    if any(sz != r >> k or r0 != 2 * (r - sz + k) for k, (sz, r0) in enumerate(zip(detail.sizes, detail.row0))):
+        raise ValueError(f"detail: the fused kernel needs the pyramid of residual_detail (level k of "
+                         f"sizes[0] >> k texels, packed in order), got sizes {detail.sizes}, row0 {detail.row0}")
+    f = fused_dtype(n)
     owns = param is not None and lobe is _param_owner(brdf)
-    table = sample_table(brdf, samples, owns, param_range, param_count).numpy()
-    nn_, vv = to_numpy(n, f64), to_numpy(v, f64)
-    tt = nn_ if t is None else to_numpy(t, f64)
-    pc = np.zeros(1, dtype=f64)
+    # the kernel's layout (NP, NA, NV, 7, S): the sample axis last, read with unit stride
+    table = to_numpy(sample_table(brdf, samples, owns, param_range, param_count).transpose(3, 4), f)
+    nn_, vv = to_numpy(n, f), to_numpy(v, f)
+    tt = nn_ if t is None else to_numpy(t, f)
+    pc = np.zeros(1, dtype=f)
     if owns:
         lo, hi = param_range or lobe.param_range
-        p = to_numpy(param, f64)
-        pc = (np.log(p / lo) / math.log(hi / lo) if lobe.param_log else (p - lo) / (hi - lo)) * (table.shape[0] - 1)
-    out = np.zeros((nn_.shape[0], 3), dtype=f64)
+        p = to_numpy(param, np.float64)
+        pc = ((np.log(p / lo) / math.log(hi / lo) if lobe.param_log else (p - lo) / (hi - lo))
+              * (table.shape[0] - 1)).astype(f)
+    out = np.zeros((nn_.shape[0], 3), dtype=f)
     with balanced(-(-nn_.shape[0] // PIXEL_BLOCK)):  # dynamic chunks: a thread slowed by other load does not hold up the loop
         detail_kernel(nn_, vv, tt, t is not None, pc, table, math.log2(detail.sizes[0]), LOG2_FIT[0], LOG2_FIT[1],
-                      detail.atlas_numpy(), np.asarray(detail.sizes, dtype=np.int64),
+                      detail.atlas_numpy(f), np.asarray(detail.sizes, dtype=np.int64),
                       np.asarray(detail.row0, dtype=np.int64), out)
     return torch.from_numpy(out)

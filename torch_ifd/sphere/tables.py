@@ -240,11 +240,12 @@ class WeightTable(DropsCachesOnPickle):
     param_log: bool
     _numpy: Optional[np.ndarray] = cache_field()  # the kernel's copy (see kernel_table)
 
-    def kernel_table(self) -> np.ndarray:
-        """The table in the shading kernel's layout, ``(P, A, V, C, order**2)`` float64 (cached)."""
-        if self._numpy is None:
+    def kernel_table(self, dtype=np.float64) -> np.ndarray:
+        """The table in the shading kernel's layout, ``(P, A, V, C, order**2)`` in ``dtype`` (the
+        last dtype asked for is cached)."""
+        if self._numpy is None or self._numpy.dtype != dtype:
             C, S = self.channels, self.order**2
-            self._numpy = to_numpy(self.table.reshape(C, S, *self.table.shape[1:]).permute(2, 3, 4, 0, 1), np.float64)
+            self._numpy = to_numpy(self.table.reshape(C, S, *self.table.shape[1:]).permute(2, 3, 4, 0, 1), dtype)
         return self._numpy
 
 
