@@ -15,7 +15,10 @@ GGX 0.3 at orders 6, 10 and 12, the default table lookups against ``lookup="sh"`
 band-limited result of the same order), max error over 400 random pixels relative to the largest
 value (as ``bench_sphere.py``'s section ``lookups``).
 
-Run:  python benchmarks/bench_sphere_unseen.py MAP.exr [MAP.exr ...] [--exactness]
+``--float32``: the shaded G-buffer in float32 (the fused kernels then compute in float32); the
+reference stays float64. ``--brdf 'GGX 0.3'``: only that BRDF.
+
+Run:  python benchmarks/bench_sphere_unseen.py MAP.exr [MAP.exr ...] [--exactness] [--float32] [--brdf NAME]
 """
 from __future__ import annotations
 
@@ -67,6 +70,9 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=128)
     ap.add_argument("--order", type=int, default=12)
     ap.add_argument("--exactness", action="store_true", help="band-limited exactness with lights=0 instead")
+    ap.add_argument("--float32", action="store_true",
+                    help="shade a float32 G-buffer (the float32 kernels; the reference stays float64)")
+    ap.add_argument("--brdf", choices=list(BRDFS), action="append", help="only these BRDFs (default: both)")
     args = ap.parse_args()
     if args.exactness:
         exactness(args.maps, args.height)
@@ -75,16 +81,21 @@ def main() -> None:
     n, v, t, m = gb["normal"], gb["view"], gb["tangent"], gb["mask"]
     nv = (n * v).sum(1, keepdim=True)
     rim, rest = m & (nv < 0.2), m & (nv >= 0.2)
-    print(f"order {args.order}, lights 256, maps at {args.height}x{2 * args.height}, 24x24 sphere "
+    low = {k: x.float() if x.is_floating_point() else x for k, x in gb.items()} if args.float32 else gb
+    print(f"order {args.order}, lights 256, maps at {args.height}x{2 * args.height}, 24x24 "
+          f"{'float32 ' if args.float32 else ''}sphere "
           f"({int(rim.sum())} of {int(m.sum())} pixels are rims); rel RMSE all / rims / rest")
     for path in args.maps:
         env = _load(path, args.height)
         name = os.path.splitext(os.path.basename(path))[0]
         for label, brdf in BRDFS.items():
+            if args.brdf and label not in args.brdf:
+                continue
             ref = shade_reference(env, n, v, brdf, t, mask=m)
             for samples in (0, "auto"):
                 s = SphericalIFD(brdf, args.order, 256, residual_samples=samples)
-                e = [rel_rmse(s.prefilter(env)(n, v, t, mask=m), ref, k) * 100 for k in (m, rim, rest)]
+                out = s.prefilter(env)(low["normal"], low["view"], low["tangent"], mask=low["mask"]).double()
+                e = [rel_rmse(out, ref, k) * 100 for k in (m, rim, rest)]
                 shown = f"{samples}={s.residual_samples}" if samples == "auto" else str(samples)
                 print(f"{name:>10} {label:>20} samples {shown:>8}: {e[0]:5.2f}% {e[1]:5.2f}% {e[2]:5.2f}%", flush=True)
 
