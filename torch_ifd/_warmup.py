@@ -62,8 +62,9 @@ def _denoising(dtype: torch.dtype) -> None:
 
 
 def _shading(dtype: torch.dtype) -> None:
-    # the band lookups, the bright lights and the residual detail correction (one float64 build,
-    # whatever the G-buffer's dtype)
+    # the band lookups, the bright lights and the residual detail correction, in both their builds
+    # whatever ``dtype`` (a float32 G-buffer shades in float32, any other in float64: one step, so
+    # that warming up for one image dtype still covers the shaders' float32 G-buffers)
     from . import sphere
 
     gen = torch.Generator().manual_seed(0)
@@ -71,9 +72,10 @@ def _shading(dtype: torch.dtype) -> None:
     env[:, 3, 5] = 200.0  # a bright source, so that the shader has lights
     brdf = sphere.Lambert(0.5) + sphere.GGX(alpha=0.3)
     shader = sphere.SphericalIFD(brdf, order=2, lights=4, residual_samples=4).prefilter(env)
-    g = sphere.sphere_gbuffer(8, dtype=dtype)
     with torch.no_grad():
-        shader(g["normal"], g["view"], tangent=g["tangent"], mask=g["mask"])
+        for dt in (torch.float32, torch.float64):
+            g = sphere.sphere_gbuffer(8, dtype=dt)
+            shader(g["normal"], g["view"], tangent=g["tangent"], mask=g["mask"])
 
 
 #: the steps of :func:`warmup`: ``(name, function of the dtype, dtype-dependent)``
@@ -88,7 +90,7 @@ def warmup(dtypes: Sequence[torch.dtype] = (torch.float32, torch.float64),
     ----------
     dtypes : sequence of torch.dtype
         The image dtypes to compile the planar and denoising kernels for (float32 and/or float64);
-        the shading kernels have one float64 build for every dtype.
+        the shading kernels' float32 and float64 builds are compiled whatever ``dtypes``.
     progress : callable, optional
         Called as ``progress(step, total, name)`` before each step (``step`` from 0), e.g. to
         print progress on a terminal.

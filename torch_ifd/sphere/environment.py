@@ -47,7 +47,7 @@ class PrefilteredEnvironment(DropsCachesOnPickle):
     row0: Optional[List[int]] = None
     interpolation: str = "linear"
     derivatives: Optional[torch.Tensor] = None
-    _numpy: Optional[np.ndarray] = cache_field()  # channels-last float64 copy of atlas and derivatives for the kernel
+    _numpy: Optional[dict] = cache_field()  # channels-last copies of atlas and derivatives for the kernel, by dtype
     detail: Optional[ResidualDetail] = None
 
     def texel_geometry(self, band_of: torch.Tensor) -> torch.Tensor:
@@ -65,12 +65,15 @@ class PrefilteredEnvironment(DropsCachesOnPickle):
 
     def atlas_numpy(self, dtype=np.float64) -> np.ndarray:
         """``(Ha, Wa, 3 + 3D)`` in ``dtype``: the values, then the ``D`` derivatives (the kernel's
-        layout; the last dtype asked for is cached)."""
-        if self._numpy is None or self._numpy.dtype != dtype:
+        layout; cached per dtype)."""
+        key = np.dtype(dtype).str
+        if self._numpy is None:
+            self._numpy = {}
+        if key not in self._numpy:
             d = self.derivatives
             planes = self.atlas if d is None else torch.cat([self.atlas, d.flatten(0, 1)])
-            self._numpy = to_numpy(planes.permute(1, 2, 0), dtype)
-        return self._numpy
+            self._numpy[key] = to_numpy(planes.permute(1, 2, 0), dtype)
+        return self._numpy[key]
 
 
 def prefilter_environment(env: torch.Tensor, order: int, lights: int = 0, light_block: int = 1,

@@ -81,13 +81,16 @@ class ResidualDetail(DropsCachesOnPickle):
     atlas: torch.Tensor
     sizes: List[int]
     row0: List[int]
-    _numpy: Optional[np.ndarray] = cache_field()  # channels-last float64 copy for the kernel
+    _numpy: Optional[dict] = cache_field()  # channels-last copies for the kernel, by dtype
 
     def atlas_numpy(self, dtype=np.float64) -> np.ndarray:
-        """``(Ha, Wa, 3)`` in ``dtype`` (the kernel's layout; the last dtype asked for is cached)."""
-        if self._numpy is None or self._numpy.dtype != dtype:
-            self._numpy = to_numpy(self.atlas.detach().permute(1, 2, 0), dtype)
-        return self._numpy
+        """``(Ha, Wa, 3)`` in ``dtype`` (the kernel's layout; cached per dtype)."""
+        key = np.dtype(dtype).str
+        if self._numpy is None:
+            self._numpy = {}
+        if key not in self._numpy:
+            self._numpy[key] = to_numpy(self.atlas.detach().permute(1, 2, 0), dtype)
+        return self._numpy[key]
 
 
 def octahedral_coords(d: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:

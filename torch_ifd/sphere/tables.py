@@ -238,15 +238,18 @@ class WeightTable(DropsCachesOnPickle):
     theta_max: float
     param_values: Optional[torch.Tensor]
     param_log: bool
-    _numpy: Optional[np.ndarray] = cache_field()  # the kernel's copy (see kernel_table)
+    _numpy: Optional[dict] = cache_field()  # the kernel's copies, by dtype (see kernel_table)
 
     def kernel_table(self, dtype=np.float64) -> np.ndarray:
-        """The table in the shading kernel's layout, ``(P, A, V, C, order**2)`` in ``dtype`` (the
-        last dtype asked for is cached)."""
-        if self._numpy is None or self._numpy.dtype != dtype:
+        """The table in the shading kernel's layout, ``(P, A, V, C, order**2)`` in ``dtype`` (cached
+        per dtype)."""
+        key = np.dtype(dtype).str
+        if self._numpy is None:
+            self._numpy = {}
+        if key not in self._numpy:
             C, S = self.channels, self.order**2
-            self._numpy = to_numpy(self.table.reshape(C, S, *self.table.shape[1:]).permute(2, 3, 4, 0, 1), dtype)
-        return self._numpy
+            self._numpy[key] = to_numpy(self.table.reshape(C, S, *self.table.shape[1:]).permute(2, 3, 4, 0, 1), dtype)
+        return self._numpy[key]
 
 
 def build_weight_table(
