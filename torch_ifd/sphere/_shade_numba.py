@@ -1,10 +1,14 @@
 """Fused CPU kernel for spherical IFD shading (inference fast path, no autograd).
 
-One pass per pixel: local frame, view-table coordinates, the ``2N-1`` rotated lobe directions and
-their lat-long coordinates, ``N**2`` atlas lookups (3 channels; bicubic Hermite when the atlas
-holds the derivatives of the band functions, else bilinear) and the weighted sum, with
-the IFD weights interpolated (trilinearly over parameter, view azimuth, view elevation) on the fly.
-Nothing of size ``pixels x lookups`` is ever stored, which is what makes it fast on a CPU.
+Per pixel: local frame, view-table coordinates, the ``2N-1`` rotated lobe directions and their
+lat-long coordinates (a vectorized loop: float32 ``atan2`` is inlined, :func:`atan2_of`), the IFD
+weights interpolated (trilinearly over parameter, view azimuth, view elevation) on the fly, then
+the ``N**2`` atlas lookups in two passes: the cells and fractions of all of them (vectorized),
+then the reads (3 channels; curvature-corrected bilinear by default, bicubic Hermite when the
+atlas holds the derivatives of the band functions, else bilinear) from the flat atlas with
+unsigned offsets, and the weighted sum. Nothing of size ``pixels x lookups`` is ever stored, which
+is what makes it fast on a CPU. The float arrays share one dtype (float32 for float32 G-buffers,
+else float64) and the arithmetic is done in it.
 The torch path in ``shading.py`` computes the same thing differentiably; tests check they agree.
 """
 from __future__ import annotations
