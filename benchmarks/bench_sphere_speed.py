@@ -152,7 +152,8 @@ def main() -> None:
         best = interleaved_min(funcs, args.repeat, clock)
         row = ", ".join(f"{k} {t:.3f} s ({npx / t / 1e6:.3f} M px/s, {args.size ** 2 / t / 1e6:.3f} M of the "
                         f"{args.size}² image/s)" for k, t in best.items())
-        print(f"{threads} thread(s), {'CPU' if threads == 1 else 'wall'} time, min of {args.repeat} interleaved: {row}; "
+        clock_name = "CPU" if threads == 1 else "wall"
+        print(f"{threads} thread(s), {clock_name} time, min of {args.repeat} interleaved: {row}; "
               f"before/after {best['before'] / best['after']:.2f}x", flush=True)
     torch.set_num_threads(1)
     split = kernel_split({"before": (before, old_kernels), "after": (funcs["after"], new_kernels)}, args.repeat)

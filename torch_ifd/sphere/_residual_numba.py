@@ -5,9 +5,10 @@ interpolated from the sample table at its view (a contiguous blend that vectoriz
 passes over the samples: a branch-free one (vectorized) that rotates each into the frame, maps it
 to the octahedral square (no ``atan2``), takes its mip level from the tabulated offset (no
 ``log2``) and computes the cells and trilinear weights of its two levels; and one that reads the
-8 texels and sums (flat unsigned offsets: no negative-index code per read). Nothing of size ``pixels x samples`` is stored. The
-float arrays share one dtype, float32 or float64, and the arithmetic is done in it. The torch path
-(:func:`.residual.detail_correction`) computes the same thing differentiably; tests check they agree.
+8 texels and sums (flat unsigned offsets: no negative-index code per read). Nothing of size
+``pixels x samples`` is stored. The float arrays share one dtype, float32 or float64, and the
+arithmetic is done in it. The torch path (:func:`.residual.detail_correction`) computes the same
+thing differentiably; tests check they agree.
 """
 from __future__ import annotations
 
@@ -82,7 +83,8 @@ def _interpolate(table, pc, ox, oy, oz, e):
     NP, NA, NV = table.shape[0], table.shape[1], table.shape[2]
     one = as_type(ox, 1.0)
     span = math.pi / 2 - 2e-6
-    iv, iv1, fv = _node((math.atan2(math.sqrt(ox * ox + oy * oy), oz) - as_type(ox, 1e-6)) * as_type(ox, (NV - 1) / span), NV)
+    theta = math.atan2(math.sqrt(ox * ox + oy * oy), oz)
+    iv, iv1, fv = _node((theta - as_type(ox, 1e-6)) * as_type(ox, (NV - 1) / span), NV)
     ia, ia1, fa = _node((math.atan2(oy, ox) - as_type(ox, 1e-6)) * as_type(ox, (NA - 1) / span), NA)
     ip, ip1, fp = _node(pc, NP)
     flat = table.reshape(NP * NA * NV, e.shape[1] * 7)

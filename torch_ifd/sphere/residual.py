@@ -47,9 +47,9 @@ from .._state import DropsCachesOnPickle, cache_field
 from .brdf import BRDF, GGX, AnisotropicGGX, SumBRDF, rgb3
 from .envmap import downsample_envmap, envmap_solid_angles, sh_synthesize
 
-__all__ = ["ResidualDetail", "residual_detail", "detail_correction", "detail_correction_fused", "fused_dtype", "supports_detail",
-           "auto_residual_samples", "AUTO_RESIDUAL_SAMPLES", "octahedral_coords", "octahedral_directions",
-           "octahedral_lookup", "sample_table"]
+__all__ = ["ResidualDetail", "residual_detail", "detail_correction", "detail_correction_fused", "fused_dtype",
+           "supports_detail", "auto_residual_samples", "AUTO_RESIDUAL_SAMPLES", "octahedral_coords",
+           "octahedral_directions", "octahedral_lookup", "sample_table"]
 
 #: Directions per pixel that ``SphericalIFD(residual_samples="auto")`` takes, by the type of the sampled
 #: lobe: ``(count, alpha)``, the count for lobes at least as wide as ``alpha`` (GGX ``alpha``; the
