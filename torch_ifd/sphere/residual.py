@@ -42,7 +42,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .._backends import balanced, to_numpy
+from .._backends import balanced, is_compiling, to_numpy
 from .._state import DropsCachesOnPickle, cache_field
 from .brdf import BRDF, GGX, AnisotropicGGX, SumBRDF, rgb3
 from .envmap import downsample_envmap, envmap_solid_angles, sh_synthesize
@@ -321,7 +321,9 @@ def sample_table(brdf: BRDF, samples: int, with_param: bool = False,
     values = _param_nodes(lobe, param_range or lobe.param_range, param_count or TABLE_PARAMS) if with_param else [None]
     alphas = tuple(_alphas(lobe, a) for a in values)
     kind = "aniso" if isinstance(lobe, AnisotropicGGX) else "ggx"
-    return _cached_table(kind, tuple(float(c) for c in rgb3(lobe.f0)), alphas, int(samples))
+    # dynamo does not look into functools' cache (it warns and traces the function): call it directly
+    table = _cached_table.__wrapped__ if is_compiling() else _cached_table
+    return table(kind, tuple(float(c) for c in rgb3(lobe.f0)), alphas, int(samples))
 
 
 def exact_samples(lobe: BRDF, w: torch.Tensor, ax, ay, u1, u2, samples: int):
