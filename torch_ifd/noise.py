@@ -61,6 +61,7 @@ __all__ = [
     "haar_diagonal",
     "channel_noise_sigma",
     "two_scale_sigma",
+    "conservative_sigma",
     "spectrum_autocovariance",
     "integer_full_scale",
     "BLOCK",
@@ -77,9 +78,15 @@ DEFAULT_FRACTION = 0.05
 MIN_MODEL_BLOCKS = 1024
 #: the fallback removes from the Haar level what persists at twice the scale (texture does, white noise
 #: halves) on images at least this wide; the result stays within [FALLBACK_FLOOR, 1] x the Haar level
-#: (docs/noise.rst, "Small images"; benchmarks/bench_small_images.py)
+#: (docs/noise.rst, "Small images"; benchmarks/bench_small_images.py). Narrower images (under two 8x8
+#: patches a side) are left unchanged by the fallback: their level cannot be told from texture
 FALLBACK_TWO_SCALE_MIN = 16
 FALLBACK_FLOOR = 0.5
+#: the fallback's level floor in [0, 1] units (about 8-bit rounding plus what texture leaves in the
+#: two-scale level of a clean 8-bit crop): an image whose least level (over channels and quadrants) is
+#: under it is left unchanged, and the level is reduced by it in quadrature (tuned on the tuning photos
+#: of benchmarks/bench_small_images.py)
+FALLBACK_NOISE_FLOOR = 1.2 / 255
 _SPACES = ("opponent", "channels")
 
 
@@ -396,17 +403,47 @@ def integer_full_scale(x: torch.Tensor, name: str) -> Optional[float]:
 
 
 def _fallback(x: torch.Tensor, top: Optional[float], usable: int) -> NoiseModel:
-    """The white model of an image too small to estimate a model from: per channel the Haar wavelet
-    estimate less what persists at twice the scale (on a few hundred blocks the low-texture selection
-    picks texture, and the spectrum it reads destroys small photos; the Haar estimate reads texture
-    too, see :func:`two_scale_sigma`)."""
+    """The white model of an image too small to estimate a model from: the conservative level of
+    :func:`conservative_sigma` (on a few hundred blocks the low-texture selection picks texture, and the
+    spectrum it reads destroys small photos; the Haar estimate reads texture too), 0 where the level
+    cannot be told from texture (the image is then left unchanged, and the note says so)."""
     C = x.shape[1]
     planes, _ = float_band_reader(x, top)(0, x.shape[-2])
-    sigma = two_scale_sigma(planes[None])[0] if min(x.shape[-2:]) >= 2 else torch.zeros(C)
-    note = (f"{x.shape[-1]}x{x.shape[-2]} px is too small to estimate a noise model from ({usable} of "
-            f"{MIN_MODEL_BLOCKS} 8x8 blocks, about 128x128 px): white noise assumed (Haar wavelet estimate less "
-            f"what persists at twice the scale); it may read texture as noise: pass a lower strength if detail is lost")
+    sigma = conservative_sigma(planes[None])[0] if min(x.shape[-2:]) >= 2 else torch.zeros(C)
+    why = (f"{x.shape[-1]}x{x.shape[-2]} px is too small to estimate a noise model from ({usable} of "
+           f"{MIN_MODEL_BLOCKS} 8x8 blocks, about 128x128 px): white noise assumed")
+    force = "pass --noise SIGMA (noise=SIGMA) to denoise at a known level"
+    if bool((sigma == 0).all()):
+        note = (f"{why}, but its level cannot be told from texture (under {FALLBACK_TWO_SCALE_MIN} px, or under "
+                f"{FALLBACK_NOISE_FLOOR * 255:.1f}/255): left unchanged; {force}")
+    else:
+        note = (f"{why}, at a conservative level (the least channel's Haar wavelet level less what persists at "
+                f"twice the scale and less {FALLBACK_NOISE_FLOOR * 255:.1f}/255); {force}")
     return NoiseModel.white(sigma.double().tolist(), channels=C, note=note)
+
+
+def conservative_sigma(image: torch.Tensor) -> torch.Tensor:
+    r"""``(B, C)`` white noise sigma of a small image, biased low where texture and noise cannot be told apart.
+
+    White noise has one level in every channel (of the opponent space, or of a grey image) and every
+    quadrant; texture does not. The level is the least channel's :func:`two_scale_sigma`,
+    :math:`L = \min_c \hat\sigma_c`, reduced by the floor :math:`f` = :data:`FALLBACK_NOISE_FLOOR` in
+    quadrature, :math:`\sqrt{\max(L^2 - f^2, 0)}`, the same for every channel. It is 0 (leave the image
+    as it is) where the least level over channels and the four quadrants (on images at least ``2 x``
+    :data:`FALLBACK_TWO_SCALE_MIN` wide; the whole image below) is under :math:`f`, and on images under
+    :data:`FALLBACK_TWO_SCALE_MIN` pixels wide, where a level cannot be told from texture at all.
+    """
+    H, W = image.shape[-2:]
+    if min(H, W) < FALLBACK_TWO_SCALE_MIN:
+        return image.new_zeros(image.shape[:2])
+    least = two_scale_sigma(image).amin(dim=1)                                            # (B,)
+    quadrants = least
+    if min(H, W) >= 2 * FALLBACK_TWO_SCALE_MIN:
+        h, w = H // 2, W // 2
+        parts = [image[..., i * h:(i + 1) * h, j * w:(j + 1) * w] for i in (0, 1) for j in (0, 1)]
+        quadrants = torch.stack([two_scale_sigma(q).amin(dim=1) for q in parts]).amin(dim=0)
+    level = (least * least - FALLBACK_NOISE_FLOOR ** 2).clamp_min(0).sqrt() * (quadrants >= FALLBACK_NOISE_FLOOR)
+    return level[:, None].expand(image.shape[:2]).clone()
 
 
 def two_scale_sigma(image: torch.Tensor) -> torch.Tensor:
@@ -474,9 +511,9 @@ def estimate_noise(
     -------
     NoiseModel
         ``method='estimated'``; or, for an image with fewer than :data:`MIN_MODEL_BLOCKS` blocks
-        (about 128×128 pixels), the white model of :func:`two_scale_sigma` per channel (the Haar
-        estimate less the texture it reads), with ``method='white'`` and the reason in ``note``: on so
-        few blocks texture reads as noise.
+        (about 128×128 pixels), the white model of :func:`conservative_sigma` (the least channel's
+        two-scale level, reduced; 0, leave the image unchanged, where the level cannot be told from
+        texture), with ``method='white'`` and the reason in ``note``: on so few blocks texture reads as noise.
 
     Notes
     -----
