@@ -1,11 +1,15 @@
 """Small photos (under 128x128 px, the fallback of the noise estimate): the plain Haar white level,
-0.7 times it, and the library's fallback (``two_scale_sigma``: the Haar level less what persists at
-twice the scale), PSNR gain over the noisy input, in one run.
+0.7 times it, the two-scale level (``two_scale_sigma``: the Haar level less what persists at twice the
+scale, the fallback before issue 19) and the library's fallback (``denoise(noisy)``: the conservative
+level of ``conservative_sigma``), with the true level for reference; PSNR gain over the noisy input,
+in one run.
 
-Crops of 8, 32 and 100 px from the centre and two offsets of scikit-image photos, white Gaussian
-noise of sigma 0.005-0.06 then 8-bit rounding; ``denoise(noisy, noise=NoiseModel.white(level))``. Tuning images (the two rules were compared on
-them): astronaut, chelsea, coffee, rocket.
-Held out: immunohistochemistry, motorcycle (stereo left), hubble deep field.
+Crops of 8, 16, 32 and 80 px from the centre and two offsets of scikit-image photos, and the whole
+photo decimated to 8 x 8 px without antialiasing (every (side / 8)-th pixel from three offsets: all
+texture); white Gaussian noise of sigma 0-0.1 then 8-bit rounding. At sigma 0 the input is the clean
+8-bit image: any change is a loss (PSNR capped at 120 dB). Tuning images (the rules were tuned on
+them): astronaut, chelsea, coffee, rocket. Held out: immunohistochemistry, motorcycle (stereo left),
+hubble deep field.
 
     python benchmarks/bench_small_images.py [--record docs/_static/bench_small_images.txt]
 """
@@ -25,11 +29,14 @@ from torch_ifd.colour import to_opponent
 TUNING = {"astronaut": data.astronaut, "chelsea": data.chelsea, "coffee": data.coffee, "rocket": data.rocket}
 HELD_OUT = {"immunohistochemistry": data.immunohistochemistry, "motorcycle": lambda: data.stereo_motorcycle()[0],
             "hubble": data.hubble_deep_field}
-SIZES = (8, 32, 80)
-SIGMAS = (0.005, 0.01, 0.03, 0.1)
-RULES = {"haar": lambda planes: channel_noise_sigma(planes)[0],
-         "0.7 haar": lambda planes: 0.7 * channel_noise_sigma(planes)[0],
-         "two-scale": lambda planes: two_scale_sigma(planes)[0]}
+SIZES = (8, 16, 32, 80, "decimated 8")
+SIGMAS = (0.0, 0.005, 0.01, 0.03, 0.1)
+#: 8-bit rounding noise, the least level the true-level reference denoises at
+ROUNDING = 1 / 255 / 12 ** 0.5
+LEVELS = {"haar": lambda planes: channel_noise_sigma(planes)[0],
+          "0.7 haar": lambda planes: 0.7 * channel_noise_sigma(planes)[0],
+          "two-scale": lambda planes: two_scale_sigma(planes)[0]}
+RULES = (*LEVELS, "library", "true")
 
 
 def _psnr(a, b):
@@ -40,9 +47,21 @@ def _crops(image, size):
     x = torch.from_numpy(image.astype(np.float32) / 255).permute(2, 0, 1)[None]
     H, W = x.shape[-2:]
     for off in range(3):
+        if size == "decimated 8":
+            step = min(H, W) // 8
+            yield off, x[..., 7 * off::step, 11 * off::step][..., :8, :8].contiguous()
+            continue
         y0 = H // 2 - size // 2 - 40 * off
         x0 = W // 2 - size // 2 + 60 * off - 30 * (off == 2)
         yield off, x[..., y0:y0 + size, x0:x0 + size]
+
+
+def _denoised(noisy, rule, sigma):
+    if rule == "library":
+        return ifd.denoise(noisy)
+    if rule == "true":
+        return ifd.denoise(noisy, sigma=max(sigma, ROUNDING))
+    return ifd.denoise(noisy, noise=NoiseModel.white(LEVELS[rule](to_opponent(noisy)).double().tolist(), channels=3))
 
 
 def gains(images, size, sigma):
@@ -52,10 +71,8 @@ def gains(images, size, sigma):
         for off, clean in _crops(load(), size):
             g = torch.Generator().manual_seed(1 + off)
             noisy = torch.round((clean + sigma * torch.randn(clean.shape, generator=g)).clamp(0, 1) * 255) / 255
-            planes = to_opponent(noisy)
-            for rule, level in RULES.items():
-                model = NoiseModel.white(level(planes).double().tolist(), channels=3)
-                out[rule].append(_psnr(ifd.denoise(noisy, noise=model), clean) - _psnr(noisy, clean))
+            for rule in RULES:
+                out[rule].append(_psnr(_denoised(noisy, rule, sigma), clean) - _psnr(noisy, clean))
     return out
 
 
@@ -65,14 +82,16 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     warnings.simplefilter("ignore")
-    lines = [f"PSNR gain over the noisy crop, dB: mean / worst, per white-level rule: {', '.join(RULES)}"]
+    lines = ["PSNR gain over the noisy crop, dB: mean / worst, per white-level rule: " + ", ".join(RULES),
+             "(two-scale: the fallback before issue 19; library: denoise(noisy), the conservative fallback; "
+             "true: the injected level, for reference)"]
     for label, images in (("tuning", TUNING), ("held out", HELD_OUT)):
         lines.append(f"-- {label}: {', '.join(images)}")
         for size in SIZES:
             for sigma in SIGMAS:
                 g = gains(images, size, sigma)
                 cells = "   ".join(f"{r}: {np.mean(v):+6.2f} / {np.min(v):+6.2f}" for r, v in g.items())
-                lines.append(f"{size:4d} px  sigma {sigma:.3f}   {cells}")
+                lines.append(f"{size!s:>11}  sigma {sigma:.3f}   {cells}")
                 print(lines[-1], flush=True)
     if args.record:
         with open(args.record, "w") as f:

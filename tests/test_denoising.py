@@ -267,3 +267,57 @@ def test_multiscale_removes_noise_coarser_than_a_patch():
     one = denoising._multiscale(noisy, denoising.model_pyramid([model], 1), 1.0)
     three = denoising._multiscale(noisy, denoising.model_pyramid([model], 3), 1.0)
     assert _psnr(three, clean) > _psnr(one, clean) + 1.0, (_psnr(three, clean), _psnr(one, clean))
+
+
+# ------------------------------------------------------------------------------------------------ small images
+def _photo_cases():
+    """The issue's small images (issue 19): 8 x 8 and 16 x 16 photo crops, and a whole photo decimated
+    to 8 x 8 without antialiasing (all texture), each in [0, 1] on the 8-bit grid."""
+    cases = {}
+    for name, photo in (("astronaut", data.astronaut()), ("hubble", data.hubble_deep_field())):
+        x = torch.from_numpy(photo.astype(np.float32) / 255).permute(2, 0, 1)[None]
+        H, W = x.shape[-2:]
+        for side in (8, 16):
+            cases[f"{name} {side} px"] = x[..., H // 2:H // 2 + side, W // 2:W // 2 + side].contiguous()
+        step = min(H, W) // 8
+        cases[f"{name} decimated"] = x[..., ::step, ::step][..., :8, :8].contiguous()
+    return cases
+
+
+@pytest.mark.parametrize("sigma", [0.0, 0.005, 0.03, 0.1])
+def test_small_images_are_never_made_worse_and_say_so_once(sigma):
+    # oracle: the clean image. With noise 0 (the input is the clean 8-bit image) the output must be it;
+    # with noise the output is never further from the clean image than the noisy input (issue 19)
+    import warnings
+
+    for case, clean in _photo_cases().items():
+        g = torch.Generator().manual_seed(3)
+        noisy = torch.round((clean + sigma * torch.randn(clean.shape, generator=g)).clamp(0, 1) * 255) / 255
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            out = ifd.denoise(noisy)
+        notes = [w for w in caught if issubclass(w.category, ifd.noise.NoiseNotice)]
+        assert len(notes) == 1 and "\n" not in str(notes[0].message), case
+        assert "too small" in str(notes[0].message) and "--noise" in str(notes[0].message), case
+        if sigma == 0.0:
+            assert torch.equal(out, noisy), case
+        else:
+            assert float(((out - clean) ** 2).mean()) <= float(((noisy - clean) ** 2).mean()), case
+
+
+def test_small_images_under_16_px_are_left_unchanged_unless_a_level_is_given():
+    # the note says the image is left unchanged and how to force a level; a given level denoises
+    clean = _astronaut(8).float()
+    noisy = _noisy(clean, 0.1)
+    with pytest.warns(ifd.noise.NoiseNotice, match="left unchanged; pass --noise SIGMA"):
+        assert torch.equal(ifd.denoise(noisy), noisy)
+    assert _psnr(ifd.denoise(noisy, sigma=0.1), clean) > _psnr(noisy, clean)
+
+
+def test_small_images_with_much_noise_keep_a_gain():
+    # a 32 px crop at sigma 0.1: the conservative level still denoises (oracle: the clean crop)
+    clean = _astronaut(32).float()
+    noisy = _noisy(clean, 0.1)
+    with pytest.warns(ifd.noise.NoiseNotice, match="conservative level"):
+        out = ifd.denoise(noisy)
+    assert _psnr(out, clean) > _psnr(noisy, clean) + 3.0

@@ -263,3 +263,23 @@ def test_bad_images():
         estimate_noise(torch.full((1, 1, 64, 64), float("nan")))
     with pytest.raises(TypeError, match="uint8"):
         estimate_noise(torch.zeros(1, 1, 64, 64, dtype=torch.int32))
+
+
+def test_conservative_sigma_reads_pure_noise_low_not_high_and_clean_photos_as_zero():
+    # oracles: the injected level (white noise: the least of three channels' levels, biased low, never
+    # above the Haar level of any channel) and the clean 8-bit photo crop (no noise: level 0)
+    from skimage import data
+
+    from torch_ifd.noise import FALLBACK_NOISE_FLOOR, conservative_sigma
+
+    g = torch.Generator().manual_seed(9)
+    noise = 0.5 + 0.05 * torch.randn(1, 3, 64, 64, generator=g, dtype=torch.float64)
+    got = conservative_sigma(noise)
+    assert got.shape == (1, 3) and bool((got == got[:, :1]).all())
+    assert 0.04 < float(got[0, 0]) <= float(channel_noise_sigma(noise).min())
+    assert bool((conservative_sigma(noise[..., :15, :15]) == 0).all())  # under 16 px: left unchanged
+    for y0, x0 in ((30, 180), (200, 100), (300, 300)):
+        crop = torch.from_numpy(data.astronaut()[y0:y0 + 48, x0:x0 + 48].astype(np.float64) / 255).permute(2, 0, 1)[None]
+        planes = torch.einsum("ij,bjhw->bihw", opponent_matrix(torch.float64), crop)
+        assert bool((conservative_sigma(planes) == 0).all()), (y0, x0)
+    assert FALLBACK_NOISE_FLOOR < 0.01
