@@ -412,13 +412,14 @@ def _fallback(x: torch.Tensor, top: Optional[float], usable: int) -> NoiseModel:
     sigma = conservative_sigma(planes[None])[0] if min(x.shape[-2:]) >= 2 else torch.zeros(C)
     why = (f"{x.shape[-1]}x{x.shape[-2]} px is too small to estimate a noise model from ({usable} of "
            f"{MIN_MODEL_BLOCKS} 8x8 blocks, about 128x128 px): white noise assumed")
+    floor = f"{FALLBACK_NOISE_FLOOR * 255:.1f}-{FALLBACK_NOISE_FLOOR * 255 * 2 ** 0.5:.1f}"
     force = "pass --noise SIGMA (noise=SIGMA) to denoise at a known level"
     if bool((sigma == 0).all()):
         note = (f"{why}, but its level cannot be told from texture (under {FALLBACK_TWO_SCALE_MIN} px, or under "
-                f"{FALLBACK_NOISE_FLOOR * 255:.1f}/255): left unchanged; {force}")
+                f"{floor}/255): left unchanged; {force}")
     else:
         note = (f"{why}, at a conservative level (the least channel's Haar wavelet level less what persists at "
-                f"twice the scale and less {FALLBACK_NOISE_FLOOR * 255:.1f}/255); {force}")
+                f"twice the scale and less {floor}/255); {force}")
     return NoiseModel.white(sigma.double().tolist(), channels=C, note=note)
 
 
@@ -430,19 +431,21 @@ def conservative_sigma(image: torch.Tensor) -> torch.Tensor:
     :math:`L = \min_c \hat\sigma_c`, reduced by the floor :math:`f` = :data:`FALLBACK_NOISE_FLOOR` in
     quadrature, :math:`\sqrt{\max(L^2 - f^2, 0)}`, the same for every channel. It is 0 (leave the image
     as it is) where the least level over channels and the four quadrants (on images at least ``2 x``
-    :data:`FALLBACK_TWO_SCALE_MIN` wide; the whole image below) is under :math:`f`, and on images under
+    :data:`FALLBACK_TWO_SCALE_MIN` wide; below, the whole image, with :math:`f` taken :math:`\sqrt 2` times
+    larger, the level having nothing to be checked against) is under :math:`f`, and on images under
     :data:`FALLBACK_TWO_SCALE_MIN` pixels wide, where a level cannot be told from texture at all.
     """
     H, W = image.shape[-2:]
     if min(H, W) < FALLBACK_TWO_SCALE_MIN:
         return image.new_zeros(image.shape[:2])
     least = two_scale_sigma(image).amin(dim=1)                                            # (B,)
-    quadrants = least
+    quadrants, floor = least, FALLBACK_NOISE_FLOOR * 2 ** 0.5  # no quadrants to compare: a less certain level
     if min(H, W) >= 2 * FALLBACK_TWO_SCALE_MIN:
         h, w = H // 2, W // 2
         parts = [image[..., i * h:(i + 1) * h, j * w:(j + 1) * w] for i in (0, 1) for j in (0, 1)]
         quadrants = torch.stack([two_scale_sigma(q).amin(dim=1) for q in parts]).amin(dim=0)
-    level = (least * least - FALLBACK_NOISE_FLOOR ** 2).clamp_min(0).sqrt() * (quadrants >= FALLBACK_NOISE_FLOOR)
+        floor = FALLBACK_NOISE_FLOOR
+    level = (least * least - floor ** 2).clamp_min(0).sqrt() * (quadrants >= floor)
     return level[:, None].expand(image.shape[:2]).clone()
 
 
