@@ -40,7 +40,8 @@ RULES = (*LEVELS, "library", "true")
 
 
 def _psnr(a, b):
-    return float(10 * torch.log10(1 / ((a - b) ** 2).mean().clamp_min(1e-12)))
+    # in float64, so that an output left unchanged gains exactly 0 dB
+    return float(10 * torch.log10(1 / ((a.double() - b.double()) ** 2).mean().clamp_min(1e-12)))
 
 
 def _crops(image, size):

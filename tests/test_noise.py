@@ -279,7 +279,8 @@ def test_conservative_sigma_reads_pure_noise_low_not_high_and_clean_photos_as_ze
     assert 0.04 < float(got[0, 0]) <= float(channel_noise_sigma(noise).min())
     assert bool((conservative_sigma(noise[..., :15, :15]) == 0).all())  # under 16 px: left unchanged
     for y0, x0 in ((30, 180), (200, 100), (300, 300)):
-        crop = torch.from_numpy(data.astronaut()[y0:y0 + 48, x0:x0 + 48].astype(np.float64) / 255).permute(2, 0, 1)[None]
+        crop = data.astronaut()[y0:y0 + 48, x0:x0 + 48].astype(np.float64) / 255
+        crop = torch.from_numpy(crop).permute(2, 0, 1)[None]
         planes = torch.einsum("ij,bjhw->bihw", opponent_matrix(torch.float64), crop)
         assert bool((conservative_sigma(planes) == 0).all()), (y0, x0)
     assert FALLBACK_NOISE_FLOOR < 0.01
