@@ -40,7 +40,6 @@ RULES = (*LEVELS, "library", "true")
 
 
 def _psnr(a, b):
-    # in float64, so that an output left unchanged gains exactly 0 dB
     return float(10 * torch.log10(1 / ((a.double() - b.double()) ** 2).mean().clamp_min(1e-12)))
 
 
@@ -73,7 +72,9 @@ def gains(images, size, sigma):
             g = torch.Generator().manual_seed(1 + off)
             noisy = torch.round((clean + sigma * torch.randn(clean.shape, generator=g)).clamp(0, 1) * 255) / 255
             for rule in RULES:
-                out[rule].append(_psnr(_denoised(noisy, rule, sigma), clean) - _psnr(noisy, clean))
+                result = _denoised(noisy, rule, sigma)
+                unchanged = torch.equal(result, noisy)  # exactly 0, not a float64 rounding of the two PSNRs
+                out[rule].append(0.0 if unchanged else _psnr(result, clean) - _psnr(noisy, clean))
     return out
 
 
