@@ -82,7 +82,8 @@ MIN_MODEL_BLOCKS = 1024
 #: patches a side) are left unchanged by the fallback: their level cannot be told from texture
 FALLBACK_TWO_SCALE_MIN = 16
 FALLBACK_FLOOR = 0.5
-#: the fallback's level floor in [0, 1] units (about 8-bit rounding plus what texture leaves in the
+#: the fallback's level floor, a fraction of the image's robust scale (its 99th percentile of |x|, so
+#: that the fallback is scale-equivariant; about 8-bit rounding plus what texture leaves in the
 #: two-scale level of a clean 8-bit crop): an image whose least level (over channels and quadrants) is
 #: under it is left unchanged, and the level is reduced by it in quadrature (tuned on the tuning photos
 #: of benchmarks/bench_small_images.py)
@@ -407,44 +408,50 @@ def _fallback(x: torch.Tensor, top: Optional[float], usable: int) -> NoiseModel:
     :func:`conservative_sigma` (on a few hundred blocks the low-texture selection picks texture, and the
     spectrum it reads destroys small photos; the Haar estimate reads texture too), 0 where the level
     cannot be told from texture (the image is then left unchanged, and the note says so)."""
+    from ._units import robust_scale
+
     C = x.shape[1]
     planes, _ = float_band_reader(x, top)(0, x.shape[-2])
-    sigma = conservative_sigma(planes[None])[0] if min(x.shape[-2:]) >= 2 else torch.zeros(C)
+    scale = float(robust_scale(x.detach().double() / (top or 1.0))[0])
+    sigma = conservative_sigma(planes[None], scale)[0] if min(x.shape[-2:]) >= 2 else torch.zeros(C)
     why = (f"{x.shape[-1]}x{x.shape[-2]} px is too small to estimate a noise model from ({usable} of "
            f"{MIN_MODEL_BLOCKS} 8x8 blocks, about 128x128 px): white noise assumed")
-    floor = f"{FALLBACK_NOISE_FLOOR * 255:.1f}-{FALLBACK_NOISE_FLOOR * 255 * 2 ** 0.5:.1f}"
+    floor = f"{FALLBACK_NOISE_FLOOR * 255:.1f}-{FALLBACK_NOISE_FLOOR * 255 * 2 ** 0.5:.1f}/255 of the image's scale"
     force = "pass --noise SIGMA (noise=SIGMA) to denoise at a known level"
     if bool((sigma == 0).all()):
         note = (f"{why}, but its level cannot be told from texture (under {FALLBACK_TWO_SCALE_MIN} px, or under "
-                f"{floor}/255): left unchanged; {force}")
+                f"{floor}): left unchanged; {force}")
     else:
         note = (f"{why}, at a conservative level (the least channel's Haar wavelet level less what persists at "
-                f"twice the scale and less {floor}/255); {force}")
+                f"twice the scale and less {floor}); {force}")
     return NoiseModel.white(sigma.double().tolist(), channels=C, note=note)
 
 
-def conservative_sigma(image: torch.Tensor) -> torch.Tensor:
+def conservative_sigma(image: torch.Tensor, scale: float = 1.0) -> torch.Tensor:
     r"""``(B, C)`` white noise sigma of a small image, biased low where texture and noise cannot be told apart.
 
     White noise has one level in every channel (of the opponent space, or of a grey image) and every
     quadrant; texture does not. The level is the least channel's :func:`two_scale_sigma`,
-    :math:`L = \min_c \hat\sigma_c`, reduced by the floor :math:`f` = :data:`FALLBACK_NOISE_FLOOR` in
+    :math:`L = \min_c \hat\sigma_c`, reduced by the floor :math:`f` = ``scale`` × :data:`FALLBACK_NOISE_FLOOR` in
     quadrature, :math:`\sqrt{\max(L^2 - f^2, 0)}`, the same for every channel. It is 0 (leave the image
     as it is) where the least level over channels and the four quadrants (on images at least ``2 x``
     :data:`FALLBACK_TWO_SCALE_MIN` wide; below, the whole image, with :math:`f` taken :math:`\sqrt 2` times
     larger, the level having nothing to be checked against) is under :math:`f`, and on images under
     :data:`FALLBACK_TWO_SCALE_MIN` pixels wide, where a level cannot be told from texture at all.
+
+    ``scale`` is the image's full scale (:func:`estimate_noise` passes its robust scale, the 99th
+    percentile of :math:`|x|`, so that ``conservative_sigma(s * x, s * scale) = s * conservative_sigma(x, scale)``).
     """
     H, W = image.shape[-2:]
     if min(H, W) < FALLBACK_TWO_SCALE_MIN:
         return image.new_zeros(image.shape[:2])
     least = two_scale_sigma(image).amin(dim=1)                                            # (B,)
-    quadrants, floor = least, FALLBACK_NOISE_FLOOR * 2 ** 0.5  # no quadrants to compare: a less certain level
+    quadrants, floor = least, scale * FALLBACK_NOISE_FLOOR * 2 ** 0.5  # no quadrants to compare: a less certain level
     if min(H, W) >= 2 * FALLBACK_TWO_SCALE_MIN:
         h, w = H // 2, W // 2
         parts = [image[..., i * h:(i + 1) * h, j * w:(j + 1) * w] for i in (0, 1) for j in (0, 1)]
         quadrants = torch.stack([two_scale_sigma(q).amin(dim=1) for q in parts]).amin(dim=0)
-        floor = FALLBACK_NOISE_FLOOR
+        floor = scale * FALLBACK_NOISE_FLOOR
     level = (least * least - floor ** 2).clamp_min(0).sqrt() * (quadrants >= floor)
     return level[:, None].expand(image.shape[:2]).clone()
 
