@@ -82,9 +82,10 @@ MIN_MODEL_BLOCKS = 1024
 #: patches a side) are left unchanged by the fallback: their level cannot be told from texture
 FALLBACK_TWO_SCALE_MIN = 16
 FALLBACK_FLOOR = 0.5
-#: the fallback's level floor, a fraction of the image's robust scale (its 99th percentile of |x|, so
-#: that the fallback is scale-equivariant; about 8-bit rounding plus what texture leaves in the
-#: two-scale level of a clean 8-bit crop): an image whose least level (over channels and quadrants) is
+#: the fallback's level floor, a fraction of the image's scale (the larger of its robust scale, the 99th
+#: percentile of |x|, and 255 times the step of the grid its samples lie on, so that the fallback is
+#: scale-equivariant; about 8-bit rounding plus what texture leaves in the two-scale level of a clean
+#: 8-bit crop): an image whose least level (over channels and quadrants) is
 #: under it is left unchanged, and the level is reduced by it in quadrature (tuned on the tuning photos
 #: of benchmarks/bench_small_images.py)
 FALLBACK_NOISE_FLOOR = 1.2 / 255
@@ -412,7 +413,8 @@ def _fallback(x: torch.Tensor, top: Optional[float], usable: int) -> NoiseModel:
 
     C = x.shape[1]
     planes, _ = float_band_reader(x, top)(0, x.shape[-2])
-    scale = float(robust_scale(x.detach().double() / (top or 1.0))[0])
+    samples = x.detach().double() / (top or 1.0)
+    scale = max(float(robust_scale(samples)[0]), 255.0 * _sample_step(samples))
     sigma = conservative_sigma(planes[None], scale)[0] if min(x.shape[-2:]) >= 2 else torch.zeros(C)
     why = (f"{x.shape[-1]}x{x.shape[-2]} px is too small to estimate a noise model from ({usable} of "
            f"{MIN_MODEL_BLOCKS} 8x8 blocks, about 128x128 px): white noise assumed")
@@ -427,6 +429,13 @@ def _fallback(x: torch.Tensor, top: Optional[float], usable: int) -> NoiseModel:
     return NoiseModel.white(sigma.double().tolist(), channels=C, note=note)
 
 
+def _sample_step(x: torch.Tensor) -> float:
+    """The least gap between distinct sample values of ``x`` (1/255 for 8-bit samples in [0, 1];
+    about 0 for continuous ones; 0 for a constant image)."""
+    values = torch.unique(x.flatten())
+    return float((values[1:] - values[:-1]).min()) if values.numel() > 1 else 0.0
+
+
 def conservative_sigma(image: torch.Tensor, scale: float = 1.0) -> torch.Tensor:
     r"""``(B, C)`` white noise sigma of a small image, biased low where texture and noise cannot be told apart.
 
@@ -439,8 +448,9 @@ def conservative_sigma(image: torch.Tensor, scale: float = 1.0) -> torch.Tensor:
     larger, the level having nothing to be checked against) is under :math:`f`, and on images under
     :data:`FALLBACK_TWO_SCALE_MIN` pixels wide, where a level cannot be told from texture at all.
 
-    ``scale`` is the image's full scale (:func:`estimate_noise` passes its robust scale, the 99th
-    percentile of :math:`|x|`, so that ``conservative_sigma(s * x, s * scale) = s * conservative_sigma(x, scale)``).
+    ``scale`` is the image's full scale (:func:`estimate_noise` passes the larger of its robust scale,
+    the 99th percentile of :math:`|x|`, and 255 times the step of the grid its samples lie on), so
+    that ``conservative_sigma(s * x, s * scale) = s * conservative_sigma(x, scale)``.
     """
     H, W = image.shape[-2:]
     if min(H, W) < FALLBACK_TWO_SCALE_MIN:
