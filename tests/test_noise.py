@@ -278,6 +278,7 @@ def test_conservative_sigma_reads_pure_noise_low_not_high_and_clean_photos_as_ze
     assert got.shape == (1, 3) and bool((got == got[:, :1]).all())
     assert 0.04 < float(got[0, 0]) <= float(channel_noise_sigma(noise).min())
     assert bool((conservative_sigma(noise[..., :15, :15]) == 0).all())  # under 16 px: left unchanged
+    assert torch.allclose(conservative_sigma(noise * 1e-6, 1e-6), got * 1e-6, rtol=1e-9)  # scale-equivariant
     for y0, x0 in ((30, 180), (200, 100), (300, 300)):
         crop = data.astronaut()[y0:y0 + 48, x0:x0 + 48].astype(np.float64) / 255
         crop = torch.from_numpy(crop).permute(2, 0, 1)[None]
