@@ -590,6 +590,15 @@ def test_noise_model_options(tmp_path, capsys):
     code, _, err = _run(capsys, "denoise", small, "-o", tmp_path / "s.png", "-q")
     assert code == 0, err
     _one_line_note(err, "small.png", "too small", "white noise")
+    # an 8 x 8 image: no level can be told from texture, so it is left unchanged (the note says how to force it)
+    tiny = write_image(tmp_path / "tiny.png", _img(H=8, W=8))
+    code, _, err = _run(capsys, "denoise", tiny, "-o", tmp_path / "t.png", "-q")
+    assert code == 0, err
+    _one_line_note(err, "tiny.png", "too small", "left unchanged", "--noise SIGMA")
+    assert torch.equal(read_image(tmp_path / "t.png")[0], read_image(tiny)[0])
+    code, _, err = _run(capsys, "denoise", tiny, "-o", tmp_path / "t2.png", "-q", "--noise", "0.05")
+    assert code == 0, err
+    assert not torch.equal(read_image(tmp_path / "t2.png")[0], read_image(tiny)[0])
     # bad profiles: one line naming the file, exit 2, before any image is read
     bad = {"missing.json": None, "broken.json": "{not json", "negative.json": "neg", "list.json": "[1, 2]"}
     data = json.loads((tmp_path / "cam.json").read_text())
