@@ -83,7 +83,7 @@ MIN_MODEL_BLOCKS = 1024
 FALLBACK_TWO_SCALE_MIN = 16
 FALLBACK_FLOOR = 0.5
 #: the fallback's level floor, a fraction of the image's scale (the larger of its robust scale, the 99th
-#: percentile of |x|, and 255 times the step of the grid its samples lie on, so that the fallback is
+#: percentile of ``|x|``, and 255 times the step of the grid its samples lie on, so that the fallback is
 #: scale-equivariant; about 8-bit rounding plus what texture leaves in the two-scale level of a clean
 #: 8-bit crop): an image whose least level (over channels and quadrants) is
 #: under it is left unchanged, and the level is reduced by it in quadrature (tuned on the tuning photos
