@@ -18,7 +18,7 @@ import numba
 import numpy as np
 
 from .._numba_types import as_type
-from ._shade_numba import local_frame
+from ._shade_numba import local_frame, table_node
 
 #: pixels per iteration of the parallel loop (each allocates its scratch samples once)
 PIXEL_BLOCK = 64
@@ -68,25 +68,15 @@ def detail_kernel(n, v, t, aniso, pcoord, table, log2_size, c1, c2, atlas, sizes
 
 
 @numba.njit(inline="always", fastmath=True, error_model="numpy")
-def _node(c, size):
-    """Lower node and fraction of coordinate ``c`` clamped to ``[0, size - 1]`` (in ``c``'s dtype)."""
-    if size == 1:
-        return 0, 0, as_type(c, 0.0)
-    c = min(max(c, as_type(c, 0.0)), as_type(c, size - 1))
-    i = min(int(c), size - 2)
-    return i, i + 1, c - as_type(c, i)
-
-
-@numba.njit(inline="always", fastmath=True, error_model="numpy")
 def _interpolate(table, pc, ox, oy, oz, e):
     """``e`` ``(7, S)`` = the table's entries blended multilinearly at the view (and parameter)."""
     NP, NA, NV = table.shape[0], table.shape[1], table.shape[2]
     one = as_type(ox, 1.0)
     span = math.pi / 2 - 2e-6
     theta = math.atan2(math.sqrt(ox * ox + oy * oy), oz)
-    iv, iv1, fv = _node((theta - as_type(ox, 1e-6)) * as_type(ox, (NV - 1) / span), NV)
-    ia, ia1, fa = _node((math.atan2(oy, ox) - as_type(ox, 1e-6)) * as_type(ox, (NA - 1) / span), NA)
-    ip, ip1, fp = _node(pc, NP)
+    iv, iv1, fv = table_node((theta - as_type(ox, 1e-6)) * as_type(ox, (NV - 1) / span), NV)
+    ia, ia1, fa = table_node((math.atan2(oy, ox) - as_type(ox, 1e-6)) * as_type(ox, (NA - 1) / span), NA)
+    ip, ip1, fp = table_node(pc, NP)
     flat = table.reshape(NP * NA * NV, e.shape[1] * 7)
     row = e.reshape(e.shape[1] * 7)
     if NP == 1 and NA == 1:  # the common case, a blend of two contiguous rows (vectorizes)

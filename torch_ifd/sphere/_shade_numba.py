@@ -131,7 +131,7 @@ def local_frame(p, n, v, t, aniso):
 
 
 @numba.njit(inline="always", fastmath=FASTMATH, error_model="numpy")
-def _node(c, size):
+def table_node(c, size):
     """Lower node, upper node and fraction of table coordinate ``c`` (index units) clamped to
     ``[0, size - 1]`` like grid_sample's border padding; in the dtype of ``c``."""
     if size == 1:
@@ -155,9 +155,9 @@ def _shade_pixel(p, n, v, t, aniso, pcoord, dirs, dir_of, sy, oy, sx, ox, atlas,
         out[p, 2] = zero
         return
     theta_o = atan2_of(math.sqrt(wx * wx + wy * wy), vn)
-    iv, iv1, fv = _node(theta_o / as_type(nx, theta_max) * as_type(nx, NV - 1), NV)
-    ia, ia1, fa = _node(atan2_of(wy, wx) / as_type(nx, 0.5 * math.pi) * as_type(nx, NA - 1) if NA > 1 else zero, NA)
-    ip, ip1, fp = _node(pcoord[p] if NP > 1 else zero, NP)
+    iv, iv1, fv = table_node(theta_o / as_type(nx, theta_max) * as_type(nx, NV - 1), NV)
+    ia, ia1, fa = table_node(atan2_of(wy, wx) / as_type(nx, 0.5 * math.pi) * as_type(nx, NA - 1) if NA > 1 else zero, NA)
+    ip, ip1, fp = table_node(pcoord[p] if NP > 1 else zero, NP)
     two_pi = as_type(nx, 2.0 * math.pi)
     for j in range(J):
         zx, zy, zz = dirs[j, 0], dirs[j, 1], dirs[j, 2]
